@@ -1,0 +1,1 @@
+"""Hardware abstraction: the driver interface and its backends (know nothing of control)."""
