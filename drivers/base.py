@@ -1,0 +1,402 @@
+"""The driver interface every backend fulfils.
+
+A driver owns the joints of one robot and exchanges one snapshot (``read``) and one
+command (``write``) with them per control cycle. It knows nothing of the controller,
+the trajectory or the telemetry. The lifecycle follows ros2_control's hardware
+components, with the faults its users report designed out:
+
+* ``UNCONFIGURED --configure--> INACTIVE --activate--> ACTIVE --deactivate--> INACTIVE``
+* any state but FINALIZED ``--fault--> FAULT --reset_fault--> INACTIVE``
+* any state ``--shutdown--> FINALIZED`` (idempotent)
+
+Commands are accepted only while ACTIVE. Leaving ACTIVE (deactivate, fault, shutdown)
+drops the last command: what a joint does then (hold on its brake, or zero torque) is
+stated by each backend in its ``INACTIVE_BEHAVIOUR``. Units are SI throughout: rad,
+rad/s, N·m, m, s.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import math
+import threading
+from abc import ABC, abstractmethod
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+
+logger = logging.getLogger(__name__)
+
+FloatArray = npt.NDArray[np.float64]
+
+
+class LifecycleState(enum.Enum):
+    """Lifecycle state of a driver."""
+
+    UNCONFIGURED = "unconfigured"
+    INACTIVE = "inactive"
+    ACTIVE = "active"
+    FAULT = "fault"
+    FINALIZED = "finalized"
+
+
+class Interface(enum.StrEnum):
+    """A command interface a drive offers."""
+
+    EFFORT = "effort"
+    POSITION = "position"
+    VELOCITY = "velocity"
+    EFFORT_OFFSET = "effort_offset"
+
+
+class DriveMode(enum.StrEnum):
+    """How a joint's drive is commanded; each mode is one interface set."""
+
+    EFFORT = "effort"  # torque drive (CiA 402 cyclic synchronous torque)
+    POSITION = "position"  # position loop in the drive + torque feed-forward (LWA4 mode 7)
+    VELOCITY = "velocity"  # velocity loop in the drive + torque feed-forward (CiA 402 CSV)
+
+
+INTERFACE_SETS: Mapping[DriveMode, frozenset[Interface]] = {
+    DriveMode.EFFORT: frozenset({Interface.EFFORT}),
+    DriveMode.POSITION: frozenset({Interface.POSITION, Interface.EFFORT_OFFSET}),
+    DriveMode.VELOCITY: frozenset({Interface.VELOCITY, Interface.EFFORT_OFFSET}),
+}
+"""The command interfaces each drive mode declares."""
+
+PRIMARY_INTERFACE: Mapping[DriveMode, Interface] = {
+    DriveMode.EFFORT: Interface.EFFORT,
+    DriveMode.POSITION: Interface.POSITION,
+    DriveMode.VELOCITY: Interface.VELOCITY,
+}
+"""The interface a command for a joint of each mode must always carry."""
+
+
+class JointStatus(enum.IntFlag):
+    """Per-joint status bits of a snapshot; ``OK`` (0) means the sample is good."""
+
+    OK = 0
+    STALE = 1  # the drive's data did not arrive in this cycle; last value repeated
+    MISSING = 2  # no data ever received from the drive
+    FAULT = 4  # the drive reports a fault
+    NOT_ENABLED = 8  # the drive is not in operation (brake on / power stage off)
+
+
+@dataclass(frozen=True, slots=True)
+class JointSpec:
+    """One joint as a driver sees it: its name, drive mode and hard limits."""
+
+    name: str
+    mode: DriveMode
+    position_min: float  # rad; -inf for a continuous joint (a wheel)
+    position_max: float  # rad; +inf for a continuous joint
+    velocity_max: float  # rad/s, > 0
+    effort_max: float  # N·m, > 0
+
+    @property
+    def interfaces(self) -> frozenset[Interface]:
+        """The command interfaces this joint declares."""
+        return INTERFACE_SETS[self.mode]
+
+
+@dataclass(frozen=True, slots=True)
+class BaseGeometry:
+    """Differential-drive geometry used for odometry: wheel radius and track in m."""
+
+    wheel_radius: float
+    track: float
+    left_wheel: str = "wheel_l"
+    right_wheel: str = "wheel_r"
+
+
+@dataclass(frozen=True, slots=True)
+class Pose2D:
+    """A planar pose of the base: x, y in m, heading theta in rad (counter-clockwise)."""
+
+    x: float = 0.0
+    y: float = 0.0
+    theta: float = 0.0
+
+
+@dataclass(frozen=True, slots=True)
+class Snapshot:
+    """One timestamped reading of every joint, in the driver's joint order.
+
+    ``t`` is the driver's clock in s (simulated time for a simulator, monotonic time for
+    hardware). ``odometry`` is integrated from the wheel angles the same way in every
+    backend; ``true_pose`` is the simulator's ground truth (None on hardware), for
+    metrics only: no controller may use it.
+    """
+
+    t: float
+    position: FloatArray  # rad
+    velocity: FloatArray  # rad/s
+    effort: FloatArray  # N·m, measured
+    status: npt.NDArray[np.int32]  # JointStatus bits per joint
+    odometry: Pose2D
+    true_pose: Pose2D | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class JointCommand:
+    """A command for one joint: set exactly the interfaces of the joint's mode.
+
+    ``position`` in rad, ``velocity`` in rad/s, ``effort`` and ``effort_offset`` in N·m.
+    An interface left ``None`` is not commanded; ``effort_offset`` may be left out (0).
+    """
+
+    position: float | None = None
+    velocity: float | None = None
+    effort: float | None = None
+    effort_offset: float | None = None
+
+    def interfaces(self) -> frozenset[Interface]:
+        """The interfaces this command sets."""
+        return frozenset(i for i in Interface if getattr(self, i.value) is not None)
+
+
+Command = Mapping[str, JointCommand]
+"""A command for every joint of a driver, by joint name."""
+
+
+class DriverError(Exception):
+    """Base class of the errors a driver raises."""
+
+
+class LifecycleError(DriverError):
+    """A lifecycle transition or operation that the current state does not allow."""
+
+
+class CommandError(DriverError):
+    """A command that does not fit the joints' declared interfaces or is not finite."""
+
+
+@dataclass(frozen=True, slots=True)
+class FaultEvent:
+    """Why a driver entered FAULT: the joint (or "" for the bus), cause and code."""
+
+    joint: str
+    cause: str
+    code: int = 0
+    t: float = 0.0
+
+
+@dataclass(frozen=True, slots=True)
+class _Transition:
+    allowed_from: frozenset[LifecycleState]
+    target: LifecycleState
+
+
+_TRANSITIONS: Mapping[str, _Transition] = {
+    "configure": _Transition(frozenset({LifecycleState.UNCONFIGURED}), LifecycleState.INACTIVE),
+    "activate": _Transition(frozenset({LifecycleState.INACTIVE}), LifecycleState.ACTIVE),
+    "deactivate": _Transition(frozenset({LifecycleState.ACTIVE}), LifecycleState.INACTIVE),
+    "reset_fault": _Transition(frozenset({LifecycleState.FAULT}), LifecycleState.INACTIVE),
+}
+
+
+def validate_command(joints: Sequence[JointSpec], command: Command) -> None:
+    """Raise CommandError unless ``command`` sets, for every joint and no other, the
+    primary interface of its mode, optionally its other declared ones, all finite."""
+    names = {j.name for j in joints}
+    unknown = set(command) - names
+    if unknown:
+        raise CommandError(f"command for unknown joint(s) {sorted(unknown)}")
+    for joint in joints:
+        jc = command.get(joint.name)
+        if jc is None:
+            raise CommandError(f"joint {joint.name!r}: no command")
+        given = jc.interfaces()
+        undeclared = given - joint.interfaces
+        if undeclared:
+            raise CommandError(
+                f"joint {joint.name!r} ({joint.mode} drive): interface(s) "
+                f"{sorted(undeclared)} not declared; it offers {sorted(joint.interfaces)}"
+            )
+        if PRIMARY_INTERFACE[joint.mode] not in given:
+            raise CommandError(
+                f"joint {joint.name!r}: command lacks {PRIMARY_INTERFACE[joint.mode]!s}"
+            )
+        for interface in given:
+            value = getattr(jc, interface.value)
+            if not math.isfinite(value):
+                raise CommandError(f"joint {joint.name!r}: {interface} = {value} is not finite")
+
+
+class Driver(ABC):
+    """Abstract driver: the lifecycle, command validation and fault latching.
+
+    Backends implement the protected ``_configure`` … ``_shutdown``, ``_read`` and
+    ``_write`` hooks; the public methods enforce the lifecycle around them. All public
+    methods are meant for the control thread; ``fault`` and ``shutdown`` may also be
+    called from other threads.
+    """
+
+    INACTIVE_BEHAVIOUR = ""
+    """What the joints do when not ACTIVE (hold on brakes, or zero torque)."""
+
+    def __init__(self, joints: Sequence[JointSpec], geometry: BaseGeometry) -> None:
+        if len({j.name for j in joints}) != len(joints):
+            raise ValueError("joint names must be unique")
+        self.joints: tuple[JointSpec, ...] = tuple(joints)
+        self.geometry = geometry
+        self._state = LifecycleState.UNCONFIGURED
+        self._lock = threading.RLock()
+        self._fault: FaultEvent | None = None
+
+    # -- lifecycle -------------------------------------------------------------------
+    @property
+    def state(self) -> LifecycleState:
+        """The current lifecycle state."""
+        return self._state
+
+    @property
+    def last_fault(self) -> FaultEvent | None:
+        """The fault that moved the driver to FAULT, until ``reset_fault`` succeeds."""
+        return self._fault
+
+    @property
+    def joint_names(self) -> tuple[str, ...]:
+        """Joint names in snapshot order."""
+        return tuple(j.name for j in self.joints)
+
+    def configure(self) -> None:
+        """Open the backend (bus, model) and read the joints: UNCONFIGURED → INACTIVE."""
+        self._transition("configure", self._configure)
+
+    def activate(self) -> None:
+        """Enable the drives, holding the measured position: INACTIVE → ACTIVE."""
+        self._transition("activate", self._activate)
+
+    def deactivate(self) -> None:
+        """Stop applying commands, drives to their inactive behaviour: ACTIVE → INACTIVE."""
+        self._transition("deactivate", self._deactivate)
+
+    def reset_fault(self) -> None:
+        """Clear a fault whose cause is gone: FAULT → INACTIVE; raises if it persists."""
+        self._transition("reset_fault", self._reset_fault)
+        self._fault = None
+
+    def shutdown(self) -> None:
+        """Release everything: any state → FINALIZED. Calling it again does nothing."""
+        with self._lock:
+            if self._state is LifecycleState.FINALIZED:
+                return
+            try:
+                self._shutdown()
+            finally:
+                self._state = LifecycleState.FINALIZED
+                logger.info("driver finalized")
+
+    def fault(self, event: FaultEvent) -> None:
+        """Enter FAULT: stop the drives at once and latch ``event`` (first fault wins)."""
+        with self._lock:
+            if self._state in (LifecycleState.FINALIZED, LifecycleState.FAULT):
+                return
+            self._fault = event
+            self._state = LifecycleState.FAULT
+            logger.error("driver fault: joint=%r cause=%s code=0x%X", event.joint,
+                         event.cause, event.code)
+            self._on_fault(event)
+
+    def _transition(self, name: str, hook: object) -> None:
+        rule = _TRANSITIONS[name]
+        with self._lock:
+            if self._state not in rule.allowed_from:
+                raise LifecycleError(f"cannot {name} in state {self._state.name}")
+            assert callable(hook)
+            hook()
+            if self._state is LifecycleState.FAULT and name != "reset_fault":
+                return  # the hook faulted
+            self._state = rule.target
+            logger.info("driver %s: now %s", name, self._state.name)
+
+    # -- cyclic exchange -------------------------------------------------------------
+    def read(self) -> Snapshot:
+        """One snapshot of every joint. Allowed in INACTIVE, ACTIVE and FAULT."""
+        if self._state not in (LifecycleState.INACTIVE, LifecycleState.ACTIVE,
+                               LifecycleState.FAULT):
+            raise LifecycleError(f"cannot read in state {self._state.name}")
+        return self._read()
+
+    def write(self, command: Command) -> None:
+        """Apply one command to every joint. Refused (CommandError / LifecycleError)
+        unless ACTIVE and valid; a refused command changes nothing."""
+        if self._state is not LifecycleState.ACTIVE:
+            raise LifecycleError(f"cannot write in state {self._state.name}")
+        validate_command(self.joints, command)
+        self._write(command)
+
+    # -- backend hooks ---------------------------------------------------------------
+    @abstractmethod
+    def _configure(self) -> None: ...
+
+    @abstractmethod
+    def _activate(self) -> None: ...
+
+    @abstractmethod
+    def _deactivate(self) -> None: ...
+
+    @abstractmethod
+    def _reset_fault(self) -> None:
+        """Raise DriverError if the fault's cause is still present."""
+
+    @abstractmethod
+    def _shutdown(self) -> None: ...
+
+    @abstractmethod
+    def _on_fault(self, event: FaultEvent) -> None:
+        """Quick-stop every drive at once; called with the lock held."""
+
+    @abstractmethod
+    def _read(self) -> Snapshot: ...
+
+    @abstractmethod
+    def _write(self, command: Command) -> None: ...
+
+    # -- context manager -------------------------------------------------------------
+    def __enter__(self) -> Driver:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.shutdown()
+
+
+@dataclass(slots=True)
+class DiffDriveOdometry:
+    """Dead-reckoning of a differential-drive base from its two wheel angles.
+
+    Integrated with the exact arc (midpoint heading) per update, so a backend that
+    updates it once per snapshot gets the same pose as any other at the same rate.
+    """
+
+    geometry: BaseGeometry
+    pose: Pose2D = field(default_factory=Pose2D)
+    _last: tuple[float, float] | None = None
+
+    def reset(self, left: float, right: float, pose: Pose2D | None = None) -> None:
+        """Start from wheel angles ``left``, ``right`` (rad) at ``pose``."""
+        self._last = (left, right)
+        self.pose = pose or Pose2D()
+
+    def update(self, left: float, right: float) -> Pose2D:
+        """Advance with the new wheel angles (rad) and return the pose."""
+        if self._last is None:
+            self.reset(left, right)
+            return self.pose
+        r, b = self.geometry.wheel_radius, self.geometry.track
+        dl = (left - self._last[0]) * r
+        dr = (right - self._last[1]) * r
+        self._last = (left, right)
+        ds = 0.5 * (dl + dr)
+        dtheta = (dr - dl) / b
+        mid = self.pose.theta + 0.5 * dtheta
+        self.pose = Pose2D(
+            self.pose.x + ds * math.cos(mid),
+            self.pose.y + ds * math.sin(mid),
+            self.pose.theta + dtheta,
+        )
+        return self.pose
