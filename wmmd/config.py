@@ -1,0 +1,239 @@
+"""Strict configuration: YAML mapped onto typed, frozen option dataclasses.
+
+Every layer declares its options as a frozen dataclass whose fields carry their type, a
+default (a field without one is required) and ``metadata`` with ``doc``, and optionally
+``unit``, ``min`` and ``max``. This module maps a YAML document onto such a tree and
+refuses, with the file, the key path, the value and what was expected: unknown keys,
+wrong types, missing required keys and out-of-range values. Nothing is half-built: a
+configuration either loads whole or raises :class:`ConfigError`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import hashlib
+import math
+import types
+import typing
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any, Literal, TypeVar, get_args, get_origin, get_type_hints
+
+import yaml
+
+T = TypeVar("T")
+
+
+class ConfigError(ValueError):
+    """A configuration that cannot be used; ``str()`` names file, key path and problem."""
+
+    def __init__(self, file: str, path: str, message: str) -> None:
+        self.file = file
+        self.path = path
+        super().__init__(f"{file}: {path or '<top>'}: {message}")
+
+
+def load_yaml(path: Path) -> Any:
+    """Read one YAML document; raise ConfigError on a missing or malformed file."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(str(path), "", f"cannot read: {exc.strerror}") from exc
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        raise ConfigError(str(path), "", f"not valid YAML{where}: {exc}") from exc
+
+
+def build(cls: type[T], data: Any, file: str = "<config>", path: str = "") -> T:
+    """Build dataclass ``cls`` from plain YAML data, validating every field."""
+    return typing.cast(T, _convert(cls, data, file, path))
+
+
+def digest(data: Any) -> str:
+    """A short, stable digest of plain configuration data (for status and identity)."""
+    text = yaml.safe_dump(data, sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def _describe(tp: Any) -> str:
+    origin = get_origin(tp)
+    if origin is Literal:
+        return "one of " + ", ".join(repr(a) for a in get_args(tp))
+    if isinstance(tp, type) and issubclass(tp, enum.Enum):
+        return "one of " + ", ".join(repr(m.value) for m in tp)
+    if dataclasses.is_dataclass(tp):
+        return "a mapping"
+    if origin in (tuple, list):
+        return "a list"
+    if origin is dict:
+        return "a mapping"
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join(_describe(a) for a in get_args(tp))
+    return {float: "a number", int: "an integer", bool: "true or false", str: "a string",
+            type(None): "null"}.get(tp, str(tp))
+
+
+def _fail(file: str, path: str, value: Any, tp: Any) -> typing.NoReturn:
+    raise ConfigError(file, path, f"got {value!r}, expected {_describe(tp)}")
+
+
+def _convert(tp: Any, value: Any, file: str, path: str) -> Any:
+    origin = get_origin(tp)
+    if dataclasses.is_dataclass(tp) and isinstance(tp, type):
+        return _convert_dataclass(tp, value, file, path)
+    if origin in (typing.Union, types.UnionType):
+        return _convert_union(tp, value, file, path)
+    if origin is Literal:
+        if value in get_args(tp) and not isinstance(value, bool):
+            return value
+        _fail(file, path, value, tp)
+    if origin is tuple:
+        return _convert_tuple(tp, value, file, path)
+    if origin is dict:
+        return _convert_dict(tp, value, file, path)
+    if isinstance(tp, type) and issubclass(tp, enum.Enum):
+        try:
+            return tp(value)
+        except ValueError:
+            _fail(file, path, value, tp)
+    return _convert_scalar(tp, value, file, path)
+
+
+def _convert_scalar(tp: Any, value: Any, file: str, path: str) -> Any:
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            _fail(file, path, value, tp)
+        if math.isnan(value):
+            raise ConfigError(file, path, "got NaN, expected a number")
+        return float(value)
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            _fail(file, path, value, tp)
+        return value
+    if tp is bool or tp is str:
+        if not isinstance(value, tp):
+            _fail(file, path, value, tp)
+        return value
+    if tp is type(None):
+        if value is not None:
+            _fail(file, path, value, tp)
+        return None
+    raise TypeError(f"unsupported option type {tp!r} at {path}")
+
+
+def _convert_union(tp: Any, value: Any, file: str, path: str) -> Any:
+    args = get_args(tp)
+    if value is None and type(None) in args:
+        return None
+    errors: list[ConfigError] = []
+    for arg in args:
+        if arg is type(None):
+            continue
+        try:
+            return _convert(arg, value, file, path)
+        except ConfigError as exc:
+            errors.append(exc)
+    if len(errors) == 1:
+        raise errors[0]
+    _fail(file, path, value, tp)
+
+
+def _convert_tuple(tp: Any, value: Any, file: str, path: str) -> tuple[Any, ...]:
+    if not isinstance(value, list | tuple):
+        _fail(file, path, value, tp)
+    args = get_args(tp)
+    if len(args) == 2 and args[1] is Ellipsis:
+        return tuple(_convert(args[0], v, file, f"{path}[{i}]") for i, v in enumerate(value))
+    if len(value) != len(args):
+        raise ConfigError(file, path, f"got {len(value)} items, expected {len(args)}")
+    return tuple(_convert(a, v, file, f"{path}[{i}]")
+                 for i, (a, v) in enumerate(zip(args, value, strict=True)))
+
+
+def _convert_dict(tp: Any, value: Any, file: str, path: str) -> dict[str, Any]:
+    if not isinstance(value, Mapping):
+        _fail(file, path, value, tp)
+    key_tp, val_tp = get_args(tp)
+    out: dict[str, Any] = {}
+    for k, v in value.items():
+        key = _convert(key_tp, k, file, f"{path}.{k}" if path else str(k))
+        out[key] = _convert(val_tp, v, file, f"{path}.{k}" if path else str(k))
+    return out
+
+
+def _convert_dataclass(cls: type[Any], value: Any, file: str, path: str) -> Any:
+    if value is None:
+        value = {}
+    if not isinstance(value, Mapping):
+        _fail(file, path, value, cls)
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
+    unknown = [k for k in value if k not in fields]
+    if unknown:
+        known = ", ".join(sorted(fields))
+        raise ConfigError(file, _join(path, str(unknown[0])),
+                          f"unknown key (known keys here: {known})")
+    hints = get_type_hints(cls)
+    kwargs: dict[str, Any] = {}
+    for name, f in fields.items():
+        sub = _join(path, name)
+        if name not in value:
+            if (f.default is dataclasses.MISSING
+                    and f.default_factory is dataclasses.MISSING):
+                raise ConfigError(file, sub, f"missing required key ({_doc(f)})")
+            continue
+        kwargs[name] = _convert(hints[name], value[name], file, sub)
+        _check_range(f, kwargs[name], file, sub)
+    try:
+        return cls(**kwargs)
+    except (ValueError, TypeError) as exc:
+        raise ConfigError(file, path, str(exc)) from exc
+
+
+def _check_range(f: dataclasses.Field[Any], value: Any, file: str, path: str) -> None:
+    lo, hi = f.metadata.get("min"), f.metadata.get("max")
+    items = value if isinstance(value, tuple) else (value,)
+    for i, v in enumerate(items):
+        if not isinstance(v, int | float) or isinstance(v, bool):
+            continue
+        where = f"{path}[{i}]" if isinstance(value, tuple) else path
+        unit = f" {f.metadata['unit']}" if "unit" in f.metadata else ""
+        if lo is not None and v < lo:
+            raise ConfigError(file, where, f"got {v!r}, expected >= {lo}{unit}")
+        if hi is not None and v > hi:
+            raise ConfigError(file, where, f"got {v!r}, expected <= {hi}{unit}")
+
+
+def _doc(f: dataclasses.Field[Any]) -> str:
+    return str(f.metadata.get("doc", f.name))
+
+
+def _join(path: str, key: str) -> str:
+    return f"{path}.{key}" if path else key
+
+
+def reference(cls: type[Any], prefix: str = "") -> list[tuple[str, str, str, str]]:
+    """Rows (key path, type, default, doc) documenting every option under ``cls``."""
+    rows: list[tuple[str, str, str, str]] = []
+    hints = get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        if not f.init:
+            continue
+        key = _join(prefix, f.name)
+        tp = hints[f.name]
+        if dataclasses.is_dataclass(tp) and isinstance(tp, type):
+            rows.append((key, "mapping", "", _doc(f)))
+            rows.extend(reference(tp, key))
+            continue
+        if f.default is not dataclasses.MISSING:
+            default = repr(f.default.value if isinstance(f.default, enum.Enum) else f.default)
+        elif f.default_factory is not dataclasses.MISSING:
+            default = "(see file)"
+        else:
+            default = "required"
+        unit = f" [{f.metadata['unit']}]" if "unit" in f.metadata else ""
+        rows.append((key, _describe(tp), default, _doc(f) + unit))
+    return rows

@@ -1,0 +1,1 @@
+"""References for the control loop: jerk-limited moves, stops, holds and tasks."""
