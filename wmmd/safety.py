@@ -103,8 +103,11 @@ class Supervisor:
         err = np.abs(reference - measured)
         return self._first("following error", ~(err <= self.follow_max), err, self.follow_max)
 
-    def check_command(self, effort: FloatArray) -> Violation | None:
-        """Check the torques a command asks for (N·m): finite and within limits."""
+    def check_command(self, effort: FloatArray, setpoint: FloatArray) -> Violation | None:
+        """Check a command: setpoints finite, torques (N·m) finite and within limits."""
+        if (v := self._first("non-finite setpoint", ~np.isfinite(setpoint), setpoint,
+                             0.0)) is not None:
+            return v
         mag = np.abs(effort)
         return self._first("effort limit", ~(mag <= self.effort_max * (1 + 1e-9)), mag,
                            self.effort_max)

@@ -1,0 +1,439 @@
+"""The daemon: builds the parts from the configuration and runs one cycle at a time.
+
+One cycle, in this order and no other::
+
+    driver.read → safety supervisor → reference (trajectory) → controller
+                → supervisor (command) → driver.write → records to the sinks
+
+The control thread does nothing else: requests from other threads (commands, signals)
+arrive through a queue drained at the start of a cycle; records leave through sinks
+that only enqueue.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import queue
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from drivers.base import (
+    Command,
+    DriveMode,
+    Driver,
+    DriverError,
+    FaultEvent,
+    FloatArray,
+    JointCommand,
+    LifecycleState,
+    Snapshot,
+)
+from wmmd.control.base import Controller, ControlOutput, JointLayout
+from wmmd.loop import Clock, Loop, LoopStats
+from wmmd.plan.moves import Chain, Hold, KinematicLimits, RuckigMove, Sample, Trajectory
+from wmmd.records import CycleRecord, Event
+from wmmd.safety import Supervisor, Violation
+from wmmd.states import DaemonState, StateMachine
+
+logger = logging.getLogger(__name__)
+
+S = DaemonState
+
+
+# -- requests from other threads ------------------------------------------------------
+@dataclass(frozen=True, slots=True)
+class StartTask:
+    """Run the named task from the current position."""
+
+    task: str
+
+
+@dataclass(frozen=True, slots=True)
+class MoveJoints:
+    """A jerk-limited move to absolute joint positions (rad), by joint name."""
+
+    goal: dict[str, float]
+
+
+@dataclass(frozen=True, slots=True)
+class Stop:
+    """A controlled stop: jerk-limited ramp to rest, then HOLD."""
+
+
+@dataclass(frozen=True, slots=True)
+class EStop:
+    """An immediate quick stop of every drive, latched until Reset."""
+
+    reason: str = "e-stop requested"
+
+
+@dataclass(frozen=True, slots=True)
+class Reset:
+    """Clear a FAULT or ESTOP and return to HOLD."""
+
+
+Request = StartTask | MoveJoints | Stop | EStop | Reset
+
+
+class RequestError(ValueError):
+    """A request the daemon refuses in its current state or with its limits."""
+
+
+@dataclass(frozen=True)
+class TaskPlan:
+    """A task the daemon can run: a builder of its trajectory from the start position."""
+
+    name: str
+    build: Callable[[FloatArray], Trajectory]
+
+
+@dataclass
+class TrackingStats:
+    """Sum of squared reference − measured position per joint while RUNNING."""
+
+    n_joints: int
+    sq: FloatArray = field(init=False)
+    peak: FloatArray = field(init=False)
+    samples: int = 0
+
+    def __post_init__(self) -> None:
+        self.sq = np.zeros(self.n_joints)
+        self.peak = np.zeros(self.n_joints)
+
+    def add(self, err: FloatArray) -> None:
+        """Add one cycle's position error (rad)."""
+        self.sq += err * err
+        np.maximum(self.peak, np.abs(err), out=self.peak)
+        self.samples += 1
+
+    def rms(self) -> FloatArray:
+        """RMS error per joint (rad); zeros when nothing was tracked."""
+        return np.sqrt(self.sq / self.samples) if self.samples else np.zeros(self.n_joints)
+
+
+class Daemon:
+    """Owns the driver, supervisor, controller and the daemon state; one cycle per call
+    of ``read`` / ``update`` / ``write`` (the loop's body)."""
+
+    def __init__(self, driver: Driver, controller: Controller, supervisor: Supervisor,
+                 limits: KinematicLimits, tasks: dict[str, TaskPlan], *, period_s: float,
+                 on_violation: str = "hold", clock: Clock | None = None,
+                 stats_window: int = 65536) -> None:
+        self.driver = driver
+        self.controller = controller
+        self.supervisor = supervisor
+        self.limits = limits
+        self.tasks = tasks
+        self.period = period_s
+        self.on_violation = on_violation
+        self.layout = JointLayout(driver.joints)
+        self.sm = StateMachine()
+        self.loop = Loop(period_s, self, clock=clock, stats_window=stats_window)
+        self.tracking = TrackingStats(len(driver.joints))
+        self.record_sinks: list[Callable[[CycleRecord], None]] = []
+        self.event_sinks: list[Callable[[Event], None]] = []
+        self.cycle_hooks: list[Callable[[], None]] = []
+        self.last_violation: Violation | None = None
+        self.task_name = ""
+        self._requests: queue.SimpleQueue[Request] = queue.SimpleQueue()
+        self._shutdown = threading.Event()
+        self._n = len(driver.joints)
+        self._traj: Trajectory = Hold(np.zeros(self._n))
+        self._traj_t0 = 0.0
+        self._snap: Snapshot | None = None
+        self._ref = Sample(np.zeros(self._n), np.zeros(self._n), np.zeros(self._n))
+        self._out: ControlOutput | None = None
+        self._t_start: float | None = None
+        self._seq = 0
+
+    # -- life ------------------------------------------------------------------------
+    @property
+    def state(self) -> DaemonState:
+        """The daemon's state."""
+        return self.sm.state
+
+    @property
+    def elapsed(self) -> float:
+        """Driver time since the first cycle (s)."""
+        if self._snap is None or self._t_start is None:
+            return 0.0
+        return self._snap.t - self._t_start
+
+    def start(self) -> None:
+        """Configure and activate the drives, then HOLD at the measured position."""
+        if self.driver.state is LifecycleState.UNCONFIGURED:
+            self.driver.configure()
+        self._activate_into_hold("start-up")
+
+    def run(self, duration: float | None = None, max_cycles: int | None = None) -> LoopStats:
+        """Run cycles until shut down (or ``duration`` s of driver time), stopping
+        motion in a controlled way before returning."""
+
+        def done() -> bool:
+            if duration is not None and self.elapsed >= duration:
+                self.request_shutdown()
+            return self._shutdown.is_set() and self.state not in (S.RUNNING, S.STOPPING)
+
+        return self.loop.run(max_cycles=max_cycles, until=done)
+
+    def request_shutdown(self) -> None:
+        """Ask for a controlled stop and exit (signal-safe: sets flags, enqueues)."""
+        if not self._shutdown.is_set():
+            self._shutdown.set()
+            self._requests.put(Stop())
+
+    def close(self) -> None:
+        """Deactivate (brakes on) and shut the driver down; idempotent."""
+        if self.driver.state is LifecycleState.ACTIVE:
+            self.driver.deactivate()
+        self.driver.shutdown()
+
+    def submit(self, request: Request) -> None:
+        """Queue a request for the next cycle boundary after checking it can apply now.
+
+        Raises RequestError naming why it cannot (unknown task, state, limits)."""
+        self._precheck(request)
+        self._requests.put(request)
+
+    # -- the cycle -------------------------------------------------------------------
+    def read(self) -> None:
+        """Phase 1: take the snapshot, apply pending requests."""
+        snap = self.driver.read()
+        self._snap = snap
+        if self._t_start is None:
+            self._t_start = snap.t
+        if self.driver.state is LifecycleState.FAULT and self.state not in (S.FAULT, S.ESTOP):
+            f = self.driver.last_fault
+            self._enter(S.FAULT, f"driver fault: {f.cause if f else 'unknown'}", "fault",
+                        joint=f.joint if f else "", code=f.code if f else 0)
+        while True:
+            try:
+                request = self._requests.get_nowait()
+            except queue.Empty:
+                break
+            self._apply(request)
+
+    def update(self) -> None:
+        """Phase 2: supervise, sample the reference, run the controller."""
+        snap = self._snap
+        assert snap is not None
+        self._out = None
+        if self.state not in (S.HOLD, S.RUNNING, S.STOPPING):
+            return
+        if (v := self.supervisor.check_state(snap)) is not None:
+            self._violated(v, snap)
+            if self.state not in (S.HOLD, S.RUNNING, S.STOPPING):
+                return
+        self._ref = self._reference(snap.t)
+        if self.state is S.RUNNING:
+            self.tracking.add(self._ref.q - snap.position)
+        if (v := self.supervisor.check_following(snap.position, self._ref.q)) is not None:
+            self._violated(v, snap)
+            if self.state not in (S.HOLD, S.RUNNING, S.STOPPING):
+                return
+            self._ref = self._reference(snap.t)
+        out = self.controller.update(snap, self._ref, self.period)
+        if (v := self.supervisor.check_command(self.layout.commanded_effort(out),
+                                               out.setpoint)) is not None:
+            self._violated(v, snap)
+            return
+        self._out = out
+
+    def write(self) -> None:
+        """Phase 3: write the command, hand out the cycle's record, run cycle hooks."""
+        out, snap = self._out, self._snap
+        if out is not None and self.driver.state is LifecycleState.ACTIVE:
+            try:
+                self.driver.write(self._command(out))
+            except DriverError as exc:
+                self._enter(S.FAULT, f"write refused: {exc}", "fault")
+        if snap is not None and self.record_sinks:
+            self._seq += 1
+            rec = self._record(snap, out)
+            for sink in self.record_sinks:
+                sink(rec)
+        for hook in self.cycle_hooks:
+            hook()
+
+    # -- internals -------------------------------------------------------------------
+    def _reference(self, t: float) -> Sample:
+        sample = self._traj.sample(t - self._traj_t0)
+        if self.state in (S.RUNNING, S.STOPPING) and t - self._traj_t0 >= self._traj.duration:
+            reason = "stopped" if self.state is S.STOPPING else f"task {self.task_name} done"
+            self._hold(sample.q, reason)
+        return sample
+
+    def _command(self, out: ControlOutput) -> Command:
+        cmd: dict[str, JointCommand] = {}
+        for i, joint in enumerate(self.driver.joints):
+            sp, off = float(out.setpoint[i]), float(out.effort_offset[i])
+            if joint.mode is DriveMode.POSITION:
+                cmd[joint.name] = JointCommand(position=sp, effort_offset=off)
+            elif joint.mode is DriveMode.VELOCITY:
+                cmd[joint.name] = JointCommand(velocity=sp, effort_offset=off)
+            else:
+                cmd[joint.name] = JointCommand(effort=sp)
+        return cmd
+
+    def _record(self, snap: Snapshot, out: ControlOutput | None) -> CycleRecord:
+        zeros = np.zeros(self._n)
+        return CycleRecord(
+            t=snap.t, seq=self._seq, state=self.state.value,
+            q=snap.position, v=snap.velocity, effort=snap.effort,
+            q_ref=self._ref.q, v_ref=self._ref.v,
+            setpoint=out.setpoint if out else zeros,
+            effort_offset=out.effort_offset if out else zeros,
+            terms=out.terms if out else {},
+            odometry=snap.odometry, true_pose=snap.true_pose)
+
+    def _violated(self, v: Violation, snap: Snapshot) -> None:
+        first = self.last_violation is None or (v.check, v.joint) != (
+            self.last_violation.check, self.last_violation.joint)
+        self.last_violation = v
+        if self.on_violation == "fault":
+            self._enter(S.FAULT, f"safety: {v}", "violation", joint=v.joint)
+            self._deactivate()
+        elif self.state is not S.HOLD:
+            self._hold(snap.position, f"safety: {v}", kind="violation", joint=v.joint)
+        elif first:
+            self._emit(Event(snap.t, "violation", self.state.value, f"safety: {v}", v.joint))
+            logger.warning("safety (holding): %s", v)
+
+    def _hold(self, q: FloatArray, reason: str, kind: str = "state", joint: str = "") -> None:
+        self._set_traj(Hold(q))
+        if self.state is not S.HOLD:
+            self._enter(S.HOLD, reason, kind, joint=joint)
+
+    def _set_traj(self, traj: Trajectory) -> None:
+        self._traj = traj
+        self._traj_t0 = self._snap.t if self._snap else 0.0
+
+    def _enter(self, target: DaemonState, reason: str, kind: str = "state", *,
+               joint: str = "", code: int = 0) -> None:
+        previous = self.sm.to(target, reason)
+        log = logger.error if target in (S.FAULT, S.ESTOP) else logger.info
+        log("state %s -> %s: %s", previous.name, target.name, reason)
+        t = self._snap.t if self._snap else 0.0
+        self._emit(Event(t, kind, target.value, reason, joint, code))
+
+    def _emit(self, event: Event) -> None:
+        for sink in self.event_sinks:
+            sink(event)
+
+    def _here(self) -> Sample:
+        """Where the reference is now, or the measured state before any reference."""
+        if self.state in (S.RUNNING, S.STOPPING):
+            return self._ref
+        snap = self._snap or self.driver.read()
+        z = np.zeros(self._n)
+        return Sample(snap.position.copy(), z, z.copy())
+
+    def _activate_into_hold(self, reason: str) -> None:
+        if self.driver.state is LifecycleState.INACTIVE:
+            self.driver.activate()
+        snap = self.driver.read()
+        self._snap = snap
+        self.supervisor.reset()
+        self._set_traj(Hold(snap.position))
+        self._ref = self._traj.sample(0.0)
+        self._enter(S.HOLD, reason)
+
+    def _deactivate(self) -> None:
+        if self.driver.state is LifecycleState.ACTIVE:
+            self.driver.deactivate()
+
+    def _precheck(self, request: Request) -> None:
+        state = self.state
+        if isinstance(request, StartTask):
+            if request.task not in self.tasks:
+                raise RequestError(f"unknown task {request.task!r}; known: "
+                                   f"{', '.join(sorted(self.tasks)) or 'none'}")
+            if state is not S.HOLD:
+                raise RequestError(f"cannot start a task in state {state.name} (needs HOLD)")
+        elif isinstance(request, MoveJoints):
+            if state is not S.HOLD:
+                raise RequestError(f"cannot move in state {state.name} (needs HOLD)")
+            self._goal(request.goal)
+        elif isinstance(request, Stop):
+            if state not in (S.RUNNING, S.STOPPING, S.HOLD):
+                raise RequestError(f"nothing to stop in state {state.name}")
+        elif isinstance(request, Reset) and state not in (S.FAULT, S.ESTOP):
+            raise RequestError(f"nothing to reset in state {state.name}")
+
+    def _goal(self, goal: dict[str, float]) -> FloatArray:
+        """Absolute goal over all joints (others stay where they are); checks limits."""
+        here = self._here().q.copy()
+        names = self.layout.names
+        for name, value in goal.items():
+            if name not in names:
+                raise RequestError(f"unknown joint {name!r}")
+            spec = self.driver.joints[names.index(name)]
+            if not (math.isfinite(value) and spec.position_min <= value <= spec.position_max):
+                raise RequestError(f"{name}: goal {value!r} outside [{spec.position_min}, "
+                                   f"{spec.position_max}] rad")
+            here[names.index(name)] = value
+        return here
+
+    def _apply(self, request: Request) -> None:
+        try:
+            self._precheck(request)
+        except RequestError as exc:
+            logger.warning("request %s dropped: %s", type(request).__name__, exc)
+            return
+        if isinstance(request, StartTask):
+            traj = self.tasks[request.task].build(self._here().q)
+            self.task_name = request.task
+            self._set_traj(traj)
+            self._enter(S.RUNNING, f"task {request.task}", "command")
+        elif isinstance(request, MoveJoints):
+            traj = RuckigMove(self._here(), self.limits, goal=self._goal(request.goal))
+            self.task_name = "move_joints"
+            self._set_traj(traj)
+            self._enter(S.RUNNING, "move_joints", "command")
+        elif isinstance(request, Stop):
+            if self.state is S.RUNNING:
+                self._set_traj(RuckigMove(self._ref, self.limits))
+                self._enter(S.STOPPING, "stop requested", "command")
+        elif isinstance(request, EStop):
+            self.driver.fault(FaultEvent("", request.reason))
+            self._enter(S.ESTOP, request.reason, "command")
+        else:
+            self._reset()
+
+    def _reset(self) -> None:
+        try:
+            if self.driver.state is LifecycleState.FAULT:
+                self.driver.reset_fault()
+            self._enter(S.IDLE, "reset", "command")
+            self._activate_into_hold("reset")
+        except DriverError as exc:
+            logger.error("reset failed: %s", exc)
+            if self.state is S.IDLE:
+                self._enter(S.FAULT, f"reset failed: {exc}", "fault")
+
+
+def waypoint_task(name: str, goals: list[dict[str, float]], names: tuple[str, ...],
+                  limits: KinematicLimits, dwell: float,
+                  relative: frozenset[str]) -> TaskPlan:
+    """A task of joint waypoints reached by jerk-limited moves with ``dwell`` s pauses.
+
+    Joints in ``relative`` (the wheels) take their values as displacements from where
+    the previous waypoint left them; the others are absolute positions (rad)."""
+
+    def build(start: FloatArray) -> Trajectory:
+        targets: list[FloatArray] = []
+        here = start.copy()
+        for goal in goals:
+            nxt = here.copy()
+            for joint, value in goal.items():
+                i = names.index(joint)
+                nxt[i] = here[i] + value if joint in relative else value
+            targets.append(nxt)
+            here = nxt
+        return Chain(start, targets, limits, dwell)
+
+    return TaskPlan(name, build)
