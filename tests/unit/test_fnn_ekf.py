@@ -1,0 +1,126 @@
+"""The weight KF and the premise EKFs, alone and inside the network."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from wmmd.fnn import Fnn, FnnConfig
+from wmmd.fnn.ekf import (
+    decoupled_premise_gain,
+    downdate_blocks,
+    global_premise_step,
+    weight_step,
+)
+from wmmd.fnn.network import firing, premise_gradients, premise_jacobian
+
+
+def _net(cfg: FnnConfig, r: int, m: int) -> Fnn:
+    return Fnn(cfg, r, m, [-1.0] * r, [1.0] * r, [f"x{i}" for i in range(r)],
+               [f"y{i}" for i in range(m)], "digest")
+
+
+def test_weight_kf_recovers_known_weights_of_fixed_centre_network() -> None:
+    rng = np.random.default_rng(1)
+    u, r, m = 6, 2, 3
+    C = rng.uniform(-1, 1, (u, r))
+    S = np.full((u, r), 0.6)
+    W_true = rng.normal(scale=5.0, size=(m, u))
+    W, P = np.zeros((m, u)), np.eye(u) * 100.0
+    for _ in range(3000):
+        phi, _ = firing(rng.uniform(-1, 1, r), C, S)
+        W, P = weight_step(W, P, phi, W_true @ phi - W @ phi, r=1e-4, q=0.0, p_max=1e4)
+    np.testing.assert_allclose(W, W_true, atol=1e-6)
+    np.testing.assert_array_equal(P, P.T)
+
+
+def test_decoupled_equals_global_for_one_rule() -> None:
+    rng = np.random.default_rng(2)
+    r, m = 3, 2
+    C, S = rng.uniform(-1, 1, (1, r)), rng.uniform(0.5, 1, (1, r))
+    W = rng.normal(size=(m, 1))
+    z, e = rng.uniform(-1, 1, r), rng.normal(size=m)
+    P0 = np.diag(rng.uniform(0.01, 0.1, 2 * r))
+    phi, a = firing(z, C, S)
+    step, v = decoupled_premise_gain(P0[None], premise_gradients(phi, a, S), W, e, r=0.5)
+    P_dec = P0[None].copy()
+    downdate_blocks(P_dec, v, q=1e-5, p_max=1.0)
+    delta_glob, P_glob = global_premise_step(np.hstack([C, S]).ravel(), P0,
+                                             premise_jacobian(z, C, S, W), e, 0.5, 1e-5, 1.0)
+    np.testing.assert_allclose(np.hstack([C, S]).ravel() + step.ravel(), delta_glob, rtol=1e-12)
+    np.testing.assert_allclose(P_dec[0], P_glob, rtol=1e-10, atol=1e-14)
+
+
+def test_downdate_keeps_symmetry_psd_and_variance_bound() -> None:
+    rng = np.random.default_rng(3)
+    u, r, m = 4, 3, 2
+    A = rng.normal(size=(u, 2 * r, 2 * r))
+    P = A @ A.transpose(0, 2, 1)
+    P = 0.5 * (P + P.transpose(0, 2, 1))
+    C, S = rng.uniform(-1, 1, (u, r)), rng.uniform(0.5, 1.0, (u, r))
+    W = rng.normal(size=(m, u))
+    for _ in range(50):
+        phi, a = firing(rng.uniform(-1, 1, r), C, S)
+        _, v = decoupled_premise_gain(P, premise_gradients(phi, a, S), W, rng.normal(size=m),
+                                      r=1e-3)
+        downdate_blocks(P, v, q=1e-6, p_max=0.5)
+        np.testing.assert_array_equal(P, P.transpose(0, 2, 1))
+        assert np.diagonal(P, axis1=1, axis2=2).max() <= 0.5 + 1e-12
+        assert np.linalg.eigvalsh(P).min() > -1e-9
+
+
+@pytest.mark.parametrize("mode", ["decoupled", "global"])
+def test_premise_ekf_recovers_shifted_centres(mode: str) -> None:
+    """Weights right, centres off: the premise EKF alone moves the centres back."""
+    rng = np.random.default_rng(4)
+    cfg = FnnConfig(premise_mode=mode, max_rules=3, e_max=1e9, e_min=1e9, r_premise=1e-3,
+                    q_premise=0.0, p0_centre=1e-2, p0_width=1e-6, p0_weight=1e-12, q_weight=0.0)
+    f = _net(cfg, 2, 1)
+    C_true = np.array([[-0.5, -0.5], [0.5, 0.0], [0.0, 0.6]])
+    W_true = np.array([[2.0, -1.5, 1.0]])
+    for c, w in zip(C_true + 0.1, W_true.T, strict=True):
+        f._append_rule(c, np.full(2, 0.6), w)
+    S = np.full((3, 2), 0.6)
+    for _ in range(2000):
+        x = rng.uniform(-1, 1, 2)
+        f.learn(x, W_true @ firing(x, C_true, S)[0])
+    assert np.abs(f.C - C_true).max() < 5e-3  # from 0.1 off
+
+
+def _state(f: Fnn) -> list[np.ndarray]:
+    return [a.copy() for a in (f.C, f.S, f.W, f.P_weight, f.P_premise, f.window.z, f.window.t)]
+
+
+@pytest.mark.parametrize("x, t", [([np.nan, 0.0], [1.0]), ([0.0, np.inf], [1.0]),
+                                  ([0.0, 0.0], [np.nan]), ([0.3, 0.3], [1e308])])
+def test_non_finite_step_rejected_with_no_state_change(x, t) -> None:
+    f = _net(FnnConfig(max_rules=2, gf_window=4, cap_policy="stop"), 2, 1)
+    f.learn([0.0, 0.0], [1.0])
+    f.learn([0.9, 0.9], [5.0])
+    before, counters = _state(f), dict(f.counters)
+    result = f.learn(x, t)
+    assert result.rejected
+    for a, b in zip(before, _state(f), strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert f.counters["rejected"] == counters["rejected"] + 1
+    assert f.counters["samples"] == counters["samples"]
+
+
+def test_learns_smooth_2d_function_with_bounded_rules() -> None:
+    """sin(2x)·cos(y) + y/2 on [-1, 1]²: RMSE < 0.05 (range ±1.5) with at most 20 rules."""
+    rng = np.random.default_rng(5)
+    cfg = FnnConfig(e_min=0.01, d_floor=0.2, beta=0.995, gamma=0.995, r_weight=0.01,
+                    r_premise=0.01)
+    f = _net(cfg, 2, 1)
+
+    def target(x: np.ndarray) -> np.ndarray:
+        return np.array([np.sin(2 * x[0]) * np.cos(x[1]) + 0.5 * x[1]])
+
+    for _ in range(4000):
+        x = rng.uniform(-1, 1, 2)
+        f.learn(x, target(x))
+    X = rng.uniform(-1, 1, (500, 2))
+    err = np.array([f.predict(x) - target(x) for x in X])
+    assert 3 <= f.rules <= 20
+    assert np.sqrt(np.mean(err**2)) < 0.05
+    assert f.stats()["rejected"] == 0

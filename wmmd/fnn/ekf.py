@@ -1,0 +1,105 @@
+"""Parameter learning by a pair of Kalman filters (Sect. 3.2, Eq. 44-54).
+
+Parameters follow a random walk and are observed through the network output. Every function
+here is pure: it returns proposed new arrays and never mutates its arguments, so the caller
+can reject a step whose numbers are not finite and keep its state unchanged.
+
+* Weight KF (Eq. 52-54), linear: each output row w_k of W sees the regressor φ, and all
+  outputs share one covariance P_w (u×u) because they share φ. Scalar innovation variance
+  s = R + φᵀP_wφ; gain k = P_wφ/s; W ← W + e kᵀ; P_w ← P_w − (P_wφ)(P_wφ)ᵀ/s + Q.
+* Premise EKF (Eq. 48-50), nonlinear, over δ = centres and widths. The Jacobian block of
+  rule j is rank one, G_j = w_j g_jᵀ (see :mod:`wmmd.fnn.network`).
+
+  - ``decoupled`` (default): one 2r×2r covariance block per rule, cross-rule covariances
+    neglected (Puskorius-Feldkamp decoupled EKF). All blocks share the innovation
+    covariance A = R·I + Σ_j G_j P_j G_jᵀ = R·I + Σ_j s_j w_j w_jᵀ with s_j = g_jᵀP_jg_j.
+    With h_j = P_j g_j: δ_j ← δ_j + h_j (w_jᵀA⁻¹e) and P_j ← P_j − (w_jᵀA⁻¹w_j) h_j h_jᵀ + Q.
+    Cost O(u·r² + m³ + u·m²).
+  - ``global``: one (2ur)² covariance, the textbook EKF, O((u·r)²·m) — for comparison.
+
+Downdates are written as P − v vᵀ with v = h·√scale so that symmetry holds exactly; variances
+above their bound are scaled down symmetrically (P ← DPD), which keeps P positive semidefinite.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from wmmd.fnn.network import Array
+
+logger = logging.getLogger(__name__)
+
+
+def bound_variances(P: Array, p_max: float) -> Array:
+    """Scale rows and columns of P (n×n or a stack u×n×n) so no variance exceeds p_max."""
+    diag = np.diagonal(P, axis1=-2, axis2=-1)
+    if not (diag > p_max).any():
+        return P
+    d = np.sqrt(np.minimum(1.0, p_max / np.maximum(diag, 1e-300)))
+    scaled: Array = P * (d[..., :, None] * d[..., None, :])
+    return scaled
+
+
+def weight_step(
+    W: Array, P: Array, phi: Array, e: Array, r: float, q: float, p_max: float
+) -> tuple[Array, Array]:
+    """One weight-KF step for innovation e (m,); returns the proposed (W, P_w)."""
+    h = P @ phi
+    s = r + max(float(phi @ h), 0.0)
+    W_new = W + np.outer(e, h / s)
+    v = h / np.sqrt(s)
+    P_new = P - np.outer(v, v)
+    P_new.flat[:: P_new.shape[0] + 1] += q
+    return W_new, bound_variances(P_new, p_max)
+
+
+def decoupled_premise_gain(
+    P: Array, g: Array, W: Array, e: Array, r: float
+) -> tuple[Array, Array]:
+    """Correction and downdate vectors of one decoupled premise-EKF step.
+
+    P (u×2r×2r) covariance blocks, g (u×2r) Jacobian factors, W (m×u) weights, e (m,)
+    innovation. Returns (Δδ, v), both u×2r: δ_j ← δ_j + Δδ_j and P_j ← P_j − v_j v_jᵀ + Q
+    (see :func:`downdate_blocks`). Only small arrays are allocated.
+    """
+    h = np.matmul(P, g[:, :, None])[:, :, 0]
+    s = np.maximum(np.einsum("ja,ja->j", g, h), 0.0)
+    A = (W * s) @ W.T
+    A.flat[:: A.shape[0] + 1] += r
+    sol = np.linalg.solve(A, np.column_stack([e, W]))
+    alpha = W.T @ sol[:, 0]
+    beta = np.maximum(np.einsum("kj,kj->j", W, sol[:, 1:]), 0.0)
+    return h * alpha[:, None], h * np.sqrt(beta)[:, None]
+
+
+def downdate_blocks(P: Array, v: Array, q: float, p_max: float) -> None:
+    """In place: P_j ← P_j − v_j v_jᵀ + q·I, then bound the variances (u×2r×2r stack)."""
+    np.subtract(P, np.einsum("ja,jb->jab", v, v), out=P)
+    idx = np.arange(P.shape[1])
+    P[:, idx, idx] += q
+    diag = P[:, idx, idx]
+    if (diag > p_max).any():
+        d = np.sqrt(np.minimum(1.0, p_max / np.maximum(diag, 1e-300)))
+        P *= d[:, :, None] * d[:, None, :]  # d_a·d_b is commutative: symmetry stays exact
+
+
+def global_premise_step(
+    delta: Array, P: Array, G: Array, e: Array, r: float, q: float, p_max: float
+) -> tuple[Array, Array]:
+    """One global premise-EKF step over all premise parameters.
+
+    delta (n,) flattened premise parameters, P (n×n), G (m×n) the full Jacobian ∂y/∂δ,
+    e (m,) innovation. Returns the proposed (delta, P).
+    """
+    GP = G @ P
+    A = GP @ G.T
+    A.flat[:: A.shape[0] + 1] += r
+    L = np.linalg.cholesky(A)
+    B = np.linalg.solve(L, GP)
+    delta_new = delta + B.T @ np.linalg.solve(L, e)
+    P_new = P - B.T @ B
+    P_new = 0.5 * (P_new + P_new.T)  # B.T @ B is not bit-exactly symmetric
+    P_new.flat[:: P_new.shape[0] + 1] += q
+    return delta_new, bound_variances(P_new, p_max)
