@@ -1,0 +1,90 @@
+"""vcan tests: a real SocketCAN vcan interface, on the host or inside User-Mode-Linux.
+
+The interface (``$WMMD_VCAN``, default ``vcan0``) is used when it exists, created when we are
+root and the kernel allows; otherwise every test here is skipped with one loud line saying how
+to run them: ``python -m tests.vcan`` (boots User-Mode-Linux where the kernel has no CAN).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import socket
+import subprocess
+from collections.abc import Iterator
+from functools import cache
+from pathlib import Path
+
+import pytest
+
+from tests.vcan.record import BusRecorder
+
+CHANNEL = os.environ.get("WMMD_VCAN", "vcan0")
+RECORD_DIR = Path(os.environ.get("WMMD_CAN_RECORD_DIR", "out/can"))
+HOW_TO = ("run them with `.venv/bin/python -m tests.vcan` (boots User-Mode-Linux: "
+          "apt-get install -y --no-install-recommends user-mode-linux kmod)")
+
+
+def _socket_works(channel: str) -> bool:
+    try:
+        with socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW) as s:
+            s.bind((channel,))
+    except OSError:
+        return False
+    return True
+
+
+@cache
+def vcan_unavailable() -> str | None:
+    """None when ``CHANNEL`` is usable, else why not."""
+    if not Path(f"/sys/class/net/{CHANNEL}").exists() and os.geteuid() == 0:
+        for cmd in (["modprobe", "vcan"], ["ip", "link", "add", "dev", CHANNEL, "type", "vcan"],
+                    ["ip", "link", "set", CHANNEL, "txqueuelen", "1000"],
+                    ["ip", "link", "set", "up", CHANNEL]):
+            with contextlib.suppress(OSError, subprocess.SubprocessError):
+                subprocess.run(cmd, check=False, capture_output=True, timeout=10)
+    if not Path(f"/sys/class/net/{CHANNEL}").exists():
+        return f"no {CHANNEL} and it cannot be created here"
+    if not _socket_works(CHANNEL):
+        return f"{CHANNEL} exists but a CAN_RAW socket on it fails (kernel without CAN?)"
+    return None
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Skip the vcan tests where no vcan is usable."""
+    vcan_items = [i for i in items if i.get_closest_marker("vcan") is not None]
+    if not vcan_items:
+        return
+    why = vcan_unavailable()
+    if why is None:
+        return
+    marker = pytest.mark.skip(reason=f"vcan tests skipped: {why}; {HOW_TO}")
+    for item in vcan_items:
+        item.add_marker(marker)
+    config.stash[_SKIPPED] = f"{len(vcan_items)} vcan tests SKIPPED: {why}; {HOW_TO}"
+
+
+_SKIPPED = pytest.StashKey[str]()
+
+
+def pytest_terminal_summary(terminalreporter: pytest.TerminalReporter,
+                            config: pytest.Config) -> None:
+    """The one loud line."""
+    line = config.stash.get(_SKIPPED, None)
+    if line:
+        terminalreporter.write_line(f"!!! {line}", red=True, bold=True)
+
+
+@pytest.fixture
+def channel() -> str:
+    """The vcan interface name."""
+    return CHANNEL
+
+
+@pytest.fixture
+def recorder(request: pytest.FixtureRequest) -> Iterator[BusRecorder]:
+    """Records this test's bus traffic into ``out/can/<test>.blf``."""
+    name = request.node.name.replace("/", "_").replace("[", "-").replace("]", "")
+    rec = BusRecorder(CHANNEL, RECORD_DIR / f"{name}.blf")
+    yield rec
+    rec.stop()
