@@ -1,7 +1,8 @@
 """The fixed-period scheduler and its timing statistics. Knows nothing of robots.
 
 Each cycle sleeps to an absolute monotonic deadline, then runs the body's ``read``,
-``update`` and ``write`` in that order, timing each. When a cycle's work ends past the
+``update`` and ``write`` in that order, timing each on the CPU's performance counter
+(real durations even under a virtual clock). When a cycle's work ends past the
 next deadline the cycle is an overrun: the deadline moves past every missed period (no
 burst of catch-up cycles) and a warning is logged at most once a second. Garbage
 collection is kept out of the cycles: objects alive at start are frozen, the automatic
@@ -16,6 +17,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from time import perf_counter_ns
 from typing import Protocol
 
 import numpy as np
@@ -183,14 +185,15 @@ class Loop:
             if until is not None and until():
                 break
             clock.sleep_until(deadline)
-            t0 = clock.now()
+            late = clock.now() - deadline
+            t0 = perf_counter_ns()
             body.read()
-            t1 = clock.now()
+            t1 = perf_counter_ns()
             body.update()
-            t2 = clock.now()
+            t2 = perf_counter_ns()
             body.write()
-            t3 = clock.now()
-            self._record(t0 - deadline, t1 - t0, t2 - t1, t3 - t2)
+            t3 = perf_counter_ns()
+            self._record(late, t1 - t0, t2 - t1, t3 - t2)
             if self.collect_every and stats.cycles % self.collect_every == 0:
                 gc.collect(0)
             deadline = self._next_deadline(deadline, clock.now())

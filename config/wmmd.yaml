@@ -1,0 +1,83 @@
+# wmmd default configuration: the daemon on the MuJoCo backend (the demo).
+# Every key is documented in README.md ("Configuration reference"); units are SI
+# (m, s, rad, rad/s, N·m). `wmmd check-config config/wmmd.yaml` validates a file.
+
+backend: mujoco          # mujoco: the simulated WMM (sim/models/wmm.xml)
+autostart: true          # demo: start `task` at once (the service's configuration keeps it off)
+task: demo               # the task autostart runs
+
+loop:
+  period_s: 0.02         # 20 ms control cycle
+  switch_interval_s: 0.0002   # interpreter lock hand-over; see docs/loop.md
+  stats_window: 65536    # cycles kept for p50/p99
+  gc_collect_every: 1    # young-generation collection after every cycle's write
+
+robot:
+  model: sim/models/wmm.xml
+  wheel_radius: 0.10     # m (as in the model)
+  track: 0.50            # m (as in the model)
+  joints:
+    # Wheels: velocity drives (CiA 402 cyclic synchronous velocity + torque offset).
+    # 10 rad/s at r = 0.10 m is 1.0 m/s of base speed.
+    - {name: wheel_l, mode: velocity, velocity_max: 10.0, effort_max: 20.0,
+       acceleration_max: 5.0, jerk_max: 20.0}
+    - {name: wheel_r, mode: velocity, velocity_max: 10.0, effort_max: 20.0,
+       acceleration_max: 5.0, jerk_max: 20.0}
+    # LWA4P modules: position drives (interpolated position mode + torque offset 0x60B2).
+    # Public limits: ±(2.967 − 0.02) rad (±2.714 − 0.02 for joint 3), 1.26 rad/s.
+    - {name: arm_1, mode: position, position_min: -2.947, position_max: 2.947,
+       velocity_max: 1.26, effort_max: 370.0, acceleration_max: 2.0, jerk_max: 10.0}
+    - {name: arm_2, mode: position, position_min: -2.947, position_max: 2.947,
+       velocity_max: 1.26, effort_max: 370.0, acceleration_max: 2.0, jerk_max: 10.0}
+    - {name: arm_3, mode: position, position_min: -2.694, position_max: 2.694,
+       velocity_max: 1.26, effort_max: 176.0, acceleration_max: 2.0, jerk_max: 10.0}
+    - {name: arm_4, mode: position, position_min: -2.947, position_max: 2.947,
+       velocity_max: 1.26, effort_max: 176.0, acceleration_max: 2.0, jerk_max: 10.0}
+    - {name: arm_5, mode: position, position_min: -2.947, position_max: 2.947,
+       velocity_max: 1.26, effort_max: 41.6, acceleration_max: 2.0, jerk_max: 10.0}
+    - {name: arm_6, mode: position, position_min: -2.947, position_max: 2.947,
+       velocity_max: 1.26, effort_max: 20.1, acceleration_max: 2.0, jerk_max: 10.0}
+
+safety:
+  position_margin: 0.01      # rad beyond a joint limit before it trips
+  velocity_factor: 1.25      # × velocity_max
+  following_error_arm: 0.2   # rad
+  following_error_wheel: 10.0  # rad of wheel angle
+  stale_cycles: 3
+  on_violation: hold         # hold | fault
+
+controller:
+  kind: pd_gravity
+  pd:
+    gravity_compensation: true
+    wheel_position_gain: 2.0   # 1/s
+    torque_kp: 100.0           # N·m/rad (torque drives only)
+    torque_kd: 10.0            # N·m·s/rad (torque drives only)
+
+tasks:
+  demo:
+    dwell_s: 0.5
+    waypoints:
+      # arm joints absolute (rad); wheels relative to the previous waypoint (rad)
+      - {arm_2: 0.6, arm_3: 1.2, arm_5: 0.8, wheel_l: 6.0, wheel_r: 6.0}     # reach, drive 0.6 m
+      - {arm_1: 0.8, arm_6: 1.5, wheel_l: -3.0, wheel_r: 3.0}                 # turn 1.2 rad
+      - {arm_1: 0.0, arm_2: 0.3, arm_3: 0.6, arm_5: 0.5, arm_6: 0.0,
+         wheel_l: 3.0, wheel_r: -3.0}                                         # turn back
+
+mujoco:
+  # Simulated drives (the drive's own loop at the 1 ms physics step), per joint.
+  gains:
+    wheel_l: {kv: 6.0, ki: 30.0}
+    wheel_r: {kv: 6.0, ki: 30.0}
+    arm_1: {kp: 2000.0, kd: 60.0}
+    arm_2: {kp: 2000.0, kd: 60.0}
+    arm_3: {kp: 1000.0, kd: 30.0}
+    arm_4: {kp: 500.0, kd: 15.0}
+    arm_5: {kp: 100.0, kd: 3.5}
+    arm_6: {kp: 80.0, kd: 3.0}
+  initial_positions: {arm_2: 0.3, arm_3: 0.6, arm_5: 0.5}
+  # How the simulated truth differs from the nominal model the controller uses.
+  perturbations:
+    friction_loss: {arm_1: 2.0, arm_2: 2.0, arm_3: 1.0, arm_4: 1.0, arm_5: 0.3, arm_6: 0.2}
+    damping: {arm_1: 1.0, arm_2: 1.0, arm_3: 0.5, arm_4: 0.5, arm_5: 0.1, arm_6: 0.1}
+    payload_mass: 1.5

@@ -1,0 +1,70 @@
+"""``wmmd bench loop``: the control loop in real time on the MuJoCo backend.
+
+Runs the configured daemon (the autostart task looping, so the robot moves) for a number
+of cycles on the wall clock and reports lateness and compute time. ``--busy-thread`` adds
+a Python thread that spins beside the loop, to measure what the interpreter lock costs at
+a given switch interval.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+import threading
+from typing import Any
+
+from wmmd.build import build_daemon
+from wmmd.daemon import StartTask
+from wmmd.options import WmmdConfig
+from wmmd.states import DaemonState
+
+
+def _spin(stop: threading.Event) -> None:
+    """Pure-Python busy work that holds the interpreter lock whenever it can."""
+    x = 0
+    while not stop.is_set():
+        for i in range(1000):
+            x += i * i
+    del x
+
+
+def bench_loop(cfg: WmmdConfig, *, period: float | None, cycles: int,
+               switch_interval: float | None, busy_thread: bool) -> dict[str, Any]:
+    """Run ``cycles`` real-time cycles; return the timing summary as plain data."""
+    loop_opts = cfg.loop
+    if period is not None:
+        loop_opts = dataclasses.replace(loop_opts, period_s=period)
+    if switch_interval is not None:
+        loop_opts = dataclasses.replace(loop_opts, switch_interval_s=switch_interval)
+    cfg = dataclasses.replace(cfg, loop=loop_opts)
+    daemon = build_daemon(cfg, lockstep=False)
+    stop = threading.Event()
+    spinner = threading.Thread(target=_spin, args=(stop,), daemon=True) if busy_thread else None
+
+    def keep_moving() -> None:
+        if daemon.state is DaemonState.HOLD and not daemon.loop.stopping:
+            daemon.submit(StartTask(cfg.task))
+
+    daemon.cycle_hooks.append(keep_moving)
+    try:
+        daemon.start()
+        if spinner is not None:
+            spinner.start()
+        stats = daemon.run(max_cycles=cycles)
+    finally:
+        stop.set()
+        daemon.close()
+    s = stats.summary()
+    return {
+        "period_s": cfg.loop.period_s,
+        "cycles": s["cycles"],
+        "overruns": s["overruns"],
+        "missed_cycles": s["missed_cycles"],
+        "lateness_us": s["lateness_us"],
+        "compute_us": s["compute_us"],
+        "read_us": s["read_us"],
+        "update_us": s["update_us"],
+        "write_us": s["write_us"],
+        "switch_interval_s": sys.getswitchinterval(),
+        "busy_thread": busy_thread,
+    }

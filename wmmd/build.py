@@ -1,0 +1,95 @@
+"""Assembles a daemon from a validated configuration: driver, model, controller, tasks."""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from drivers.base import Driver
+from drivers.mujoco import MujocoDriver
+from wmmd.control.pd import PdGravity
+from wmmd.daemon import Daemon, TaskPlan, waypoint_task
+from wmmd.loop import LockstepClock
+from wmmd.model import RobotModel
+from wmmd.options import WmmdConfig
+from wmmd.plan.moves import KinematicLimits
+from wmmd.safety import Supervisor
+
+logger = logging.getLogger(__name__)
+
+
+def make_driver(cfg: WmmdConfig) -> Driver:
+    """The configured backend's driver (not yet configured)."""
+    joints = [j.spec() for j in cfg.robot.joints]
+    options = dataclasses.replace(cfg.mujoco, model=str(cfg.robot.model_path()),
+                                  period=cfg.loop.period_s)
+    return MujocoDriver(joints, cfg.robot.geometry(), options)
+
+
+def kinematic_limits(cfg: WmmdConfig) -> KinematicLimits:
+    """Planning limits of every joint, in driver order."""
+    js = cfg.robot.joints
+    return KinematicLimits(np.array([j.velocity_max for j in js]),
+                           np.array([j.acceleration_max for j in js]),
+                           np.array([j.jerk_max for j in js]))
+
+
+def build_daemon(cfg: WmmdConfig, *, lockstep: bool = False) -> Daemon:
+    """A daemon ready to ``start()``: interpreter settings applied, parts wired."""
+    sys.setswitchinterval(cfg.loop.switch_interval_s)
+    driver = make_driver(cfg)
+    joints = driver.joints
+    model = RobotModel.from_mjcf(cfg.robot.model_path())
+    controller = PdGravity(joints, cfg.controller.pd, model.gravity)
+    limits = kinematic_limits(cfg)
+    names = tuple(j.name for j in joints)
+    wheels = frozenset(j.name for j in joints if j.name.startswith("wheel"))
+    tasks: dict[str, TaskPlan] = {
+        name: waypoint_task(name, list(t.waypoints), names, limits, t.dwell_s, wheels)
+        for name, t in cfg.tasks.items()}
+    daemon = Daemon(driver, controller, Supervisor(joints, cfg.safety), limits, tasks,
+                    period_s=cfg.loop.period_s, on_violation=cfg.safety.on_violation,
+                    clock=LockstepClock() if lockstep else None,
+                    stats_window=cfg.loop.stats_window)
+    daemon.loop.collect_every = cfg.loop.gc_collect_every
+    return daemon
+
+
+def snapshot(cfg: WmmdConfig, *, at: float, out: Path, width: int, height: int) -> None:
+    """Run the configuration in lockstep for ``at`` s and render the robot to ``out``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    daemon = build_daemon(cfg, lockstep=True)
+    try:
+        daemon.start()
+        if cfg.autostart and at > 0:
+            from wmmd.daemon import StartTask
+
+            daemon.submit(StartTask(cfg.task))
+        if at > 0:
+            daemon.run(max_cycles=round(at / cfg.loop.period_s))
+        assert isinstance(daemon.driver, MujocoDriver)
+        image = daemon.driver.render(width, height)
+    finally:
+        daemon.close()
+    if image.size == 0 or not image.any():
+        raise RuntimeError("the renderer returned an empty image")
+    plt.imsave(out, image)
+
+
+def open_viewer(daemon: Daemon) -> Any:
+    """MuJoCo's passive viewer on the simulated robot, synced after every cycle."""
+    driver = daemon.driver
+    if not isinstance(driver, MujocoDriver):
+        raise RuntimeError("--view needs the MuJoCo backend")
+    viewer = driver.open_viewer()
+    daemon.cycle_hooks.append(viewer.sync)
+    return viewer

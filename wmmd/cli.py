@@ -1,0 +1,171 @@
+"""The ``wmmd`` command and its subcommands.
+
+BLAS is pinned to one thread before numpy loads: the control loop must not share its two
+cores with a thread pool of the linear algebra library.
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import logging  # noqa: E402
+import signal  # noqa: E402
+import sys  # noqa: E402
+from collections.abc import Sequence  # noqa: E402
+from pathlib import Path  # noqa: E402
+from types import FrameType  # noqa: E402
+
+from wmmd.options import DEFAULT_CONFIG, WmmdConfig, load_config  # noqa: E402
+
+logger = logging.getLogger("wmmd")
+
+EXIT_CONFIG = 2
+
+
+def _config_or_exit(path: str | None) -> tuple[WmmdConfig, Path]:
+    from wmmd.config import ConfigError
+
+    cfg_path = Path(path) if path else DEFAULT_CONFIG
+    try:
+        return load_config(cfg_path), cfg_path
+    except ConfigError as exc:
+        print(f"wmmd: configuration error: {exc}", file=sys.stderr)
+        raise SystemExit(EXIT_CONFIG) from exc
+
+
+def cmd_check_config(args: argparse.Namespace) -> int:
+    """Validate a configuration file without running anything."""
+    cfg, path = _config_or_exit(args.path)
+    print(f"{path}: ok (backend {cfg.backend}, {len(cfg.robot.joints)} joints, "
+          f"period {cfg.loop.period_s * 1e3:g} ms, tasks: {', '.join(sorted(cfg.tasks))})")
+    return 0
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    """Run the daemon until SIGINT / SIGTERM or ``--duration``."""
+    from wmmd.build import build_daemon
+    from wmmd.summary import format_summary, summarize
+
+    cfg, path = _config_or_exit(args.config)
+    daemon = build_daemon(cfg, lockstep=args.lockstep)
+
+    def on_signal(signum: int, frame: FrameType | None) -> None:
+        daemon.request_shutdown()
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    viewer = None
+    try:
+        daemon.start()
+        if cfg.autostart:
+            from wmmd.daemon import StartTask
+
+            daemon.submit(StartTask(cfg.task))
+        if args.view:
+            from wmmd.build import open_viewer
+
+            viewer = open_viewer(daemon)
+        logger.info("running %s (%s, %s clock)", path, cfg.backend,
+                    "lockstep" if args.lockstep else "real-time")
+        daemon.run(duration=args.duration)
+    finally:
+        daemon.close()
+        if viewer is not None:
+            viewer.close()
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    summary = summarize(daemon)
+    print(format_summary(summary))
+    if args.summary_json:
+        Path(args.summary_json).write_text(json.dumps(summary, indent=2) + "\n")
+    return 0
+
+
+def cmd_snapshot(args: argparse.Namespace) -> int:
+    """Render the simulated robot offscreen to a PNG."""
+    from wmmd.build import snapshot
+
+    cfg, _ = _config_or_exit(args.config)
+    snapshot(cfg, at=args.at, out=Path(args.out), width=args.width, height=args.height)
+    print(f"wrote {args.out}")
+    return 0
+
+
+def cmd_bench_loop(args: argparse.Namespace) -> int:
+    """Measure the control loop in real time on the MuJoCo backend."""
+    from wmmd.bench.loop import bench_loop
+
+    cfg, _ = _config_or_exit(args.config)
+    result = bench_loop(cfg, period=args.period, cycles=args.cycles,
+                        switch_interval=args.switch_interval, busy_thread=args.busy_thread)
+    if args.json:
+        print(json.dumps(result))
+    else:
+        for key, value in result.items():
+            print(f"{key}: {value}")
+    return 0
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="wmmd", description=__doc__.splitlines()[0])
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    run = sub.add_parser("run", help="run the daemon")
+    run.add_argument("--config", help=f"configuration file (default {DEFAULT_CONFIG})")
+    run.add_argument("--duration", type=float, help="stop after this many seconds (s)")
+    run.add_argument("--lockstep", action="store_true",
+                     help="advance simulated time one period per cycle, as fast as possible")
+    run.add_argument("--view", action="store_true", help="open MuJoCo's viewer (needs a display)")
+    run.add_argument("--summary-json", metavar="FILE", help="also write the exit summary as JSON")
+    run.set_defaults(func=cmd_run)
+
+    chk = sub.add_parser("check-config", help="validate a configuration file")
+    chk.add_argument("path", nargs="?", help=f"configuration file (default {DEFAULT_CONFIG})")
+    chk.set_defaults(func=cmd_check_config)
+
+    snap = sub.add_parser("snapshot", help="render the simulated robot to a PNG")
+    snap.add_argument("--config")
+    snap.add_argument("--at", type=float, default=0.0, help="simulated time of the picture (s)")
+    snap.add_argument("--out", required=True, help="PNG file to write")
+    snap.add_argument("--width", type=int, default=800)
+    snap.add_argument("--height", type=int, default=600)
+    snap.set_defaults(func=cmd_snapshot)
+
+    bench = sub.add_parser("bench", help="benchmarks (print JSON with --json)")
+    bsub = bench.add_subparsers(dest="bench", required=True, metavar="BENCH")
+    loop = bsub.add_parser("loop", help="the control loop in real time (MuJoCo backend)")
+    loop.add_argument("--config")
+    loop.add_argument("--period", type=float, help="loop period (s); default from config")
+    loop.add_argument("--cycles", type=int, default=3000)
+    loop.add_argument("--switch-interval", type=float,
+                      help="sys.setswitchinterval (s); default from config")
+    loop.add_argument("--busy-thread", action="store_true",
+                      help="run a busy Python thread beside the loop")
+    loop.add_argument("--json", action="store_true")
+    loop.set_defaults(func=cmd_bench_loop)
+    _add_optional(sub, bsub)
+    return p
+
+
+def _add_optional(sub: argparse._SubParsersAction[argparse.ArgumentParser],
+                  bsub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """Subcommands owned by other modules, each registering itself."""
+    del sub, bsub
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``wmmd`` console script."""
+    args = _parser().parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    return int(args.func(args))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,171 @@
+"""The daemon's configuration tree: one frozen dataclass per section of ``wmmd.yaml``.
+
+Each field documents itself (``metadata``); ``wmmd/config.py`` maps the YAML file onto
+this tree and refuses anything that does not fit. Cross-field rules (joint names used by
+tasks, the autostart task existing, the backend's own section) are checked here, with
+the key path of the offending value.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+from drivers.base import BaseGeometry, DriveMode, JointSpec
+from drivers.mujoco import MujocoOptions
+from wmmd.config import ConfigError, build, digest, load_yaml
+from wmmd.control.pd import PdOptions
+from wmmd.safety import SafetyOptions
+
+ROOT = Path(__file__).resolve().parent.parent
+DEFAULT_CONFIG = ROOT / "config" / "wmmd.yaml"
+
+
+@dataclass(frozen=True)
+class LoopOptions:
+    """The control loop's period and the interpreter settings that keep it on time."""
+
+    period_s: float = field(default=0.02, metadata={
+        "doc": "control period", "unit": "s", "min": 0.0005, "max": 1.0})
+    switch_interval_s: float = field(default=2e-4, metadata={
+        "doc": "sys.setswitchinterval: how long another Python thread may hold the "
+               "interpreter lock before the loop's thread can take it", "unit": "s",
+        "min": 1e-6, "max": 0.1})
+    stats_window: int = field(default=65536, metadata={
+        "doc": "cycles kept for the p50/p99 timing statistics", "min": 16})
+    gc_collect_every: int = field(default=1, metadata={
+        "doc": "collect the young generation after every N-th cycle's write, in the "
+               "slack (automatic collection is off in the loop); 0 never", "min": 0})
+
+
+@dataclass(frozen=True)
+class JointOptions:
+    """One joint: name, how its drive is commanded, and its limits."""
+
+    name: str = field(metadata={"doc": "joint name (wheel_l, wheel_r, arm_1 … arm_6)"})
+    mode: DriveMode = field(metadata={
+        "doc": "drive mode: effort (torque drive), position (+ effort_offset), "
+               "velocity (+ effort_offset)"})
+    velocity_max: float = field(metadata={"doc": "velocity limit", "unit": "rad/s",
+                                          "min": 1e-6})
+    effort_max: float = field(metadata={"doc": "torque limit", "unit": "N·m", "min": 1e-6})
+    acceleration_max: float = field(metadata={
+        "doc": "acceleration limit for planned motion", "unit": "rad/s²", "min": 1e-6})
+    jerk_max: float = field(metadata={
+        "doc": "jerk limit for planned motion", "unit": "rad/s³", "min": 1e-6})
+    position_min: float = field(default=-math.inf, metadata={
+        "doc": "lower position limit (-.inf for a wheel)", "unit": "rad"})
+    position_max: float = field(default=math.inf, metadata={
+        "doc": "upper position limit (.inf for a wheel)", "unit": "rad"})
+
+    def __post_init__(self) -> None:
+        if not self.position_min < self.position_max:
+            raise ValueError(f"joint {self.name}: position_min {self.position_min} must be "
+                             f"below position_max {self.position_max}")
+
+    def spec(self) -> JointSpec:
+        """The driver's view of this joint."""
+        return JointSpec(self.name, self.mode, self.position_min, self.position_max,
+                         self.velocity_max, self.effort_max)
+
+
+@dataclass(frozen=True)
+class RobotOptions:
+    """The robot: its description file, base geometry and joints."""
+
+    joints: tuple[JointOptions, ...] = field(metadata={
+        "doc": "the joints in driver order: wheels first, then the arm"})
+    model: str = field(default="sim/models/wmm.xml", metadata={
+        "doc": "MJCF robot description (relative to the repository root); the simulator "
+               "and the nominal Pinocchio model both load it"})
+    wheel_radius: float = field(default=0.10, metadata={
+        "doc": "drive wheel radius (odometry)", "unit": "m", "min": 0.01})
+    track: float = field(default=0.50, metadata={
+        "doc": "distance between the drive wheels (odometry)", "unit": "m", "min": 0.05})
+
+    def model_path(self) -> Path:
+        """The description file, resolved against the repository root."""
+        p = Path(self.model)
+        return p if p.is_absolute() else ROOT / p
+
+    def geometry(self) -> BaseGeometry:
+        """The base geometry drivers use for odometry."""
+        return BaseGeometry(self.wheel_radius, self.track)
+
+
+@dataclass(frozen=True)
+class TaskOptions:
+    """A task of joint-space waypoints reached by jerk-limited moves."""
+
+    waypoints: tuple[dict[str, float], ...] = field(metadata={
+        "doc": "goals by joint name: arm joints absolute (rad), wheels relative to "
+               "where the previous waypoint left them (rad); unnamed joints stay"})
+    dwell_s: float = field(default=0.5, metadata={
+        "doc": "standstill after each waypoint", "unit": "s", "min": 0.0})
+
+
+@dataclass(frozen=True)
+class ControllerOptions:
+    """Which controller runs and its gains."""
+
+    kind: Literal["pd_gravity"] = field(default="pd_gravity", metadata={
+        "doc": "pd_gravity: servo setpoints + nominal gravity feed-forward"})
+    pd: PdOptions = field(default_factory=PdOptions, metadata={"doc": "PD + gravity gains"})
+
+
+@dataclass(frozen=True)
+class WmmdConfig:
+    """The whole configuration of one daemon."""
+
+    robot: RobotOptions = field(metadata={"doc": "the robot"})
+    backend: Literal["mujoco"] = field(default="mujoco", metadata={
+        "doc": "driver backend: mujoco (simulation)"})
+    autostart: bool = field(default=False, metadata={
+        "doc": "start `task` right after start-up; off: stay in HOLD until commanded"})
+    task: str = field(default="demo", metadata={"doc": "the task autostart runs"})
+    loop: LoopOptions = field(default_factory=LoopOptions, metadata={"doc": "control loop"})
+    safety: SafetyOptions = field(default_factory=SafetyOptions, metadata={
+        "doc": "safety supervisor"})
+    controller: ControllerOptions = field(default_factory=ControllerOptions, metadata={
+        "doc": "controller"})
+    tasks: dict[str, TaskOptions] = field(default_factory=dict, metadata={
+        "doc": "tasks by name"})
+    mujoco: MujocoOptions = field(default_factory=MujocoOptions, metadata={
+        "doc": "MuJoCo backend: drive models and perturbations of the simulated truth"})
+    source: str = field(default="", init=False)
+    digest: str = field(default="", init=False)
+
+
+def load_config(path: Path) -> WmmdConfig:
+    """Load, validate and cross-check one configuration file (raises ConfigError)."""
+    data = load_yaml(path)
+    cfg = build(WmmdConfig, data, str(path))
+    _cross_check(cfg, str(path))
+    object.__setattr__(cfg, "source", str(path))
+    object.__setattr__(cfg, "digest", digest(data))
+    return cfg
+
+
+def _cross_check(cfg: WmmdConfig, file: str) -> None:
+    names = [j.name for j in cfg.robot.joints]
+    for i, name in enumerate(names):
+        if names.index(name) != i:
+            raise ConfigError(file, f"robot.joints[{i}].name", f"duplicate joint {name!r}")
+    for wheel in ("wheel_l", "wheel_r"):
+        if wheel not in names:
+            raise ConfigError(file, "robot.joints", f"no joint named {wheel!r} (the base's "
+                              "drive wheels are wheel_l and wheel_r)")
+    if not cfg.robot.model_path().is_file():
+        raise ConfigError(file, "robot.model", f"no such file: {cfg.robot.model_path()}")
+    for task_name, task in cfg.tasks.items():
+        for i, waypoint in enumerate(task.waypoints):
+            for joint in waypoint:
+                if joint not in names:
+                    raise ConfigError(file, f"tasks.{task_name}.waypoints[{i}].{joint}",
+                                      f"unknown joint (joints: {', '.join(names)})")
+    if cfg.task not in cfg.tasks:
+        raise ConfigError(file, "task", f"got {cfg.task!r}, expected one of the tasks: "
+                          f"{', '.join(sorted(cfg.tasks)) or '(none defined)'}")
+

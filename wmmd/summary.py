@@ -1,0 +1,56 @@
+"""The exit summary of a run: loop timing, tracking error, where the robot ended."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+from wmmd.daemon import Daemon
+
+
+def summarize(daemon: Daemon) -> dict[str, Any]:
+    """Plain data describing a finished run (SI units; timing in µs)."""
+    loop = daemon.loop.stats.summary()
+    rms = daemon.tracking.rms()
+    peak = daemon.tracking.peak
+    snap = daemon.driver.read() if daemon.driver.state.name in (
+        "INACTIVE", "ACTIVE", "FAULT") else None
+    names = daemon.layout.names
+    out: dict[str, Any] = {
+        "elapsed_s": daemon.elapsed,
+        "state": daemon.state.value,
+        "state_reason": daemon.sm.reason,
+        **loop,
+        "tracking_rms_rad": dict(zip(names, rms.tolist(), strict=True)),
+        "tracking_max_rad": dict(zip(names, peak.tolist(), strict=True)),
+        "tracked_cycles": daemon.tracking.samples,
+        "last_violation": str(daemon.last_violation) if daemon.last_violation else None,
+    }
+    if snap is not None:
+        out["final_position_rad"] = dict(zip(names, snap.position.tolist(), strict=True))
+        out["odometry"] = {"x": snap.odometry.x, "y": snap.odometry.y,
+                           "theta": snap.odometry.theta}
+    return out
+
+
+def format_summary(s: dict[str, Any]) -> str:
+    """The summary as the human-readable block printed at exit."""
+    lat, comp = s["lateness_us"], s["compute_us"]
+    lines = [
+        "wmmd run summary",
+        f"  ended       {s['state']} ({s['state_reason']}) after {s['elapsed_s']:.2f} s",
+        f"  cycles      {s['cycles']}  overruns {s['overruns']}  "
+        f"skipped periods {s['missed_cycles']}",
+        f"  lateness    p50 {lat['p50']:.0f} µs  p99 {lat['p99']:.0f} µs  "
+        f"max {lat['max']:.0f} µs",
+        f"  compute     p50 {comp['p50']:.0f} µs  p99 {comp['p99']:.0f} µs  "
+        f"max {comp['max']:.0f} µs",
+        f"  tracking    RMS of reference − measured over {s['tracked_cycles']} running cycles:",
+    ]
+    for name, rms in s["tracking_rms_rad"].items():
+        peak = s["tracking_max_rad"][name]
+        lines.append(f"    {name:<8} rms {rms:.5f} rad ({math.degrees(rms):.3f}°)  "
+                     f"max {peak:.5f} rad")
+    if s["last_violation"]:
+        lines.append(f"  safety      last violation: {s['last_violation']}")
+    return "\n".join(lines)
