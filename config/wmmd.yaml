@@ -9,7 +9,7 @@ task: demo               # the task autostart runs
 loop:
   period_s: 0.02         # 20 ms control cycle
   switch_interval_s: 0.0002   # interpreter lock hand-over; see docs/loop.md
-  stats_window: 65536    # cycles kept for p50/p99
+  stats_window: 8192     # cycles kept for p50/p99 (bounded memory, cheap percentiles)
   gc_collect_every: 1    # young-generation collection after every cycle's write
 
 robot:

@@ -76,7 +76,16 @@ class Reset:
     """Clear a FAULT or ESTOP and return to HOLD."""
 
 
-Request = StartTask | MoveJoints | Stop | EStop | Reset
+@dataclass(frozen=True, slots=True)
+class BaseVelocity:
+    """Teleoperate the platform: forward speed ``v`` (m/s), turn rate ``omega`` (rad/s,
+    counter-clockwise). Must be refreshed within the dead-man time-out or the base stops."""
+
+    v: float
+    omega: float
+
+
+Request = StartTask | MoveJoints | Stop | EStop | Reset | BaseVelocity
 
 
 class RequestError(ValueError):
@@ -122,7 +131,7 @@ class Daemon:
     def __init__(self, driver: Driver, controller: Controller, supervisor: Supervisor,
                  limits: KinematicLimits, tasks: dict[str, TaskPlan], *, period_s: float,
                  on_violation: str = "hold", clock: Clock | None = None,
-                 stats_window: int = 65536) -> None:
+                 stats_window: int = 8192, teleop_timeout_s: float = 0.5) -> None:
         self.driver = driver
         self.controller = controller
         self.supervisor = supervisor
@@ -131,6 +140,10 @@ class Daemon:
         self.period = period_s
         self.on_violation = on_violation
         self.layout = JointLayout(driver.joints)
+        self.teleop_timeout = teleop_timeout_s
+        self._wheels = (self.layout.names.index(driver.geometry.left_wheel),
+                        self.layout.names.index(driver.geometry.right_wheel))
+        self._teleop_until: float | None = None
         self.sm = StateMachine()
         self.loop = Loop(period_s, self, clock=clock, stats_window=stats_window)
         self.tracking = TrackingStats(len(driver.joints))
@@ -199,6 +212,27 @@ class Daemon:
         self._precheck(request)
         self._requests.put(request)
 
+    def status(self) -> dict[str, object]:
+        """Plain data about the daemon now; safe to call from any thread (it only reads)."""
+        fault = self.driver.last_fault
+        traj, t0 = self._traj, self._traj_t0
+        progress = 0.0
+        if self.state is S.RUNNING and traj.duration > 0 and self._snap is not None:
+            progress = min(1.0, (self._snap.t - t0) / traj.duration)
+        return {
+            "state": self.state.value,
+            "reason": self.sm.reason,
+            "driver": self.driver.state.value,
+            "task": self.task_name if self.state in (S.RUNNING, S.STOPPING) else "",
+            "progress": progress,
+            "elapsed_s": self.elapsed,
+            "fault": None if fault is None else {
+                "joint": fault.joint, "cause": fault.cause, "code": fault.code},
+            "last_violation": str(self.last_violation) if self.last_violation else None,
+            "loop": self.loop.stats.summary(),
+            "tasks": sorted(self.tasks),
+        }
+
     # -- the cycle -------------------------------------------------------------------
     def read(self) -> None:
         """Phase 1: take the snapshot, apply pending requests."""
@@ -261,8 +295,14 @@ class Daemon:
 
     # -- internals -------------------------------------------------------------------
     def _reference(self, t: float) -> Sample:
+        if self._teleop_until is not None and t > self._teleop_until:
+            self._teleop_until = None
+            if self.state is S.RUNNING:
+                self._set_traj(RuckigMove(self._ref, self.limits))
+                self._enter(S.STOPPING, "base_velocity not refreshed (dead-man time-out)")
         sample = self._traj.sample(t - self._traj_t0)
-        if self.state in (S.RUNNING, S.STOPPING) and t - self._traj_t0 >= self._traj.duration:
+        ended = t - self._traj_t0 >= self._traj.duration
+        if self.state in (S.RUNNING, S.STOPPING) and self._teleop_until is None and ended:
             reason = "stopped" if self.state is S.STOPPING else f"task {self.task_name} done"
             self._hold(sample.q, reason)
         return sample
@@ -309,6 +349,7 @@ class Daemon:
             self._enter(S.HOLD, reason, kind, joint=joint)
 
     def _set_traj(self, traj: Trajectory) -> None:
+        self._teleop_until = None
         self._traj = traj
         self._traj_t0 = self._snap.t if self._snap else 0.0
 
@@ -363,6 +404,29 @@ class Daemon:
                 raise RequestError(f"nothing to stop in state {state.name}")
         elif isinstance(request, Reset) and state not in (S.FAULT, S.ESTOP):
             raise RequestError(f"nothing to reset in state {state.name}")
+        elif isinstance(request, BaseVelocity):
+            teleop = state is S.RUNNING and self._teleop_until is not None
+            if state is not S.HOLD and not teleop:
+                raise RequestError(f"cannot teleoperate in state {state.name} "
+                                   "(needs HOLD or teleoperation)")
+            self._wheel_rates(request)
+
+    def _wheel_rates(self, request: BaseVelocity) -> FloatArray:
+        """Reference rates of every joint for a base velocity (rad/s); checks limits."""
+        if not (math.isfinite(request.v) and math.isfinite(request.omega)):
+            raise RequestError("base_velocity: v and omega must be finite")
+        g = self.driver.geometry
+        rates = np.zeros(self._n)
+        left, right = self._wheels
+        rates[left] = (request.v - 0.5 * request.omega * g.track) / g.wheel_radius
+        rates[right] = (request.v + 0.5 * request.omega * g.track) / g.wheel_radius
+        for i in (left, right):
+            vmax = self.driver.joints[i].velocity_max
+            if abs(rates[i]) > vmax:
+                raise RequestError(
+                    f"base_velocity: v={request.v} m/s, omega={request.omega} rad/s needs "
+                    f"{self.layout.names[i]} at {rates[i]:.3g} rad/s, limit {vmax} rad/s")
+        return rates
 
     def _goal(self, goal: dict[str, float]) -> FloatArray:
         """Absolute goal over all joints (others stay where they are); checks limits."""
@@ -398,6 +462,15 @@ class Daemon:
             if self.state is S.RUNNING:
                 self._set_traj(RuckigMove(self._ref, self.limits))
                 self._enter(S.STOPPING, "stop requested", "command")
+        elif isinstance(request, BaseVelocity):
+            assert self._snap is not None
+            start = self._ref if self.state is S.RUNNING else self._here()
+            self._set_traj(RuckigMove(start, self.limits,
+                                      target_velocity=self._wheel_rates(request)))
+            self._teleop_until = self._snap.t + self.teleop_timeout
+            if self.state is not S.RUNNING:
+                self.task_name = "base_velocity"
+                self._enter(S.RUNNING, "base_velocity", "command")
         elif isinstance(request, EStop):
             self.driver.fault(FaultEvent("", request.reason))
             self._enter(S.ESTOP, request.reason, "command")

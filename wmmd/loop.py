@@ -139,7 +139,7 @@ class Loop:
         period_s: float,
         body: Body,
         clock: Clock | None = None,
-        stats_window: int = 65536,
+        stats_window: int = 8192,
         collect_every: int = 1,
     ) -> None:
         if period_s <= 0:

@@ -33,7 +33,7 @@ class LoopOptions:
         "doc": "sys.setswitchinterval: how long another Python thread may hold the "
                "interpreter lock before the loop's thread can take it", "unit": "s",
         "min": 1e-6, "max": 0.1})
-    stats_window: int = field(default=65536, metadata={
+    stats_window: int = field(default=8192, metadata={
         "doc": "cycles kept for the p50/p99 timing statistics", "min": 16})
     gc_collect_every: int = field(default=1, metadata={
         "doc": "collect the young generation after every N-th cycle's write, in the "

@@ -68,10 +68,16 @@ class Hold:
 
 
 class RuckigMove:
-    """A time-optimal jerk-limited move between two states (target at rest by default)."""
+    """A time-optimal jerk-limited move from ``start``.
+
+    With a ``goal`` it ends at rest there; without one it brings every coordinate to the
+    velocity ``target_velocity`` (default rest) wherever that happens, and beyond its end
+    it keeps that velocity.
+    """
 
     def __init__(self, start: Sample, limits: KinematicLimits, *,
-                 goal: FloatArray | None = None) -> None:
+                 goal: FloatArray | None = None,
+                 target_velocity: FloatArray | None = None) -> None:
         n = start.q.size
         inp = InputParameter(n)
         inp.current_position = start.q.tolist()
@@ -80,7 +86,7 @@ class RuckigMove:
         inp.max_velocity = limits.velocity.tolist()
         inp.max_acceleration = limits.acceleration.tolist()
         inp.max_jerk = limits.jerk.tolist()
-        inp.target_velocity = [0.0] * n
+        inp.target_velocity = [0.0] * n if target_velocity is None else target_velocity.tolist()
         inp.target_acceleration = [0.0] * n
         if goal is None:
             inp.control_interface = ControlInterface.Velocity
@@ -103,8 +109,12 @@ class RuckigMove:
         return Sample(np.asarray(q), np.asarray(v), np.asarray(a))
 
     def sample(self, t: float) -> Sample:
-        if t >= self._traj.duration:
-            return self._end
+        past = t - self._traj.duration
+        if past >= 0.0:
+            end = self._end
+            if not end.v.any():
+                return end
+            return Sample(end.q + end.v * past, end.v, np.zeros_like(end.a))
         return self._sample_raw(max(t, 0.0))
 
 
