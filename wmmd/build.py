@@ -55,7 +55,8 @@ def build_daemon(cfg: WmmdConfig, *, lockstep: bool = False) -> Daemon:
     daemon = Daemon(driver, controller, Supervisor(joints, cfg.safety), limits, tasks,
                     period_s=cfg.loop.period_s, on_violation=cfg.safety.on_violation,
                     clock=LockstepClock() if lockstep else None,
-                    stats_window=cfg.loop.stats_window)
+                    stats_window=cfg.loop.stats_window,
+                    teleop_timeout_s=cfg.telemetry.commands.teleop_timeout_s)
     daemon.loop.collect_every = cfg.loop.gc_collect_every
     return daemon
 

@@ -18,6 +18,7 @@ from drivers.mujoco import MujocoOptions
 from wmmd.config import ConfigError, build, digest, load_yaml
 from wmmd.control.pd import PdOptions
 from wmmd.safety import SafetyOptions
+from wmmd.telemetry.options import TelemetryOptions
 
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_CONFIG = ROOT / "config" / "wmmd.yaml"
@@ -134,6 +135,8 @@ class WmmdConfig:
         "doc": "tasks by name"})
     mujoco: MujocoOptions = field(default_factory=MujocoOptions, metadata={
         "doc": "MuJoCo backend: drive models and perturbations of the simulated truth"})
+    telemetry: TelemetryOptions = field(default_factory=TelemetryOptions, metadata={
+        "doc": "Zenoh telemetry and commands"})
     source: str = field(default="", init=False)
     digest: str = field(default="", init=False)
 

@@ -1,0 +1,1 @@
+"""Telemetry and commands over Eclipse Zenoh, off the control thread."""
