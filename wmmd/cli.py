@@ -59,7 +59,12 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     viewer = None
+    telemetry = None
     try:
+        if cfg.telemetry.enabled:
+            from wmmd.telemetry.service import start as start_telemetry
+
+            telemetry = start_telemetry(daemon, cfg)
         daemon.start()
         if cfg.autostart:
             from wmmd.daemon import StartTask
@@ -74,6 +79,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         daemon.run(duration=args.duration)
     finally:
         daemon.close()
+        if telemetry is not None:
+            telemetry.close()
         if viewer is not None:
             viewer.close()
         for s, handler in previous.items():
