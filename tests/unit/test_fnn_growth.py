@@ -151,7 +151,7 @@ def test_config_from_mapping_defaults_and_values() -> None:
     ({"k_overlap": 0.9}, r"ctl\.fnn\.k_overlap: .*expected a number > 1"),
     ({"cap_policy": "prune"}, r"ctl\.fnn\.cap_policy: 'prune' .*one of"),
     ({"r_weight": float("nan")}, r"ctl\.fnn\.r_weight: .*finite"),
-    ({"max_rules": 200}, r"ctl\.fnn\.gf_window: 128 must exceed max_rules \(200\)"),
+    ({"max_rules": 300}, r"ctl\.fnn\.gf_window: 256 must exceed max_rules \(300\)"),
     ([1, 2], r"ctl\.fnn: expected a mapping"),
 ])
 def test_config_rejects_bad_values_naming_the_key(mapping, message) -> None:

@@ -125,7 +125,7 @@ def test_other_format_version_refused(tmp_path: Path) -> None:
     (lambda: _net(digest="digest-b"), "model_digest"),
     (lambda: _net(high=2.0), "input_high"),
     (lambda: _net(FnnConfig(e_min=0.01, d_floor=0.1, premise_mode="global")), "premise_mode"),
-    (lambda: _net(FnnConfig(e_min=0.01, d_floor=0.1, max_rules=2, gf_window=128)), "cap"),
+    (lambda: _net(FnnConfig(e_min=0.01, d_floor=0.1, max_rules=2)), "cap"),
 ])
 def test_mismatched_identity_or_shape_refused(tmp_path: Path, other, match: str) -> None:
     path = tmp_path / "s"

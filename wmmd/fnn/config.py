@@ -17,6 +17,7 @@ from typing import Any, cast
 logger = logging.getLogger(__name__)
 
 CAP_POLICIES = ("stop", "replace")
+PARAMETER_LEARNING = ("ekf", "weights_kf", "gradient")
 PREMISE_MODES = ("decoupled", "global")
 
 
@@ -51,8 +52,11 @@ class FnnConfig:
     """Per-sample decay of the accommodation boundary, 0 < γ < 1."""
     k_gf: float = 0.995
     """Generalisation-factor threshold: grow only when GF < k_gf (0 < k_gf ≤ 1)."""
-    gf_window: int = 128
-    """Samples in the sliding window of the GF QR; must exceed ``max_rules``."""
+    gf_window: int = 256
+    """Samples in the sliding window of the GF QR (5.1 s at 50 Hz); must exceed ``max_rules``.
+    Long enough for a well-posed least squares at the cap (4 × 64 rows) and to span a motion
+    segment: over a window much shorter than the motion, a few smooth firing columns fit any
+    arc of targets, GF → 1 and growth stalls."""
     gf_firing_eps: float = 1e-4
     """QR columns (rules) whose peak firing over the window is below this are dropped."""
     k_overlap: float = 1.2
@@ -61,6 +65,13 @@ class FnnConfig:
     """Width of the first rule, normalised input units."""
     sigma_floor: float = 0.02
     """Lower bound on every width, normalised input units."""
+    parameter_learning: str = "ekf"
+    """``ekf``: the EKF pair (Sect. 3.2); ``weights_kf``: the weight KF alone, premises fixed
+    at growth; ``gradient``: plain gradient descent on ½‖e‖² (the baseline of --compare)."""
+    gd_rate_weight: float = 0.05
+    """Gradient-descent learning rate of the weights (``parameter_learning="gradient"``)."""
+    gd_rate_premise: float = 1e-4
+    """Gradient-descent learning rate of centres and widths."""
     premise_mode: str = "decoupled"
     """Premise EKF: ``decoupled`` (one block per rule, O(u·r²)) or ``global`` (O((u·r)²))."""
     r_premise: float = 1.0
@@ -140,7 +151,8 @@ _POSITIVE = (
     "p0_centre", "p0_width", "p0_weight", "p_max_premise", "p_max_weight", "weight_bound",
     "centre_bound", "input_clip",
 )
-_NON_NEGATIVE = ("e_min", "d_floor", "q_premise", "q_weight")
+_NON_NEGATIVE = ("e_min", "d_floor", "q_premise", "q_weight", "gd_rate_weight",
+                 "gd_rate_premise")
 
 
 def _check_range(name: str, value: Any, where: str) -> None:
@@ -164,6 +176,8 @@ def _check_range(name: str, value: Any, where: str) -> None:
         expected = "an integer in [2, 65536]"
     elif name == "cap_policy" and value not in CAP_POLICIES:
         expected = f"one of {CAP_POLICIES}"
+    elif name == "parameter_learning" and value not in PARAMETER_LEARNING:
+        expected = f"one of {PARAMETER_LEARNING}"
     elif name == "premise_mode" and value not in PREMISE_MODES:
         expected = f"one of {PREMISE_MODES}"
     if expected is not None:

@@ -243,12 +243,19 @@ class Fnn:
         covariance downdate is then applied in place (no 2r×2r×u temporaries to allocate).
         """
         cfg, r = self.config, self.n_inputs
+        if cfg.parameter_learning == "gradient":
+            return self._gradient_step(phi, a, e)
         W, Pw = weight_step(self.W, self.P_weight, phi, e, cfg.r_weight, cfg.q_weight,
                             cfg.p_max_weight)
         W = np.clip(W, -cfg.weight_bound, cfg.weight_bound)
         e1 = target - W @ phi
         g = premise_gradients(phi, a, self.S)
         Pp = self.P_premise
+        if cfg.parameter_learning == "weights_kf":
+            if not np.isfinite(np.array([W.sum(), Pw.sum()])).all():
+                return False
+            self.W, self.P_weight = W, Pw
+            return True
         if self._decoupled:
             step, v = decoupled_premise_gain(Pp, g, W, e1, cfg.r_premise)
             delta = np.hstack([self.C, self.S]) + step
@@ -269,6 +276,20 @@ class Fnn:
             downdate_blocks(self.P_premise, v, cfg.q_premise, cfg.p_max_premise)
         else:
             self.P_premise = Pp
+        return True
+
+    def _gradient_step(self, phi: Array, a: Array, e: Array) -> bool:
+        """Baseline: one step of gradient descent on ½‖e‖² over weights and premises."""
+        cfg, r = self.config, self.n_inputs
+        g = premise_gradients(phi, a, self.S) * (self.W.T @ e)[:, None]
+        W = np.clip(self.W + cfg.gd_rate_weight * np.outer(e, phi), -cfg.weight_bound,
+                    cfg.weight_bound)
+        delta = np.hstack([self.C, self.S]) + cfg.gd_rate_premise * g
+        if not np.isfinite(np.array([W.sum(), delta.sum()])).all():
+            return False
+        self.W = W
+        self.C = np.clip(delta[:, :r], -cfg.centre_bound, cfg.centre_bound)
+        self.S = np.maximum(delta[:, r:], cfg.sigma_floor)
         return True
 
     def stats(self) -> dict[str, float | int]:
