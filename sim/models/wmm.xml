@@ -25,7 +25,8 @@
     effort limit  20 N·m (≈ 200 N traction each, about the friction limit of the load on it)
     velocity      10 rad/s in the default configuration (1.0 m/s base speed)
     friction      1.0 sliding (MuJoCo default); the only geoms that touch the floor
-  Rear casters: two frictionless spheres (condim 1), radius 0.05 m, at x = -0.45, y = +-0.15,
+  Rear casters: two frictionless spheres (condim 1, priority 1 so that their frictionless
+    contact wins over the floor's), radius 0.05 m, at x = -0.45, y = +-0.15,
     part of the base body (their mass is in the base's 50 kg).
   Arm mount: the arm's mounting flange (body "arm_base") on the top of the box at
     (-0.05, 0, 0.20) in the base frame, i.e. 0.30 m above the ground. arm_base is the fixed
@@ -61,11 +62,11 @@
     The arm does not collide (contype 0): no self-collision, no contact with base or floor.
   Sensors: jointpos, jointvel and jointactuatorfrc per actuated joint, named
     <joint>_pos, <joint>_vel, <joint>_frc.
-  Physics: 1 ms step, implicitfast integrator.
+  Physics: 1 ms step, implicitfast integrator, elliptic friction cones.
 -->
 <mujoco model="wmm">
   <compiler angle="radian" inertiafromgeom="false" autolimits="true"/>
-  <option timestep="0.001" integrator="implicitfast" gravity="0 0 -9.81"/>
+  <option timestep="0.001" integrator="implicitfast" cone="elliptic" gravity="0 0 -9.81"/>
 
   <visual>
     <global offwidth="1280" offheight="960"/>
@@ -92,9 +93,9 @@
       <geom name="base_box" type="box" pos="-0.20 0 0.075" size="0.30 0.20 0.125"
             material="body" contype="0" conaffinity="0"/>
       <geom name="caster_l" type="sphere" pos="-0.45 0.15 -0.05" size="0.05"
-            condim="1" friction="0 0 0" material="wheel"/>
+            condim="1" priority="1" friction="0 0 0" material="wheel"/>
       <geom name="caster_r" type="sphere" pos="-0.45 -0.15 -0.05" size="0.05"
-            condim="1" friction="0 0 0" material="wheel"/>
+            condim="1" priority="1" friction="0 0 0" material="wheel"/>
 
       <body name="wheel_l_link" pos="0 0.25 0">
         <joint name="wheel_l" type="hinge" axis="0 1 0" actuatorfrcrange="-20 20" armature="0.02"/>

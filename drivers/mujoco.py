@@ -1,0 +1,464 @@
+"""MuJoCo backend: the simulated WMM behind the driver interface.
+
+Every ``read()`` advances the simulation by exactly one control period (``substeps`` physics
+steps of the model's timestep), the last command held over it like a SYNC-driven bus: the
+same in lockstep and in real time, where the loop, not the driver, paces the wall clock.
+Each joint's drive is modelled at the physics rate as its mode declares: a torque drive
+(``effort``), a position servo (PD on the position error + ``effort_offset``) or a velocity
+servo (PI on the velocity error + ``effort_offset``), all saturated at the joint's effort
+limit. A brake is a stiff joint constraint at the position latched when the drive was
+disabled. Perturbations of the simulated "truth" (friction, damping, armature, payload,
+disturbance torques) are applied after loading the file, never written in it, so the nominal
+model built from the same file differs from the truth by exactly them.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import mujoco
+import numpy as np
+import numpy.typing as npt
+
+from drivers.base import (
+    BaseGeometry,
+    Command,
+    DiffDriveOdometry,
+    DriveMode,
+    Driver,
+    DriverError,
+    FaultEvent,
+    JointSpec,
+    JointStatus,
+    LifecycleState,
+    Pose2D,
+    Snapshot,
+)
+
+logger = logging.getLogger(__name__)
+
+DEFAULT_MODEL = str(Path(__file__).resolve().parent.parent / "sim" / "models" / "wmm.xml")
+"""The packaged robot description."""
+
+BRAKE_SOLREF = (0.002, 1.0)
+"""Brake constraint: time constant 2 ms (twice the 1 ms step), critically damped."""
+BRAKE_SOLIMP = (0.99, 0.999, 0.001, 0.5, 2.0)
+"""Brake constraint impedance: stiff (holds an arm joint under gravity to ~1e-5 rad)."""
+
+_BAD_STATE_WARNINGS = (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQVEL,
+                       mujoco.mjtWarning.mjWARN_BADQPOS)
+
+
+@dataclass(frozen=True, slots=True)
+class DriveGains:
+    """Servo gains of one simulated drive (the ones its mode does not use are ignored)."""
+
+    kp: float = field(default=0.0, metadata={
+        "doc": "position servo: stiffness", "unit": "N·m/rad", "min": 0.0})
+    kd: float = field(default=0.0, metadata={
+        "doc": "position servo: damping", "unit": "N·m·s/rad", "min": 0.0})
+    kv: float = field(default=0.0, metadata={
+        "doc": "velocity servo: proportional gain", "unit": "N·m·s/rad", "min": 0.0})
+    ki: float = field(default=0.0, metadata={
+        "doc": "velocity servo: integral gain", "unit": "N·m/rad", "min": 0.0})
+
+
+DEFAULT_GAINS: dict[str, DriveGains] = {
+    "wheel_l": DriveGains(kv=6.0, ki=30.0),
+    "wheel_r": DriveGains(kv=6.0, ki=30.0),
+    "arm_1": DriveGains(kp=2000.0, kd=60.0),
+    "arm_2": DriveGains(kp=2000.0, kd=60.0),
+    "arm_3": DriveGains(kp=1000.0, kd=30.0),
+    "arm_4": DriveGains(kp=500.0, kd=15.0),
+    "arm_5": DriveGains(kp=100.0, kd=3.5),
+    "arm_6": DriveGains(kp=80.0, kd=3.0),
+}
+"""Gains for wmm.xml at its 1 ms step: damping ratio 0.5–1.2 over the arm's inertia range,
+h·kd/I ≤ 0.2 (the explicit servo's stability needs < 2)."""
+
+
+@dataclass(frozen=True, slots=True)
+class Disturbance:
+    """A disturbance torque ``amplitude · sin(omega · t)`` on one joint, t the sim time."""
+
+    amplitude: float = field(default=0.0, metadata={"doc": "amplitude", "unit": "N·m"})
+    omega: float = field(default=0.0, metadata={"doc": "angular frequency", "unit": "rad/s"})
+
+
+@dataclass(frozen=True, slots=True)
+class Perturbations:
+    """How the simulated truth differs from the file (and so from the nominal model)."""
+
+    friction_loss: dict[str, float] = field(default_factory=dict, metadata={
+        "doc": "dry friction per joint", "unit": "N·m", "min": 0.0})
+    damping: dict[str, float] = field(default_factory=dict, metadata={
+        "doc": "viscous damping added per joint", "unit": "N·m·s/rad", "min": 0.0})
+    armature: dict[str, float] = field(default_factory=dict, metadata={
+        "doc": "rotor inertia added per joint", "unit": "kg·m²", "min": 0.0})
+    payload_mass: float = field(default=0.0, metadata={
+        "doc": "point mass at the flange", "unit": "kg", "min": 0.0})
+    disturbance: dict[str, Disturbance] = field(default_factory=dict, metadata={
+        "doc": "disturbance torque per joint"})
+
+
+@dataclass(frozen=True, slots=True)
+class MujocoOptions:
+    """Options of the MuJoCo backend."""
+
+    model: str = field(default=DEFAULT_MODEL, metadata={"doc": "MJCF robot description"})
+    period: float = field(default=0.02, metadata={
+        "doc": "control period: simulated time advanced per read (a multiple of the "
+               "model's timestep)", "unit": "s", "min": 1e-4})
+    gains: dict[str, DriveGains] = field(default_factory=lambda: dict(DEFAULT_GAINS),
+                                         metadata={"doc": "servo gains per joint"})
+    initial_positions: dict[str, float] = field(default_factory=dict, metadata={
+        "doc": "joint positions at configure (others at the file's zero)", "unit": "rad"})
+    perturbations: Perturbations = field(default_factory=Perturbations, metadata={
+        "doc": "perturbations of the simulated truth"})
+
+
+class MujocoDriver(Driver):
+    """The WMM simulated by MuJoCo; see the module docstring for the drive models."""
+
+    INACTIVE_BEHAVIOUR = (
+        "every joint holds on its brake (a stiff constraint at the position latched when "
+        "its drive was disabled) and its drive applies no torque; no command survives "
+        "leaving ACTIVE. On activation position and velocity drives hold the measured "
+        "position (a position drive starts with the torque its brake held as offset); "
+        "torque drives stay on their brakes until the first command."
+    )
+
+    def __init__(self, joints: Sequence[JointSpec], geometry: BaseGeometry,
+                 options: MujocoOptions | None = None) -> None:
+        super().__init__(joints, geometry)
+        self.options = options or MujocoOptions()
+        _check_options(self.joints, geometry, self.options)
+        self._model: mujoco.MjModel | None = None
+        self._data: mujoco.MjData | None = None
+        self._injected: dict[str, FaultEvent] = {}
+        self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
+        self.substeps = 0
+        """Physics steps per read (set at configure)."""
+
+    # -- access to the simulated truth (tests, rendering; never for a controller) ----
+    @property
+    def model(self) -> mujoco.MjModel:
+        """The perturbed MjModel (after configure)."""
+        if self._model is None:
+            raise DriverError("not configured")
+        return self._model
+
+    @property
+    def data(self) -> mujoco.MjData:
+        """The simulation state (after configure)."""
+        if self._data is None:
+            raise DriverError("not configured")
+        return self._data
+
+    # -- lifecycle hooks -------------------------------------------------------------
+    def _configure(self) -> None:
+        model = _build_model(self.options, self.joint_names)
+        steps = self.options.period / model.opt.timestep
+        self.substeps = round(steps)
+        if self.substeps < 1 or abs(steps - self.substeps) > 1e-6:
+            raise DriverError(f"period {self.options.period} s is not a multiple of the "
+                              f"model's timestep {model.opt.timestep} s")
+        data = mujoco.MjData(model)
+        self._index(model)
+        for name, q in self.options.initial_positions.items():
+            data.qpos[model.joint(name).qposadr[0]] = q
+        mujoco.mj_forward(model, data)
+        self._model, self._data = model, data
+        self._reset_commands()
+        self._brake_all()
+        self._bad_warnings = self._warning_count()
+        q = data.qpos[self._qadr]
+        self._odometry = DiffDriveOdometry(self.geometry)
+        self._odometry.reset(float(q[self._wheel_l]), float(q[self._wheel_r]))
+        logger.info("MuJoCo model %s: %d joints, %d substeps of %g s per read",
+                    self.options.model, len(self.joints), self.substeps, model.opt.timestep)
+
+    def _index(self, model: mujoco.MjModel) -> None:
+        """Index arrays of the driver's joints into qpos, qvel, ctrl and the brakes."""
+        names = self.joint_names
+        self._qadr = np.array([model.joint(n).qposadr[0] for n in names])
+        self._dadr = np.array([model.joint(n).dofadr[0] for n in names])
+        self._act = np.array([_actuator_of(model, n) for n in names])
+        self._brake = np.array([model.equality(f"brake_{n}").id for n in names])
+        self._qpos0 = model.qpos0[self._qadr].copy()
+        self._inv_gear = 1.0 / model.actuator_gear[self._act, 0]
+        self._wheel_l = names.index(self.geometry.left_wheel)
+        self._wheel_r = names.index(self.geometry.right_wheel)
+        self._base_qadr = int(model.joint(model.body("base").jntadr[0]).qposadr[0])
+        modes = [j.mode for j in self.joints]
+        gains = [self.options.gains.get(n, DriveGains()) for n in names]
+        pos = np.array([m is DriveMode.POSITION for m in modes])
+        vel = np.array([m is DriveMode.VELOCITY for m in modes])
+        self._kp = np.where(pos, [g.kp for g in gains], 0.0)
+        self._kv = np.where(vel, [g.kv for g in gains], 0.0)
+        self._kdamp = np.where(pos, [g.kd for g in gains], self._kv)
+        self._ki = np.where(vel, [g.ki for g in gains], 0.0)
+        self._integrate = np.where(vel, model.opt.timestep, 0.0)
+        self._emax = np.array([j.effort_max for j in self.joints])
+        self._integral_max = np.divide(self._emax, self._ki, out=np.full(len(names), np.inf),
+                                       where=self._ki > 0)
+        self._torque_drive = np.array([m is DriveMode.EFFORT for m in modes])
+        dist = self.options.perturbations.disturbance
+        self._dist_dof = np.array([model.joint(n).dofadr[0] for n in dist], dtype=np.int64)
+        self._dist_amp = np.array([d.amplitude for d in dist.values()])
+        self._dist_omega = np.array([d.omega for d in dist.values()])
+
+    def _reset_commands(self) -> None:
+        n = len(self.joints)
+        self._q_ref = np.zeros(n)
+        self._v_ref = np.zeros(n)
+        self._feedforward = np.zeros(n)
+        self._integral = np.zeros(n)
+        self._enabled = np.zeros(n)
+
+    def _activate(self) -> None:
+        data = self.data
+        self._reset_commands()
+        self._q_ref = data.qpos[self._qadr].copy()
+        # bumpless: position drives take over the torque their brake was holding
+        self._feedforward = np.where(self._kp > 0, data.qfrc_constraint[self._dadr], 0.0)
+        self._enabled = (~self._torque_drive).astype(np.float64)
+        self._set_brakes(self._torque_drive)
+        self._commanded = False
+
+    def _deactivate(self) -> None:
+        self._brake_all()
+
+    def _on_fault(self, event: FaultEvent) -> None:
+        if self._data is not None:
+            self._brake_all()
+
+    def _reset_fault(self) -> None:
+        if self._injected:
+            raise DriverError(f"fault still present on {sorted(self._injected)}")
+        data = self.data
+        if not (np.all(np.isfinite(data.qpos)) and np.all(np.isfinite(data.qvel))):
+            raise DriverError("simulation state is not finite")
+        self._brake_all()
+
+    def _shutdown(self) -> None:
+        for renderer in self._renderers.values():
+            renderer.close()
+        self._renderers.clear()
+        self._model = self._data = None
+
+    def _brake_all(self) -> None:
+        """Drives off, every joint on its brake at its present position, commands dropped."""
+        self._reset_commands()
+        self._set_brakes(np.ones(len(self.joints), dtype=bool))
+        self.data.ctrl[self._act] = 0.0
+
+    def _set_brakes(self, on: npt.NDArray[np.bool_]) -> None:
+        """Engage the brakes of the joints where ``on`` at their present position, release
+        the others."""
+        model, data = self.model, self.data
+        model.eq_data[self._brake, 0] = data.qpos[self._qadr] - self._qpos0
+        data.eq_active[self._brake] = on
+
+    # -- fault injection (the contract suite provokes faults through it) -------------
+    def inject_fault(self, joint: str, cause: str = "injected fault", code: int = 0) -> None:
+        """Make ``joint`` report a fault (JointStatus.FAULT) until cleared; drives the
+        backend to FAULT."""
+        if joint not in self.joint_names:
+            raise ValueError(f"unknown joint {joint!r}")
+        t = float(self._data.time) if self._data is not None else 0.0
+        event = FaultEvent(joint, cause, code, t)
+        self._injected[joint] = event
+        self.fault(event)
+
+    def clear_injected_fault(self) -> None:
+        """Remove every injected fault's cause; ``reset_fault`` then succeeds."""
+        self._injected.clear()
+
+    # -- cyclic exchange -------------------------------------------------------------
+    def _read(self) -> Snapshot:
+        with self._lock:
+            t_end = self.data.time + self.substeps * self.model.opt.timestep
+            self._step_period()
+            self._check_state(t_end)
+            return self._snapshot()
+
+    def _step_period(self) -> None:
+        """Advance one control period: the drive laws at every physics step."""
+        model, data = self.model, self.data
+        qpos, qvel, ctrl = data.qpos, data.qvel, data.ctrl
+        qadr, dadr, act = self._qadr, self._dadr, self._act
+        bias = self._feedforward + self._kp * self._q_ref + self._kv * self._v_ref
+        kp, kdamp, ki, emax, emin = self._kp, self._kdamp, self._ki, self._emax, -self._emax
+        scale = self._enabled * self._inv_gear
+        rate_gain, v_ref = self._integrate, self._v_ref
+        integral, imax, imin = self._integral, self._integral_max, -self._integral_max
+        integrating = bool(ki.any())
+        for _ in range(self.substeps):
+            q = qpos[qadr]
+            v = qvel[dadr]
+            tau = bias - kp * q - kdamp * v + ki * integral
+            np.minimum(np.maximum(tau, emin, out=tau), emax, out=tau)  # np.clip is slower
+            ctrl[act] = tau * scale
+            if integrating:
+                integral += rate_gain * (v_ref - v)
+                np.minimum(np.maximum(integral, imin, out=integral), imax, out=integral)
+            if self._dist_dof.size:
+                self._apply_disturbance()
+            mujoco.mj_step(model, data)
+
+    def _apply_disturbance(self) -> None:
+        """Disturbance torques amplitude·sin(ω t) at the present sim time."""
+        data = self.data
+        data.qfrc_applied[self._dist_dof] = self._dist_amp * np.sin(self._dist_omega * data.time)
+
+    def _warning_count(self) -> int:
+        return sum(int(self.data.warning[w].number) for w in _BAD_STATE_WARNINGS)
+
+    def _check_state(self, t_end: float) -> None:
+        """Fault when the simulation blew up. MuJoCo then resets its state to the model's
+        reference pose; time continues from ``t_end`` and odometry from where it was."""
+        data = self.data
+        count = self._warning_count()
+        finite = bool(np.all(np.isfinite(data.qpos)) and np.all(np.isfinite(data.qvel)))
+        if count == self._bad_warnings and finite:
+            return
+        self._bad_warnings = count
+        data.time = t_end
+        q = data.qpos[self._qadr]
+        self._odometry.reset(float(q[self._wheel_l]), float(q[self._wheel_r]),
+                             self._odometry.pose)
+        self.fault(FaultEvent("", "simulation state not finite (diverged)", 0, t_end))
+
+    def _snapshot(self) -> Snapshot:
+        data = self.data
+        q = data.qpos[self._qadr]
+        odometry = self._odometry.update(float(q[self._wheel_l]), float(q[self._wheel_r]))
+        return Snapshot(
+            t=float(data.time),
+            position=q,
+            velocity=data.qvel[self._dadr],
+            effort=data.qfrc_actuator[self._dadr],
+            status=self._status(),
+            odometry=odometry,
+            true_pose=self._true_pose(),
+        )
+
+    def _status(self) -> npt.NDArray[np.int32]:
+        status = np.zeros(len(self.joints), dtype=np.int32)
+        if self.state is LifecycleState.ACTIVE:
+            return status
+        status |= JointStatus.NOT_ENABLED
+        fault = self.last_fault
+        if self.state is LifecycleState.FAULT and fault is not None and not fault.joint:
+            status |= JointStatus.FAULT
+        for joint in self._injected:
+            status[self.joint_names.index(joint)] |= JointStatus.FAULT
+        return status
+
+    def _true_pose(self) -> Pose2D:
+        p = self.data.qpos[self._base_qadr:self._base_qadr + 7]
+        w, x, y, z = p[3:7]
+        yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+        return Pose2D(float(p[0]), float(p[1]), yaw)
+
+    def _write(self, command: Command) -> None:
+        with self._lock:
+            for i, joint in enumerate(self.joints):
+                jc = command[joint.name]
+                offset = jc.effort_offset or 0.0
+                if joint.mode is DriveMode.POSITION:
+                    self._q_ref[i], self._feedforward[i] = jc.position, offset
+                elif joint.mode is DriveMode.VELOCITY:
+                    self._v_ref[i], self._feedforward[i] = jc.velocity, offset
+                else:
+                    self._feedforward[i] = jc.effort
+            if not self._commanded and self._torque_drive.any():
+                self._enabled[:] = 1.0
+                self._set_brakes(np.zeros(len(self.joints), dtype=bool))
+            self._commanded = True
+
+    # -- pictures (off the control path) ---------------------------------------------
+    def render(self, width: int = 640, height: int = 480,
+               camera: str = "overview") -> npt.NDArray[np.uint8]:
+        """An RGB image (height × width × 3, uint8) of the present state, offscreen.
+
+        Needs an OpenGL context (``MUJOCO_GL=egl`` headless); call it from one thread.
+        """
+        key = (width, height)
+        renderer = self._renderers.get(key)
+        if renderer is None:
+            renderer = self._renderers[key] = mujoco.Renderer(self.model, height, width)
+        with self._lock:
+            renderer.update_scene(self.data, camera=camera)
+        return np.asarray(renderer.render(), dtype=np.uint8)
+
+    def open_viewer(self) -> Any:
+        """Open MuJoCo's passive viewer on the simulation (needs a display); call the
+        returned handle's ``sync()`` after each ``read()`` from the same thread."""
+        import mujoco.viewer
+
+        return mujoco.viewer.launch_passive(self.model, self.data)
+
+
+def _actuator_of(model: mujoco.MjModel, joint: str) -> int:
+    """The id of the single actuator driving ``joint``."""
+    jid = model.joint(joint).id
+    found = [a for a in range(model.nu)
+             if model.actuator_trntype[a] == mujoco.mjtTrn.mjTRN_JOINT
+             and model.actuator_trnid[a, 0] == jid]
+    if len(found) != 1:
+        raise DriverError(f"joint {joint!r}: expected one actuator, found {len(found)}")
+    return found[0]
+
+
+def _check_options(joints: Sequence[JointSpec], geometry: BaseGeometry,
+                   options: MujocoOptions) -> None:
+    """Raise ValueError on options that do not fit the joints."""
+    names = {j.name for j in joints}
+    for wheel in (geometry.left_wheel, geometry.right_wheel):
+        if wheel not in names:
+            raise ValueError(f"no joint named {wheel!r} for odometry")
+    p = options.perturbations
+    keyed = {"gains": options.gains.keys(), "initial_positions": options.initial_positions,
+             "friction_loss": p.friction_loss, "damping": p.damping, "armature": p.armature,
+             "disturbance": p.disturbance}
+    for what, keys in keyed.items():
+        unknown = set(keys) - names
+        if unknown and what != "gains":
+            raise ValueError(f"{what}: unknown joint(s) {sorted(unknown)}")
+    for j in joints:
+        g = options.gains.get(j.name, DriveGains())
+        if j.mode is DriveMode.POSITION and g.kp <= 0:
+            raise ValueError(f"joint {j.name!r}: a position drive needs kp > 0")
+        if j.mode is DriveMode.VELOCITY and g.kv <= 0:
+            raise ValueError(f"joint {j.name!r}: a velocity drive needs kv > 0")
+
+
+def _build_model(options: MujocoOptions, joints: Sequence[str]) -> mujoco.MjModel:
+    """Load the file, add a brake per joint and apply the perturbations; compile."""
+    try:
+        spec = mujoco.MjSpec.from_file(options.model)
+        missing = [n for n in joints if spec.joint(n) is None]
+        if missing:
+            raise DriverError(f"{options.model}: no joint(s) {missing}")
+        for name in joints:
+            spec.add_equality(name=f"brake_{name}", type=mujoco.mjtEq.mjEQ_JOINT, name1=name,
+                              active=False, solref=BRAKE_SOLREF, solimp=BRAKE_SOLIMP)
+        p = options.perturbations
+        for name, value in p.friction_loss.items():
+            spec.joint(name).frictionloss += value
+        for name, value in p.damping.items():
+            joint = spec.joint(name)
+            joint.damping = joint.damping + np.array([value, 0.0, 0.0])
+        for name, value in p.armature.items():
+            spec.joint(name).armature += value
+        spec.body("payload").mass = p.payload_mass
+        return spec.compile()
+    except (ValueError, mujoco.FatalError) as exc:
+        raise DriverError(f"cannot load {options.model}: {exc}") from exc
