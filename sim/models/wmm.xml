@@ -84,7 +84,7 @@
 
   <worldbody>
     <light name="sun" pos="0 0 4" dir="0 0 -1" directional="true"/>
-    <camera name="overview" pos="2.2 -2.2 1.6" xyaxes="0.7071 0.7071 0 -0.33 0.33 0.884"/>
+    <camera name="overview" pos="1.4 -1.6 1.1" xyaxes="0.7526 0.6585 0 -0.3 0.343 0.89"/>
     <geom name="floor" type="plane" size="0 0 0.05" material="floor"/>
 
     <body name="base" pos="0 0 0.10">
