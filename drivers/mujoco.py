@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -425,12 +425,12 @@ def _check_options(joints: Sequence[JointSpec], geometry: BaseGeometry,
         if wheel not in names:
             raise ValueError(f"no joint named {wheel!r} for odometry")
     p = options.perturbations
-    keyed = {"gains": options.gains.keys(), "initial_positions": options.initial_positions,
-             "friction_loss": p.friction_loss, "damping": p.damping, "armature": p.armature,
-             "disturbance": p.disturbance}
-    for what, keys in keyed.items():
+    keyed: dict[str, Mapping[str, object]] = {
+        "initial_positions": options.initial_positions, "friction_loss": p.friction_loss,
+        "damping": p.damping, "armature": p.armature, "disturbance": p.disturbance}
+    for what, keys in keyed.items():  # gains may name more joints than the driver has
         unknown = set(keys) - names
-        if unknown and what != "gains":
+        if unknown:
             raise ValueError(f"{what}: unknown joint(s) {sorted(unknown)}")
     for j in joints:
         g = options.gains.get(j.name, DriveGains())
