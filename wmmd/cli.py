@@ -1,7 +1,8 @@
 """The ``wmmd`` command and its subcommands.
 
 BLAS is pinned to one thread before numpy loads: the control loop must not share its two
-cores with a thread pool of the linear algebra library.
+cores with a thread pool of the linear algebra library. Without a display, MuJoCo renders
+through EGL (``wmmd snapshot``).
 """
 
 from __future__ import annotations
@@ -10,6 +11,8 @@ import os
 
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
+if not os.environ.get("DISPLAY"):
+    os.environ.setdefault("MUJOCO_GL", "egl")  # headless: render offscreen (MuJoCo reads it once)
 
 import argparse  # noqa: E402
 import json  # noqa: E402
@@ -86,9 +89,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         for s, handler in previous.items():
             signal.signal(s, handler)
     summary = summarize(daemon)
-    print(format_summary(summary))
     if args.summary_json:
         Path(args.summary_json).write_text(json.dumps(summary, indent=2) + "\n")
+    print(format_summary(summary))
     return 0
 
 

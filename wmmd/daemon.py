@@ -170,6 +170,11 @@ class Daemon:
         return self.sm.state
 
     @property
+    def last_snapshot(self) -> Snapshot | None:
+        """The snapshot of the latest cycle (None before the first)."""
+        return self._snap
+
+    @property
     def elapsed(self) -> float:
         """Driver time since the first cycle (s)."""
         if self._snap is None or self._t_start is None:

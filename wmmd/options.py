@@ -144,6 +144,10 @@ class WmmdConfig:
 def load_config(path: Path) -> WmmdConfig:
     """Load, validate and cross-check one configuration file (raises ConfigError)."""
     data = load_yaml(path)
+    section = data.get("mujoco") if isinstance(data, dict) else None
+    for key, owner in (("model", "robot.model"), ("period", "loop.period_s")):
+        if isinstance(section, dict) and key in section:
+            raise ConfigError(str(path), f"mujoco.{key}", f"set by {owner}; remove it here")
     cfg = build(WmmdConfig, data, str(path))
     _cross_check(cfg, str(path))
     object.__setattr__(cfg, "source", str(path))

@@ -13,8 +13,7 @@ def summarize(daemon: Daemon) -> dict[str, Any]:
     loop = daemon.loop.stats.summary()
     rms = daemon.tracking.rms()
     peak = daemon.tracking.peak
-    snap = daemon.driver.read() if daemon.driver.state.name in (
-        "INACTIVE", "ACTIVE", "FAULT") else None
+    snap = daemon.last_snapshot
     names = daemon.layout.names
     out: dict[str, Any] = {
         "elapsed_s": daemon.elapsed,

@@ -1,0 +1,25 @@
+# Test configuration of the end-to-end run: one waypoint, reached well within 5 s.
+backend: mujoco
+autostart: true
+task: reach
+robot:
+  model: sim/models/wmm.xml
+  joints:
+    - {name: wheel_l, mode: velocity, velocity_max: 10.0, effort_max: 20.0, acceleration_max: 5.0, jerk_max: 20.0}
+    - {name: wheel_r, mode: velocity, velocity_max: 10.0, effort_max: 20.0, acceleration_max: 5.0, jerk_max: 20.0}
+    - {name: arm_1, mode: position, position_min: -2.947, position_max: 2.947, velocity_max: 1.26, effort_max: 370.0, acceleration_max: 2.0, jerk_max: 10.0}
+    - {name: arm_2, mode: position, position_min: -2.947, position_max: 2.947, velocity_max: 1.26, effort_max: 370.0, acceleration_max: 2.0, jerk_max: 10.0}
+    - {name: arm_3, mode: position, position_min: -2.694, position_max: 2.694, velocity_max: 1.26, effort_max: 176.0, acceleration_max: 2.0, jerk_max: 10.0}
+    - {name: arm_4, mode: position, position_min: -2.947, position_max: 2.947, velocity_max: 1.26, effort_max: 176.0, acceleration_max: 2.0, jerk_max: 10.0}
+    - {name: arm_5, mode: position, position_min: -2.947, position_max: 2.947, velocity_max: 1.26, effort_max: 41.6, acceleration_max: 2.0, jerk_max: 10.0}
+    - {name: arm_6, mode: position, position_min: -2.947, position_max: 2.947, velocity_max: 1.26, effort_max: 20.1, acceleration_max: 2.0, jerk_max: 10.0}
+tasks:
+  reach:
+    dwell_s: 0.0
+    waypoints:
+      - {arm_1: 0.5, arm_2: 0.4, arm_3: 0.9, arm_4: -0.3, arm_5: 0.6, arm_6: 0.7,
+         wheel_l: 2.0, wheel_r: 2.0}
+mujoco:
+  perturbations:
+    friction_loss: {arm_1: 2.0, arm_2: 2.0}
+    payload_mass: 1.0

@@ -1,0 +1,133 @@
+"""Configuration validation: every broken file is refused with file, key path, value."""
+
+from __future__ import annotations
+
+import copy
+import subprocess
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import pytest
+import yaml
+
+from wmmd.config import ConfigError
+from wmmd.options import DEFAULT_CONFIG, WmmdConfig, load_config
+
+BASE: dict[str, Any] = yaml.safe_load(DEFAULT_CONFIG.read_text())
+
+
+def write(tmp_path: Path, mutate: Callable[[dict[str, Any]], None]) -> Path:
+    data = copy.deepcopy(BASE)
+    mutate(data)
+    path = tmp_path / "broken.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def test_default_config_loads() -> None:
+    cfg = load_config(DEFAULT_CONFIG)
+    assert isinstance(cfg, WmmdConfig)
+    assert [j.name for j in cfg.robot.joints][:2] == ["wheel_l", "wheel_r"]
+    assert cfg.loop.period_s == 0.02
+    assert len(cfg.digest) == 16
+
+
+def _set(path: str, value: Any) -> Callable[[dict[str, Any]], None]:
+    def mutate(data: dict[str, Any]) -> None:
+        node: Any = data
+        keys = path.split(".")
+        for key in keys[:-1]:
+            node = node[int(key)] if isinstance(node, list) else node[key]
+        last = keys[-1]
+        if isinstance(node, list):
+            node[int(last)] = value
+        else:
+            node[last] = value
+    return mutate
+
+
+def _del(path: str) -> Callable[[dict[str, Any]], None]:
+    def mutate(data: dict[str, Any]) -> None:
+        node: Any = data
+        keys = path.split(".")
+        for key in keys[:-1]:
+            node = node[int(key)] if isinstance(node, list) else node[key]
+        del node[keys[-1]]
+    return mutate
+
+
+CASES = [
+    ("unknown top-level key", _set("colour", "red"), "colour: unknown key"),
+    ("unknown nested key", _set("robot.joints.2.stiffness", 3.0),
+     "robot.joints[2].stiffness: unknown key"),
+    ("wrong type", _set("loop.period_s", "fast"),
+     "loop.period_s: got 'fast', expected a number"),
+    ("bool is not a number", _set("loop.period_s", True),
+     "loop.period_s: got True, expected a number"),
+    ("out of range low", _set("loop.period_s", 0.0),
+     "loop.period_s: got 0.0, expected >= 0.0005 s"),
+    ("out of range high", _set("safety.velocity_factor", 0.5),
+     "safety.velocity_factor: got 0.5, expected >= 1.0"),
+    ("missing required", _del("robot.joints.0.mode"),
+     "robot.joints[0].mode: missing required key"),
+    ("bad enum", _set("robot.joints.3.mode", "torque"),
+     "robot.joints[3].mode: got 'torque', expected one of 'effort', 'position', 'velocity'"),
+    ("bad literal", _set("backend", "ethercat"), "backend: got 'ethercat', expected one of"),
+    ("integer expected", _set("safety.stale_cycles", 2.5),
+     "safety.stale_cycles: got 2.5, expected an integer"),
+    ("list expected", _set("robot.joints", {"name": "x"}), "robot.joints: got"),
+    ("limits inverted", _set("robot.joints.2.position_min", 3.0),
+     "robot.joints[2]: joint arm_1: position_min 3.0 must be below position_max"),
+    ("duplicate joint", _set("robot.joints.3.name", "arm_1"),
+     "robot.joints[3].name: duplicate joint 'arm_1'"),
+    ("missing wheel", _set("robot.joints.0.name", "caster"),
+     "robot.joints: no joint named 'wheel_l'"),
+    ("unknown joint in a task", _set("tasks.demo.waypoints.0.arm_9", 1.0),
+     "tasks.demo.waypoints[0].arm_9: unknown joint"),
+    ("autostart task missing", _set("task", "dance"),
+     "task: got 'dance', expected one of the tasks: demo"),
+    ("model file missing", _set("robot.model", "sim/models/nope.xml"),
+     "robot.model: no such file"),
+    ("NaN", _set("safety.following_error_arm", float("nan")),
+     "safety.following_error_arm: got NaN"),
+    ("duplicated source of truth", _set("mujoco.period", 0.01),
+     "mujoco.period: set by loop.period_s"),
+    ("negative gain", _set("mujoco.gains.arm_1.kp", -1.0),
+     "mujoco.gains.arm_1.kp: got -1.0, expected >= 0.0"),
+]
+
+
+@pytest.mark.parametrize(("name", "mutate", "message"), CASES, ids=[c[0] for c in CASES])
+def test_broken_file_refused(tmp_path: Path, name: str,
+                             mutate: Callable[[dict[str, Any]], None], message: str) -> None:
+    path = write(tmp_path, mutate)
+    with pytest.raises(ConfigError) as err:
+        load_config(path)
+    assert str(err.value).startswith(f"{path}: ")
+    assert message in str(err.value)
+
+
+def test_malformed_yaml_names_the_line(tmp_path: Path) -> None:
+    path = tmp_path / "bad.yaml"
+    path.write_text("loop:\n  period_s: [0.02\n")
+    with pytest.raises(ConfigError, match=r"bad.yaml: <top>: not valid YAML at line \d+"):
+        load_config(path)
+
+
+def test_missing_file(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="cannot read"):
+        load_config(tmp_path / "absent.yaml")
+
+
+def test_check_config_cli_exit_status(tmp_path: Path) -> None:
+    bad = write(tmp_path, _set("loop.period_s", -1.0))
+    out = subprocess.run([sys.executable, "-m", "wmmd.cli", "check-config", str(bad)],
+                         capture_output=True, text=True, check=False)
+    assert out.returncode == 2
+    assert f"{bad}: loop.period_s: got -1.0, expected >= 0.0005 s" in out.stderr
+    good = subprocess.run([sys.executable, "-m", "wmmd.cli", "check-config",
+                           str(DEFAULT_CONFIG)], capture_output=True, text=True, check=False)
+    assert good.returncode == 0, good.stderr
+    assert "ok" in good.stdout
