@@ -126,10 +126,12 @@ class TwoLinkArm:
     def cycle(self, period: float, tau_ff: Vec2, reference: Reference,
               substeps: int = 10) -> CycleResult:
         """Advance one control period (s) holding τ_ff (N·m); ``substeps`` must be even."""
+        if substeps < 2 or substeps % 2:
+            raise ValueError(f"substeps must be even and ≥ 2, got {substeps}")
         h = period / substeps
         y = [self.q[0], self.q[1], self.qd[0], self.qd[1], 0.0, 0.0]
         t = self.t
-        mid: tuple[Vec2, Vec2, Vec2] | None = None
+        mid: tuple[Vec2, Vec2, Vec2] = ((0.0, 0.0),) * 3
         for k in range(substeps):
             if 2 * k == substeps:
                 _, vd, vdd = self._deriv(t, y, tau_ff, reference)
@@ -141,8 +143,6 @@ class TwoLinkArm:
             y = [a + h / 6 * (b1 + 2 * b2 + 2 * b3 + b4)
                  for a, b1, b2, b3, b4 in zip(y, k1, k2, k3, k4, strict=True)]
             t += h
-        if mid is None:
-            raise ValueError(f"substeps must be even and ≥ 2, got {substeps}")
         self.q, self.qd, self.t = (y[0], y[1]), (y[2], y[3]), self.t + period
         return CycleResult((y[4] / period, y[5] / period), *mid)
 

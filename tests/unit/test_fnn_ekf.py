@@ -124,3 +124,31 @@ def test_learns_smooth_2d_function_with_bounded_rules() -> None:
     assert 3 <= f.rules <= 20
     assert np.sqrt(np.mean(err**2)) < 0.05
     assert f.stats()["rejected"] == 0
+
+
+@pytest.mark.parametrize("mode", ["weights_kf", "gradient"])
+def test_baseline_learning_modes(mode: str) -> None:
+    """weights_kf leaves premises where growth put them; both baselines reduce the error."""
+    rng = np.random.default_rng(6)
+    cfg = FnnConfig(parameter_learning=mode, max_rules=4, e_max=1e9, e_min=1e9,
+                    gd_rate_weight=0.2, gd_rate_premise=1e-3)
+    f = _net(cfg, 2, 1)
+    for c in ([-0.5, -0.5], [0.5, 0.5], [-0.5, 0.5], [0.5, -0.5]):
+        f._append_rule(np.array(c), np.full(2, 0.7), np.zeros(1))
+    C0, S0 = f.C.copy(), f.S.copy()
+
+    def target(x: np.ndarray) -> np.ndarray:
+        return np.array([x[0] - 0.5 * x[1]])
+
+    X = rng.uniform(-1, 1, (300, 2))
+    before = np.mean([(f.predict(x) - target(x)) ** 2 for x in X])
+    for _ in range(3000):
+        x = rng.uniform(-1, 1, 2)
+        f.learn(x, target(x))
+    after = np.mean([(f.predict(x) - target(x)) ** 2 for x in X])
+    assert after < 0.2 * before  # 4 fixed-width Gaussians: the linear target is not exact
+    if mode == "weights_kf":
+        np.testing.assert_array_equal(f.C, C0)
+        np.testing.assert_array_equal(f.S, S0)
+    else:
+        assert not np.array_equal(f.C, C0)

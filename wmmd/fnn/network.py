@@ -43,9 +43,13 @@ def firing(z: Array, C: Array, S: Array) -> tuple[Array, Array]:
 
 
 def firing_batch(Z: Array, C: Array, S: Array) -> Array:
-    """Firing matrix (n×u) of n normalised samples Z (n×r); the regressor H of Eq. (34)."""
-    A = (Z[:, None, :] - C[None, :, :]) / S[None, :, :]
-    H: Array = np.exp(-np.einsum("nji,nji->nj", A, A))
+    """Firing matrix (n×u) of n normalised samples Z (n×r); the regressor H of Eq. (34).
+
+    Σ_i (z_i − c_ij)²/σ_ij² is expanded into two matrix products (no n×u×r temporary).
+    """
+    inv = 1.0 / (S * S)
+    sq = (Z * Z) @ inv.T - 2.0 * Z @ (C * inv).T + np.sum(C * C * inv, axis=1)
+    H: Array = np.exp(-np.maximum(sq, 0.0))
     return H
 
 
