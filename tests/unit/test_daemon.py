@@ -1,0 +1,211 @@
+"""The daemon's cycle and requests on the real MuJoCo backend, in lockstep."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from drivers.base import LifecycleState
+from drivers.mujoco import MujocoDriver
+from wmmd.build import build_daemon
+from wmmd.daemon import (
+    BaseVelocity,
+    Daemon,
+    EStop,
+    MoveJoints,
+    RequestError,
+    Reset,
+    StartTask,
+    Stop,
+)
+from wmmd.options import WmmdConfig, load_config
+from wmmd.records import CycleRecord, Event
+from wmmd.states import DaemonState as S
+
+CONFIG = Path(__file__).resolve().parents[1] / "data" / "run_test.yaml"
+
+
+def make(**safety: Any) -> tuple[Daemon, list[Event], list[CycleRecord]]:
+    cfg: WmmdConfig = load_config(CONFIG)
+    if safety:
+        cfg = dataclasses.replace(cfg, safety=dataclasses.replace(cfg.safety, **safety))
+    daemon = build_daemon(cfg, lockstep=True)
+    events: list[Event] = []
+    records: list[CycleRecord] = []
+    daemon.event_sinks.append(events.append)
+    daemon.record_sinks.append(records.append)
+    daemon.start()
+    return daemon, events, records
+
+
+@pytest.fixture
+def daemon_parts() -> Iterator[tuple[Daemon, list[Event], list[CycleRecord]]]:
+    parts = make()
+    yield parts
+    parts[0].close()
+
+
+def cycles(daemon: Daemon, n: int) -> None:
+    daemon.loop.run(max_cycles=daemon.loop.stats.cycles + n)
+
+
+def arm(daemon: Daemon) -> np.ndarray:
+    snap = daemon.last_snapshot
+    assert snap is not None
+    return snap.position[2:]
+
+
+def test_start_holds_then_task_runs_to_hold(daemon_parts) -> None:
+    daemon, events, records = daemon_parts
+    assert daemon.state is S.HOLD
+    q0 = arm(daemon).copy()
+    cycles(daemon, 10)
+    assert np.allclose(arm(daemon), q0, atol=1e-3)  # HOLD holds
+    daemon.submit(StartTask("reach"))
+    cycles(daemon, 1)
+    assert daemon.state is S.RUNNING
+    cycles(daemon, 250)
+    assert daemon.state is S.HOLD
+    assert daemon.sm.reason == "task reach done"
+    assert arm(daemon)[0] == pytest.approx(0.5, abs=0.02)
+    assert [e.state for e in events] == ["hold", "running", "hold"]
+    seqs = [r.seq for r in records]
+    assert seqs == list(range(1, len(seqs) + 1))
+
+
+def test_requests_refused_with_reasons(daemon_parts) -> None:
+    daemon, events, _ = daemon_parts
+    with pytest.raises(RequestError, match="unknown task 'dance'; known: reach"):
+        daemon.submit(StartTask("dance"))
+    with pytest.raises(RequestError, match=r"arm_2: goal 3.5 outside \[-2.947, 2.947\]"):
+        daemon.submit(MoveJoints({"arm_2": 3.5}))
+    with pytest.raises(RequestError, match="unknown joint 'arm_7'"):
+        daemon.submit(MoveJoints({"arm_7": 0.0}))
+    with pytest.raises(RequestError, match="nothing to reset in state HOLD"):
+        daemon.submit(Reset())
+    with pytest.raises(RequestError, match="needs wheel_r at 15 rad/s, limit 10"):
+        daemon.submit(BaseVelocity(1.0, 2.0))
+    with pytest.raises(RequestError, match="finite"):
+        daemon.submit(BaseVelocity(float("nan"), 0.0))
+    cycles(daemon, 5)
+    assert daemon.state is S.HOLD
+    assert [e.state for e in events] == ["hold"]  # nothing happened
+    daemon.submit(StartTask("reach"))
+    cycles(daemon, 1)
+    with pytest.raises(RequestError, match="cannot start a task in state RUNNING"):
+        daemon.submit(StartTask("reach"))
+
+
+def test_move_joints_reaches_the_goal(daemon_parts) -> None:
+    daemon, _, _ = daemon_parts
+    daemon.submit(MoveJoints({"arm_1": -0.4, "arm_4": 0.6}))
+    cycles(daemon, 200)
+    assert daemon.state is S.HOLD
+    assert arm(daemon)[0] == pytest.approx(-0.4, abs=0.02)
+    assert arm(daemon)[3] == pytest.approx(0.6, abs=0.02)
+
+
+def test_stop_ramps_to_rest_within_the_jerk_limits(daemon_parts) -> None:
+    daemon, events, records = daemon_parts
+    daemon.submit(StartTask("reach"))
+    cycles(daemon, 40)
+    daemon.submit(Stop())
+    start = len(records)
+    cycles(daemon, 150)
+    assert [e.state for e in events][-2:] == ["stopping", "hold"]
+    ramp = [r for r in records[start:] if r.state == "stopping"]
+    assert ramp, "no stopping cycles recorded"
+    assert np.abs(records[-1].v_ref).max() == 0.0
+    v = np.array([r.v_ref for r in ramp])
+    acc = np.diff(v, axis=0) / 0.02
+    assert np.abs(acc[:, 2:]).max() <= 2.0 + 1e-6  # arm acceleration limit of the config
+    assert abs(arm(daemon)[0]) < 0.5  # it stopped short of the goal
+
+
+def test_estop_latches_and_reset_recovers(daemon_parts) -> None:
+    daemon, events, _ = daemon_parts
+    daemon.submit(StartTask("reach"))
+    cycles(daemon, 30)
+    daemon.submit(EStop("test"))
+    cycles(daemon, 1)
+    assert daemon.state is S.ESTOP
+    assert daemon.driver.state is LifecycleState.FAULT
+    with pytest.raises(RequestError):
+        daemon.submit(StartTask("reach"))
+    frozen = arm(daemon).copy()
+    cycles(daemon, 20)
+    assert np.allclose(arm(daemon), frozen, atol=2e-3)  # braked
+    daemon.submit(Reset())
+    cycles(daemon, 1)
+    assert daemon.state is S.HOLD
+    assert daemon.driver.state is LifecycleState.ACTIVE
+    assert [e.state for e in events][-3:] == ["estop", "idle", "hold"]
+
+
+def test_driver_fault_and_reset_while_it_persists(daemon_parts) -> None:
+    daemon, _, _ = daemon_parts
+    driver = daemon.driver
+    assert isinstance(driver, MujocoDriver)
+    driver.inject_fault("arm_3", "over-temperature", 0x4310)
+    cycles(daemon, 1)
+    assert daemon.state is S.FAULT
+    assert daemon.status()["fault"] == {"joint": "arm_3", "cause": "over-temperature",
+                                        "code": 0x4310}
+    daemon.submit(Reset())
+    cycles(daemon, 1)
+    assert daemon.state is S.FAULT  # the cause is still there
+    driver.clear_injected_fault()
+    daemon.submit(Reset())
+    cycles(daemon, 1)
+    assert daemon.state is S.HOLD
+
+
+def test_base_velocity_dead_man(daemon_parts) -> None:
+    daemon, events, _ = daemon_parts
+    daemon.submit(BaseVelocity(0.3, 0.0))
+    for _ in range(10):  # refreshed every 0.2 s for 2 s
+        cycles(daemon, 10)
+        daemon.submit(BaseVelocity(0.3, 0.0))
+    snap = daemon.last_snapshot
+    assert snap is not None and snap.odometry.x > 0.3
+    assert daemon.state is S.RUNNING
+    cycles(daemon, 100)  # no refresh: the dead-man time-out (0.5 s) stops the base
+    assert [e.reason for e in events if e.state == "stopping"] == [
+        "base_velocity not refreshed (dead-man time-out)"]
+    assert daemon.state is S.HOLD
+    x = daemon.last_snapshot.odometry.x
+    cycles(daemon, 20)
+    assert daemon.last_snapshot.odometry.x == pytest.approx(x, abs=1e-3)
+
+
+def test_following_error_violation_holds() -> None:
+    daemon, events, _ = make(following_error_arm=0.002)
+    try:
+        daemon.submit(StartTask("reach"))
+        cycles(daemon, 100)
+        assert daemon.state is S.HOLD
+        assert daemon.last_violation is not None
+        assert daemon.last_violation.check == "following error"
+        assert events[-1].kind == "violation"
+        assert events[-1].reason.startswith("safety: following error on arm_")
+    finally:
+        daemon.close()
+
+
+def test_violation_configured_as_fault_latches() -> None:
+    daemon, _, _ = make(following_error_arm=0.002, on_violation="fault")
+    try:
+        daemon.submit(StartTask("reach"))
+        cycles(daemon, 100)
+        assert daemon.state is S.FAULT
+        assert daemon.driver.state is LifecycleState.INACTIVE  # brakes on
+        daemon.submit(Reset())
+        cycles(daemon, 1)
+        assert daemon.state is S.HOLD
+    finally:
+        daemon.close()
