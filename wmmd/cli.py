@@ -111,7 +111,8 @@ def cmd_bench_loop(args: argparse.Namespace) -> int:
 
     cfg, _ = _config_or_exit(args.config)
     result = bench_loop(cfg, period=args.period, cycles=args.cycles,
-                        switch_interval=args.switch_interval, busy_thread=args.busy_thread)
+                        switch_interval=args.switch_interval, busy_thread=args.busy_thread,
+                        manage_gc=not args.interpreter_gc)
     if args.json:
         print(json.dumps(result))
     else:
@@ -156,6 +157,8 @@ def _parser() -> argparse.ArgumentParser:
                       help="sys.setswitchinterval (s); default from config")
     loop.add_argument("--busy-thread", action="store_true",
                       help="run a busy Python thread beside the loop")
+    loop.add_argument("--interpreter-gc", action="store_true",
+                      help="leave garbage collection to the interpreter (the baseline)")
     loop.add_argument("--json", action="store_true")
     loop.set_defaults(func=cmd_bench_loop)
     _add_optional(sub, bsub)

@@ -141,6 +141,7 @@ class Loop:
         clock: Clock | None = None,
         stats_window: int = 8192,
         collect_every: int = 1,
+        manage_gc: bool = True,
     ) -> None:
         if period_s <= 0:
             raise ValueError(f"period must be > 0 s, got {period_s}")
@@ -149,6 +150,7 @@ class Loop:
         self.clock: Clock = clock or MonotonicClock()
         self.stats = LoopStats(stats_window)
         self.collect_every = collect_every
+        self.manage_gc = manage_gc
         self._stop = threading.Event()
         self._last_warning: int | None = None
 
@@ -164,6 +166,9 @@ class Loop:
     def run(self, max_cycles: int | None = None,
             until: Callable[[], bool] | None = None) -> LoopStats:
         """Run cycles until ``stop()``, ``until()`` is true or ``max_cycles`` ran."""
+        if not self.manage_gc:  # benchmarks only: the interpreter's own collection
+            self._run(max_cycles, until)
+            return self.stats
         gc.collect()
         gc.freeze()
         was_enabled = gc.isenabled()

@@ -29,7 +29,8 @@ def _spin(stop: threading.Event) -> None:
 
 
 def bench_loop(cfg: WmmdConfig, *, period: float | None, cycles: int,
-               switch_interval: float | None, busy_thread: bool) -> dict[str, Any]:
+               switch_interval: float | None, busy_thread: bool,
+               manage_gc: bool = True) -> dict[str, Any]:
     """Run ``cycles`` real-time cycles; return the timing summary as plain data."""
     loop_opts = cfg.loop
     if period is not None:
@@ -38,6 +39,7 @@ def bench_loop(cfg: WmmdConfig, *, period: float | None, cycles: int,
         loop_opts = dataclasses.replace(loop_opts, switch_interval_s=switch_interval)
     cfg = dataclasses.replace(cfg, loop=loop_opts)
     daemon = build_daemon(cfg, lockstep=False)
+    daemon.loop.manage_gc = manage_gc
     stop = threading.Event()
     spinner = threading.Thread(target=_spin, args=(stop,), daemon=True) if busy_thread else None
 
@@ -67,4 +69,5 @@ def bench_loop(cfg: WmmdConfig, *, period: float | None, cycles: int,
         "write_us": s["write_us"],
         "switch_interval_s": sys.getswitchinterval(),
         "busy_thread": busy_thread,
+        "gc_managed": manage_gc,
     }
