@@ -2,7 +2,9 @@
 
 Every layer declares its options as a frozen dataclass whose fields carry their type, a
 default (a field without one is required) and ``metadata`` with ``doc``, and optionally
-``unit``, ``min`` and ``max``. This module maps a YAML document onto such a tree and
+``unit``, ``min`` and ``max``. A layer that must not import this module (``wmmd.fnn``
+imports only numpy) gives its dataclass a ``from_mapping(data, path)`` that validates
+itself and raises ``ValueError`` naming the key path; its message is passed on. This module maps a YAML document onto such a tree and
 refuses, with the file, the key path, the value and what was expected: unknown keys,
 wrong types, missing required keys and out-of-range values. Nothing is half-built: a
 configuration either loads whole or raises :class:`ConfigError`.
@@ -170,6 +172,12 @@ def _convert_dataclass(cls: type[Any], value: Any, file: str, path: str) -> Any:
         value = {}
     if not isinstance(value, Mapping):
         _fail(file, path, value, cls)
+    own = getattr(cls, "from_mapping", None)
+    if own is not None:  # a layer that may not import this module validates itself
+        try:
+            return own(value, path)
+        except ValueError as exc:
+            raise ConfigError(file, "", str(exc)) from exc
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
     unknown = [k for k in value if k not in fields]
     if unknown:
