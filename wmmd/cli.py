@@ -168,7 +168,11 @@ def _parser() -> argparse.ArgumentParser:
 def _add_optional(sub: argparse._SubParsersAction[argparse.ArgumentParser],
                   bsub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Subcommands owned by other modules, each registering itself."""
-    del sub, bsub
+    from wmmd import paper
+    from wmmd.bench import fnn as bench_fnn
+
+    paper.add_parser(sub)
+    bench_fnn.add_parser(bsub)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
