@@ -47,12 +47,22 @@ safety:
   on_violation: hold         # hold | fault
 
 controller:
+  # Law (73) of the paper (docs/tracking.md). kind: pd | pd_gravity | fnn_ekf |
+  # fnn_ekf_paper | fnn_ekf_ff | computed_torque.
   kind: pd_gravity
-  pd:
-    gravity_compensation: true
-    wheel_position_gain: 2.0   # 1/s
-    torque_kp: 100.0           # N·m/rad (torque drives only)
-    torque_kd: 10.0            # N·m·s/rad (torque drives only)
+  # Per joint: kp = K_P (N·m·s/rad) and lam = Λ (1/s) set the drives' own loops (position
+  # drives: stiffness K_P·Λ, damping K_P; velocity drives: gain K_P); kd = K_D (its K_D·v̇_d
+  # part, N·m·s²/rad); d (N·m) and delta (rad/s) the robust term d·sat(ξ/δ); fnn_limit (N·m)
+  # the bound on the FNN torque.
+  gains:
+    wheel_l: {kp: 6.0, lam: 2.0, d: 0.5, delta: 0.5, fnn_limit: 10.0}
+    wheel_r: {kp: 6.0, lam: 2.0, d: 0.5, delta: 0.5, fnn_limit: 10.0}
+    arm_1: {kp: 60.0, lam: 33.3, d: 2.0, delta: 0.2, fnn_limit: 100.0}
+    arm_2: {kp: 60.0, lam: 33.3, d: 2.0, delta: 0.2, fnn_limit: 100.0}
+    arm_3: {kp: 30.0, lam: 33.3, d: 1.0, delta: 0.2, fnn_limit: 50.0}
+    arm_4: {kp: 15.0, lam: 33.3, d: 1.0, delta: 0.2, fnn_limit: 30.0}
+    arm_5: {kp: 3.5, lam: 28.6, d: 0.3, delta: 0.2, fnn_limit: 10.0}
+    arm_6: {kp: 3.0, lam: 26.7, d: 0.2, delta: 0.2, fnn_limit: 5.0}
 
 tasks:
   demo:
@@ -65,16 +75,6 @@ tasks:
          wheel_l: 3.0, wheel_r: -3.0}                                         # turn back
 
 mujoco:
-  # Simulated drives (the drive's own loop at the 1 ms physics step), per joint.
-  gains:
-    wheel_l: {kv: 6.0, ki: 30.0}
-    wheel_r: {kv: 6.0, ki: 30.0}
-    arm_1: {kp: 2000.0, kd: 60.0}
-    arm_2: {kp: 2000.0, kd: 60.0}
-    arm_3: {kp: 1000.0, kd: 30.0}
-    arm_4: {kp: 500.0, kd: 15.0}
-    arm_5: {kp: 100.0, kd: 3.5}
-    arm_6: {kp: 80.0, kd: 3.0}
   initial_positions: {arm_2: 0.3, arm_3: 0.6, arm_5: 0.5}
   # How the simulated truth differs from the nominal model the controller uses.
   perturbations:

@@ -10,9 +10,9 @@ from typing import Any
 
 import numpy as np
 
-from drivers.base import Driver
-from drivers.mujoco import MujocoDriver
-from wmmd.control.pd import PdGravity
+from drivers.base import DriveMode, Driver
+from drivers.mujoco import DriveGains, MujocoDriver
+from wmmd.control.tracking import ModelTerms, TrackingController, drive_gains
 from wmmd.daemon import Daemon, TaskPlan, waypoint_task
 from wmmd.loop import LockstepClock
 from wmmd.model import RobotModel
@@ -24,10 +24,20 @@ logger = logging.getLogger(__name__)
 
 
 def make_driver(cfg: WmmdConfig) -> Driver:
-    """The configured backend's driver (not yet configured)."""
+    """The configured backend's driver (not yet configured), its drives' own loops set to
+    realise the controller's K_P ξ."""
     joints = [j.spec() for j in cfg.robot.joints]
+    gains = {}
+    for joint in joints:
+        a, b = drive_gains(joints, cfg.controller.gains).get(joint.name, (0.0, 0.0))
+        if joint.mode is DriveMode.POSITION:
+            gains[joint.name] = DriveGains(kp=a, kd=b)
+        elif joint.mode is DriveMode.VELOCITY:
+            gains[joint.name] = DriveGains(kv=a, ki=b)
+        else:
+            gains[joint.name] = DriveGains()
     options = dataclasses.replace(cfg.mujoco, model=str(cfg.robot.model_path()),
-                                  period=cfg.loop.period_s)
+                                  period=cfg.loop.period_s, gains=gains)
     return MujocoDriver(joints, cfg.robot.geometry(), options)
 
 
@@ -45,7 +55,10 @@ def build_daemon(cfg: WmmdConfig, *, lockstep: bool = False) -> Daemon:
     driver = make_driver(cfg)
     joints = driver.joints
     model = RobotModel.from_mjcf(cfg.robot.model_path())
-    controller = PdGravity(joints, cfg.controller.pd, model.gravity)
+    terms = ModelTerms(gravity=model.gravity, inverse_dynamics=None)
+    geometry = cfg.robot.geometry()
+    controller = TrackingController(joints, cfg.controller, terms,
+                                    (geometry.wheel_radius, geometry.track), model.digest)
     limits = kinematic_limits(cfg)
     names = tuple(j.name for j in joints)
     wheels = frozenset(j.name for j in joints if j.name.startswith("wheel"))

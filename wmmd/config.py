@@ -4,10 +4,12 @@ Every layer declares its options as a frozen dataclass whose fields carry their 
 default (a field without one is required) and ``metadata`` with ``doc``, and optionally
 ``unit``, ``min`` and ``max``. A layer that must not import this module (``wmmd.fnn``
 imports only numpy) gives its dataclass a ``from_mapping(data, path)`` that validates
-itself and raises ``ValueError`` naming the key path; its message is passed on. This module maps a YAML document onto such a tree and
-refuses, with the file, the key path, the value and what was expected: unknown keys,
-wrong types, missing required keys and out-of-range values. Nothing is half-built: a
-configuration either loads whole or raises :class:`ConfigError`.
+itself and raises ``ValueError`` naming the key path; its message is passed on.
+
+This module maps a YAML document onto such a tree and refuses, with the file, the key path,
+the value and what was expected: unknown keys, wrong types, missing required keys and
+out-of-range values. Nothing is half-built: a configuration either loads whole or raises
+:class:`ConfigError`.
 """
 
 from __future__ import annotations

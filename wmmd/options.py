@@ -16,7 +16,7 @@ from typing import Literal
 from drivers.base import BaseGeometry, DriveMode, JointSpec
 from drivers.mujoco import MujocoOptions
 from wmmd.config import ConfigError, build, digest, load_yaml
-from wmmd.control.pd import PdOptions
+from wmmd.control.tracking import TrackingOptions
 from wmmd.safety import SafetyOptions
 from wmmd.telemetry.options import TelemetryOptions
 
@@ -108,19 +108,11 @@ class TaskOptions:
 
 
 @dataclass(frozen=True)
-class ControllerOptions:
-    """Which controller runs and its gains."""
-
-    kind: Literal["pd_gravity"] = field(default="pd_gravity", metadata={
-        "doc": "pd_gravity: servo setpoints + nominal gravity feed-forward"})
-    pd: PdOptions = field(default_factory=PdOptions, metadata={"doc": "PD + gravity gains"})
-
-
-@dataclass(frozen=True)
 class WmmdConfig:
     """The whole configuration of one daemon."""
 
     robot: RobotOptions = field(metadata={"doc": "the robot"})
+    controller: TrackingOptions = field(metadata={"doc": "the controller and its gains"})
     backend: Literal["mujoco"] = field(default="mujoco", metadata={
         "doc": "driver backend: mujoco (simulation)"})
     autostart: bool = field(default=False, metadata={
@@ -129,8 +121,6 @@ class WmmdConfig:
     loop: LoopOptions = field(default_factory=LoopOptions, metadata={"doc": "control loop"})
     safety: SafetyOptions = field(default_factory=SafetyOptions, metadata={
         "doc": "safety supervisor"})
-    controller: ControllerOptions = field(default_factory=ControllerOptions, metadata={
-        "doc": "controller"})
     tasks: dict[str, TaskOptions] = field(default_factory=dict, metadata={
         "doc": "tasks by name"})
     mujoco: MujocoOptions = field(default_factory=MujocoOptions, metadata={
@@ -145,7 +135,8 @@ def load_config(path: Path) -> WmmdConfig:
     """Load, validate and cross-check one configuration file (raises ConfigError)."""
     data = load_yaml(path)
     section = data.get("mujoco") if isinstance(data, dict) else None
-    for key, owner in (("model", "robot.model"), ("period", "loop.period_s")):
+    for key, owner in (("model", "robot.model"), ("period", "loop.period_s"),
+                       ("gains", "controller.gains (the drives' loops realise K_P ξ)")):
         if isinstance(section, dict) and key in section:
             raise ConfigError(str(path), f"mujoco.{key}", f"set by {owner}; remove it here")
     cfg = build(WmmdConfig, data, str(path))
@@ -172,6 +163,9 @@ def _cross_check(cfg: WmmdConfig, file: str) -> None:
                 if joint not in names:
                     raise ConfigError(file, f"tasks.{task_name}.waypoints[{i}].{joint}",
                                       f"unknown joint (joints: {', '.join(names)})")
+    missing = [n for n in names if n not in cfg.controller.gains]
+    if missing:
+        raise ConfigError(file, "controller.gains", f"no gains for joint(s) {', '.join(missing)}")
     if cfg.task not in cfg.tasks:
         raise ConfigError(file, "task", f"got {cfg.task!r}, expected one of the tasks: "
                           f"{', '.join(sorted(cfg.tasks)) or '(none defined)'}")

@@ -87,8 +87,11 @@ def test_snapshot_writes_a_picture(tmp_path: Path) -> None:
 
 
 def test_bad_config_exits_2_and_starts_nothing(tmp_path: Path) -> None:
+    data = yaml.safe_load(TEST_CONFIG.read_text())
+    data["robot"]["model"] = str(ROOT / data["robot"]["model"])
+    data["loop"] = {"period_s": 0}
     bad = tmp_path / "bad.yaml"
-    bad.write_text("backend: mujoco\nrobot: {joints: []}\nloop: {period_s: 0}\n")
+    bad.write_text(yaml.safe_dump(data))
     out = subprocess.run([*WMMD, "run", "--config", str(bad), "--lockstep", "--duration", "1"],
                          capture_output=True, text=True, timeout=60, check=False)
     assert out.returncode == 2

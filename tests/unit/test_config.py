@@ -94,8 +94,15 @@ CASES = [
      "safety.following_error_arm: got NaN"),
     ("duplicated source of truth", _set("mujoco.period", 0.01),
      "mujoco.period: set by loop.period_s"),
-    ("negative gain", _set("mujoco.gains.arm_1.kp", -1.0),
-     "mujoco.gains.arm_1.kp: got -1.0, expected >= 0.0"),
+    ("negative gain", _set("controller.gains.arm_1.kp", -1.0),
+     "controller.gains.arm_1.kp: got -1.0, expected >= 0.0"),
+    ("drive gains have one source", _set("mujoco.gains", {}),
+     "mujoco.gains: set by controller.gains"),
+    ("gains for every joint", _del("controller.gains.arm_6"),
+     "controller.gains: no gains for joint(s) arm_6"),
+    ("bad controller kind", _set("controller.kind", "mpc"), "controller.kind: got 'mpc'"),
+    ("fnn threshold refused by the fnn's own validation", _set("controller.fnn", {"beta": 2.0}),
+     "controller.fnn.beta"),
 ]
 
 

@@ -178,6 +178,7 @@ def test_base_velocity_dead_man(daemon_parts) -> None:
     assert [e.reason for e in events if e.state == "stopping"] == [
         "base_velocity not refreshed (dead-man time-out)"]
     assert daemon.state is S.HOLD
+    cycles(daemon, 50)  # the wheels' position loop settles
     x = daemon.last_snapshot.odometry.x
     cycles(daemon, 20)
     assert daemon.last_snapshot.odometry.x == pytest.approx(x, abs=1e-3)

@@ -26,12 +26,25 @@ class PlanningError(ValueError):
 
 
 @dataclass(frozen=True, slots=True)
+class BaseRef:
+    """The platform's reference pose (x, y in m, θ in rad) and twist (v in m/s, ω in rad/s)."""
+
+    x: float
+    y: float
+    theta: float
+    v: float
+    omega: float
+
+
+@dataclass(frozen=True, slots=True)
 class Sample:
-    """A reference point: position, velocity, acceleration per coordinate."""
+    """A reference point: position, velocity, acceleration per coordinate, and the
+    platform's reference pose where the trajectory plans one (None: wheel angles only)."""
 
     q: FloatArray
     v: FloatArray
     a: FloatArray
+    base: BaseRef | None = None
 
 
 class Trajectory(Protocol):

@@ -1,0 +1,274 @@
+"""The paper's tracking control law (73) for the 8 DOF of the WMM, and its baselines.
+
+    τ = ŵᵀφ(θ) + K_P ξ + K_D ξ̇ + d·sat(ξ/δ),   ξ = v_d − v
+
+v_d comes from a kinematic layer with position feedback: arm joints (and wheels without a
+base path) ``v_d = q̇_ref + Λ (q_ref − q)``; with a base path, a pose-tracking controller
+(Kanayama) turns the base pose error into wheel-rate references.
+
+The law is split across two rates, as the drives allow, and the split is exact for K_P ξ:
+
+* arm joints on position drives with stiffness K_P·Λ and damping K_P, setpoint q_ref, and
+  K_P·q̇_ref added to the torque offset: the drive then applies K_PΛ(q_ref − q) +
+  K_P(q̇_ref − q̇) = K_P ξ at its own 1 kHz rate;
+* wheels on velocity drives with gain K_P on the rate error and setpoint v_d.
+
+K_D ξ̇ = K_D v̇_d − K_D q̈: the first part goes into the feed-forward; the second is added
+inertia that no drive offers, and a q̈ by backward difference at 20 ms is not realisable
+(docs/tracking.md), so it is left out. The FNN output (bounded per joint) and the robust
+term go out as the torque offset. The FNN learns online every cycle by feedback-error
+learning: the target is the torque the drive applied over the last cycle (the mean of the
+measured efforts at its two ends) less the robust term and any model feed-forward, with θ
+of that cycle. If it produces anything non-finite or rejects an update the cycle falls back
+to feedback + robust term, and the event is counted.
+
+Controllers of this module (``controller.kind``): ``pd`` (same feedback, nothing else),
+``pd_gravity`` (+ nominal gravity), ``fnn_ekf`` (θ = [v_d, v̇_d, v, q_arm]),
+``fnn_ekf_paper`` (the paper's θ = [v_d, v̇_d, v]), ``fnn_ekf_ff`` (+ nominal M̃v̇_d + C̃v_d +
+G̃, the FNN learns the residual), ``computed_torque`` (the oracle model of the simulator's
+truth but not its disturbance).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from drivers.base import DriveMode, FloatArray, JointSpec, Pose2D, Snapshot
+from wmmd.control.base import ControlOutput, JointLayout
+from wmmd.fnn import Fnn, FnnConfig
+from wmmd.plan.moves import BaseRef, Sample
+
+logger = logging.getLogger(__name__)
+
+Kind = Literal["pd", "pd_gravity", "fnn_ekf", "fnn_ekf_paper", "fnn_ekf_ff", "computed_torque"]
+FNN_KINDS = ("fnn_ekf", "fnn_ekf_paper", "fnn_ekf_ff")
+
+
+@dataclass(frozen=True)
+class JointGains:
+    """Gains of law (73) for one joint."""
+
+    kp: float = field(metadata={"doc": "K_P: velocity-error gain", "unit": "N·m·s/rad",
+                                "min": 0.0})
+    lam: float = field(default=0.0, metadata={
+        "doc": "Λ: position feedback of the kinematic layer", "unit": "1/s", "min": 0.0})
+    kd: float = field(default=0.0, metadata={
+        "doc": "K_D: its K_D·v̇_d part as feed-forward", "unit": "N·m·s²/rad", "min": 0.0})
+    d: float = field(default=0.0, metadata={
+        "doc": "robust gain (bound on the approximation error and disturbance)",
+        "unit": "N·m", "min": 0.0})
+    delta: float = field(default=0.1, metadata={
+        "doc": "boundary layer of sat(ξ/δ)", "unit": "rad/s", "min": 1e-6})
+    fnn_limit: float = field(default=0.0, metadata={
+        "doc": "bound on the FNN torque", "unit": "N·m", "min": 0.0})
+
+
+@dataclass(frozen=True)
+class BaseTrackingOptions:
+    """Kanayama pose-tracking gains of the platform's kinematic layer."""
+
+    k_x: float = field(default=1.0, metadata={
+        "doc": "along-track gain", "unit": "1/s", "min": 0.0})
+    k_y: float = field(default=4.0, metadata={
+        "doc": "cross-track gain", "unit": "1/m²", "min": 0.0})
+    k_theta: float = field(default=2.0, metadata={
+        "doc": "heading gain", "unit": "1/m", "min": 0.0})
+
+
+@dataclass(frozen=True)
+class TrackingOptions:
+    """Which controller runs; law (73)'s gains per joint, base tracking, the network."""
+
+    gains: dict[str, JointGains] = field(metadata={"doc": "gains by joint name"})
+    kind: Kind = field(default="fnn_ekf", metadata={
+        "doc": "pd | pd_gravity | fnn_ekf | fnn_ekf_paper | fnn_ekf_ff | computed_torque "
+               "(see docs/tracking.md)"})
+    base: BaseTrackingOptions = field(default_factory=BaseTrackingOptions, metadata={
+        "doc": "platform pose tracking"})
+    fnn: FnnConfig = field(default_factory=FnnConfig, metadata={
+        "doc": "the FNN's thresholds and filters (docs/fnn.md)"})
+    learn: bool = field(default=True, metadata={"doc": "learn online every cycle"})
+
+
+@dataclass
+class ModelTerms:
+    """Model feed-forward functions of the controller (N·m, driver order)."""
+
+    gravity: Callable[[FloatArray], FloatArray]  # arm q (6) → arm torques (6)
+    inverse_dynamics: Callable[[Pose2D, FloatArray, FloatArray, FloatArray], FloatArray] | None
+    friction: Callable[[FloatArray], FloatArray] | None = None  # v (8) → torques (8)
+
+
+def drive_gains(joints: Sequence[JointSpec], gains: dict[str, JointGains]
+                ) -> dict[str, tuple[float, float]]:
+    """Each drive's own loop gains that realise K_P ξ exactly.
+
+    Position drives: (stiffness K_P·Λ in N·m/rad, damping K_P in N·m·s/rad); velocity
+    drives: (gain K_P on the rate error, no integral); torque drives: none."""
+    out: dict[str, tuple[float, float]] = {}
+    for j in joints:
+        g = gains[j.name]
+        if j.mode is DriveMode.POSITION:
+            out[j.name] = (g.kp * g.lam, g.kp)
+        elif j.mode is DriveMode.VELOCITY:
+            out[j.name] = (g.kp, 0.0)
+    return out
+
+
+def sat(x: FloatArray) -> FloatArray:
+    """The boundary-layer saturation: x clipped to [−1, 1]."""
+    return np.clip(x, -1.0, 1.0)
+
+
+class TrackingController:
+    """Law (73) with the feed-forward of ``kind``; see the module docstring."""
+
+    def __init__(self, joints: Sequence[JointSpec], options: TrackingOptions,
+                 model: ModelTerms, geometry: tuple[float, float], model_digest: str) -> None:
+        kind = options.kind
+        missing = sorted({j.name for j in joints} - set(options.gains))
+        if missing:
+            raise ValueError(f"controller.gains: no gains for joint(s) {', '.join(missing)}")
+        if kind in ("fnn_ekf_ff", "computed_torque") and model.inverse_dynamics is None:
+            raise ValueError(f"controller.kind {kind} needs the model's inverse dynamics")
+        self.name: str = kind
+        self.kind = kind
+        self.layout = JointLayout(joints)
+        self.options = options
+        self.model = model
+        self.wheel_radius, self.track = geometry
+        names = self.layout.names
+        g = [options.gains[n] for n in names]
+        self.kp = np.array([x.kp for x in g])
+        self.lam = np.array([x.lam for x in g])
+        self.kd = np.array([x.kd for x in g])
+        self.d = np.array([x.d for x in g])
+        self.delta = np.array([x.delta for x in g])
+        self.fnn_limit = np.array([x.fnn_limit for x in g])
+        self.wheels = (names.index("wheel_l"), names.index("wheel_r"))
+        self.fallbacks = 0
+        self.fnn: Fnn | None = None
+        if kind in FNN_KINDS:
+            self.fnn = self._make_fnn(joints, model_digest, with_q=kind != "fnn_ekf_paper")
+        self._last: tuple[FloatArray, FloatArray, FloatArray] | None = None  # θ, ff, effort
+
+    # -- the network -----------------------------------------------------------------
+    def _make_fnn(self, joints: Sequence[JointSpec], digest: str, with_q: bool) -> Fnn:
+        names = self.layout.names
+        vmax = np.array([j.velocity_max for j in joints]) * 1.5
+        amax = np.array([j.velocity_max for j in joints]) * 4.0
+        low = [-vmax, -amax, -vmax]
+        high = [vmax, amax, vmax]
+        in_names = ([f"v_d.{n}" for n in names] + [f"dv_d.{n}" for n in names]
+                    + [f"v.{n}" for n in names])
+        if with_q:
+            arm = [joints[i] for i in self.layout.arm]
+            low.append(np.array([j.position_min for j in arm]))
+            high.append(np.array([j.position_max for j in arm]))
+            in_names += [f"q.{j.name}" for j in arm]
+        lo, hi = np.concatenate(low), np.concatenate(high)
+        return Fnn(self.options.fnn, lo.size, len(names), lo, hi, in_names,
+                   [f"tau.{n}" for n in names], digest)
+
+    def stats(self) -> dict[str, float | int]:
+        """Learning statistics for telemetry (empty without a network)."""
+        if self.fnn is None:
+            return {}
+        return {**self.fnn.stats(), "fallbacks": self.fallbacks}
+
+    def save_state(self, path: Path) -> None:
+        """Write the learned state atomically (no-op without a network)."""
+        if self.fnn is not None:
+            self.fnn.save(path)
+
+    def load_state(self, path: Path) -> None:
+        """Load a learned state; raises FnnStateError and changes nothing if it does not
+        match this network."""
+        if self.fnn is not None:
+            self.fnn.load(path)
+
+    # -- the law ---------------------------------------------------------------------
+    def desired_velocity(self, snap: Snapshot, ref: Sample) -> tuple[FloatArray, FloatArray]:
+        """v_d and v̇_d of the kinematic layer (rad/s, rad/s²)."""
+        v_d = ref.v + self.lam * (ref.q - snap.position)
+        dv_d = ref.a + self.lam * (ref.v - snap.velocity)
+        if ref.base is not None:
+            v_d[list(self.wheels)] = self._wheel_rates(snap.odometry, ref.base)
+        return v_d, dv_d
+
+    def _wheel_rates(self, pose: Pose2D, ref: BaseRef) -> FloatArray:
+        """Kanayama's law: wheel-rate references from the base pose error (rad/s)."""
+        x_r, y_r, th_r, v_r, w_r = ref.x, ref.y, ref.theta, ref.v, ref.omega
+        o = self.options.base
+        dx, dy = x_r - pose.x, y_r - pose.y
+        c, s = math.cos(pose.theta), math.sin(pose.theta)
+        e_x, e_y = c * dx + s * dy, -s * dx + c * dy
+        e_th = math.atan2(math.sin(th_r - pose.theta), math.cos(th_r - pose.theta))
+        v = v_r * math.cos(e_th) + o.k_x * e_x
+        w = w_r + v_r * (o.k_y * e_y + o.k_theta * math.sin(e_th))
+        half = 0.5 * w * self.track
+        return np.array([(v - half) / self.wheel_radius, (v + half) / self.wheel_radius])
+
+    def update(self, snap: Snapshot, ref: Sample, dt: float) -> ControlOutput:
+        lay = self.layout
+        v_d, dv_d = self.desired_velocity(snap, ref)
+        xi = v_d - snap.velocity
+        robust = self.d * sat(xi / self.delta)
+        ff = self._model_feedforward(snap, v_d, dv_d) + self.kd * dv_d
+        fnn = self._fnn_term(snap, v_d, dv_d, robust + ff)
+        servo_ff = np.where(lay.position, self.kp * ref.v, 0.0)
+        torque = np.clip(servo_ff + ff + robust + fnn, -lay.effort_max, lay.effort_max)
+        setpoint = np.where(lay.position, ref.q, 0.0)
+        setpoint = np.where(lay.velocity, v_d, setpoint)
+        feedback = self.kp * xi
+        setpoint = np.where(lay.effort, np.clip(torque + feedback, -lay.effort_max,
+                                                lay.effort_max), setpoint)
+        offset = np.where(lay.effort, 0.0, torque)
+        return ControlOutput(setpoint, offset, {
+            "feedforward": ff, "robust": robust, "fnn": fnn, "feedback": feedback})
+
+    def _model_feedforward(self, snap: Snapshot, v_d: FloatArray,
+                           dv_d: FloatArray) -> FloatArray:
+        out = np.zeros_like(v_d)
+        if self.kind == "pd_gravity":
+            out[self.layout.arm] = self.model.gravity(snap.position[self.layout.arm])
+        elif self.kind in ("fnn_ekf_ff", "computed_torque"):
+            assert self.model.inverse_dynamics is not None
+            out = self.model.inverse_dynamics(snap.odometry, snap.position, v_d, dv_d)
+            if self.kind == "computed_torque" and self.model.friction is not None:
+                out = out + self.model.friction(v_d)
+        return out
+
+    def _theta(self, snap: Snapshot, v_d: FloatArray, dv_d: FloatArray) -> FloatArray:
+        parts = [v_d, dv_d, snap.velocity]
+        if self.kind != "fnn_ekf_paper":
+            parts.append(snap.position[self.layout.arm])
+        return np.concatenate(parts)
+
+    def _fnn_term(self, snap: Snapshot, v_d: FloatArray, dv_d: FloatArray,
+                  other: FloatArray) -> FloatArray:
+        fnn = self.fnn
+        if fnn is None:
+            return np.zeros_like(v_d)
+        if self._last is not None and self.options.learn:
+            theta_prev, other_prev, effort_prev = self._last
+            target = 0.5 * (effort_prev + snap.effort) - other_prev
+            if fnn.learn(theta_prev, target).rejected:
+                self.fallbacks += 1
+                self._last = None
+                return np.zeros_like(v_d)
+        theta = self._theta(snap, v_d, dv_d)
+        y = fnn.predict(theta)
+        if not np.isfinite(y).all():
+            self.fallbacks += 1
+            y = np.zeros_like(v_d)
+        y = np.clip(y, -self.fnn_limit, self.fnn_limit)
+        self._last = (theta, other, snap.effort.copy())
+        return y
