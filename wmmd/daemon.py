@@ -333,7 +333,7 @@ class Daemon:
             setpoint=out.setpoint if out else zeros,
             effort_offset=out.effort_offset if out else zeros,
             terms=out.terms if out else {},
-            odometry=snap.odometry, true_pose=snap.true_pose)
+            odometry=snap.odometry, true_pose=snap.true_pose, base_ref=self._ref.base)
 
     def _violated(self, v: Violation, snap: Snapshot) -> None:
         first = self.last_violation is None or (v.check, v.joint) != (

@@ -10,6 +10,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 
 from drivers.base import FloatArray, Pose2D
+from wmmd.plan.moves import BaseRef
 
 
 @dataclass(frozen=True, slots=True)
@@ -29,6 +30,7 @@ class CycleRecord:
     terms: Mapping[str, FloatArray]  # loop-side torque terms, N·m
     odometry: Pose2D
     true_pose: Pose2D | None
+    base_ref: BaseRef | None  # the platform's reference pose and twist, where planned
 
 
 @dataclass(frozen=True, slots=True)
