@@ -1,0 +1,90 @@
+"""Heartbeat: a consumer that flags lost nodes, and the master's own producer.
+
+The canopen library's NMT master records heartbeats but never flags a timeout; this consumer
+keeps the monotonic arrival time and NMT state of every node's heartbeat (the callback only
+stores them) and :meth:`HeartbeatConsumer.lost` is checked once per cycle.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+logger = logging.getLogger(__name__)
+
+HEARTBEAT_BASE = 0x700
+NMT_BOOTUP = 0x00
+NMT_STOPPED = 0x04
+NMT_OPERATIONAL = 0x05
+NMT_PRE_OPERATIONAL = 0x7F
+NMT_STATE_NAMES = {NMT_BOOTUP: "boot-up", NMT_STOPPED: "stopped",
+                   NMT_OPERATIONAL: "operational", NMT_PRE_OPERATIONAL: "pre-operational"}
+
+
+@dataclass(slots=True)
+class NodeHeartbeat:
+    """What the consumer knows of one node."""
+
+    last: float | None = None  # monotonic s
+    state: int | None = None
+    boots: int = 0
+    count: int = 0
+
+
+class HeartbeatConsumer:
+    """Heartbeat consumer for ``node_ids`` with a loss timeout in s."""
+
+    def __init__(self, node_ids: Iterable[int], timeout: float) -> None:
+        self.timeout = timeout
+        self.nodes = {n: NodeHeartbeat() for n in node_ids}
+        self.malformed = 0
+        self._since = time.monotonic()
+        self._lock = threading.Lock()
+
+    def on_frame(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        """Notifier-thread callback: record arrival time and state."""
+        node = self.nodes.get(can_id - HEARTBEAT_BASE)
+        if node is None:
+            return
+        if len(data) != 1:
+            self.malformed += 1
+            return
+        now = time.monotonic()
+        with self._lock:
+            node.last = now
+            node.state = data[0] & 0x7F
+            node.count += 1
+            if node.state == NMT_BOOTUP:
+                node.boots += 1
+
+    def arm(self) -> None:
+        """Start supervising now: a node never heard from counts as lost after the timeout
+        from this moment."""
+        with self._lock:
+            self._since = time.monotonic()
+
+    def lost(self, now: float | None = None) -> list[tuple[int, float]]:
+        """Nodes whose last heartbeat is older than the timeout, with its age in s."""
+        now = time.monotonic() if now is None else now
+        out = []
+        with self._lock:
+            for node_id, hb in self.nodes.items():
+                last = hb.last if hb.last is not None else self._since
+                age = now - max(last, self._since) if hb.last is None else now - last
+                if age > self.timeout:
+                    out.append((node_id, age))
+        return out
+
+    def state(self, node_id: int) -> int | None:
+        """The NMT state of the node's last heartbeat (None before the first)."""
+        with self._lock:
+            return self.nodes[node_id].state
+
+    def snapshot(self, node_id: int) -> NodeHeartbeat:
+        """A copy of what is known of the node."""
+        with self._lock:
+            hb = self.nodes[node_id]
+            return NodeHeartbeat(hb.last, hb.state, hb.boots, hb.count)

@@ -1,0 +1,132 @@
+"""The bus: a canopen Network on a python-can SocketCAN bus, plus what the cycle needs.
+
+The canopen library handles SDO, NMT and PDO configuration for the nodes added here. This
+module adds what it lacks: a monitor of every received frame (error frames, bus-off,
+frames nobody expects), SYNC sent on demand by the cycle, NMT broadcast, and the master's
+heartbeat (a kernel-timed periodic frame).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections.abc import Callable
+
+import can
+import canopen
+
+logger = logging.getLogger(__name__)
+
+SYNC_ID = 0x080
+NMT_ID = 0x000
+NMT_START = 0x01
+NMT_STOP = 0x02
+NMT_PRE_OPERATIONAL = 0x80
+NMT_RESET_NODE = 0x81
+NMT_RESET_COMMUNICATION = 0x82
+
+CAN_ERR_LOSTARB = 0x00000002
+CAN_ERR_CRTL = 0x00000004
+CAN_ERR_BUSOFF = 0x00000040
+CAN_ERR_RESTARTED = 0x00000100
+
+
+class BusMonitor(can.Listener):
+    """Counts received frames by kind; runs in the notifier thread (counting only)."""
+
+    def __init__(self) -> None:
+        self.known: frozenset[int] = frozenset()
+        self.received = 0
+        self.unexpected = 0
+        self.error_frames = 0
+        self.bus_off = False
+        self.on_bus_off: Callable[[], None] | None = None
+
+    def on_message_received(self, msg: can.Message) -> None:
+        """Count one frame; flag bus-off from an error frame."""
+        self.received += 1
+        if msg.is_error_frame:
+            self.error_frames += 1
+            if msg.arbitration_id & CAN_ERR_BUSOFF:
+                self.bus_off = True
+                if self.on_bus_off is not None:
+                    self.on_bus_off()
+            elif msg.arbitration_id & CAN_ERR_RESTARTED:
+                self.bus_off = False
+            return
+        if msg.arbitration_id not in self.known:
+            self.unexpected += 1
+
+    def stop(self) -> None:
+        """Nothing to release."""
+
+
+class CanNetwork:
+    """One CAN bus with the canopen library's network on it."""
+
+    def __init__(self, channel: str, interface: str = "socketcan") -> None:
+        self.channel = channel
+        self.interface = interface
+        self.network = canopen.Network()
+        self.monitor = BusMonitor()
+        self.network.listeners.append(self.monitor)  # type: ignore[arg-type]
+        self._heartbeat: can.broadcastmanager.CyclicSendTaskABC | None = None
+        self._sync = can.Message(arbitration_id=SYNC_ID, data=b"", is_extended_id=False)
+        self._send_lock = threading.Lock()
+        self._closed = False
+
+    def connect(self) -> None:
+        """Open the bus (the bitrate is the system's) and start the notifier."""
+        kwargs: dict[str, object] = {"interface": self.interface, "channel": self.channel}
+        if self.interface == "socketcan":
+            kwargs["receive_own_messages"] = False
+        try:
+            self.network.connect(**kwargs)
+        except (OSError, can.CanError) as exc:
+            raise ConnectionError(f"cannot open CAN interface {self.channel!r} "
+                                  f"({self.interface}): {exc}") from exc
+
+    @property
+    def bus(self) -> can.BusABC:
+        """The python-can bus (after connect)."""
+        assert self.network.bus is not None, "not connected"
+        return self.network.bus
+
+    def send(self, can_id: int, data: bytes) -> None:
+        """Send one frame now; raises can.CanError on failure (e.g. a full queue)."""
+        msg = can.Message(arbitration_id=can_id, data=data, is_extended_id=False)
+        with self._send_lock:
+            self.bus.send(msg, timeout=0.0)
+
+    def send_sync(self) -> None:
+        """Send one SYNC (no counter)."""
+        with self._send_lock:
+            self.bus.send(self._sync, timeout=0.0)
+
+    def nmt(self, command: int, node_id: int = 0) -> None:
+        """An NMT command to ``node_id`` (0: every node)."""
+        self.send(NMT_ID, bytes((command, node_id)))
+
+    def start_master_heartbeat(self, node_id: int, period: float) -> None:
+        """Produce the master's heartbeat (operational) every ``period`` s, kernel-timed."""
+        self.stop_master_heartbeat()
+        msg = can.Message(arbitration_id=0x700 + node_id, data=b"\x05", is_extended_id=False)
+        self._heartbeat = self.bus.send_periodic(msg, period)
+
+    def stop_master_heartbeat(self) -> None:
+        """Stop the master's heartbeat."""
+        if self._heartbeat is not None:
+            self._heartbeat.stop()
+            self._heartbeat = None
+
+    def close(self) -> None:
+        """Stop the heartbeat, the notifier and the bus (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            if self.network.bus is not None:
+                self.stop_master_heartbeat()
+                self.network.disconnect()
+        except (OSError, can.CanError, RuntimeError) as exc:
+            logger.warning("closing %s: %s", self.channel, exc)

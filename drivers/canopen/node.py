@@ -1,0 +1,330 @@
+"""One drive as the master sees it: start-up by SDO and the conversions of the cycle.
+
+Start-up steps are methods that raise :class:`NodeError` naming the node, the joint and the
+object. The cyclic part (packing RPDOs, decoding TPDOs) works on plain integers and runs in
+the control thread; nothing here blocks except the SDO steps of start-up.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass
+
+import canopen
+from canopen.sdo.client import SdoClient
+from canopen.sdo.exceptions import SdoAbortedError, SdoCommunicationError
+
+from drivers.base import DriverError, JointCommand, JointSpec
+from drivers.canopen import cia402, od
+from drivers.canopen.options import JointBusOptions, SocketCanOptions
+from drivers.canopen.pdo import (
+    RPDO1_BASE,
+    RPDO2_BASE,
+    TPDO1_BASE,
+    TPDO2_BASE,
+    TPDO3_BASE,
+    TPDO4_BASE,
+    PdoCodec,
+)
+from drivers.canopen.profiles import (
+    PROFILES,
+    Profile,
+    mode_list,
+    parse_entry,
+    supports,
+)
+
+logger = logging.getLogger(__name__)
+
+
+class NodeError(DriverError):
+    """A step with one node failed; the message names node, joint and object."""
+
+    def __init__(self, node_id: int, joint: str, message: str) -> None:
+        self.node_id = node_id
+        self.joint = joint
+        super().__init__(f"node {node_id} ({joint}): {message}")
+
+
+@dataclass(frozen=True, slots=True)
+class Identity:
+    """0x1018 of a node."""
+
+    vendor: int
+    product: int
+    revision: int
+    serial: int
+
+    def __str__(self) -> str:
+        return (f"vendor 0x{self.vendor:08X} product 0x{self.product:08X} "
+                f"revision 0x{self.revision:08X} serial {self.serial}")
+
+
+@dataclass(slots=True)
+class Feedback:
+    """The latest decoded TPDO values of a node, SI units."""
+
+    statusword: int = 0
+    position: float = math.nan
+    velocity: float = math.nan
+    effort: float = math.nan
+
+
+class DriveNode:
+    """The master's side of one drive: ``opts`` on the bus, ``joint`` in the driver."""
+
+    def __init__(self, opts: JointBusOptions, joint: JointSpec, bus: SocketCanOptions) -> None:
+        self.opts = opts
+        self.joint = joint
+        self.bus_opts = bus
+        self.id = opts.node_id
+        self.profile: Profile = PROFILES[opts.profile]
+        if self.profile.drive_mode is not joint.mode:
+            raise ValueError(f"joint {joint.name}: profile {opts.profile} drives "
+                             f"{self.profile.drive_mode} but the joint is a {joint.mode} joint")
+        self.rpdo = PdoCodec(tuple(parse_entry(e) for e in opts.rpdo) if opts.rpdo
+                             else self.profile.rpdo)
+        self.tpdo1 = PdoCodec(tuple(parse_entry(e) for e in opts.tpdo1) if opts.tpdo1
+                              else self.profile.tpdo1)
+        self.tpdo2 = PdoCodec(tuple(parse_entry(e) for e in opts.tpdo2) if opts.tpdo2
+                              else self.profile.tpdo2)
+        self._check_layout()
+        self.rpdo_id = RPDO1_BASE + self.id
+        self.tpdo1_id = TPDO1_BASE + self.id
+        self.tpdo2_id = TPDO2_BASE + self.id
+        self.emcy_id = 0x80 + self.id
+        self.remote: canopen.RemoteNode | None = None
+        self.identity: Identity | None = None
+        self.supported_modes = 0
+        self.feedback = Feedback()
+        self.state = cia402.State.NOT_READY_TO_SWITCH_ON
+        # the raw RPDO values sent every cycle, layout order
+        self._cw_pos = self.rpdo.position[(od.CONTROLWORD, 0)]
+        self._sp_pos = self.rpdo.position[self.profile.setpoint]
+        self._off_pos = (self.rpdo.position.get(self.profile.offset)
+                         if self.profile.offset else None)
+        self.rpdo_values = [0] * len(self.rpdo.entries)
+        self.last_setpoint = 0.0  # SI, the primary interface's last value
+
+    @property
+    def name(self) -> str:
+        """The joint's name."""
+        return self.joint.name
+
+    def error(self, message: str) -> NodeError:
+        """A NodeError for this node."""
+        return NodeError(self.id, self.name, message)
+
+    def _check_layout(self) -> None:
+        need = [(od.CONTROLWORD, 0), self.profile.setpoint]
+        for key in need:
+            if key not in self.rpdo.position:
+                raise ValueError(f"joint {self.name}: RPDO layout lacks "
+                                 f"{od.describe(*key)}")
+        for key in ((od.STATUSWORD, 0), (od.POSITION_ACTUAL, 0)):
+            if key not in self.tpdo1.position and key not in self.tpdo2.position:
+                raise ValueError(f"joint {self.name}: TPDO layouts lack {od.describe(*key)}")
+
+    # -- start-up (SDO) ----------------------------------------------------------------
+    def attach(self, network: canopen.Network) -> None:
+        """Create the canopen RemoteNode for this drive on ``network``."""
+        self.remote = canopen.RemoteNode(self.id, od.build(self.opts.profile))
+        network.add_node(self.remote)
+        self.remote.sdo.RESPONSE_TIMEOUT = self.bus_opts.sdo_timeout
+        self.remote.sdo.MAX_RETRIES = 2
+
+    def _sdo(self) -> SdoClient:
+        if self.remote is None:
+            raise self.error("not attached to a network")
+        sdo: SdoClient = self.remote.sdo
+        return sdo
+
+    def read(self, index: int, subindex: int = 0) -> int:
+        """Upload an integer object by SDO (any size the drive sends, little-endian)."""
+        try:
+            data = self._sdo().upload(index, subindex)
+        except (SdoAbortedError, SdoCommunicationError) as exc:
+            raise self.error(f"reading {od.describe(index, subindex)} failed: {exc}") from exc
+        signed = index in (od.MODES_DISPLAY, od.MODES_OF_OPERATION)
+        return int.from_bytes(data, "little", signed=signed)
+
+    def write(self, index: int, subindex: int, value: int) -> None:
+        """Download an integer object by SDO, sized by the dictionary."""
+        sdo = self._sdo()
+        obj = sdo.od.get(index)
+        if isinstance(obj, canopen.objectdictionary.ODRecord | canopen.objectdictionary.ODArray):
+            obj = obj.get(subindex)
+        if obj is None:
+            raise self.error(f"object {od.describe(index, subindex)} not in its dictionary")
+        try:
+            sdo.download(index, subindex, obj.encode_raw(value))
+        except (SdoAbortedError, SdoCommunicationError) as exc:
+            raise self.error(f"writing {od.describe(index, subindex)} = {value} failed: "
+                             f"{exc}") from exc
+
+    def wait_present(self, timeout: float) -> None:
+        """Poll the device type (0x1000) until the node answers."""
+        deadline = time.monotonic() + timeout
+        while True:
+            try:
+                device_type = self.read(od.DEVICE_TYPE)
+                break
+            except NodeError as exc:
+                if time.monotonic() > deadline:
+                    raise self.error(f"no SDO answer within {timeout:g} s (reading "
+                                     f"{od.describe(od.DEVICE_TYPE)}): {exc}") from exc
+        if device_type & 0xFFFF != 402:
+            raise self.error(f"{od.describe(od.DEVICE_TYPE)} = 0x{device_type:08X}: not a "
+                             "CiA 402 drive")
+
+    def read_identity(self) -> Identity:
+        """0x1018 sub1…4."""
+        self.identity = Identity(*(self.read(od.IDENTITY, s) for s in (1, 2, 3, 4)))
+        logger.info("node %d (%s): %s", self.id, self.name, self.identity)
+        return self.identity
+
+    def check_modes(self) -> None:
+        """Read 0x6502; refuse a profile whose mode the drive does not list."""
+        self.supported_modes = self.read(od.SUPPORTED_MODES)
+        mode = self.profile.op_mode
+        if not supports(self.supported_modes, mode):
+            raise self.error(
+                f"profile {self.profile.name} needs mode {mode} but "
+                f"{od.describe(od.SUPPORTED_MODES)} = 0x{self.supported_modes:08X} lists only "
+                f"{mode_list(self.supported_modes) or 'none'}")
+
+    def configure_pdos(self) -> None:
+        """Map RPDO1, TPDO1, TPDO2 (SYNC-triggered, type 1); disable RPDO2, TPDO3, TPDO4."""
+        remote = self.remote
+        assert remote is not None
+        net = remote.network
+        try:
+            for pdo_map, codec, cob in ((remote.rpdo[1], self.rpdo, self.rpdo_id),
+                                        (remote.tpdo[1], self.tpdo1, self.tpdo1_id),
+                                        (remote.tpdo[2], self.tpdo2, self.tpdo2_id)):
+                pdo_map.clear()
+                for index, sub, _bits, _signed in codec.entries:
+                    pdo_map.add_variable(index, sub)
+                pdo_map.cob_id = cob
+                pdo_map.trans_type = 1
+                pdo_map.enabled = True
+                pdo_map.save()
+                # the cycle decodes TPDOs itself: drop the library's own subscription
+                if pdo_map in (remote.tpdo[1], remote.tpdo[2]):
+                    net.unsubscribe(cob, pdo_map.on_message)
+            for pdo_map, cob in ((remote.rpdo[2], RPDO2_BASE + self.id),
+                                 (remote.tpdo[3], TPDO3_BASE + self.id),
+                                 (remote.tpdo[4], TPDO4_BASE + self.id)):
+                pdo_map.clear()
+                pdo_map.cob_id = cob
+                pdo_map.enabled = False
+                pdo_map.save()
+        except (SdoAbortedError, SdoCommunicationError) as exc:
+            raise self.error(f"PDO configuration (0x1400/0x1600, 0x1800/0x1A00) failed: "
+                             f"{exc}") from exc
+
+    def configure_drive(self, master_id: int) -> None:
+        """Timing, heartbeat, LWA4 objects, mode of operation and gains, by SDO."""
+        b = self.bus_opts
+        period_ms = round(b.sync_period * 1000)
+        self.write(od.COMMUNICATION_CYCLE, 0, round(b.sync_period * 1e6))
+        self.write(od.INTERPOLATION_PERIOD, 1, period_ms)
+        self.write(od.INTERPOLATION_PERIOD, 2, -3)  # 10^-3 s
+        self.write(od.PRODUCER_HEARTBEAT, 0, round(b.heartbeat_producer_time * 1000))
+        consumer = (master_id << 16) | round(b.master_heartbeat_timeout * 1000)
+        self.write(od.CONSUMER_HEARTBEAT, 1, consumer if b.master_heartbeat_timeout else 0)
+        if self.profile.lwa4:
+            self.write(od.SYNC_TIMEOUT_FACTOR, 0, b.sync_timeout_factor)
+        self.write(od.MODES_OF_OPERATION, 0, self.profile.op_mode)
+        if self.opts.gains and self.profile.gains is not None:
+            for sub, gain in enumerate(self.opts.gains[:2], start=1):
+                self.write(self.profile.gains, sub, round(gain * 1000))
+
+    def read_statusword(self) -> int:
+        """0x6041 by SDO (start-up only)."""
+        return self.read(od.STATUSWORD)
+
+    def commutation_done(self) -> bool:
+        """LWA4 0x2050 bit 0 (True for drives without the object)."""
+        if not self.profile.lwa4:
+            return True
+        return bool(self.read(od.EXTENDED_STATUS) & od.EXT_COMMUTATION_DONE)
+
+    # -- cycle ---------------------------------------------------------------------------
+    def to_device(self, value: float, scale: float, offset: float = 0.0) -> int:
+        """SI → device units with this joint's sign."""
+        return round(self.opts.sign * scale * (value - offset))
+
+    def from_device(self, raw: int, scale: float, offset: float = 0.0) -> float:
+        """Device units → SI."""
+        return self.opts.sign * raw / scale + offset
+
+    def set_command(self, controlword: int, jc: JointCommand | None) -> None:
+        """Fill the RPDO values: ``controlword`` plus ``jc``'s setpoint (None: hold)."""
+        o = self.opts
+        v = self.rpdo_values
+        v[self._cw_pos] = controlword
+        if jc is not None:
+            offset = jc.effort_offset or 0.0
+            if self.profile.op_mode == 7:
+                assert jc.position is not None
+                self.last_setpoint = jc.position
+                v[self._sp_pos] = self.to_device(jc.position, o.position_scale, o.zero_offset)
+            elif self.profile.op_mode == 9:
+                assert jc.velocity is not None
+                self.last_setpoint = jc.velocity
+                v[self._sp_pos] = self.to_device(jc.velocity, o.velocity_scale)
+            else:
+                assert jc.effort is not None
+                self.last_setpoint = jc.effort
+                v[self._sp_pos] = self.to_device(jc.effort, o.torque_scale)
+            if self._off_pos is not None:
+                v[self._off_pos] = self.to_device(offset, o.torque_scale)
+
+    def hold(self, controlword: int) -> None:
+        """RPDO values that keep the joint still: position held at the measured value,
+        velocity and torque zero."""
+        o = self.opts
+        v = self.rpdo_values
+        v[self._cw_pos] = controlword
+        if self.profile.op_mode == 7:
+            q = self.feedback.position
+            if math.isfinite(q):
+                self.last_setpoint = q
+                v[self._sp_pos] = self.to_device(q, o.position_scale, o.zero_offset)
+        else:
+            self.last_setpoint = 0.0
+            v[self._sp_pos] = 0
+        if self._off_pos is not None:
+            v[self._off_pos] = 0
+
+    def set_controlword(self, controlword: int) -> None:
+        """Change only the controlword of the next RPDOs."""
+        self.rpdo_values[self._cw_pos] = controlword
+
+    @property
+    def controlword(self) -> int:
+        """The controlword of the next RPDO."""
+        return self.rpdo_values[self._cw_pos]
+
+    def rpdo_payload(self) -> bytes:
+        """The RPDO of this cycle."""
+        return self.rpdo.pack(self.rpdo_values)
+
+    def decode(self, codec: PdoCodec, data: bytes) -> None:
+        """Apply one TPDO's values to the feedback (ValueError if malformed)."""
+        values = codec.unpack(data)
+        o = self.opts
+        fb = self.feedback
+        for (index, _sub, _b, _s), raw in zip(codec.entries, values, strict=True):
+            if index == od.STATUSWORD:
+                fb.statusword = raw
+                self.state = cia402.decode(raw)
+            elif index == od.POSITION_ACTUAL:
+                fb.position = self.from_device(raw, o.position_scale, o.zero_offset)
+            elif index == od.VELOCITY_ACTUAL:
+                fb.velocity = self.from_device(raw, o.velocity_scale)
+            elif index == od.TORQUE_ACTUAL:
+                fb.effort = self.from_device(raw, o.torque_scale)

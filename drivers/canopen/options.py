@@ -1,0 +1,157 @@
+"""Options of the SocketCAN / CANopen backend, one frozen dataclass per concept.
+
+Everything about the bus is configuration: channel, node ID, drive profile and scaling per
+joint, PDO layout, SYNC period, heartbeat times and timeouts. The bitrate is documented here
+but set by the system (``ip link set can0 type can bitrate 500000`` or systemd-networkd's
+``[CAN] BitRate=``), never by the daemon. Units are SI (s, rad, N·m) unless a field says
+it is in device units.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Literal
+
+ProfileName = Literal["schunk_lwa4p", "cia402_csv", "cia402_cst"]
+
+DEG_MILLI_PER_RAD = 180_000.0 / math.pi
+"""LWA4 position / velocity units: 0.001° (57295.7795 per rad)."""
+
+
+@dataclass(frozen=True, slots=True)
+class JointBusOptions:
+    """One joint's drive on the bus: node, profile, scaling and loop gains.
+
+    Device value = ``sign · scale · (SI value − zero offset)`` (the offset for positions
+    only). The torque scale of 0x6077 / 0x60B2 / 0x6071 is calibration: the LWA4's torque
+    units are not published, a CiA 402 drive's are thousandths of its rated torque.
+    """
+
+    name: str = field(metadata={"doc": "joint name, as in robot.joints"})
+    node_id: int = field(metadata={"doc": "CANopen node ID", "min": 1, "max": 127})
+    profile: ProfileName = field(metadata={
+        "doc": "drive profile: schunk_lwa4p (position + effort_offset, mode 7), "
+               "cia402_csv (velocity + effort_offset, mode 9), cia402_cst (effort, mode 10)"})
+    position_scale: float = field(default=DEG_MILLI_PER_RAD, metadata={
+        "doc": "position units per rad (0x6064, 0x60C1)", "unit": "1/rad", "min": 1e-9})
+    velocity_scale: float = field(default=DEG_MILLI_PER_RAD, metadata={
+        "doc": "velocity units per rad/s (0x606C, 0x60FF)", "unit": "s/rad", "min": 1e-9})
+    torque_scale: float = field(default=50.0, metadata={
+        "doc": "torque units per N·m (0x6077, 0x60B2, 0x6071): calibration",
+        "unit": "1/(N·m)", "min": 1e-9})
+    sign: int = field(default=1, metadata={
+        "doc": "+1, or -1 when the drive counts against the joint's direction",
+        "min": -1, "max": 1})
+    zero_offset: float = field(default=0.0, metadata={
+        "doc": "joint position at the drive's zero", "unit": "rad"})
+    gains: tuple[float, ...] = field(default=(), metadata={
+        "doc": "the drive's own loop gains, written where the profile has them: "
+               "position loop (0x60FB sub1 kp N·m/rad, sub2 kd N·m·s/rad) or velocity loop "
+               "(0x60F9 sub1 kv N·m·s/rad, sub2 ki N·m/rad), as thousandths; "
+               "empty: leave the drive's own"})
+    rpdo: tuple[str, ...] = field(default=(), metadata={
+        "doc": "RPDO1 layout as 'index:sub' entries, e.g. ['6040:00', '60C1:01', '60B2:00']; "
+               "empty: the profile's default"})
+    tpdo1: tuple[str, ...] = field(default=(), metadata={
+        "doc": "TPDO1 layout; empty: the profile's default ('6041:00', '6077:00', '6064:00')"})
+    tpdo2: tuple[str, ...] = field(default=(), metadata={
+        "doc": "TPDO2 layout; empty: the profile's default (velocity 0x606C)"})
+
+    def __post_init__(self) -> None:
+        if self.sign not in (-1, 1):
+            raise ValueError(f"joint {self.name}: sign must be +1 or -1, not {self.sign}")
+
+
+DEFAULT_JOINTS: tuple[JointBusOptions, ...] = (
+    JointBusOptions("wheel_l", 1, "cia402_csv", position_scale=1000.0, velocity_scale=1000.0),
+    JointBusOptions("wheel_r", 2, "cia402_csv", position_scale=1000.0, velocity_scale=1000.0,
+                    sign=-1),
+    *(JointBusOptions(f"arm_{i}", 2 + i, "schunk_lwa4p") for i in range(1, 7)),
+)
+"""The bench: wheels on nodes 1 and 2 (CiA 402 CSV, 0.001 rad and 0.001 rad/s units, the
+right one mounted mirrored), the LWA4P's six modules on nodes 3…8."""
+
+
+@dataclass(frozen=True, slots=True)
+class SocketCanOptions:
+    """The SocketCAN backend: bus, timing, start-up and per-joint drives."""
+
+    channel: str = field(default="can0", metadata={"doc": "SocketCAN interface"})
+    interface: str = field(default="socketcan", metadata={
+        "doc": "python-can interface: socketcan; 'virtual' only for in-process unit tests"})
+    bitrate: int = field(default=500_000, metadata={
+        "doc": "bus bitrate, for documentation and the bus-load estimate: it is set by the "
+               "system (ip link / systemd-networkd), not by the daemon", "unit": "bit/s",
+        "min": 10_000, "max": 1_000_000})
+    master_node_id: int = field(default=127, metadata={
+        "doc": "node ID of the master's heartbeat (0x700 + id), consumed by the drives",
+        "min": 1, "max": 127})
+    sync_period: float = field(default=0.02, metadata={
+        "doc": "SYNC period = cycle period; also written as interpolation period 0x60C2 "
+               "and communication cycle 0x1006", "unit": "s", "min": 0.001, "max": 0.5})
+    tpdo_deadline: float = field(default=0.008, metadata={
+        "doc": "how long after SYNC the cycle waits for the TPDOs before flagging a node "
+               "STALE", "unit": "s", "min": 0.0005, "max": 0.5})
+    heartbeat_producer_time: float = field(default=0.04, metadata={
+        "doc": "heartbeat period written to every drive (0x1017)", "unit": "s",
+        "min": 0.005, "max": 10.0})
+    heartbeat_loss_periods: float = field(default=3.0, metadata={
+        "doc": "a node is lost after this many producer periods without a heartbeat",
+        "min": 1.5, "max": 20.0})
+    master_heartbeat_time: float = field(default=0.05, metadata={
+        "doc": "period of the master's own heartbeat", "unit": "s", "min": 0.005,
+        "max": 10.0})
+    master_heartbeat_timeout: float = field(default=0.2, metadata={
+        "doc": "consumer time written to the drives (0x1016): they stop on their own when "
+               "the master's heartbeat is missing this long; 0 disables", "unit": "s",
+        "min": 0.0, "max": 60.0})
+    sync_timeout_factor: int = field(default=6, metadata={
+        "doc": "LWA4 0x200E: missed SYNC periods before a module quick-stops on its own",
+        "min": 0, "max": 255})
+    sdo_timeout: float = field(default=0.3, metadata={
+        "doc": "SDO response timeout", "unit": "s", "min": 0.01, "max": 10.0})
+    boot_timeout: float = field(default=2.0, metadata={
+        "doc": "time for every node to answer its first SDO at start-up", "unit": "s",
+        "min": 0.1, "max": 60.0})
+    state_timeout: float = field(default=1.0, metadata={
+        "doc": "time for a drive's CiA 402 state machine to reach the requested state",
+        "unit": "s", "min": 0.05, "max": 30.0})
+    commutation_timeout: float = field(default=10.0, metadata={
+        "doc": "time for an LWA4 commutation search (0x2050 bit 0)", "unit": "s",
+        "min": 0.1, "max": 120.0})
+    hold_cycles: int = field(default=5, metadata={
+        "doc": "cycles the setpoint is held at the measured position after enabling",
+        "min": 1, "max": 1000})
+    stall_cycles: int = field(default=5, metadata={
+        "doc": "while ACTIVE, cycles the bus may run without the control loop (holding) "
+               "before the backend faults", "min": 1, "max": 1000})
+    send_error_limit: int = field(default=5, metadata={
+        "doc": "consecutive failed sends that fault the backend", "min": 1, "max": 1000})
+    stop_deceleration: float = field(default=2.0, metadata={
+        "doc": "controlled stop at shutdown: deceleration limit", "unit": "rad/s²",
+        "min": 0.01})
+    stop_jerk: float = field(default=20.0, metadata={
+        "doc": "controlled stop at shutdown: jerk limit", "unit": "rad/s³", "min": 0.1})
+    stop_timeout: float = field(default=2.0, metadata={
+        "doc": "longest controlled stop at shutdown before the drives are disabled",
+        "unit": "s", "min": 0.0, "max": 30.0})
+    joints: tuple[JointBusOptions, ...] = field(default=DEFAULT_JOINTS, metadata={
+        "doc": "the drive of every joint"})
+
+    def __post_init__(self) -> None:
+        ids = [j.node_id for j in self.joints]
+        dup = sorted({i for i in ids if ids.count(i) > 1})
+        if dup:
+            raise ValueError(f"socketcan.joints: node ID(s) {dup} used twice")
+        if self.master_node_id in ids:
+            raise ValueError(f"socketcan.master_node_id {self.master_node_id} is a drive's ID")
+        if self.tpdo_deadline >= self.sync_period:
+            raise ValueError("socketcan.tpdo_deadline must be shorter than sync_period")
+
+    def joint(self, name: str) -> JointBusOptions:
+        """The bus options of joint ``name``."""
+        for j in self.joints:
+            if j.name == name:
+                return j
+        raise KeyError(f"socketcan.joints: no entry for joint {name!r}")

@@ -1,0 +1,176 @@
+"""``wmmd emulate --channel vcan0 [--config PATH]``: the drives of the WMM on a CAN bus.
+
+Runs until SIGINT/SIGTERM. Prints ``ready`` on stdout once it serves the bus. Faults are
+injected by lines on stdin, ``KIND NODE [key=value ...]`` with KIND one of heartbeat-stop,
+heartbeat-start, emcy (code=, schunk=), fault (code=, schunk=, persistent=0|1), silence,
+flood (duration=), clear; each answered by ``ok ...`` or ``error ...``. SIGUSR1 puts the
+``--signal-node`` into FAULT, SIGUSR2 stops its heartbeat.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import signal
+import sys
+import threading
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+from drivers.base import BaseGeometry, DriveMode, JointSpec
+from drivers.canopen.options import SocketCanOptions
+from sim.emulator.emulator import FAULT_KINDS, Emulator, EmulatorOptions
+
+logger = logging.getLogger(__name__)
+
+SWITCH_INTERVAL = 2e-4
+"""s: how long a thread may hold the interpreter lock before the SYNC handler gets it (the
+default 5 ms would delay the TPDOs by up to that)."""
+DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "config" / "wmmd-vcan.yaml"
+
+
+def add_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Register the ``emulate`` subcommand (``func=run``)."""
+    p: argparse.ArgumentParser = subparsers.add_parser(
+        "emulate", help="emulate the WMM's CANopen drives on a CAN bus",
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    _arguments(p)
+    p.set_defaults(func=run)
+    return p
+
+
+def _arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--channel", default=None, help="CAN interface (default: the config's, "
+                   "else vcan0)")
+    p.add_argument("--config", type=Path, default=None,
+                   help="daemon configuration whose socketcan, robot and mujoco sections the "
+                        f"emulator mirrors (default: {DEFAULT_CONFIG.name} if present)")
+    p.add_argument("--plant", choices=("mujoco", "ideal"), default="mujoco",
+                   help="physics: the MuJoCo model, or ideal first-order joints")
+    p.add_argument("--start-in-fault", type=int, action="append", default=[],
+                   metavar="NODE", help="node that comes up in FAULT (repeatable)")
+    p.add_argument("--commutated", action="store_true",
+                   help="LWA4 modules come up with the commutation search done")
+    p.add_argument("--signal-node", type=int, default=5,
+                   help="node that SIGUSR1 (FAULT) and SIGUSR2 (heartbeat stop) act on")
+    p.add_argument("--log-level", default="INFO")
+
+
+def _load(path: Path | None) -> tuple[SocketCanOptions, list[JointSpec] | None,
+                                      BaseGeometry | None, object | None]:
+    """Bus options, joints, geometry and MuJoCo options from a daemon configuration."""
+    if path is None:
+        if not DEFAULT_CONFIG.exists():
+            return SocketCanOptions(channel="vcan0"), None, None, None
+        path = DEFAULT_CONFIG
+    # the daemon's generic mapper (imported here only: the emulator is a wmmd subcommand)
+    from wmmd.config import build, load_yaml
+
+    data = load_yaml(path) or {}
+    file = str(path)
+    bus = build(SocketCanOptions, data.get("socketcan", {}), file, "socketcan")
+    joints = None
+    geometry = None
+    robot = data.get("robot") or {}
+    if robot.get("joints"):
+        joints = [JointSpec(j["name"], DriveMode(j["mode"]), float(j.get("position_min",
+                  "-inf")), float(j.get("position_max", "inf")), float(j["velocity_max"]),
+                  float(j["effort_max"])) for j in robot["joints"]]
+        geometry = BaseGeometry(float(robot.get("wheel_radius", 0.1)),
+                                float(robot.get("track", 0.5)))
+    mujoco = None
+    if "mujoco" in data:
+        from drivers.mujoco import MujocoOptions
+
+        mujoco = build(MujocoOptions, data["mujoco"] or {}, file, "mujoco")
+    return bus, joints, geometry, mujoco
+
+
+def run(args: argparse.Namespace) -> int:
+    """Serve the bus until SIGINT/SIGTERM; returns the exit status."""
+    logging.basicConfig(level=args.log_level, stream=sys.stderr,
+                        format="%(asctime)s emulator %(levelname)s %(name)s: %(message)s")
+    logging.getLogger("canopen").setLevel(logging.WARNING)
+    sys.setswitchinterval(SWITCH_INTERVAL)
+    try:
+        bus, joints, geometry, mujoco = _load(args.config)
+    except ValueError as exc:
+        print(f"wmmd emulate: configuration error: {exc}", file=sys.stderr)
+        return 2
+    if args.channel:
+        bus = dataclasses.replace(bus, channel=args.channel)
+    if args.plant == "mujoco" and mujoco is not None:
+        period = bus.sync_period
+        mujoco = dataclasses.replace(mujoco, period=period)  # type: ignore[type-var]
+    options = EmulatorOptions(bus=bus, plant=args.plant,
+                              start_in_fault=tuple(args.start_in_fault),
+                              commutated=args.commutated)
+    try:
+        emulator = Emulator(options, joints, geometry, mujoco_options=mujoco)
+        emulator.start()
+    except (OSError, ValueError) as exc:
+        print(f"wmmd emulate: cannot start on {bus.channel}: {exc}", file=sys.stderr)
+        return 1
+    done = threading.Event()
+
+    def on_signal(signum: int, _frame: FrameType | None) -> None:
+        if signum == signal.SIGUSR1:
+            emulator.inject("fault", args.signal_node)
+        elif signum == signal.SIGUSR2:
+            emulator.inject("heartbeat-stop", args.signal_node)
+        else:
+            done.set()
+
+    for s in (signal.SIGINT, signal.SIGTERM, signal.SIGUSR1, signal.SIGUSR2):
+        signal.signal(s, on_signal)
+    threading.Thread(target=_commands, args=(emulator, done), name="emulator-stdin",
+                     daemon=True).start()
+    print("ready", flush=True)
+    try:
+        while not done.wait(0.5):
+            pass
+    finally:
+        emulator.close()
+    return 0
+
+
+def _commands(emulator: Emulator, done: threading.Event) -> None:
+    """Fault injection from stdin lines; EOF leaves the emulator running."""
+    for line in sys.stdin:
+        words = line.split()
+        if not words:
+            continue
+        if words[0] == "quit":
+            done.set()
+            return
+        try:
+            kind, node = words[0], int(words[1], 0)
+            if kind not in FAULT_KINDS:
+                raise ValueError(f"unknown fault {kind!r}")
+            kw: dict[str, Any] = {}
+            for word in words[2:]:
+                key, _, value = word.partition("=")
+                if key == "code":
+                    kw["code"] = int(value, 0)
+                elif key == "schunk":
+                    kw["schunk_code"] = int(value, 0)
+                elif key == "duration":
+                    kw["duration"] = float(value)
+                elif key == "persistent":
+                    kw["persistent"] = value not in ("0", "false", "no")
+                else:
+                    raise ValueError(f"unknown key {key!r}")
+            emulator.inject(kind, node, **kw)
+            print(f"ok {line.strip()}", flush=True)
+        except (ValueError, IndexError) as exc:
+            print(f"error {line.strip()}: {exc}", flush=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m sim.emulator``."""
+    parser = argparse.ArgumentParser(prog="python -m sim.emulator", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    _arguments(parser)
+    return run(parser.parse_args(argv))

@@ -1,0 +1,258 @@
+"""The emulator: the drives of the WMM on one CAN bus, physics from a plant.
+
+Frames are received by python-can's notifier (through the canopen network, whose callbacks
+only latch data or queue the SYNC); one worker thread handles each SYNC: TPDOs out (the
+state as it is), RPDOs applied, one period of physics. A watchdog thread plays the drives'
+sync timeout and master-heartbeat consumer. Faults are injected with :meth:`Emulator.inject`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import queue
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import can
+import canopen
+
+from drivers.base import BaseGeometry, DriveMode, JointSpec
+from drivers.canopen.options import SocketCanOptions
+from drivers.canopen.profiles import PROFILES
+from sim.emulator.device import EmulatedDrive
+from sim.emulator.plant import IdealPlant, MujocoPlant, Plant
+
+logger = logging.getLogger(__name__)
+
+FAULT_KINDS = ("heartbeat-stop", "heartbeat-start", "emcy", "fault", "silence", "flood",
+               "clear")
+"""Faults :meth:`Emulator.inject` knows (``clear`` undoes the others)."""
+
+
+@dataclass(frozen=True)
+class EmulatorOptions:
+    """How the emulator starts: the bus options it mirrors, the plant, initial faults."""
+
+    bus: SocketCanOptions = field(default_factory=lambda: SocketCanOptions(channel="vcan0"))
+    plant: str = "mujoco"  # mujoco | ideal
+    start_in_fault: tuple[int, ...] = ()
+    """Node IDs that come up in FAULT (a fault reset clears it)."""
+    commutated: bool = False
+    """LWA4 modules come up with the commutation search done (0x2050 bit 0)."""
+    period: float = 0.0
+    """Physics advanced per SYNC (s); 0: the bus options' SYNC period."""
+
+
+def default_joints() -> tuple[JointSpec, ...]:
+    """The WMM's joints as config/wmmd.yaml declares them (modes from the drive profiles)."""
+    arm_effort = (370.0, 370.0, 176.0, 176.0, 41.6, 20.1)
+    out = [JointSpec("wheel_l", DriveMode.VELOCITY, float("-inf"), float("inf"), 10.0, 20.0),
+           JointSpec("wheel_r", DriveMode.VELOCITY, float("-inf"), float("inf"), 10.0, 20.0)]
+    for i, e in enumerate(arm_effort, start=1):
+        lim = 2.694 if i == 3 else 2.947
+        out.append(JointSpec(f"arm_{i}", DriveMode.POSITION, -lim, lim, 1.26, e))
+    return tuple(out)
+
+
+class Emulator:
+    """The drives of ``options.bus.joints`` on ``options.bus.channel``."""
+
+    def __init__(self, options: EmulatorOptions, joints: Sequence[JointSpec] | None = None,
+                 geometry: BaseGeometry | None = None, plant: Plant | None = None,
+                 mujoco_options: object | None = None) -> None:
+        self.options = options
+        bus = options.bus
+        self.period = options.period or bus.sync_period
+        specs = {j.name: j for j in (joints or default_joints())}
+        self.joints: list[JointSpec] = []
+        for jb in bus.joints:
+            spec = specs[jb.name]
+            mode = PROFILES[jb.profile].drive_mode
+            if spec.mode is not mode:
+                spec = JointSpec(spec.name, mode, spec.position_min, spec.position_max,
+                                 spec.velocity_max, spec.effort_max)
+            self.joints.append(spec)
+        self.drives = [EmulatedDrive(jb, i, start_in_fault=jb.node_id in options.start_in_fault,
+                                     commutated=options.commutated)
+                       for i, jb in enumerate(bus.joints)]
+        self._by_id = {d.id: d for d in self.drives}
+        geometry = geometry or BaseGeometry(0.10, 0.50)
+        if plant is None:
+            plant = (IdealPlant(self.joints, self.period) if options.plant == "ideal"
+                     else MujocoPlant(self.joints, geometry, mujoco_options))
+        self.plant = plant
+        for d, q in zip(self.drives, self.plant.position, strict=True):
+            d.update_actuals(float(q), 0.0, 0.0)
+        self.network = canopen.Network()
+        self._syncs: queue.SimpleQueue[float | None] = queue.SimpleQueue()
+        self._threads: list[threading.Thread] = []
+        self._stop = threading.Event()
+        self._floods: dict[int, threading.Event] = {}
+        self.sync_count = 0
+        self._closed = False
+
+    # -- running -----------------------------------------------------------------------
+    def start(self, bus: can.BusABC | None = None) -> None:
+        """Open the bus, boot every drive (boot-up message, pre-operational), serve."""
+        o = self.options.bus
+        if bus is not None:
+            self.network.bus = bus
+            self.network.connect()
+        else:
+            self.network.connect(interface=o.interface, channel=o.channel,
+                                 receive_own_messages=False)
+        for d in self.drives:
+            self.network.add_node(d.local)
+            self.network.subscribe(0x200 + d.id, self._rpdo_callback(d))
+        self.network.subscribe(0x080, self._on_sync)
+        self.network.subscribe(0x700 + o.master_node_id, self._on_master_heartbeat)
+        for d in self.drives:
+            d.local.nmt.send_command(0x80)  # INITIALISING -> PRE-OPERATIONAL
+            self.network.send_message(0x700 + d.id, bytes((0,)))  # boot-up
+        for target, name in ((self._worker, "emulator-sync"),
+                             (self._watchdog, "emulator-watchdog")):
+            t = threading.Thread(target=target, name=name, daemon=True)
+            t.start()
+            self._threads.append(t)
+        logger.info("emulating nodes %s on %s (%s plant, %.0f ms per SYNC)",
+                    [d.id for d in self.drives], o.channel, type(self.plant).__name__,
+                    self.period * 1e3)
+
+    def close(self) -> None:
+        """Stop serving, heartbeats and the bus (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        self._stop.set()
+        for ev in self._floods.values():
+            ev.set()
+        self._syncs.put(None)
+        for t in self._threads:
+            t.join(timeout=2.0)
+        for d in self.drives:
+            d.local.nmt.stop_heartbeat()  # type: ignore[no-untyped-call]
+        try:
+            self.network.disconnect()
+        except (can.CanError, OSError, RuntimeError) as exc:
+            logger.warning("closing the bus: %s", exc)
+        self.plant.close()
+
+    def _rpdo_callback(self, drive: EmulatedDrive):  # type: ignore[no-untyped-def]
+        def on_rpdo(can_id: int, data: bytearray, timestamp: float) -> None:
+            if drive.rpdo_cob_id() == can_id:
+                drive.on_rpdo(bytes(data))
+        return on_rpdo
+
+    def _on_sync(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        self._syncs.put(time.monotonic())
+
+    def _on_master_heartbeat(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        now = time.monotonic()
+        for d in self.drives:
+            d.last_master_heartbeat = now
+
+    def _worker(self) -> None:
+        while True:
+            t = self._syncs.get()
+            if t is None or self._stop.is_set():
+                return
+            try:
+                self._handle_sync(t)
+            except Exception:
+                logger.exception("SYNC handling failed")
+
+    def _handle_sync(self, now: float) -> None:
+        self.sync_count += 1
+        bus = self.network.bus
+        assert bus is not None
+        for d in self.drives:
+            for cob, payload in d.tpdo_frames():
+                try:
+                    bus.send(can.Message(arbitration_id=cob, data=payload,
+                                         is_extended_id=False), timeout=0.0)
+                except can.CanError as exc:
+                    logger.warning("node %d: TPDO 0x%03X not sent: %s", d.id, cob, exc)
+        for d in self.drives:
+            d.on_sync(now)
+            d.tick(now, self.period)
+        self.plant.step([d.command() for d in self.drives])
+        p, v, e = self.plant.position, self.plant.velocity, self.plant.effort
+        for i, d in enumerate(self.drives):
+            d.update_actuals(float(p[i]), float(v[i]), float(e[i]))
+
+    def _watchdog(self) -> None:
+        while not self._stop.wait(0.005):
+            now = time.monotonic()
+            for d in self.drives:
+                d.watchdog(now, self.period)
+
+    # -- fault injection -----------------------------------------------------------------
+    def drive(self, node_id: int) -> EmulatedDrive:
+        """The drive on ``node_id``."""
+        try:
+            return self._by_id[node_id]
+        except KeyError:
+            raise ValueError(f"no emulated node {node_id} (nodes: {sorted(self._by_id)})") \
+                from None
+
+    def inject(self, kind: str, node_id: int, *, code: int = 0xFF00, schunk_code: int = 0xDD,
+               duration: float = 1.0, persistent: bool = True) -> None:
+        """Inject a fault into a node (see :data:`FAULT_KINDS`)."""
+        d = self.drive(node_id)
+        logger.warning("injecting %s into node %d", kind, node_id)
+        if kind == "heartbeat-stop":
+            d.injected.heartbeat_stopped = True
+            d.local.nmt.stop_heartbeat()  # type: ignore[no-untyped-call]
+        elif kind == "heartbeat-start":
+            d.injected.heartbeat_stopped = False
+            d.local.nmt.start_heartbeat(d.value(0x1017))
+        elif kind == "emcy":
+            d.send_emcy(code, 0x81, bytes((0x88, schunk_code)) if schunk_code else b"")
+        elif kind == "fault":
+            d.fall_into_fault(code, schunk_code, persistent=persistent)
+        elif kind == "silence":
+            d.injected.silent = True
+            d.local.nmt.stop_heartbeat()  # type: ignore[no-untyped-call]
+            self.network.unsubscribe(d.local.sdo.rx_cobid, d.local.sdo.on_request)
+        elif kind == "flood":
+            self._flood(d, duration)
+        elif kind == "clear":
+            if d.injected.silent:
+                self.network.subscribe(d.local.sdo.rx_cobid, d.local.sdo.on_request)
+            d.injected.silent = False
+            d.injected.fault_cause = False
+            if d.injected.heartbeat_stopped or d.local.nmt._send_task is None:
+                d.injected.heartbeat_stopped = False
+                d.local.nmt.start_heartbeat(d.value(0x1017))
+            ev = self._floods.pop(node_id, None)
+            if ev is not None:
+                ev.set()
+        else:
+            raise ValueError(f"unknown fault {kind!r}; one of {', '.join(FAULT_KINDS)}")
+
+    def _flood(self, d: EmulatedDrive, duration: float) -> None:
+        """Malformed and unexpected frames from node ``d`` for ``duration`` s (1 kHz)."""
+        stop = threading.Event()
+        self._floods[d.id] = stop
+        frames = [(0x180 + d.id, b"\x01\x02"), (0x280 + d.id, b""),
+                  (0x700 + d.id, b"\x05\x05\x05"), (0x80 + d.id, b"\x00\x10"),
+                  (0x6F0, b"\xde\xad\xbe\xef")]
+
+        def run() -> None:
+            bus = self.network.bus
+            assert bus is not None
+            end = time.monotonic() + duration
+            k = 0
+            while time.monotonic() < end and not stop.is_set():
+                cob, data = frames[k % len(frames)]
+                k += 1
+                with contextlib.suppress(can.CanError):
+                    bus.send(can.Message(arbitration_id=cob, data=data, is_extended_id=False),
+                             timeout=0.0)
+                stop.wait(0.001)
+
+        t = threading.Thread(target=run, name=f"emulator-flood-{d.id}", daemon=True)
+        t.start()

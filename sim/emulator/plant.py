@@ -1,0 +1,124 @@
+"""The physics behind the emulated drives: the MuJoCo model, or an ideal plant for tests.
+
+Each SYNC the emulator hands the plant one command per joint (``None`` for a drive that is
+not enabled: the joint is held where it stopped, as its brake would) and advances it by one
+period. ``MujocoPlant`` reuses ``MujocoDriver``, whose drive models (position servo PD +
+effort offset, velocity servo PI + effort offset, torque) mirror the CANopen profiles.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Protocol
+
+import numpy as np
+
+from drivers.base import BaseGeometry, DriveMode, FloatArray, JointCommand, JointSpec
+
+
+class Plant(Protocol):
+    """What the emulator needs from a simulated robot."""
+
+    position: FloatArray  # rad
+    velocity: FloatArray  # rad/s
+    effort: FloatArray  # N·m
+
+    def step(self, commands: Sequence[JointCommand | None]) -> None:
+        """Advance one period with ``commands`` (joint order)."""
+
+    def close(self) -> None:
+        """Release the plant (idempotent)."""
+
+
+def _hold_commands(joints: Sequence[JointSpec], commands: Sequence[JointCommand | None],
+                   held: FloatArray) -> dict[str, JointCommand]:
+    out = {}
+    for i, (j, given) in enumerate(zip(joints, commands, strict=True)):
+        c = given
+        if c is None:
+            if j.mode is DriveMode.POSITION:
+                c = JointCommand(position=float(held[i]))
+            elif j.mode is DriveMode.VELOCITY:
+                c = JointCommand(velocity=0.0)
+            else:
+                c = JointCommand(effort=0.0)
+        out[j.name] = c
+    return out
+
+
+class MujocoPlant:
+    """The WMM in MuJoCo (``drivers.mujoco.MujocoDriver``), one period per step."""
+
+    def __init__(self, joints: Sequence[JointSpec], geometry: BaseGeometry,
+                 options: object | None = None) -> None:
+        from drivers.mujoco import MujocoDriver, MujocoOptions
+
+        opts = options if isinstance(options, MujocoOptions) else MujocoOptions()
+        self.joints = tuple(joints)
+        self.driver = MujocoDriver(joints, geometry, opts)
+        self.driver.configure()
+        self.driver.activate()
+        snap = self.driver.read()
+        self.position = snap.position.copy()
+        self.velocity = snap.velocity.copy()
+        self.effort = snap.effort.copy()
+        self._held = self.position.copy()
+        self._enabled = np.zeros(len(self.joints), dtype=bool)
+
+    def step(self, commands: Sequence[JointCommand | None]) -> None:
+        """One period; a joint whose drive is off is held at the position it stopped at."""
+        enabled = np.array([c is not None for c in commands])
+        newly_off = self._enabled & ~enabled
+        self._held[newly_off] = self.position[newly_off]
+        self._enabled = enabled
+        self.driver.write(_hold_commands(self.joints, commands, self._held))
+        snap = self.driver.read()
+        self.position, self.velocity, self.effort = snap.position, snap.velocity, snap.effort
+
+    def close(self) -> None:
+        """Shut the simulation down."""
+        self.driver.shutdown()
+
+
+class IdealPlant:
+    """Joints that follow their commands with a first-order lag (``tau`` s): for tests
+    of the protocol, where MuJoCo's dynamics do not matter."""
+
+    def __init__(self, joints: Sequence[JointSpec], period: float, tau: float = 0.04,
+                 initial: Sequence[float] | None = None) -> None:
+        self.joints = tuple(joints)
+        self.period = period
+        self.alpha = 1.0 - math.exp(-period / tau)
+        n = len(self.joints)
+        self.position = np.array(initial, dtype=float) if initial is not None else np.zeros(n)
+        self.velocity = np.zeros(n)
+        self.effort = np.zeros(n)
+
+    def step(self, commands: Sequence[JointCommand | None]) -> None:
+        """One period of the first-order response."""
+        dt = self.period
+        for i, (j, c) in enumerate(zip(self.joints, commands, strict=True)):
+            if c is None:
+                self.velocity[i] = 0.0
+                self.effort[i] = 0.0
+                continue
+            if j.mode is DriveMode.POSITION:
+                assert c.position is not None
+                q = self.position[i] + self.alpha * (c.position - self.position[i])
+                self.velocity[i] = (q - self.position[i]) / dt
+                self.position[i] = q
+                self.effort[i] = c.effort_offset or 0.0
+            elif j.mode is DriveMode.VELOCITY:
+                assert c.velocity is not None
+                self.velocity[i] += self.alpha * (c.velocity - self.velocity[i])
+                self.position[i] += self.velocity[i] * dt
+                self.effort[i] = c.effort_offset or 0.0
+            else:
+                assert c.effort is not None
+                self.velocity[i] += c.effort * dt
+                self.position[i] += self.velocity[i] * dt
+                self.effort[i] = c.effort
+
+    def close(self) -> None:
+        """Nothing to release."""
