@@ -144,6 +144,15 @@ def test_reduced_inertia_is_symmetric_positive_definite(nominal):
         assert np.linalg.eigvalsh(M).min() > 1e-3
 
 
+def test_reduced_gravity_is_the_arms_gravity_and_none_on_the_wheels(nominal):
+    rng = np.random.default_rng(18)
+    for _ in range(5):
+        pose, q8, v8 = _random_state(nominal, rng)
+        G = nominal.reduced_dynamics(pose, q8, v8).G
+        np.testing.assert_allclose(G[:2], 0.0, atol=1e-12)  # flat ground
+        np.testing.assert_allclose(G[2:], nominal.gravity(q8[2:]), atol=1e-12)
+
+
 def test_reduced_coriolis_makes_m_dot_minus_2c_skew(nominal):
     rng = np.random.default_rng(13)
     pose, q8, v8 = _random_state(nominal, rng)
