@@ -49,13 +49,26 @@ def kinematic_limits(cfg: WmmdConfig) -> KinematicLimits:
                            np.array([j.jerk_max for j in js]))
 
 
+def controller_model(cfg: WmmdConfig, nominal: RobotModel) -> ModelTerms:
+    """The model terms the controller may use: the nominal model, or for the
+    computed-torque baseline an oracle with the simulator's true payload, armature,
+    damping and friction (never its disturbance torque)."""
+    if cfg.controller.kind != "computed_torque":
+        return ModelTerms(nominal.gravity, nominal.inverse_dynamics)
+    p = cfg.mujoco.perturbations
+    oracle = RobotModel.from_mjcf(cfg.robot.model_path(), payload_mass=p.payload_mass,
+                                  armature=p.armature, damping=p.damping,
+                                  friction_loss=p.friction_loss)
+    return ModelTerms(oracle.gravity, oracle.inverse_dynamics, oracle.friction_torque)
+
+
 def build_daemon(cfg: WmmdConfig, *, lockstep: bool = False) -> Daemon:
     """A daemon ready to ``start()``: interpreter settings applied, parts wired."""
     sys.setswitchinterval(cfg.loop.switch_interval_s)
     driver = make_driver(cfg)
     joints = driver.joints
     model = RobotModel.from_mjcf(cfg.robot.model_path())
-    terms = ModelTerms(gravity=model.gravity, inverse_dynamics=None)
+    terms = controller_model(cfg, model)
     geometry = cfg.robot.geometry()
     controller = TrackingController(joints, cfg.controller, terms,
                                     (geometry.wheel_radius, geometry.track), model.digest)
