@@ -3,18 +3,15 @@
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from drivers.base import BaseGeometry, DiffDriveOdometry
-from wmmd.model import RobotModel
-from wmmd.plan.base_path import BasePath, geometry_from_model, primitives, wheel_rates
+from wmmd.plan.base_path import BasePath, primitives, wheel_rates
 from wmmd.plan.moves import PlanningError
 
 GEOMETRY = BaseGeometry(wheel_radius=0.10, track=0.50)
-MODEL_PATH = Path(__file__).resolve().parents[2] / "sim" / "models" / "wmm.xml"
 SMOOTHSTEP_PEAK = 35 / 16  # peak of d/dτ (35τ⁴ − 84τ⁵ + 70τ⁶ − 20τ⁷), at τ = 1/2
 
 
@@ -98,8 +95,3 @@ def test_uneven_timing_that_would_reverse_is_refused():
     poses = np.array([[0, 0, 0], [0.1, 0, 0], [0.2, 0, 0]], dtype=float)
     with pytest.raises(PlanningError, match="reverse"):
         BasePath.plan(poses, np.array([0.0, 0.3, 10.0]), GEOMETRY)
-
-
-def test_geometry_from_the_robot_description():
-    geometry = geometry_from_model(RobotModel.from_mjcf(MODEL_PATH))
-    assert (geometry.wheel_radius, geometry.track) == pytest.approx((0.10, 0.50))

@@ -13,10 +13,8 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
-import pinocchio as pin
 
 from drivers.base import BaseGeometry
-from wmmd.model import RobotModel
 from wmmd.plan.moves import PlanningError
 from wmmd.plan.splines import (
     FloatArray,
@@ -174,21 +172,3 @@ class BasePath:
         """Wheel angles (rad), rates (rad/s) and accelerations (rad/s²), left then right."""
         q, v, a = self.table(t)
         return q[3:5], v[3:5], a[3:5]
-
-
-def geometry_from_model(model: RobotModel) -> BaseGeometry:
-    """Wheel radius and track of the robot description: the track from the wheel joints'
-    placements, the radius from the wheel cylinders of the MJCF's collision geometry."""
-    m = model.model
-    names = ("wheel_l", "wheel_r")
-    if not all(m.existJointName(n) for n in names):
-        raise ValueError(f"{model.path}: no wheel joints {names}")
-    ids = [m.getJointId(n) for n in names]
-    track = float(np.linalg.norm(m.jointPlacements[ids[0]].translation
-                                 - m.jointPlacements[ids[1]].translation))
-    geoms = pin.buildGeomFromMJCF(m, str(model.path), pin.GeometryType.COLLISION)
-    radii = {float(g.geometry.radius) for g in geoms.geometryObjects
-             if g.parentJoint in ids and hasattr(g.geometry, "radius")}
-    if len(radii) != 1:
-        raise ValueError(f"{model.path}: wheel radii {sorted(radii)}, expected one")
-    return BaseGeometry(wheel_radius=radii.pop(), track=track)
