@@ -30,11 +30,20 @@ from drivers.base import (
     FloatArray,
     JointCommand,
     LifecycleState,
+    Pose2D,
     Snapshot,
 )
 from wmmd.control.base import Controller, ControlOutput, JointLayout
 from wmmd.loop import Clock, Loop, LoopStats
-from wmmd.plan.moves import Chain, Hold, KinematicLimits, RuckigMove, Sample, Trajectory
+from wmmd.plan.moves import (
+    Chain,
+    Hold,
+    KinematicLimits,
+    PlanningError,
+    RuckigMove,
+    Sample,
+    Trajectory,
+)
 from wmmd.records import CycleRecord, Event
 from wmmd.safety import Supervisor, Violation
 from wmmd.states import DaemonState, StateMachine
@@ -94,10 +103,11 @@ class RequestError(ValueError):
 
 @dataclass(frozen=True)
 class TaskPlan:
-    """A task the daemon can run: a builder of its trajectory from the start position."""
+    """A task the daemon can run: a builder of its trajectory from the start position
+    (rad, driver order) and the platform's odometry pose there."""
 
     name: str
-    build: Callable[[FloatArray], Trajectory]
+    build: Callable[[FloatArray, Pose2D], Trajectory]
 
 
 @dataclass
@@ -450,11 +460,17 @@ class Daemon:
     def _apply(self, request: Request) -> None:
         try:
             self._precheck(request)
-        except RequestError as exc:
+            self._carry_out(request)
+        except (RequestError, PlanningError) as exc:
             logger.warning("request %s dropped: %s", type(request).__name__, exc)
-            return
+            t = self._snap.t if self._snap else 0.0
+            self._emit(Event(t, "command", self.state.value,
+                             f"{type(request).__name__} refused: {exc}"))
+
+    def _carry_out(self, request: Request) -> None:
         if isinstance(request, StartTask):
-            traj = self.tasks[request.task].build(self._here().q)
+            assert self._snap is not None
+            traj = self.tasks[request.task].build(self._here().q, self._snap.odometry)
             self.task_name = request.task
             self._set_traj(traj)
             self._enter(S.RUNNING, f"task {request.task}", "command")
@@ -502,7 +518,7 @@ def waypoint_task(name: str, goals: list[dict[str, float]], names: tuple[str, ..
     Joints in ``relative`` (the wheels) take their values as displacements from where
     the previous waypoint left them; the others are absolute positions (rad)."""
 
-    def build(start: FloatArray) -> Trajectory:
+    def build(start: FloatArray, pose: Pose2D) -> Trajectory:
         targets: list[FloatArray] = []
         here = start.copy()
         for goal in goals:
