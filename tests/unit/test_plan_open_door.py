@@ -223,3 +223,13 @@ def test_bad_task_file_is_refused_naming_the_key(tmp_path, edit, message):
 def test_missing_task_file_is_refused(tmp_path):
     with pytest.raises(ConfigError, match="cannot read"):
         load_task(tmp_path / "nowhere.yaml")
+
+
+def test_figures_are_written_and_small(tmp_path):
+    from wmmd.plan.open_door_plots import main
+
+    assert main(["--out", str(tmp_path)]) == 0
+    pngs = sorted(p.name for p in tmp_path.glob("*.png"))
+    assert pngs == ["open_door_arm.png", "open_door_platform.png", "open_door_tool.png"]
+    for png in tmp_path.glob("*.png"):
+        assert 10_000 < png.stat().st_size < 200_000
