@@ -19,7 +19,13 @@ from wmmd.config import ConfigError
 from wmmd.model import RobotModel
 from wmmd.options import DEFAULT_CONFIG, load_config
 from wmmd.plan.moves import KinematicLimits, PlanningError
-from wmmd.plan.open_door import DEFAULT_TASK, OpenDoorTrajectory, load_task, open_door_task
+from wmmd.plan.open_door import (
+    DEFAULT_TASK,
+    OpenDoorTask,
+    OpenDoorTrajectory,
+    load_task,
+    open_door_task,
+)
 
 MODEL_PATH = Path(__file__).resolve().parents[2] / "sim" / "models" / "wmm.xml"
 START = np.array([0.5, -0.2, 0.0, 0.3, 0.6, 0.0, 0.5, 0.0])  # wheels, arm (rad)
@@ -175,6 +181,23 @@ def test_origin_places_the_path_in_the_odometry_frame(model, limits):
     assert (x, y, th) == pytest.approx((1.3, 2.3, math.pi / 4))
 
 
+def test_task_planned_once_builds_from_any_start(model, limits, traj):
+    task = OpenDoorTask(DEFAULT_TASK, model, limits)
+    started = time.perf_counter()
+    again = task(START)
+    assert time.perf_counter() - started < 0.02  # no planning at the start of the task
+    for t in np.linspace(0.0, traj.duration, 97):
+        a, b = again.sample(float(t)), traj.sample(float(t))
+        np.testing.assert_allclose(a.q, b.q, atol=1e-12)
+        np.testing.assert_allclose(a.v, b.v, atol=1e-12)
+    other = task(np.concatenate([[3.0, -4.0], task.plan.arm.key_q[0]]), Pose2D(0.5, 0.0, 1.0))
+    assert other.task_start == 0.0  # already at point 1: no approach
+    end = other.sample(other.duration)
+    np.testing.assert_allclose(end.q[:2] - [3.0, -4.0], traj.sample(traj.duration).q[:2]
+                               - START[:2], atol=1e-12)  # same wheel travel
+    assert end.base is not None and end.base.theta == pytest.approx(1.0 + math.pi / 4)
+
+
 def test_theta_b_read_counter_clockwise_is_refused(tmp_path, model, limits):
     data = _raw()
     data["conventions"]["theta_b_positive"] = "counter_clockwise"
@@ -204,6 +227,7 @@ def test_limit_that_cannot_be_met_is_refused(tmp_path, model, limits):
     (lambda d: d["points"][2].update(p_q=1.0), r"points\.2\.p_q: unknown key"),
     (lambda d: d["points"][5].update(theta_b=math.inf), r"points\.5: value 9 is inf"),
     (lambda d: d["points"].pop(4), r"points: numbered \[1, 2, 3, 5, 6, 7\]"),
+    (lambda d: d["points"][1].update(x_b=5.0), r"points\.1: x_b, y_b, theta_b must be 0"),
     (lambda d: d["timing"].update(segments_s=[3.0] * 5), r"timing\.segments_s: 5 durations"),
     (lambda d: d["timing"].update(segments_s=[3.0] * 5 + [0.0]),
      r"timing\.segments_s\[5\]: got 0\.0, expected >= 0\.1"),

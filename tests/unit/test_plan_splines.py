@@ -146,3 +146,15 @@ def test_table_reproduces_its_pieces():
     q_end, v_end, _ = table(7.0)  # clamped beyond the end: holds, at rest
     np.testing.assert_allclose(q_end, [1.0, 2.0, 7.0], atol=1e-10)
     np.testing.assert_allclose(v_end, 0.0, atol=1e-10)
+
+
+def test_affine_map_of_a_table():
+    b = rest_to_rest(np.array([0.0, 1.0, 3.0]), np.array([[0.0, 1.0], [0.4, 0.0], [1.0, 2.0]]))
+    table = tabulate([[spline_piece(b)]], degree=7)
+    matrix, offset = np.array([[0.0, -1.0], [1.0, 0.0]]), np.array([5.0, 6.0])
+    moved = table.transformed(matrix, offset)
+    for t in (0.0, 0.7, 2.2, 3.0):
+        (q, v, a), (q2, v2, a2) = table(t), moved(t)
+        np.testing.assert_allclose(q2, matrix @ q + offset, atol=1e-12)
+        np.testing.assert_allclose(v2, matrix @ v, atol=1e-12)
+        np.testing.assert_allclose(a2, matrix @ a, atol=1e-12)

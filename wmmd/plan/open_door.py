@@ -205,6 +205,9 @@ def _spec(raw: OpenDoorFile, path: Path) -> OpenDoorSpec:
     rows = [raw.points[k] for k in numbers]
     for k, row in zip(numbers, rows, strict=True):
         _finite(file, f"points.{k}", tuple(vars(row).values()))
+    if any((rows[0].x_b, rows[0].y_b, rows[0].theta_b)):
+        raise ConfigError(file, "points.1", "x_b, y_b, theta_b must be 0: the platform "
+                          "starts the task at the origin of the task's odometry frame")
     if len(raw.timing.segments_s) != len(rows) - 1:
         raise ConfigError(file, "timing.segments_s", f"{len(raw.timing.segments_s)} "
                           f"durations for {len(rows)} points, expected {len(rows) - 1}")
@@ -446,10 +449,9 @@ def model_geometry(model: RobotModel) -> BaseGeometry:
 
 
 def plan_open_door(spec: OpenDoorSpec, model: RobotModel, limits: KinematicLimits, *,
-                   geometry: BaseGeometry | None = None, wheels: tuple[float, float] = (0.0, 0.0),
-                   origin: Pose2D | None = None) -> OpenDoorPlan:
-    """Plan the task; the platform's point 1 is ``origin`` in the odometry frame (default
-    its origin), the wheels start at ``wheels`` (rad); ``geometry`` defaults to the model's.
+                   geometry: BaseGeometry | None = None) -> OpenDoorPlan:
+    """Plan the task in its own frame: the platform's point 1 at the origin, wheels at zero;
+    ``geometry`` defaults to the model's. :func:`place` puts it where the robot stands.
 
     Raises :class:`PlanningError` naming the point or segment when a pose is unreachable,
     the platform path breaks the nonholonomic constraint or a limit cannot be met."""
@@ -457,8 +459,7 @@ def plan_open_door(spec: OpenDoorSpec, model: RobotModel, limits: KinematicLimit
     geometry = geometry or model_geometry(model)
     arm = plan_arm(spec, model)
     try:
-        base = base_pieces(_placed(spec.base_poses, origin or Pose2D()), spec.times, geometry,
-                           wheels, spec.degree)
+        base = base_pieces(spec.base_poses, spec.times, geometry, degree=spec.degree)
     except PlanningError as exc:
         raise PlanningError(f"{spec.path}: {exc}") from exc
     table = tabulate([base, arm.pieces], spec.degree)
@@ -471,12 +472,17 @@ def plan_open_door(spec: OpenDoorSpec, model: RobotModel, limits: KinematicLimit
     return OpenDoorPlan(spec, table, arm, peaks, geometry)
 
 
-def _placed(poses: FloatArray, origin: Pose2D) -> FloatArray:
-    """Key platform poses expressed in the odometry frame whose point 1 is ``origin``."""
-    x0, y0, th0 = origin.x, origin.y, origin.theta
-    c, s = math.cos(th0), math.sin(th0)
-    x, y, th = poses.T
-    return np.column_stack([x0 + c * x - s * y, y0 + s * x + c * y, th0 + th])
+def place(table: PiecewisePolynomial, origin: Pose2D,
+          wheels: tuple[float, float]) -> PiecewisePolynomial:
+    """The task's table with its platform path starting at ``origin`` in the odometry frame
+    and the wheels at ``wheels`` (rad): a rigid motion of (x, y, θ), an offset of the wheels.
+    Rates, accelerations and the nonholonomic constraint are unchanged."""
+    c, s = math.cos(origin.theta), math.sin(origin.theta)
+    matrix = np.eye(table.columns)
+    matrix[:2, :2] = [[c, -s], [s, c]]
+    offset = np.zeros(table.columns)
+    offset[:len(BASE_COLUMNS)] = [origin.x, origin.y, origin.theta, *wheels]
+    return table.transformed(matrix, offset)
 
 
 def _check_positions(table: PiecewisePolynomial, model: RobotModel, spec: OpenDoorSpec) -> None:
@@ -503,17 +509,19 @@ class OpenDoorTrajectory:
     Time 0 is the start of the approach; the task proper (point 1) starts at ``task_start`` s.
     ``base_pose`` and ``flange_reference`` give the metrics' references on the same clock."""
 
-    def __init__(self, plan: OpenDoorPlan, approach: RuckigMove | None,
-                 wheels: tuple[float, float], base_to_arm: FloatArray) -> None:
+    def __init__(self, plan: OpenDoorPlan, table: PiecewisePolynomial,
+                 approach: RuckigMove | None, base_to_arm: FloatArray) -> None:
         self.plan = plan
+        self.table = table
+        """The placed task's table: (x, y, θ) then the eight coordinates, on the task clock."""
         self._approach = approach
         self.task_start = approach.duration if approach is not None else 0.0
         self._duration = self.task_start + plan.duration
-        self._wheels = np.array(wheels, dtype=np.float64)
         self._cut = len(BASE_COLUMNS) - 2
         self._base_to_arm = base_to_arm
         self._tool_inv = np.linalg.inv(plan.spec.tool)
-        first = plan.table.evaluate(np.array([0.0]), 0)[0]
+        first = table.evaluate(np.array([0.0]), 0)[0]
+        self._wheels = first[self._cut:len(BASE_COLUMNS)].copy()
         self._origin = BaseRef(float(first[0]), float(first[1]), float(first[2]), 0.0, 0.0)
 
     @property
@@ -533,7 +541,7 @@ class OpenDoorTrajectory:
             z = np.zeros(2)
             return Sample(np.concatenate([self._wheels, arm.q]), np.concatenate([z, arm.v]),
                           np.concatenate([z, arm.a]), self._origin)
-        q, v, a = self.plan.table(t - self.task_start)
+        q, v, a = self.table(t - self.task_start)
         c, s = math.cos(q[2]), math.sin(q[2])
         base = BaseRef(float(q[0]), float(q[1]), float(q[2]), float(v[0] * c + v[1] * s),
                        float(v[2]))
@@ -545,7 +553,7 @@ class OpenDoorTrajectory:
         (also in ``sample(t).base`` with the twist)."""
         if t < self.task_start:
             return self._origin.x, self._origin.y, self._origin.theta
-        q, _, _ = self.plan.table(t - self.task_start)
+        q, _, _ = self.table(t - self.task_start)
         return float(q[0]), float(q[1]), float(q[2])
 
     def flange_reference(self, t: float) -> FloatArray:
@@ -579,6 +587,38 @@ def _base_to_arm(model: RobotModel) -> FloatArray:
     return np.array(data.oMf[m.getFrameId(model.ARM_BASE_FRAME)].homogeneous)
 
 
+class OpenDoorTask:
+    """The task planned once (at construction, up to ~0.1 s); each call builds its trajectory
+    from a start in well under a millisecond plus the approach move, fit for a task start at a
+    cycle boundary."""
+
+    def __init__(self, path: str | Path, model: RobotModel, limits: KinematicLimits, *,
+                 geometry: BaseGeometry | None = None) -> None:
+        self.plan = plan_open_door(load_task(path), model, limits, geometry=geometry)
+        self._limits = limits
+        self._base_to_arm = _base_to_arm(model)
+
+    def __call__(self, start_q: FloatArray, origin: Pose2D | None = None) -> OpenDoorTrajectory:
+        """The trajectory from the driver-order position ``start_q`` (rad), the platform's
+        point 1 being ``origin``, its odometry pose at the start (default the origin)."""
+        start_q = np.asarray(start_q, dtype=np.float64)
+        if start_q.shape != (len(JOINTS),):
+            raise PlanningError(f"start_q must hold {len(JOINTS)} positions, not "
+                                f"{start_q.shape}")
+        table = place(self.plan.table, origin or Pose2D(),
+                      (float(start_q[0]), float(start_q[1])))
+        arm = slice(2, None)
+        goal = self.plan.arm.key_q[0]
+        approach = None
+        if np.max(np.abs(start_q[arm] - goal)) > 1e-9:
+            lim = self._limits
+            z = np.zeros(len(ARM_JOINTS))
+            approach = RuckigMove(Sample(start_q[arm].copy(), z, z.copy()),
+                                  KinematicLimits(lim.velocity[arm], lim.acceleration[arm],
+                                                  lim.jerk[arm]), goal=goal)
+        return OpenDoorTrajectory(self.plan, table, approach, self._base_to_arm)
+
+
 def open_door_task(path: str | Path, model: RobotModel, limits: KinematicLimits,
                    start_q: FloatArray, *, geometry: BaseGeometry | None = None,
                    origin: Pose2D | None = None) -> OpenDoorTrajectory:
@@ -586,19 +626,6 @@ def open_door_task(path: str | Path, model: RobotModel, limits: KinematicLimits,
     Ruckig move of the arm to the first key pose with the platform standing, then the task.
 
     The platform's point 1 is where it stands at the start: ``origin``, its odometry pose
-    then (default the odometry origin). ``geometry`` defaults to the model's wheels."""
-    start_q = np.asarray(start_q, dtype=np.float64)
-    if start_q.shape != (len(JOINTS),):
-        raise PlanningError(f"start_q must hold {len(JOINTS)} positions, not {start_q.shape}")
-    wheels = (float(start_q[0]), float(start_q[1]))
-    plan = plan_open_door(load_task(path), model, limits, geometry=geometry, wheels=wheels,
-                          origin=origin)
-    arm = slice(2, None)
-    approach = None
-    if np.max(np.abs(start_q[arm] - plan.arm.key_q[0])) > 1e-9:
-        arm_limits = KinematicLimits(limits.velocity[arm], limits.acceleration[arm],
-                                     limits.jerk[arm])
-        z = np.zeros(len(ARM_JOINTS))
-        approach = RuckigMove(Sample(start_q[arm].copy(), z, z.copy()), arm_limits,
-                              goal=plan.arm.key_q[0])
-    return OpenDoorTrajectory(plan, approach, wheels, _base_to_arm(model))
+    then (default the odometry origin). ``geometry`` defaults to the model's wheels. Plans
+    every time: a daemon keeps an :class:`OpenDoorTask` instead."""
+    return OpenDoorTask(path, model, limits, geometry=geometry)(start_q, origin)

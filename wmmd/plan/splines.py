@@ -204,6 +204,12 @@ class PiecewisePolynomial:
         self.t0 = float(self.breaks[0])
         self.t1 = float(self.breaks[-1])
 
+    def transformed(self, matrix: FloatArray, offset: FloatArray) -> PiecewisePolynomial:
+        """The table of ``matrix @ columns + offset`` (an affine map of the columns)."""
+        c = self._c @ np.asarray(matrix, dtype=np.float64).T
+        c[:, 0] += offset
+        return PiecewisePolynomial(self.breaks, c)
+
     @property
     def columns(self) -> int:
         """Number of columns (coordinates)."""
