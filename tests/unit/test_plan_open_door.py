@@ -3,6 +3,7 @@ path a differential drive can follow, stays inside every limit, and refuses bad 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from pathlib import Path
@@ -196,6 +197,14 @@ def test_task_planned_once_builds_from_any_start(model, limits, traj):
     np.testing.assert_allclose(end.q[:2] - [3.0, -4.0], traj.sample(traj.duration).q[:2]
                                - START[:2], atol=1e-12)  # same wheel travel
     assert end.base is not None and end.base.theta == pytest.approx(1.0 + math.pi / 4)
+
+
+def test_a_faster_spec_plans_and_keeps_its_limits(model, limits):
+    spec = load_task(DEFAULT_TASK)
+    fast = OpenDoorTask(dataclasses.replace(spec, times=spec.times / 1.5), model, limits)
+    assert fast.plan.duration == pytest.approx(17.0 / 1.5)
+    assert np.all(fast.plan.peaks.velocity <= limits.velocity)
+    assert np.all(fast.plan.peaks.acceleration <= limits.acceleration)
 
 
 def test_theta_b_read_counter_clockwise_is_refused(tmp_path, model, limits):

@@ -588,13 +588,14 @@ def _base_to_arm(model: RobotModel) -> FloatArray:
 
 
 class OpenDoorTask:
-    """The task planned once (at construction, up to ~0.1 s); each call builds its trajectory
-    from a start in well under a millisecond plus the approach move, fit for a task start at a
-    cycle boundary."""
+    """The task (a file, or a loaded spec, e.g. with its ``times`` changed) planned once at
+    construction (up to ~0.1 s); each call builds its trajectory from a start in well under a
+    millisecond plus the approach move, fit for a task start at a cycle boundary."""
 
-    def __init__(self, path: str | Path, model: RobotModel, limits: KinematicLimits, *,
-                 geometry: BaseGeometry | None = None) -> None:
-        self.plan = plan_open_door(load_task(path), model, limits, geometry=geometry)
+    def __init__(self, task: str | Path | OpenDoorSpec, model: RobotModel,
+                 limits: KinematicLimits, *, geometry: BaseGeometry | None = None) -> None:
+        spec = task if isinstance(task, OpenDoorSpec) else load_task(task)
+        self.plan = plan_open_door(spec, model, limits, geometry=geometry)
         self._limits = limits
         self._base_to_arm = _base_to_arm(model)
 
