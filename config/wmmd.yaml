@@ -4,7 +4,8 @@
 
 backend: mujoco          # mujoco: the simulated WMM (sim/models/wmm.xml)
 autostart: true          # demo: start `task` at once (the service's configuration keeps it off)
-task: demo               # the task autostart runs
+task: open_door          # the task autostart runs: the paper's open-door task (Table 1)
+laps: 3                  # autostart runs it three times back to back (the FNN keeps learning)
 
 loop:
   period_s: 0.02         # 20 ms control cycle
@@ -49,7 +50,7 @@ safety:
 controller:
   # Law (73) of the paper (docs/tracking.md). kind: pd | pd_gravity | fnn_ekf |
   # fnn_ekf_paper | fnn_ekf_ff | computed_torque.
-  kind: pd_gravity
+  kind: fnn_ekf
   # Per joint: kp = K_P (N·m·s/rad) and lam = Λ (1/s) set the drives' own loops (position
   # drives: stiffness K_P·Λ, damping K_P; velocity drives: gain K_P); kd = K_D (its K_D·v̇_d
   # part, N·m·s²/rad); d (N·m) and delta (rad/s) the robust term d·sat(ξ/δ); fnn_limit (N·m)
@@ -65,6 +66,13 @@ controller:
     arm_6: {kp: 3.0, lam: 26.7, d: 0.2, delta: 0.2, fnn_limit: 5.0}
 
 tasks:
+  open_door:               # Table 1 of the paper; reading and planning in docs/open_door.md
+    kind: open_door
+    file: config/tasks/open_door.yaml
+  open_door_quick:         # the same, 1.5 times faster (wmmd bench tracking --quick)
+    kind: open_door
+    file: config/tasks/open_door.yaml
+    speed: 1.5
   demo:
     dwell_s: 0.5
     waypoints:
@@ -81,3 +89,7 @@ mujoco:
     friction_loss: {arm_1: 2.0, arm_2: 2.0, arm_3: 1.0, arm_4: 1.0, arm_5: 0.3, arm_6: 0.2}
     damping: {arm_1: 1.0, arm_2: 1.0, arm_3: 0.5, arm_4: 0.5, arm_5: 0.1, arm_6: 0.1}
     payload_mass: 1.5
+    disturbance:           # amplitude·sin(omega·t), N·m and rad/s
+      arm_1: {amplitude: 3.0, omega: 0.3}
+      arm_2: {amplitude: 8.0, omega: 0.5}
+      arm_3: {amplitude: 4.0, omega: 0.7}

@@ -5,19 +5,21 @@ from __future__ import annotations
 import dataclasses
 import logging
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from drivers.base import DriveMode, Driver
+from drivers.base import DriveMode, Driver, JointSpec
 from drivers.mujoco import DriveGains, MujocoDriver
 from wmmd.control.tracking import ModelTerms, TrackingController, drive_gains
 from wmmd.daemon import Daemon, TaskPlan, waypoint_task
 from wmmd.loop import LockstepClock
 from wmmd.model import RobotModel
-from wmmd.options import WmmdConfig
+from wmmd.options import TaskOptions, WmmdConfig
 from wmmd.plan.moves import KinematicLimits
+from wmmd.plan.open_door import OpenDoorTask, load_task
 from wmmd.safety import Supervisor
 
 logger = logging.getLogger(__name__)
@@ -62,6 +64,20 @@ def controller_model(cfg: WmmdConfig, nominal: RobotModel) -> ModelTerms:
     return ModelTerms(oracle.gravity, oracle.inverse_dynamics, oracle.friction_torque)
 
 
+def task_plan(name: str, task: TaskOptions, joints: Sequence[JointSpec], model: RobotModel,
+              limits: KinematicLimits) -> TaskPlan:
+    """A task ready to start at a cycle boundary: the open-door task is planned here, once
+    (about 0.1 s), so that a start only places it and adds the approach move."""
+    if task.kind == "open_door":
+        spec = load_task(task.file_path())
+        spec = dataclasses.replace(spec, times=spec.times / task.speed)
+        door = OpenDoorTask(spec, model, limits)
+        return TaskPlan(name, door)
+    names = tuple(j.name for j in joints)
+    wheels = frozenset(j.name for j in joints if j.name.startswith("wheel"))
+    return waypoint_task(name, list(task.waypoints), names, limits, task.dwell_s, wheels)
+
+
 def build_daemon(cfg: WmmdConfig, *, lockstep: bool = False) -> Daemon:
     """A daemon ready to ``start()``: interpreter settings applied, parts wired."""
     sys.setswitchinterval(cfg.loop.switch_interval_s)
@@ -73,11 +89,7 @@ def build_daemon(cfg: WmmdConfig, *, lockstep: bool = False) -> Daemon:
     controller = TrackingController(joints, cfg.controller, terms,
                                     (geometry.wheel_radius, geometry.track), model.digest)
     limits = kinematic_limits(cfg)
-    names = tuple(j.name for j in joints)
-    wheels = frozenset(j.name for j in joints if j.name.startswith("wheel"))
-    tasks: dict[str, TaskPlan] = {
-        name: waypoint_task(name, list(t.waypoints), names, limits, t.dwell_s, wheels)
-        for name, t in cfg.tasks.items()}
+    tasks = {name: task_plan(name, t, joints, model, limits) for name, t in cfg.tasks.items()}
     daemon = Daemon(driver, controller, Supervisor(joints, cfg.safety), limits, tasks,
                     period_s=cfg.loop.period_s, on_violation=cfg.safety.on_violation,
                     clock=LockstepClock() if lockstep else None,

@@ -73,6 +73,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             from wmmd.daemon import StartTask
 
             daemon.submit(StartTask(cfg.task))
+            daemon.laps_left = cfg.laps - 1
         if args.view:
             from wmmd.build import open_viewer
 
@@ -170,9 +171,11 @@ def _add_optional(sub: argparse._SubParsersAction[argparse.ArgumentParser],
     """Subcommands owned by other modules, each registering itself."""
     from wmmd import paper
     from wmmd.bench import fnn as bench_fnn
+    from wmmd.bench import tracking as bench_tracking
 
     paper.add_parser(sub)
     bench_fnn.add_parser(bsub)
+    bench_tracking.add_parser(bsub)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -112,26 +112,44 @@ class TaskPlan:
 
 @dataclass
 class TrackingStats:
-    """Sum of squared reference − measured position per joint while RUNNING."""
+    """Sum of squared reference − measured position per joint while RUNNING, over the
+    whole run and per lap (one run of a task to its end)."""
 
     n_joints: int
     sq: FloatArray = field(init=False)
     peak: FloatArray = field(init=False)
     samples: int = 0
+    lap_sq: FloatArray = field(init=False)
+    lap_samples: int = 0
+    laps: list[tuple[str, FloatArray]] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         self.sq = np.zeros(self.n_joints)
         self.peak = np.zeros(self.n_joints)
+        self.lap_sq = np.zeros(self.n_joints)
 
     def add(self, err: FloatArray) -> None:
         """Add one cycle's position error (rad)."""
-        self.sq += err * err
+        sq = err * err
+        self.sq += sq
+        self.lap_sq += sq
         np.maximum(self.peak, np.abs(err), out=self.peak)
         self.samples += 1
+        self.lap_samples += 1
 
     def rms(self) -> FloatArray:
         """RMS error per joint (rad); zeros when nothing was tracked."""
         return np.sqrt(self.sq / self.samples) if self.samples else np.zeros(self.n_joints)
+
+    def start_lap(self) -> None:
+        """Forget the running lap's sums (a task starts)."""
+        self.lap_sq = np.zeros(self.n_joints)
+        self.lap_samples = 0
+
+    def end_lap(self, task: str) -> None:
+        """Keep the finished lap's RMS per joint (rad)."""
+        if self.lap_samples:
+            self.laps.append((task, np.sqrt(self.lap_sq / self.lap_samples)))
 
 
 class Daemon:
@@ -157,6 +175,8 @@ class Daemon:
         self.sm = StateMachine()
         self.loop = Loop(period_s, self, clock=clock, stats_window=stats_window)
         self.tracking = TrackingStats(len(driver.joints))
+        self.laps_left = 0
+        """Further runs of the task after the current one (autostart's repetitions)."""
         self.record_sinks: list[Callable[[CycleRecord], None]] = []
         self.event_sinks: list[Callable[[Event], None]] = []
         self.cycle_hooks: list[Callable[[], None]] = []
@@ -178,6 +198,16 @@ class Daemon:
     def state(self) -> DaemonState:
         """The daemon's state."""
         return self.sm.state
+
+    @property
+    def trajectory(self) -> Trajectory:
+        """The reference being followed (a Hold when holding)."""
+        return self._traj
+
+    @property
+    def trajectory_time(self) -> float:
+        """Driver time since the current reference started (s)."""
+        return (self._snap.t if self._snap else 0.0) - self._traj_t0
 
     @property
     def last_snapshot(self) -> Snapshot | None:
@@ -318,9 +348,19 @@ class Daemon:
         sample = self._traj.sample(t - self._traj_t0)
         ended = t - self._traj_t0 >= self._traj.duration
         if self.state in (S.RUNNING, S.STOPPING) and self._teleop_until is None and ended:
-            reason = "stopped" if self.state is S.STOPPING else f"task {self.task_name} done"
-            self._hold(sample.q, reason)
+            if self.state is S.STOPPING:
+                self.laps_left = 0
+                self._hold(sample.q, "stopped")
+            else:
+                self._task_done(sample)
         return sample
+
+    def _task_done(self, end: Sample) -> None:
+        self.tracking.end_lap(self.task_name)
+        self._hold(end.q, f"task {self.task_name} done")
+        if self.laps_left > 0 and self.task_name in self.tasks:
+            self.laps_left -= 1
+            self._requests.put(StartTask(self.task_name))
 
     def _command(self, out: ControlOutput) -> Command:
         cmd: dict[str, JointCommand] = {}
@@ -346,6 +386,7 @@ class Daemon:
             odometry=snap.odometry, true_pose=snap.true_pose, base_ref=self._ref.base)
 
     def _violated(self, v: Violation, snap: Snapshot) -> None:
+        self.laps_left = 0
         first = self.last_violation is None or (v.check, v.joint) != (
             self.last_violation.check, self.last_violation.joint)
         self.last_violation = v
@@ -371,6 +412,8 @@ class Daemon:
     def _enter(self, target: DaemonState, reason: str, kind: str = "state", *,
                joint: str = "", code: int = 0) -> None:
         previous = self.sm.to(target, reason)
+        if target in (S.STOPPING, S.FAULT, S.ESTOP):
+            self.laps_left = 0  # a stop is never followed by a resumption of its own
         log = logger.error if target in (S.FAULT, S.ESTOP) else logger.info
         log("state %s -> %s: %s", previous.name, target.name, reason)
         t = self._snap.t if self._snap else 0.0
@@ -472,6 +515,7 @@ class Daemon:
             assert self._snap is not None
             traj = self.tasks[request.task].build(self._here().q, self._snap.odometry)
             self.task_name = request.task
+            self.tracking.start_lap()
             self._set_traj(traj)
             self._enter(S.RUNNING, f"task {request.task}", "command")
         elif isinstance(request, MoveJoints):

@@ -98,13 +98,32 @@ class RobotOptions:
 
 @dataclass(frozen=True)
 class TaskOptions:
-    """A task of joint-space waypoints reached by jerk-limited moves."""
+    """A task: joint-space waypoints reached by jerk-limited moves, or the paper's
+    open-door task planned from its file (docs/open_door.md)."""
 
-    waypoints: tuple[dict[str, float], ...] = field(metadata={
-        "doc": "goals by joint name: arm joints absolute (rad), wheels relative to "
-               "where the previous waypoint left them (rad); unnamed joints stay"})
+    kind: Literal["waypoints", "open_door"] = field(default="waypoints", metadata={
+        "doc": "waypoints: the list below; open_door: Table 1 of the paper from `file`"})
+    waypoints: tuple[dict[str, float], ...] = field(default=(), metadata={
+        "doc": "waypoints: goals by joint name: arm joints absolute (rad), wheels relative "
+               "to where the previous waypoint left them (rad); unnamed joints stay"})
     dwell_s: float = field(default=0.5, metadata={
-        "doc": "standstill after each waypoint", "unit": "s", "min": 0.0})
+        "doc": "waypoints: standstill after each waypoint", "unit": "s", "min": 0.0})
+    file: str = field(default="config/tasks/open_door.yaml", metadata={
+        "doc": "open_door: the task file (relative to the repository root)"})
+    speed: float = field(default=1.0, metadata={
+        "doc": "open_door: time scale of the task's segments (1.5 = 1.5 times faster)",
+        "min": 0.1, "max": 2.0})
+
+    def __post_init__(self) -> None:
+        if self.kind == "waypoints" and not self.waypoints:
+            raise ValueError("a waypoints task needs at least one waypoint")
+        if self.kind == "open_door" and self.waypoints:
+            raise ValueError("an open_door task takes no waypoints")
+
+    def file_path(self) -> Path:
+        """The task file, resolved against the repository root."""
+        p = Path(self.file)
+        return p if p.is_absolute() else ROOT / p
 
 
 @dataclass(frozen=True)
@@ -118,6 +137,8 @@ class WmmdConfig:
     autostart: bool = field(default=False, metadata={
         "doc": "start `task` right after start-up; off: stay in HOLD until commanded"})
     task: str = field(default="demo", metadata={"doc": "the task autostart runs"})
+    laps: int = field(default=1, metadata={
+        "doc": "how many times autostart runs the task back to back", "min": 1})
     loop: LoopOptions = field(default_factory=LoopOptions, metadata={"doc": "control loop"})
     safety: SafetyOptions = field(default_factory=SafetyOptions, metadata={
         "doc": "safety supervisor"})
@@ -158,6 +179,9 @@ def _cross_check(cfg: WmmdConfig, file: str) -> None:
     if not cfg.robot.model_path().is_file():
         raise ConfigError(file, "robot.model", f"no such file: {cfg.robot.model_path()}")
     for task_name, task in cfg.tasks.items():
+        if task.kind == "open_door" and not task.file_path().is_file():
+            raise ConfigError(file, f"tasks.{task_name}.file",
+                              f"no such file: {task.file_path()}")
         for i, waypoint in enumerate(task.waypoints):
             for joint in waypoint:
                 if joint not in names:

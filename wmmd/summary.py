@@ -5,6 +5,8 @@ from __future__ import annotations
 import math
 from typing import Any
 
+import numpy as np
+
 from wmmd.daemon import Daemon
 
 
@@ -14,6 +16,7 @@ def summarize(daemon: Daemon) -> dict[str, Any]:
     rms = daemon.tracking.rms()
     peak = daemon.tracking.peak
     snap = daemon.last_snapshot
+    arm = daemon.layout.arm
     names = daemon.layout.names
     out: dict[str, Any] = {
         "elapsed_s": daemon.elapsed,
@@ -23,6 +26,9 @@ def summarize(daemon: Daemon) -> dict[str, Any]:
         "tracking_rms_rad": dict(zip(names, rms.tolist(), strict=True)),
         "tracking_max_rad": dict(zip(names, peak.tolist(), strict=True)),
         "tracked_cycles": daemon.tracking.samples,
+        "laps": [{"task": task, "arm_rms_rad": float(np.sqrt(np.mean(rms[arm] ** 2))),
+                  "rms_rad": dict(zip(names, rms.tolist(), strict=True))}
+                 for task, rms in daemon.tracking.laps],
         "last_violation": str(daemon.last_violation) if daemon.last_violation else None,
     }
     if snap is not None:
@@ -50,6 +56,13 @@ def format_summary(s: dict[str, Any]) -> str:
         peak = s["tracking_max_rad"][name]
         lines.append(f"    {name:<8} rms {rms:.5f} rad ({math.degrees(rms):.3f}°)  "
                      f"max {peak:.5f} rad")
+    for i, lap in enumerate(s["laps"], 1):
+        arm = {n: v for n, v in lap["rms_rad"].items() if n.startswith("arm_")}
+        worst = max(arm, key=arm.__getitem__)
+        wheels = " / ".join(f"{v:.4f}" for n, v in lap["rms_rad"].items() if n.startswith("wheel"))
+        lines.append(f"  lap {i:<3}    {lap['task']}: arm RMS "
+                     f"{math.degrees(lap['arm_rms_rad']):.3f}° (worst {worst} "
+                     f"{math.degrees(arm[worst]):.3f}°), wheels {wheels} rad")
     if s["last_violation"]:
         lines.append(f"  safety      last violation: {s['last_violation']}")
     return "\n".join(lines)

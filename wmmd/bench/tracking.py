@@ -1,0 +1,259 @@
+"""``wmmd bench tracking``: the task tracked by every controller in one run.
+
+Each controller runs the configured task for N laps on the MuJoCo backend in lockstep,
+against the same perturbed simulated truth (the configuration's ``mujoco.perturbations``),
+the learning controllers learning across laps. Per lap it reports the arm joints' RMS and
+peak error (rad), the platform's position error (m, the simulator's true pose against
+the reference path) and the flange's position error in the world (m).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from drivers.base import FloatArray, Pose2D
+from wmmd.build import build_daemon
+from wmmd.daemon import Daemon, StartTask
+from wmmd.model import RobotModel
+from wmmd.options import DEFAULT_CONFIG, WmmdConfig, load_config
+from wmmd.records import CycleRecord
+from wmmd.states import DaemonState
+
+logger = logging.getLogger(__name__)
+
+CONTROLLERS = ("pd", "pd_gravity", "fnn_ekf", "fnn_ekf_paper", "fnn_ekf_ff", "computed_torque")
+
+
+@dataclasses.dataclass
+class Lap:
+    """What one lap recorded: reference and measured joints, platform and flange."""
+
+    t: list[float] = dataclasses.field(default_factory=list)
+    q_ref: list[FloatArray] = dataclasses.field(default_factory=list)
+    q: list[FloatArray] = dataclasses.field(default_factory=list)
+    base_ref: list[tuple[float, float]] = dataclasses.field(default_factory=list)
+    base: list[tuple[float, float]] = dataclasses.field(default_factory=list)
+    flange_err: list[float] = dataclasses.field(default_factory=list)
+
+
+class LapRecorder:
+    """A record sink keeping the RUNNING cycles of the current lap's task proper, after
+    the arm's approach move to point 1 (bench only: it does the flange kinematics on the
+    control thread, which a daemon's sink must never do)."""
+
+    def __init__(self, daemon: Daemon, model: RobotModel, arm: slice) -> None:
+        self.daemon = daemon
+        self.model = model
+        self.arm = arm
+        self.lap = Lap()
+
+    def __call__(self, rec: CycleRecord) -> None:
+        if rec.state != DaemonState.RUNNING.value or rec.base_ref is None:
+            return
+        start = getattr(self.daemon.trajectory, "task_start", 0.0)
+        if self.daemon.trajectory_time < start:
+            return
+        true = rec.true_pose or rec.odometry
+        ref = Pose2D(rec.base_ref.x, rec.base_ref.y, rec.base_ref.theta)
+        lap = self.lap
+        lap.t.append(rec.t)
+        lap.q_ref.append(rec.q_ref.copy())
+        lap.q.append(rec.q.copy())
+        lap.base_ref.append((ref.x, ref.y))
+        lap.base.append((true.x, true.y))
+        f_ref = self.model.flange_world_pose(ref, rec.q_ref[self.arm])[:3, 3]
+        f = self.model.flange_world_pose(true, rec.q[self.arm])[:3, 3]
+        lap.flange_err.append(float(np.linalg.norm(f - f_ref)))
+
+
+def lap_metrics(lap: Lap, arm: slice) -> dict[str, Any]:
+    """Per-lap errors: arm joint RMS and peak (rad), platform and flange RMS (m)."""
+    if not lap.t:
+        raise RuntimeError("the lap recorded no running cycle with a platform reference")
+    err = np.array(lap.q_ref)[:, arm] - np.array(lap.q)[:, arm]
+    base = np.array(lap.base_ref) - np.array(lap.base)
+    return {
+        "arm_joint_rms_rad": float(np.sqrt(np.mean(err ** 2))),
+        "arm_joint_max_rad": float(np.abs(err).max()),
+        "base_pos_rms_m": float(np.sqrt(np.mean(np.sum(base ** 2, axis=1)))),
+        "flange_pos_rms_m": float(np.sqrt(np.mean(np.square(lap.flange_err)))),
+        "duration_s": lap.t[-1] - lap.t[0],
+    }
+
+
+def _progress(done: int, total: int, label: str, t0: float) -> None:
+    if not sys.stderr.isatty():
+        return
+    width = 30
+    filled = width * done // total
+    print(f"\r[{'#' * filled}{'.' * (width - filled)}] {done}/{total} {label:<16} "
+          f"{time.monotonic() - t0:5.0f} s", end="" if done < total else "\n",
+          file=sys.stderr, flush=True)
+
+
+def run_laps(daemon: Daemon, task: str, laps: int, recorder: LapRecorder, arm: slice,
+             max_lap_s: float, on_lap: Any = None) -> list[dict[str, Any]]:
+    """Run ``task`` ``laps`` times from HOLD; return the metrics of each lap."""
+    out = []
+    period = daemon.period
+    for _ in range(laps):
+        recorder.lap = Lap()
+        daemon.submit(StartTask(task))
+        daemon.loop.run(max_cycles=daemon.loop.stats.cycles + 1)
+        limit = daemon.loop.stats.cycles + round(max_lap_s / period)
+        daemon.loop.run(max_cycles=limit,
+                        until=lambda: daemon.state is not DaemonState.RUNNING)
+        if daemon.state is not DaemonState.HOLD:
+            raise RuntimeError(f"lap did not end in HOLD: {daemon.state.name} "
+                               f"({daemon.sm.reason})")
+        out.append({**lap_metrics(recorder.lap, arm), "last": recorder.lap})
+        if on_lap is not None:
+            on_lap()
+    return out
+
+
+def bench_controller(cfg: WmmdConfig, kind: str, laps: int, task: str,
+                     on_lap: Any = None) -> dict[str, Any]:
+    """All laps of one controller: per-lap metrics, final rule count, update timing."""
+    controller = dataclasses.replace(cfg.controller, kind=kind)  # type: ignore[arg-type]
+    cfg = dataclasses.replace(cfg, controller=controller)
+    daemon = build_daemon(cfg, lockstep=True)
+    model = RobotModel.from_mjcf(cfg.robot.model_path())
+    arm = slice(2, 8)
+    recorder = LapRecorder(daemon, model, arm)
+    daemon.record_sinks.append(recorder)
+    try:
+        daemon.start()
+        per_lap = run_laps(daemon, task, laps, recorder, arm, max_lap_s=600.0, on_lap=on_lap)
+    finally:
+        daemon.close()
+    stats: dict[str, float | int] = getattr(daemon.controller, "stats", dict)()
+    result: dict[str, Any] = {k: [lap[k] for lap in per_lap] for k in (
+        "arm_joint_rms_rad", "arm_joint_max_rad", "base_pos_rms_m", "flange_pos_rms_m")}
+    result["rules"] = int(stats.get("rules", 0))
+    result["fallbacks"] = int(stats.get("fallbacks", 0))
+    result["update_us"] = daemon.loop.stats.update.percentiles_us()
+    result["lap_s"] = per_lap[-1]["duration_s"]
+    result["_last_lap"] = per_lap[-1]["last"]
+    return result
+
+
+def plot_last_lap(lap: Lap, kind: str, out: Path, joint_names: list[str]) -> list[Path]:
+    """Fig. 15-16 of the paper: the platform in the plane and each arm joint, reference
+    against real, with the error; one PNG each."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    t = np.array(lap.t) - lap.t[0]
+    ref, real = np.array(lap.base_ref), np.array(lap.base)
+    fig, (ax, ax_err) = plt.subplots(1, 2, figsize=(10, 4))
+    ax.plot(ref[:, 0], ref[:, 1], "--", label="reference")
+    ax.plot(real[:, 0], real[:, 1], label="real (simulator)")
+    ax.set(xlabel="x (m)", ylabel="y (m)", title=f"platform, {kind}", aspect="equal")
+    ax.legend()
+    ax_err.plot(t, 1e3 * np.linalg.norm(ref - real, axis=1))
+    ax_err.set(xlabel="t (s)", ylabel="position error (mm)", title="platform error")
+    fig.tight_layout()
+    path = out / f"{kind}_platform.png"
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+    written.append(path)
+    q_ref, q = np.array(lap.q_ref), np.array(lap.q)
+    for i, name in enumerate(joint_names):
+        if not name.startswith("arm_"):
+            continue
+        fig, (ax, ax_err) = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
+        ax.plot(t, np.degrees(q_ref[:, i]), "--", label="reference")
+        ax.plot(t, np.degrees(q[:, i]), label="real")
+        ax.set(ylabel="angle (°)", title=f"{name}, {kind}")
+        ax.legend()
+        ax_err.plot(t, np.degrees(q_ref[:, i] - q[:, i]))
+        ax_err.set(xlabel="t (s)", ylabel="error (°)")
+        fig.tight_layout()
+        path = out / f"{kind}_{name}.png"
+        fig.savefig(path, dpi=80)
+        plt.close(fig)
+        written.append(path)
+    return written
+
+
+def run(args: argparse.Namespace) -> int:
+    """Entry point of ``wmmd bench tracking``."""
+    from wmmd.config import ConfigError
+
+    try:
+        cfg = load_config(Path(args.config) if args.config else DEFAULT_CONFIG)
+    except ConfigError as exc:
+        print(f"wmmd: configuration error: {exc}", file=sys.stderr)
+        return 2
+    task = "open_door_quick" if args.quick else args.task or cfg.task
+    if task not in cfg.tasks:
+        print(f"wmmd bench tracking: no task {task!r} in the configuration", file=sys.stderr)
+        return 2
+    laps = 1 if args.quick else args.laps
+    kinds = args.controllers.split(",") if args.controllers else list(CONTROLLERS)
+    unknown = [k for k in kinds if k not in CONTROLLERS]
+    if unknown:
+        print(f"wmmd bench tracking: unknown controller(s) {unknown}", file=sys.stderr)
+        return 2
+    t0 = time.monotonic()
+    done = 0
+    total = laps * len(kinds)
+    results: dict[str, Any] = {}
+    for kind in kinds:
+        def tick(kind: str = kind) -> None:
+            nonlocal done
+            done += 1
+            _progress(done, total, kind, t0)
+
+        results[kind] = bench_controller(cfg, kind, laps, task, on_lap=tick)
+    names = [j.name for j in cfg.robot.joints]
+    if args.plots:
+        for kind, r in results.items():
+            plot_last_lap(r["_last_lap"], kind, Path(args.plots), names)
+    for r in results.values():
+        del r["_last_lap"]
+    report = {"task": task, "laps": laps, "period_s": cfg.loop.period_s,
+              "wall_s": round(time.monotonic() - t0, 1), "controllers": results}
+    if args.json:
+        print(json.dumps(report))
+    else:
+        _print_table(report)
+    return 0
+
+
+def _print_table(report: dict[str, Any]) -> None:
+    print(f"task {report['task']}, {report['laps']} lap(s); last lap:")
+    print(f"  {'controller':<16} {'arm rms (°)':>11} {'arm max (°)':>11} "
+          f"{'base rms (mm)':>13} {'flange rms (mm)':>15} {'rules':>5}")
+    for kind, r in report["controllers"].items():
+        print(f"  {kind:<16} {np.degrees(r['arm_joint_rms_rad'][-1]):11.3f} "
+              f"{np.degrees(r['arm_joint_max_rad'][-1]):11.3f} "
+              f"{1e3 * r['base_pos_rms_m'][-1]:13.2f} {1e3 * r['flange_pos_rms_m'][-1]:15.2f} "
+              f"{r['rules']:5d}")
+
+
+def add_parser(bench: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """Register ``tracking`` on the ``bench`` sub-parsers."""
+    p = bench.add_parser("tracking", help="every controller on the task, in one run")
+    p.add_argument("--config", help="configuration (default config/wmmd.yaml)")
+    p.add_argument("--laps", type=int, default=3, help="laps per controller (default 3)")
+    p.add_argument("--task", help="task to run (default: the configuration's task)")
+    p.add_argument("--controllers", help="comma-separated subset (default: all six)")
+    p.add_argument("--quick", action="store_true", help="the short task, one lap (tests)")
+    p.add_argument("--plots", metavar="DIR", help="write Fig. 15-16 style PNGs of the last lap")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=run)
