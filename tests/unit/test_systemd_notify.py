@@ -142,12 +142,12 @@ def test_ready_status_watchdog_stopping_sequence(
     texts = fake.texts()
     ready = [m for m in texts if m.startswith("READY=1")]
     # the first cycle applied the task request (RUNNING), then its end-of-cycle hook said READY
-    assert texts[:3] == ["STATUS=HOLD: start-up", "STATUS=RUNNING: task demo",
-                         "READY=1\nSTATUS=RUNNING: task demo"]
+    running = f"STATUS=RUNNING: task {cfg.task}"
+    assert texts[:3] == ["STATUS=HOLD: start-up", running, "READY=1\n" + running]
     assert len(ready) == 1
     stopping = [m for m in texts if m.startswith("STOPPING=1")]
     assert len(stopping) == 1
-    assert texts.index(stopping[0]) > texts.index("STATUS=RUNNING: task demo")
+    assert texts.index(stopping[0]) > texts.index(running)
     # WATCHDOG=1 at half of WATCHDOG_USEC (0.5 s = 25 cycles of 20 ms), virtual time
     pings = [t for t, m in fake.messages if m == "WATCHDOG=1"]
     assert len(pings) >= 5
