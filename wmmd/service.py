@@ -36,11 +36,12 @@ from typing import Any
 from wmmd import realtime, systemd
 from wmmd.config import ConfigError, build, digest, load_yaml
 from wmmd.daemon import Daemon
+from wmmd.fnn.model import Fnn
 from wmmd.options import WmmdConfig
 from wmmd.realtime import RealtimeOptions
 from wmmd.records import Event
 from wmmd.reload import ConfigDiff, ReloadOutcome, diff, plan_reload
-from wmmd.statestore import Checkpointer, LoadResult, Persistable, StateOptions
+from wmmd.statestore import Checkpointer, FnnState, LoadResult, Persistable, StateOptions
 from wmmd.statestore import attach as attach_state
 
 logger = logging.getLogger(__name__)
@@ -219,6 +220,9 @@ def learned_state_source(daemon: Daemon) -> Persistable | None:
     ctrl = daemon.controller
     if hasattr(ctrl, "export_state") and hasattr(ctrl, "import_state"):
         return ctrl  # type: ignore[return-value]
+    fnn = getattr(ctrl, "fnn", None)  # the FNN-EKF tracking controller's network
+    if isinstance(fnn, Fnn):
+        return FnnState(fnn)
     return None
 
 
