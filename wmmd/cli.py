@@ -50,8 +50,11 @@ def cmd_check_config(args: argparse.Namespace) -> int:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    """Run the daemon until SIGINT / SIGTERM or ``--duration``."""
+    """Run the daemon until SIGINT / SIGTERM or ``--duration`` (the service's command too:
+    notify, SIGHUP reload and learned state are attached; see wmmd/service.py)."""
+    from wmmd import realtime
     from wmmd.build import build_daemon
+    from wmmd.service import attach_service
     from wmmd.summary import format_summary, summarize
 
     cfg, path = _config_or_exit(args.config)
@@ -63,6 +66,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     viewer = None
     telemetry = None
+    service = attach_service(daemon, cfg, path)
     try:
         if cfg.telemetry.enabled:
             from wmmd.telemetry.service import start as start_telemetry
@@ -78,11 +82,14 @@ def cmd_run(args: argparse.Namespace) -> int:
             from wmmd.build import open_viewer
 
             viewer = open_viewer(daemon)
-        logger.info("running %s (%s, %s clock)", path, cfg.backend,
-                    "lockstep" if args.lockstep else "real-time")
+        realtime.apply(cfg.realtime)  # last: only this thread becomes real-time (logged)
+        logger.info("running %s (%s, %s clock), pid %d", path, cfg.backend,
+                    "lockstep" if args.lockstep else "real-time", os.getpid())
         daemon.run(duration=args.duration)
     finally:
+        service.notifier.stopping()
         daemon.close()
+        service.close()
         if telemetry is not None:
             telemetry.close()
         if viewer is not None:
@@ -169,12 +176,15 @@ def _parser() -> argparse.ArgumentParser:
 def _add_optional(sub: argparse._SubParsersAction[argparse.ArgumentParser],
                   bsub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Subcommands owned by other modules, each registering itself."""
-    from wmmd import paper
+    from wmmd import paper, statecli
     from wmmd.bench import fnn as bench_fnn
+    from wmmd.bench import realtime as bench_realtime
     from wmmd.bench import tracking as bench_tracking
 
     paper.add_parser(sub)
+    statecli.add_parser(sub)
     bench_fnn.add_parser(bsub)
+    bench_realtime.add_parser(bsub)
     bench_tracking.add_parser(bsub)
 
 

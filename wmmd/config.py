@@ -52,6 +52,32 @@ def load_yaml(path: Path) -> Any:
         raise ConfigError(str(path), "", f"not valid YAML{where}: {exc}") from exc
 
 
+def _merge(base: Any, over: Any) -> Any:
+    """``over`` laid onto ``base``: mappings merge key by key, anything else replaces."""
+    if isinstance(base, dict) and isinstance(over, dict):
+        out = dict(base)
+        for key, value in over.items():
+            out[key] = _merge(base[key], value) if key in base else value
+        return out
+    return over
+
+
+def load_layered(path: Path, _seen: tuple[Path, ...] = ()) -> Any:
+    """The YAML document of ``path`` with the file its ``base:`` key names (relative to
+    ``path``'s directory) merged underneath, recursively: a file may override only what
+    differs from another (the service's configuration overrides the robot's)."""
+    data = load_yaml(path)
+    if not isinstance(data, dict) or "base" not in data:
+        return data
+    base = data.pop("base")
+    if not isinstance(base, str):
+        raise ConfigError(str(path), "base", f"got {base!r}, expected a file name")
+    base_path = (path.parent / base).resolve()
+    if base_path in _seen or base_path == path.resolve():
+        raise ConfigError(str(path), "base", f"{base_path} includes itself")
+    return _merge(load_layered(base_path, (*_seen, path.resolve())), data)
+
+
 def build(cls: type[T], data: Any, file: str = "<config>", path: str = "") -> T:
     """Build dataclass ``cls`` from plain YAML data, validating every field."""
     return typing.cast(T, _convert(cls, data, file, path))

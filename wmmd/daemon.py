@@ -15,9 +15,11 @@ from __future__ import annotations
 import logging
 import math
 import queue
+import sys
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -45,8 +47,12 @@ from wmmd.plan.moves import (
     Trajectory,
 )
 from wmmd.records import CycleRecord, Event
+from wmmd.reload import ConfigDiff
 from wmmd.safety import Supervisor, Violation
 from wmmd.states import DaemonState, StateMachine
+
+if TYPE_CHECKING:
+    from wmmd.options import WmmdConfig
 
 logger = logging.getLogger(__name__)
 
@@ -249,6 +255,29 @@ class Daemon:
         if self.driver.state is LifecycleState.ACTIVE:
             self.driver.deactivate()
         self.driver.shutdown()
+
+    @property
+    def shutdown_requested(self) -> bool:
+        """True once a controlled stop and exit was asked for."""
+        return self._shutdown.is_set()
+
+    def reconfigure(self, cfg: WmmdConfig, diff: ConfigDiff) -> None:
+        """Apply a reloaded configuration's live changes; control thread, at a cycle
+        boundary. All or nothing: raises ValueError, changing nothing, when a change
+        cannot apply to the running parts."""
+        supervisor = self.supervisor
+        if diff.touches("safety"):
+            supervisor = Supervisor(self.driver.joints, cfg.safety)
+        if diff.touches("controller"):
+            retune = getattr(self.controller, "retune", None)
+            if retune is None:
+                raise ValueError(f"controller {self.controller.name} takes no new gains")
+            retune(cfg.controller)  # checks before it changes anything
+        self.supervisor = supervisor
+        self.on_violation = cfg.safety.on_violation
+        self.teleop_timeout = cfg.telemetry.commands.teleop_timeout_s
+        self.loop.collect_every = cfg.loop.gc_collect_every
+        sys.setswitchinterval(cfg.loop.switch_interval_s)
 
     def submit(self, request: Request) -> None:
         """Queue a request for the next cycle boundary after checking it can apply now.

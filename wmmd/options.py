@@ -15,9 +15,11 @@ from typing import Literal
 
 from drivers.base import BaseGeometry, DriveMode, JointSpec
 from drivers.mujoco import MujocoOptions
-from wmmd.config import ConfigError, build, digest, load_yaml
+from wmmd.config import ConfigError, build, digest, load_layered
 from wmmd.control.tracking import TrackingOptions
+from wmmd.realtime import RealtimeOptions
 from wmmd.safety import SafetyOptions
+from wmmd.statestore import StateOptions
 from wmmd.telemetry.options import TelemetryOptions
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -148,13 +150,18 @@ class WmmdConfig:
         "doc": "MuJoCo backend: drive models and perturbations of the simulated truth"})
     telemetry: TelemetryOptions = field(default_factory=TelemetryOptions, metadata={
         "doc": "Zenoh telemetry and commands"})
+    realtime: RealtimeOptions = field(default_factory=RealtimeOptions, metadata={
+        "doc": "real-time settings of the control thread (docs/service.md)"})
+    state: StateOptions = field(default_factory=StateOptions, metadata={
+        "doc": "learned state: periodic and at-stop saving, loading at start"})
     source: str = field(default="", init=False)
     digest: str = field(default="", init=False)
 
 
 def load_config(path: Path) -> WmmdConfig:
-    """Load, validate and cross-check one configuration file (raises ConfigError)."""
-    data = load_yaml(path)
+    """Load, validate and cross-check one configuration file (raises ConfigError); a
+    ``base: FILE`` key names a configuration the file overrides."""
+    data = load_layered(path)
     section = data.get("mujoco") if isinstance(data, dict) else None
     for key, owner in (("model", "robot.model"), ("period", "loop.period_s"),
                        ("gains", "controller.gains (the drives' loops realise K_P ξ)")):

@@ -33,15 +33,17 @@ RULES: tuple[tuple[str, bool], ...] = (
     ("loop", False),  # period and statistics window
     ("loop.switch_interval_s", True),  # sys.setswitchinterval at a cycle boundary
     ("loop.gc_collect_every", True),
-    ("controller", True),  # gains and thresholds of the running controller
+    ("controller", True),  # gains and thresholds (K_P, Λ and the network's shape: restart,
+    # refused by TrackingController.retune)
     ("controller.kind", False),  # another controller is another object
     ("safety", True),  # supervisor thresholds and the violation policy
     ("telemetry", False),  # the session: endpoints, mode, robot id, queue
     ("telemetry.commands.teleop_timeout_s", True),
     ("telemetry.rates", True),  # publication rates (when the telemetry service has them)
     ("autostart", True),  # only read at start-up: no effect until the next start
-    ("task", True),
-    ("tasks", True),  # task plans are rebuilt; a running task finishes as planned
+    ("laps", True),  # likewise
+    ("task", True),  # likewise
+    ("tasks", False),  # task plans are built (the open-door task planned) at start-up
     ("realtime", False),  # applied once, before the loop
     ("state", False),
     ("state.period_s", True),  # checkpoint cadence

@@ -30,9 +30,9 @@ def _directory(args: argparse.Namespace) -> Path:
         return Path(args.dir)
     options = StateOptions()
     if args.config:
-        from wmmd.service import load_service_config
+        from wmmd.options import load_config
 
-        options = load_service_config(Path(args.config)).state
+        options = load_config(Path(args.config)).state
     return state_directory(options)
 
 

@@ -200,7 +200,7 @@ class DaemonNotifier(Notifier):
                 self.ready(status_text(st.state.value, st.reason))
             return
         self.tick()
-        if not self.is_stopping and _shutdown_requested(self.daemon):
+        if not self.is_stopping and self.daemon.shutdown_requested:
             self.stopping()
 
     def event_sink(self, event: Event) -> None:
@@ -209,13 +209,6 @@ class DaemonNotifier(Notifier):
             self.status(f"{event.state.upper()}: {event.reason}")
         else:
             self.status(status_text(event.state, event.reason))
-
-
-def _shutdown_requested(daemon: Daemon) -> bool:
-    flag = getattr(daemon, "shutdown_requested", None)
-    if isinstance(flag, bool):
-        return flag
-    return daemon._shutdown.is_set()
 
 
 def attach(daemon: Daemon, env: Mapping[str, str] | None = None) -> DaemonNotifier:

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from wmmd.service import load_service_config
+from wmmd.options import load_config
 
 ROOT = Path(__file__).resolve().parents[2]
 UNITS = ROOT / "systemd"
@@ -41,7 +41,7 @@ def _staged(tmp_path: Path) -> Path:
     shutil.copy(UNITS / "wmmd.service.d" / "config.conf", drop / "config.conf")
     (drop / "paths.conf").write_text(
         "[Service]\nExecStart=\n"
-        f"ExecStart={sys.executable} -m wmmd.service --config ${{WMMD_CONFIG}}\n")
+        f"ExecStart={sys.executable} -m wmmd.cli run --config ${{WMMD_CONFIG}}\n")
     return tmp_path
 
 
@@ -62,7 +62,7 @@ def test_verify_catches_a_broken_path(tmp_path: Path) -> None:
     assert ANALYZE is not None
     staged = _staged(tmp_path)
     (staged / "wmmd.service.d" / "paths.conf").write_text(
-        "[Service]\nExecStart=\nExecStart=/nonexistent/python -m wmmd.service\n")
+        "[Service]\nExecStart=\nExecStart=/nonexistent/python -m wmmd.cli run\n")
     out = subprocess.run([ANALYZE, "verify", str(staged / "wmmd.service")],
                          capture_output=True, text=True, timeout=60, check=False)
     assert out.returncode != 0 and "not executable" in out.stderr
@@ -91,17 +91,17 @@ def test_service_settings_keep_can_and_realtime() -> None:
     for forbidden in ("RestrictRealtime", "PrivateNetwork", "CPUSchedulingPolicy"):
         assert forbidden not in u, f"{forbidden}= would break the control loop"
     # the service's realtime priority fits under the unit's limit
-    cfg = load_service_config(ROOT / "config" / "wmmd-service.yaml")
+    cfg = load_config(ROOT / "config" / "wmmd-service.yaml")
     assert cfg.realtime.priority <= int(u["LimitRTPRIO"][0])
 
 
 def test_service_configuration() -> None:
-    cfg = load_service_config(ROOT / "config" / "wmmd-service.yaml")
-    assert cfg.wmmd.autostart is False
+    cfg = load_config(ROOT / "config" / "wmmd-service.yaml")
+    assert cfg.autostart is False
     assert cfg.realtime.sched_fifo and cfg.realtime.mlockall
     assert cfg.state.enabled
-    assert cfg.wmmd.telemetry.enabled is False
-    assert all(e.startswith("tcp/127.0.0.1:") for e in cfg.wmmd.telemetry.listen)
+    assert cfg.telemetry.enabled is False
+    assert all(e.startswith("tcp/127.0.0.1:") for e in cfg.telemetry.listen)
 
 
 def test_can0_network() -> None:

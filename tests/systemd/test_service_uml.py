@@ -31,7 +31,7 @@ def _units() -> dict[str, str]:
             f"Environment=WMMD_CONFIG={ROOT}/config/wmmd-service.yaml\n"
             "Environment=WMMD_DEBUG_STALL=1\n"
             "ExecStart=\n"
-            f"ExecStart={PYTHON} -m wmmd.service --config ${{WMMD_CONFIG}}\n"),
+            f"ExecStart={PYTHON} -m wmmd.cli run --config ${{WMMD_CONFIG}}\n"),
         # the same unit and hardening with a CAN probe as its main process
         "wmmd-canprobe.service": shipped,
         "wmmd-canprobe.service.d/test-paths.conf": (

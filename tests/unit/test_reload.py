@@ -12,9 +12,10 @@ from typing import Any
 import pytest
 
 from wmmd.build import build_daemon
+from wmmd.options import load_config
 from wmmd.records import Event
 from wmmd.reload import ConfigDiff, diff, is_live
-from wmmd.service import Reloader, load_service_config, service_diff
+from wmmd.service import Reloader
 
 ROOT = Path(__file__).resolve().parents[2]
 SERVICE = ROOT / "config" / "wmmd-service.yaml"
@@ -41,23 +42,23 @@ def test_classification() -> None:
 
 
 def test_diff_of_two_files(tmp_path: Path) -> None:
-    a = load_service_config(_write(tmp_path / "a.yaml"))
-    b = load_service_config(_write(tmp_path / "b.yaml", """
+    a = load_config(_write(tmp_path / "a.yaml"))
+    b = load_config(_write(tmp_path / "b.yaml", """
 safety: {following_error_arm: 0.3}
 loop: {period_s: 0.01}
 realtime: {priority: 40}
 """))
-    d = service_diff(a, b)
+    d = diff(a, b)
     assert {c.path for c in d.changes} == {"safety.following_error_arm", "loop.period_s",
                                           "realtime.priority"}
     assert [c.path for c in d.live] == ["safety.following_error_arm"]
     assert not d.applicable
     assert d.sections() == {"safety", "loop", "realtime"}
-    assert not service_diff(a, load_service_config(_write(tmp_path / "c.yaml"))).changes
+    assert not diff(a, load_config(_write(tmp_path / "c.yaml"))).changes
 
 
 def test_diff_descends_into_joints(tmp_path: Path) -> None:
-    a = load_service_config(_write(tmp_path / "a.yaml")).wmmd
+    a = load_config(_write(tmp_path / "a.yaml"))
     joints = list(a.robot.joints)
     import dataclasses
 
@@ -69,21 +70,23 @@ def test_diff_descends_into_joints(tmp_path: Path) -> None:
 
 class Harness:
     """A lockstep daemon whose cycle hook sends SIGHUP once, then runs until the reload
-    outcome came back through the event sinks."""
+    outcome came back through the event sinks; its reconfigure is the real one, watched."""
 
     def __init__(self, path: Path) -> None:
         self.path = path
-        self.cfg = load_service_config(path)
-        self.daemon = build_daemon(self.cfg.wmmd, lockstep=True)
+        self.cfg = load_config(path)
+        self.daemon = build_daemon(self.cfg, lockstep=True)
         self.events: list[Event] = []
         self.reconfigured: list[tuple[Any, ConfigDiff, str, int]] = []
         self.daemon.event_sinks.append(self.events.append)
         self.cycle = 0
+        real = self.daemon.reconfigure
 
         def reconfigure(cfg: Any, d: ConfigDiff) -> None:
+            real(cfg, d)
             self.reconfigured.append((cfg, d, threading.current_thread().name, self.cycle))
 
-        self.daemon.reconfigure = reconfigure  # type: ignore[attr-defined]
+        self.daemon.reconfigure = reconfigure  # type: ignore[method-assign,assignment]
         self.reloader = Reloader(self.daemon, path, self.cfg)
         self.reloader.install_signal()
 
@@ -126,7 +129,18 @@ def test_sighup_valid_live_change_applies_at_a_cycle_boundary(tmp_path: Path) ->
     assert thread == threading.main_thread().name  # the control thread, in its cycle hook
     assert cycle > 10  # after the signal, at a later cycle boundary
     assert cfg.safety.following_error_arm == 0.3 and d.applicable
-    assert h.reloader.running.wmmd.safety.following_error_arm == 0.3
+    assert h.reloader.running.safety.following_error_arm == 0.3
+    assert h.daemon.supervisor.options.following_error_arm == 0.3  # the running supervisor
+
+
+@pytest.mark.usefixtures("old_handler")
+def test_sighup_live_gains_reach_the_running_controller(tmp_path: Path) -> None:
+    h = Harness(_write(tmp_path / "svc.yaml"))
+    fnn_before = h.daemon.controller.fnn  # type: ignore[attr-defined]
+    event = h.reload_with("controller: {gains: {arm_2: {kp: 60.0, lam: 33.3, d: 5.0}}}\n")
+    assert event.reason.startswith("reload: applying"), event.reason
+    assert h.daemon.controller.d[3] == 5.0  # type: ignore[attr-defined]
+    assert h.daemon.controller.fnn is fnn_before  # type: ignore[attr-defined]  # kept
 
 
 @pytest.mark.usefixtures("old_handler")
@@ -151,8 +165,13 @@ def test_sighup_restart_requiring_change_is_refused_whole(tmp_path: Path) -> Non
 
 
 @pytest.mark.usefixtures("old_handler")
-def test_sighup_without_daemon_support_is_refused(tmp_path: Path) -> None:
+def test_sighup_change_the_running_parts_cannot_take_is_refused(tmp_path: Path) -> None:
+    """K_P sets the drives' own loops: the controller refuses it, nothing changes."""
     h = Harness(_write(tmp_path / "svc.yaml"))
-    h.daemon.reconfigure = None  # type: ignore[attr-defined]  # a daemon without it
-    event = h.reload_with("safety: {following_error_arm: 0.3}\n")
-    assert "no Daemon.reconfigure" in event.reason
+    before = h.reloader.running
+    kp_before = h.daemon.controller.kp.copy()  # type: ignore[attr-defined]
+    event = h.reload_with("controller: {gains: {arm_2: {kp: 70.0, lam: 33.3}}}\n")
+    assert event.reason.startswith("reload failed, configuration unchanged: "), event.reason
+    assert "controller.gains.arm_2: kp and lam set the drive's own loop" in event.reason
+    assert h.reloader.running is before
+    assert (h.daemon.controller.kp == kp_before).all()  # type: ignore[attr-defined]

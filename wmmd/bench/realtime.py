@@ -117,14 +117,13 @@ def bench_realtime(cfg: WmmdConfig, *, cycles: int, rounds: int, variants: tuple
 
 def cmd_bench_realtime(args: argparse.Namespace) -> int:
     """Run the benchmark and print its summary (or everything as JSON)."""
-    from wmmd.service import load_service_config
+    from wmmd.options import ROOT, load_config
 
-    path = Path(args.config) if args.config else Path(__file__).resolve().parents[2] / \
-        "config" / "wmmd-service.yaml"
-    svc = load_service_config(path)
-    cpus = tuple(args.cpu) if args.cpu is not None else svc.realtime.cpu_affinity
-    rt = dataclasses.replace(svc.realtime, sched_fifo=True, mlockall=True, cpu_affinity=cpus)
-    result = bench_realtime(svc.wmmd, cycles=args.cycles, rounds=args.rounds,
+    path = Path(args.config) if args.config else ROOT / "config" / "wmmd-service.yaml"
+    cfg = load_config(path)
+    cpus = tuple(args.cpu) if args.cpu is not None else cfg.realtime.cpu_affinity
+    rt = dataclasses.replace(cfg.realtime, sched_fifo=True, mlockall=True, cpu_affinity=cpus)
+    result = bench_realtime(cfg, cycles=args.cycles, rounds=args.rounds,
                             variants=tuple(args.variants), rt=rt,
                             checkpoint_period=args.checkpoint_period, state_mb=args.state_mb)
     if args.json:

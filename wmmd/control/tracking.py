@@ -141,23 +141,48 @@ class TrackingController:
         self.name: str = kind
         self.kind = kind
         self.layout = JointLayout(joints)
-        self.options = options
         self.model = model
         self.wheel_radius, self.track = geometry
         names = self.layout.names
-        g = [options.gains[n] for n in names]
-        self.kp = np.array([x.kp for x in g])
-        self.lam = np.array([x.lam for x in g])
-        self.kd = np.array([x.kd for x in g])
-        self.d = np.array([x.d for x in g])
-        self.delta = np.array([x.delta for x in g])
-        self.fnn_limit = np.array([x.fnn_limit for x in g])
+        self._set_gains(options)
         self.wheels = (names.index("wheel_l"), names.index("wheel_r"))
         self.fallbacks = 0
         self.fnn: Fnn | None = None
         if kind in FNN_KINDS:
             self.fnn = self._make_fnn(joints, model_digest, with_q=kind != "fnn_ekf_paper")
         self._last: tuple[FloatArray, FloatArray, FloatArray] | None = None  # θ, ff, effort
+
+    def _set_gains(self, options: TrackingOptions) -> None:
+        g = [options.gains[n] for n in self.layout.names]
+        self.kp = np.array([x.kp for x in g])
+        self.lam = np.array([x.lam for x in g])
+        self.kd = np.array([x.kd for x in g])
+        self.d = np.array([x.d for x in g])
+        self.delta = np.array([x.delta for x in g])
+        self.fnn_limit = np.array([x.fnn_limit for x in g])
+        self.options = options
+
+    def retune(self, options: TrackingOptions) -> None:
+        """Take new gains and thresholds at a cycle boundary, keeping what was learned.
+
+        Raises ValueError, changing nothing, for what a running controller cannot take:
+        another kind, new K_P or Λ (they set the drives' own loops) or another network
+        shape (rule cap, GF window, premise mode)."""
+        if options.kind != self.kind:
+            raise ValueError(f"controller.kind {self.kind} → {options.kind} needs a restart")
+        for name in self.layout.names:
+            old, new = self.options.gains[name], options.gains[name]
+            if (old.kp, old.lam) != (new.kp, new.lam):
+                raise ValueError(f"controller.gains.{name}: kp and lam set the drive's own "
+                                 "loop; changing them needs a restart")
+        if self.fnn is not None:
+            shape = ("max_rules", "gf_window", "premise_mode")
+            for key in shape:
+                if getattr(self.fnn.config, key) != getattr(options.fnn, key):
+                    raise ValueError(f"controller.fnn.{key} shapes the network; changing it "
+                                     "needs a restart")
+            self.fnn.config = options.fnn
+        self._set_gains(options)
 
     # -- the network -----------------------------------------------------------------
     def _make_fnn(self, joints: Sequence[JointSpec], digest: str, with_q: bool) -> Fnn:
