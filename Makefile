@@ -6,7 +6,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 ARGS   ?=
 
-.PHONY: setup run test lint unit vcan system-deps clean
+.PHONY: setup run test lint unit vcan systemd system-deps clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -33,16 +33,24 @@ unit: setup
 vcan: setup system-deps
 	$(BIN)/python -m tests.vcan
 
-test: lint unit vcan
+# The shipped unit under a real systemd (PID 1 in User-Mode-Linux); skips loudly without UML.
+systemd: setup system-deps
+	$(BIN)/pytest -q -m systemd tests/systemd
 
-# Debian packages the tests need beyond Python: User-Mode-Linux (a kernel with vcan) and kmod.
+test: lint unit vcan systemd
+
+# Debian packages the tests need beyond Python: User-Mode-Linux (a kernel with vcan), kmod,
+# systemd (systemd-analyze, and the PID 1 of the service tests), iproute2.
+SYSTEM_PACKAGES := user-mode-linux kmod systemd iproute2
 system-deps:
-	@if command -v linux.uml >/dev/null && command -v modprobe >/dev/null; then :; \
+	@if command -v linux.uml >/dev/null && command -v modprobe >/dev/null \
+	    && command -v systemd-analyze >/dev/null && command -v ip >/dev/null; then :; \
 	elif [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
-	  echo "installing user-mode-linux kmod (apt)"; \
+	  echo "installing $(SYSTEM_PACKAGES) (apt)"; \
 	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq \
-	    --no-install-recommends user-mode-linux kmod >/dev/null; \
-	else echo "!!! user-mode-linux is not installed and cannot be installed here: vcan tests will be skipped" >&2; fi
+	    --no-install-recommends $(SYSTEM_PACKAGES) >/dev/null; \
+	else echo "!!! $(SYSTEM_PACKAGES) not installed and not installable here (not root):" \
+	  "the vcan and systemd tests will be skipped" >&2; fi
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache out
