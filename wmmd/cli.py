@@ -55,10 +55,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     from wmmd import realtime
     from wmmd.build import build_daemon
     from wmmd.service import attach_service
-    from wmmd.summary import format_summary, summarize
+    from wmmd.summary import MemoryProbe, format_summary, summarize
 
     cfg, path = _config_or_exit(args.config)
     daemon = build_daemon(cfg, lockstep=args.lockstep)
+    memory = MemoryProbe(daemon)
 
     def on_signal(signum: int, frame: FrameType | None) -> None:
         daemon.request_shutdown()
@@ -77,7 +78,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             from wmmd.daemon import StartTask
 
             daemon.submit(StartTask(cfg.task))
-            daemon.laps_left = cfg.laps - 1
+            daemon.laps_left = (args.laps or cfg.laps) - 1
         if args.view:
             from wmmd.build import open_viewer
 
@@ -96,7 +97,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             viewer.close()
         for s, handler in previous.items():
             signal.signal(s, handler)
-    summary = summarize(daemon)
+    summary = summarize(daemon, memory)
     if args.summary_json:
         Path(args.summary_json).write_text(json.dumps(summary, indent=2) + "\n")
     print(format_summary(summary))
@@ -139,6 +140,8 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--duration", type=float, help="stop after this many seconds (s)")
     run.add_argument("--lockstep", action="store_true",
                      help="advance simulated time one period per cycle, as fast as possible")
+    run.add_argument("--laps", type=int, help="autostart: run the task this many times "
+                     "(default: the configuration's laps)")
     run.add_argument("--view", action="store_true", help="open MuJoCo's viewer (needs a display)")
     run.add_argument("--summary-json", metavar="FILE", help="also write the exit summary as JSON")
     run.set_defaults(func=cmd_run)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 from typing import Any
 
 import numpy as np
@@ -10,7 +11,29 @@ import numpy as np
 from wmmd.daemon import Daemon
 
 
-def summarize(daemon: Daemon) -> dict[str, Any]:
+def rss_mb() -> float:
+    """Resident memory of this process in MB (from /proc/self/statm)."""
+    with open("/proc/self/statm", encoding="ascii") as f:
+        pages = int(f.read().split()[1])
+    return pages * os.sysconf("SC_PAGE_SIZE") / 1e6
+
+
+class MemoryProbe:
+    """A cycle hook that notes resident memory once, after the first minute of driver
+    time (start-up allocations done), so a soak can tell growth from warm-up."""
+
+    def __init__(self, daemon: Daemon, after_s: float = 60.0) -> None:
+        self.daemon = daemon
+        self.after_s = after_s
+        self.rss_mb: float | None = None
+        daemon.cycle_hooks.append(self)
+
+    def __call__(self) -> None:
+        if self.rss_mb is None and self.daemon.elapsed >= self.after_s:
+            self.rss_mb = rss_mb()
+
+
+def summarize(daemon: Daemon, memory: MemoryProbe | None = None) -> dict[str, Any]:
     """Plain data describing a finished run (SI units; timing in µs)."""
     loop = daemon.loop.stats.summary()
     rms = daemon.tracking.rms()
@@ -30,6 +53,8 @@ def summarize(daemon: Daemon) -> dict[str, Any]:
                   "rms_rad": dict(zip(names, rms.tolist(), strict=True))}
                  for task, rms in daemon.tracking.laps],
         "last_violation": str(daemon.last_violation) if daemon.last_violation else None,
+        "rss_mb": {"after_first_minute": memory.rss_mb if memory else None, "end": rss_mb()},
+        "learning": getattr(daemon.controller, "stats", dict)(),
     }
     if snap is not None:
         out["final_position_rad"] = dict(zip(names, snap.position.tolist(), strict=True))
@@ -63,6 +88,13 @@ def format_summary(s: dict[str, Any]) -> str:
         lines.append(f"  lap {i:<3}    {lap['task']}: arm RMS "
                      f"{math.degrees(lap['arm_rms_rad']):.3f}° (worst {worst} "
                      f"{math.degrees(arm[worst]):.3f}°), wheels {wheels} rad")
+    mem, learn = s["rss_mb"], s["learning"]
+    first = mem["after_first_minute"]
+    lines.append(f"  memory      {mem['end']:.1f} MB resident at exit" + (
+        f", {mem['end'] - first:+.1f} MB since the first minute" if first else ""))
+    if learn:
+        lines.append(f"  learning    {learn['rules']} rules, {learn['samples']} samples, "
+                     f"{learn['rejected']} rejected updates, {learn['fallbacks']} fallbacks")
     if s["last_violation"]:
         lines.append(f"  safety      last violation: {s['last_violation']}")
     return "\n".join(lines)
