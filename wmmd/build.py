@@ -11,8 +11,9 @@ from typing import Any
 
 import numpy as np
 
-from drivers.base import DriveMode, Driver, JointSpec
+from drivers.base import DriveMode, Driver, JointSpec, Pose2D
 from drivers.mujoco import DriveGains, MujocoDriver
+from wmmd.config import ConfigError
 from wmmd.control.tracking import ModelTerms, TrackingController, drive_gains
 from wmmd.daemon import Daemon, TaskPlan, waypoint_task
 from wmmd.loop import LockstepClock
@@ -78,12 +79,30 @@ def task_plan(name: str, task: TaskOptions, joints: Sequence[JointSpec], model: 
     return waypoint_task(name, list(task.waypoints), names, limits, task.dwell_s, wheels)
 
 
+def check_boundary_layer(cfg: WmmdConfig, model: RobotModel) -> None:
+    """Refuse a robust term the 20 ms loop cannot realise: each joint needs
+    d·T/(δ·λ) < 2, λ its own inertia (M̃'s diagonal at the configured start pose, the
+    smallest over the arm's poses being near it for the wrist, where it matters)."""
+    names = [j.name for j in cfg.robot.joints]
+    q0 = np.array([cfg.mujoco.initial_positions.get(n, 0.0) for n in names])
+    inertia = np.diag(model.reduced_dynamics(Pose2D(), q0, np.zeros(len(names))).M)
+    for name, lam in zip(names, inertia, strict=True):
+        g = cfg.controller.gains[name]
+        ratio = g.d * cfg.loop.period_s / (g.delta * lam)
+        if ratio >= 2.0:
+            raise ConfigError(cfg.source, f"controller.gains.{name}.delta",
+                              f"d·T/(δ·λ) = {ratio:.2f} ≥ 2 with d = {g.d} N·m, T = "
+                              f"{cfg.loop.period_s} s, λ = {lam:.4f} kg·m²: the robust term "
+                              f"chatters; widen δ above {g.d * cfg.loop.period_s / (2 * lam):.3g}")
+
+
 def build_daemon(cfg: WmmdConfig, *, lockstep: bool = False) -> Daemon:
     """A daemon ready to ``start()``: interpreter settings applied, parts wired."""
     sys.setswitchinterval(cfg.loop.switch_interval_s)
     driver = make_driver(cfg)
     joints = driver.joints
     model = RobotModel.from_mjcf(cfg.robot.model_path())
+    check_boundary_layer(cfg, model)
     terms = controller_model(cfg, model)
     geometry = cfg.robot.geometry()
     controller = TrackingController(joints, cfg.controller, terms,

@@ -54,11 +54,16 @@ def cmd_run(args: argparse.Namespace) -> int:
     notify, SIGHUP reload and learned state are attached; see wmmd/service.py)."""
     from wmmd import realtime
     from wmmd.build import build_daemon
+    from wmmd.config import ConfigError
     from wmmd.service import attach_service
     from wmmd.summary import MemoryProbe, format_summary, summarize
 
     cfg, path = _config_or_exit(args.config)
-    daemon = build_daemon(cfg, lockstep=args.lockstep)
+    try:
+        daemon = build_daemon(cfg, lockstep=args.lockstep)
+    except ConfigError as exc:
+        print(f"wmmd: configuration error: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
     memory = MemoryProbe(daemon)
 
     def on_signal(signum: int, frame: FrameType | None) -> None:

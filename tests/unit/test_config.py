@@ -138,3 +138,12 @@ def test_check_config_cli_exit_status(tmp_path: Path) -> None:
                            str(DEFAULT_CONFIG)], capture_output=True, text=True, check=False)
     assert good.returncode == 0, good.stderr
     assert "ok" in good.stdout
+
+
+def test_robust_term_the_loop_cannot_realise_is_refused(tmp_path: Path) -> None:
+    """d·T/(δ·λ) ≥ 2 on the wrist (λ ≈ 0.03 kg·m²) is refused when the daemon is built."""
+    from wmmd.build import build_daemon
+
+    path = write(tmp_path, _set("controller.gains.arm_6.delta", 0.01))
+    with pytest.raises(ConfigError, match=r"controller.gains.arm_6.delta: d·T/\(δ·λ\) = 1[23]"):
+        build_daemon(load_config(path), lockstep=True)
