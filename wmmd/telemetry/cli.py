@@ -1,0 +1,335 @@
+"""``wmmd echo | status | cmd | record``: tools that open their own Zenoh session.
+
+Each takes ``--config --robot --listen --connect --mode`` (and ``--tls-*`` for a mutual-TLS
+command endpoint). By default a tool is a peer that listens nowhere and connects to where
+the configured daemon listens (tcp/127.0.0.1:7447). Exit codes: 0 ok, 1 refused (an error
+reply), 2 bad usage or configuration, 3 no reply (nothing answered, or access denied).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+import zenoh
+
+from wmmd.telemetry import keys
+from wmmd.telemetry.options import TelemetryOptions
+from wmmd.telemetry.session import (
+    add_session_arguments,
+    client_options,
+    close,
+    open_session,
+    undeclare,
+)
+
+logger = logging.getLogger(__name__)
+
+EXIT_OK = 0
+EXIT_REFUSED = 1
+EXIT_USAGE = 2
+EXIT_NO_REPLY = 3
+
+POSITIONAL = {"start": ("task",), "estop": ("reason",), "base_velocity": ("v", "omega")}
+"""How bare ``wmmd cmd VERB ARG ...`` arguments map onto payload fields."""
+
+
+class UsageError(Exception):
+    """Bad command-line arguments (exit 2)."""
+
+
+def _options(args: argparse.Namespace) -> TelemetryOptions:
+    base = TelemetryOptions()
+    if args.config:
+        from wmmd.config import ConfigError
+        from wmmd.options import load_config
+
+        try:
+            base = load_config(Path(args.config)).telemetry
+        except ConfigError as exc:
+            raise UsageError(f"configuration error: {exc}") from exc
+    try:
+        return client_options(base, args)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from exc
+
+
+def _open(args: argparse.Namespace) -> tuple[zenoh.Session, TelemetryOptions]:
+    opts = _options(args)
+    try:
+        return open_session(opts), opts
+    except (zenoh.ZError, ValueError) as exc:
+        raise UsageError(f"cannot open a Zenoh session: {exc}") from exc
+
+
+def _stop_on_signals() -> threading.Event:
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: FrameType | None) -> None:
+        stop.set()
+
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, on_signal)
+    return stop
+
+
+def _key_expr(robot: str, key: str | None) -> str:
+    if key is None:
+        return keys.everything(robot)
+    return key if "/" in key or "*" in key else keys.key(robot, key)
+
+
+def _row(body: dict[str, Any]) -> str:
+    q = body.get("q") or []
+    xi = body.get("xi") or []
+    err = max((abs(x) for x in xi if x is not None), default=0.0)
+    odo = body.get("odometry") or {}
+    return (f"seq {body.get('seq', 0):>8}  t {body.get('t', 0.0):9.3f} s  "
+            f"{body.get('state', ''):<8}  |xi|max {err:8.5f} rad  "
+            f"odom ({odo.get('x', 0.0):+.3f}, {odo.get('y', 0.0):+.3f}, "
+            f"{odo.get('theta', 0.0):+.3f})  q "
+            + " ".join(f"{v:+.3f}" for v in q if v is not None))
+
+
+def run_echo(args: argparse.Namespace) -> int:
+    """Print every sample of KEY (default every key of the robot) as one JSON line."""
+    session, opts = _open(args)
+    stop = _stop_on_signals()
+    sel = _key_expr(opts.robot, args.key)
+    concrete = "*" not in sel
+    lines: list[str] = []
+    cond = threading.Condition()
+    wanted = args.count
+
+    def emit(line: str) -> None:
+        with cond:
+            lines.append(line)
+            cond.notify()
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        raw = sample.payload.to_string()
+        if args.table:
+            try:
+                emit(_row(json.loads(raw)) if str(sample.key_expr).endswith("/state")
+                     else f"{sample.key_expr}: {raw}")
+            except ValueError:
+                emit(f"{sample.key_expr}: {raw}")
+        else:
+            emit(raw if concrete else
+                 f'{{"key":{json.dumps(str(sample.key_expr))},"sample":{raw}}}')
+
+    def on_alive(sample: zenoh.Sample) -> None:
+        alive = sample.kind == zenoh.SampleKind.PUT
+        emit(json.dumps({"key": str(sample.key_expr), "alive": alive}))
+
+    if sel.endswith("/" + keys.ALIVE):
+        sub = session.liveliness().declare_subscriber(sel, on_alive, history=True)
+    else:
+        sub = session.declare_subscriber(sel, on_sample)
+    end = None if args.duration is None else time.monotonic() + args.duration
+    printed = 0
+    try:
+        while not stop.is_set() and (wanted is None or printed < wanted):
+            if end is not None and time.monotonic() >= end:
+                break
+            with cond:
+                cond.wait_for(lambda: bool(lines), timeout=0.2)
+                batch, lines[:] = lines[:], []
+            for line in batch[: None if wanted is None else wanted - printed]:
+                print(line, flush=True)
+                printed += 1
+    except BrokenPipeError:
+        pass
+    finally:
+        undeclare(sub)
+        close(session)
+    return EXIT_OK
+
+
+def _get(session: zenoh.Session, selector: str, payload: bytes | None,
+         timeout: float) -> list[tuple[bool, str]]:
+    replies: list[tuple[bool, str]] = []
+    for reply in session.get(selector, payload=payload, timeout=timeout,
+                             encoding=zenoh.Encoding.APPLICATION_JSON):
+        if reply.ok is not None:
+            replies.append((True, reply.ok.payload.to_string()))
+        elif reply.err is not None:
+            replies.append((False, reply.err.payload.to_string()))
+    return replies
+
+
+def run_status(args: argparse.Namespace) -> int:
+    """Query ``wmm/<robot>/status`` and print the reply (pretty JSON)."""
+    session, opts = _open(args)
+    try:
+        replies = _get(session, keys.key(opts.robot, keys.STATUS), None, args.timeout)
+    finally:
+        close(session)
+    if not replies:
+        print(f"wmmd status: no reply from wmm/{opts.robot}/status within "
+              f"{args.timeout} s (is the daemon running and reachable?)", file=sys.stderr)
+        return EXIT_NO_REPLY
+    for _, text in replies:
+        print(json.dumps(json.loads(text), indent=None if args.compact else 2))
+    return EXIT_OK if all(ok for ok, _ in replies) else EXIT_REFUSED
+
+
+def _value(text: str) -> Any:
+    try:
+        return json.loads(text)
+    except ValueError:
+        return text
+
+
+def command_payload(verb: str, items: Sequence[str], raw: str | None) -> bytes:
+    """The JSON payload of ``wmmd cmd VERB ITEMS`` (``k=v`` pairs or positionals)."""
+    if raw is not None:
+        if items:
+            raise UsageError("give either --json or arguments, not both")
+        return raw.encode()
+    body: dict[str, Any] = {}
+    names = POSITIONAL.get(verb, ())
+    positional = [i for i in items if "=" not in i]
+    if len(positional) > len(names):
+        raise UsageError(f"{verb} takes {len(names)} positional argument(s) "
+                         f"({', '.join(names) or 'none'}); use NAME=VALUE for the others")
+    for name, text in zip(names, positional, strict=False):
+        body[name] = text if name in ("task", "reason") else _value(text)
+    goal: dict[str, Any] = {}
+    for item in items:
+        if "=" in item:
+            k, _, v = item.partition("=")
+            (goal if verb == "move_joints" else body)[k] = _value(v)
+    if verb == "move_joints":
+        body["goal"] = goal
+    return json.dumps(body).encode() if body else b""
+
+
+def run_cmd(args: argparse.Namespace) -> int:
+    """Send one command (``--repeat`` resends it, e.g. to keep base_velocity alive)."""
+    try:
+        payload = command_payload(args.verb, args.args, args.json)
+    except UsageError as exc:
+        print(f"wmmd cmd: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    session, opts = _open(args)
+    stop = _stop_on_signals()
+    selector = keys.cmd(opts.robot, args.verb)
+    code = EXIT_OK
+    end = time.monotonic() + (args.for_s or 0.0)
+    try:
+        while True:
+            replies = _get(session, selector, payload, args.timeout)
+            if not replies:
+                print(f"wmmd cmd: no reply on {selector} within {args.timeout} s (daemon "
+                      "not reachable, command plane off, or access denied)", file=sys.stderr)
+                return EXIT_NO_REPLY
+            for ok, text in replies:
+                print(text, flush=True)
+                if not ok:
+                    code = EXIT_REFUSED
+            if code or args.repeat is None or time.monotonic() >= end or stop.is_set():
+                return code
+            stop.wait(args.repeat)
+    finally:
+        close(session)
+
+
+def run_record(args: argparse.Namespace) -> int:
+    """Record every telemetry key into an MCAP file until SIGINT or ``--duration``."""
+    from wmmd.telemetry.record import Recorder
+
+    session, opts = _open(args)
+    stop = _stop_on_signals()
+    try:
+        recorder = Recorder(session, opts.robot, Path(args.out))
+        try:
+            if args.ready_file:
+                Path(args.ready_file).write_text("ready\n")
+            counts = recorder.run(args.duration, stop)
+        finally:
+            recorder.close()
+    finally:
+        close(session)
+    print(json.dumps({"out": args.out, "messages": counts}))
+    return EXIT_OK
+
+
+def _guard(func: Any) -> Any:
+    def run(args: argparse.Namespace) -> int:
+        try:
+            return int(func(args))
+        except UsageError as exc:
+            print(f"wmmd {args.command}: {exc}", file=sys.stderr)
+            return EXIT_USAGE
+    run.__doc__ = func.__doc__
+    return run
+
+
+def add_parser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """Register ``echo``, ``status``, ``cmd`` and ``record`` on a ``wmmd`` sub-parser."""
+    echo = subparsers.add_parser("echo", help="print telemetry samples as JSON lines")
+    echo.add_argument("key", nargs="?", help="state | loop | fnn | events | alive, or a "
+                      "key expression (default: every key of the robot)")
+    echo.add_argument("--table", action="store_true", help="a compact line per state sample")
+    echo.add_argument("--count", type=int, help="stop after this many samples")
+    echo.add_argument("--duration", type=float, help="stop after this many seconds (s)")
+    add_session_arguments(echo)
+    echo.set_defaults(func=_guard(run_echo))
+
+    status = subparsers.add_parser("status", help="query the daemon's status")
+    status.add_argument("--timeout", type=float, default=2.0, help="s (default 2)")
+    status.add_argument("--compact", action="store_true", help="one JSON line")
+    add_session_arguments(status)
+    status.set_defaults(func=_guard(run_status))
+
+    cmd = subparsers.add_parser(
+        "cmd", help="send a command: start TASK | stop | estop [REASON] | reset | "
+                    "move_joints JOINT=RAD ... | base_velocity V OMEGA")
+    cmd.add_argument("verb", help=", ".join(keys.VERBS))
+    cmd.add_argument("args", nargs="*", help="positional values or NAME=VALUE")
+    cmd.add_argument("--json", help="the payload as JSON (instead of arguments)")
+    cmd.add_argument("--timeout", type=float, default=2.0, help="reply time-out (s)")
+    cmd.add_argument("--repeat", type=float, metavar="S",
+                     help="resend every S seconds (keeps base_velocity alive)")
+    cmd.add_argument("--for", dest="for_s", type=float, metavar="S",
+                     help="with --repeat: for this long (s)")
+    add_session_arguments(cmd)
+    cmd.set_defaults(func=_guard(run_cmd))
+
+    rec = subparsers.add_parser("record", help="record telemetry into an MCAP file")
+    rec.add_argument("--out", required=True, help="MCAP file to write")
+    rec.add_argument("--duration", type=float, help="stop after this many seconds (s)")
+    rec.add_argument("--ready-file", help=argparse.SUPPRESS)
+    add_session_arguments(rec)
+    rec.set_defaults(func=_guard(run_record))
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m wmmd.telemetry.cli`` until ``wmmd`` registers these subcommands."""
+    p = argparse.ArgumentParser(prog="wmmd", description=__doc__.splitlines()[0])
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    add_parser(sub)
+    from wmmd.telemetry.bench import add_parser as add_bench
+
+    bench = sub.add_parser("bench", help="benchmarks")
+    add_bench(bench.add_subparsers(dest="bench", required=True, metavar="BENCH"))
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+                        stream=sys.stderr)
+    return int(args.func(args))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
