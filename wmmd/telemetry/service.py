@@ -7,6 +7,8 @@ import logging
 from collections.abc import Callable, Mapping
 from typing import Any
 
+import zenoh
+
 from wmmd.daemon import Daemon
 from wmmd.options import WmmdConfig
 from wmmd.telemetry import keys
@@ -19,6 +21,11 @@ from wmmd.telemetry.session import open_session, undeclare
 logger = logging.getLogger(__name__)
 
 
+class TelemetryError(RuntimeError):
+    """The telemetry service cannot start (an endpoint in use or malformed, a TLS file
+    missing); the message names the endpoints."""
+
+
 class Service:
     """Everything the daemon exposes over one Zenoh session."""
 
@@ -27,7 +34,12 @@ class Service:
         self.daemon = daemon
         self.options = options
         self._closed = False
-        self.session = open_session(options)
+        try:
+            self.session = open_session(options)
+        except (zenoh.ZError, ValueError) as exc:
+            raise TelemetryError(
+                f"cannot open the Zenoh session ({options.mode}, listen "
+                f"{list(options.listen)}, connect {list(options.connect)}): {exc}") from exc
         try:
             stats = getattr(daemon.controller, "stats", None)
             fnn: Callable[[], Mapping[str, Any]] | None = stats if callable(stats) else None

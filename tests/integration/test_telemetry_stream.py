@@ -1,0 +1,164 @@
+"""Telemetry from a daemon subprocess to subscribers in other processes, on loopback."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import subprocess
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+
+from wmmd.telemetry import keys
+from wmmd.telemetry.harness import (
+    ROOT,
+    Collector,
+    DaemonProcess,
+    close_all,
+    derive_config,
+    free_port,
+    query,
+)
+from wmmd.telemetry.harness import client as open_client
+from wmmd.telemetry.schema import SCHEMA_VERSION, SCHEMAS
+
+ROBOT = "streamtest"
+
+
+def run(module: str, *args: str) -> subprocess.CompletedProcess[str]:
+    """``python -m module args`` from the repository root, output captured."""
+    return subprocess.run([sys.executable, "-m", module, *args], cwd=ROOT, check=False,
+                          capture_output=True, text=True, timeout=60)
+
+
+@pytest.fixture(scope="module")
+def daemon(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[DaemonProcess, str]]:
+    tmp = tmp_path_factory.mktemp("stream")
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    cfg = derive_config(tmp / "wmmd.yaml", listen=[endpoint], robot=ROBOT)
+    proc = DaemonProcess(cfg, tmp, "--duration", "120")
+    session = open_client([endpoint])
+    try:
+        proc.wait_ready(session, ROBOT)
+        yield proc, endpoint
+    finally:
+        close_all(session)
+        assert proc.stop() == 0, proc.log.read_text()[-2000:]
+
+
+def test_state_fields_schema_and_sequence(daemon: tuple[DaemonProcess, str]) -> None:
+    _, endpoint = daemon
+    session = open_client([endpoint])
+    sink = Collector(session, keys.everything(ROBOT))
+    try:
+        assert sink.wait(lambda s: sum(x.key.endswith("/state") for x in s) >= 150
+                         and any(x.key.endswith("/loop") for x in s)
+                         and any(x.key.endswith("/fnn") for x in s), timeout=20)
+        alive = list(session.liveliness().get(keys.key(ROBOT, keys.ALIVE), timeout=2))
+    finally:
+        close_all(sink, session)
+    states = sink.of("state")
+    first = states[0].body
+    n = len(first["joints"])
+    assert first["joints"][:2] == ["wheel_l", "wheel_r"] and n == 8
+    for s in states:
+        b = s.body
+        assert s.encoding.startswith("application/json")
+        assert b["schema"] == SCHEMA_VERSION
+        assert set(SCHEMAS["state"]["required"]) <= set(b)
+        for name in ("q", "v", "effort", "q_ref", "v_ref", "xi", "xi_dot", "setpoint",
+                     "effort_offset"):
+            assert len(b[name]) == n, name
+        assert all(len(v) == n for v in b["terms"].values())
+        assert {"x", "y", "theta"} <= set(b["odometry"])
+        assert b["true_pose"] is not None  # simulation: the true pose is published
+        assert all(math.isclose(b["xi"][i], b["q_ref"][i] - b["q"][i], abs_tol=1e-12)
+                   for i in range(n))
+    seqs = [s.body["seq"] for s in states]
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs))), "sequence gap"
+    ts = [s.body["t"] for s in states]
+    assert all(math.isclose(b - a, 0.02, abs_tol=1e-6) for a, b in itertools.pairwise(ts))
+    loop = sink.of("loop")[-1].body
+    assert loop["schema"] == SCHEMA_VERSION and loop["cycles"] > 0
+    assert {"p50", "p99", "max"} <= set(loop["lateness_us"])
+    assert loop["telemetry"]["dropped"] == 0
+    fnn = sink.of("fnn")[-1].body
+    assert fnn["rules"] >= 0 and "trace_p_weight" in fnn
+    assert [str(r.ok.key_expr) for r in alive if r.ok] == [keys.key(ROBOT, keys.ALIVE)]
+
+
+def test_status_reply(daemon: tuple[DaemonProcess, str]) -> None:
+    _, endpoint = daemon
+    out = run("wmmd.telemetry.cli", "status", "--compact", "--robot", ROBOT,
+              "--connect", endpoint)
+    assert out.returncode == 0, out.stderr
+    status = json.loads(out.stdout)
+    assert status["state"] == "hold" and status["robot"] == ROBOT
+    assert status["commands_enabled"] is True and len(status["config_digest"]) == 16
+    assert status["loop"]["cycles"] > 0 and "demo" in status["tasks"]
+
+
+def test_recording_matches_sequence(daemon: tuple[DaemonProcess, str], tmp_path: Path) -> None:
+    _, endpoint = daemon
+    out = tmp_path / "rec.mcap"
+    done = run("wmmd.telemetry.cli", "record", "--out", str(out), "--duration", "3",
+               "--robot", ROBOT, "--connect", endpoint)
+    assert done.returncode == 0, done.stderr
+    with out.open("rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None
+        channels = {c.topic: c for c in summary.channels.values()}
+        assert keys.key(ROBOT, keys.STATE) in channels
+        for ch in channels.values():
+            assert ch.message_encoding == "json"
+            sch = summary.schemas[ch.schema_id]
+            assert sch.encoding == "jsonschema" and json.loads(sch.data)["type"] == "object"
+        state_id = channels[keys.key(ROBOT, keys.STATE)].id
+        seqs = []
+        for _, channel, message in reader.iter_messages():
+            body = json.loads(message.data)
+            assert body["schema"] == SCHEMA_VERSION
+            if channel.id == state_id:
+                seqs.append(body["seq"])
+                assert message.sequence == body["seq"]
+    assert len(seqs) >= 100
+    assert len(seqs) == max(seqs) - min(seqs) + 1 == len(set(seqs))
+    assert summary.statistics is not None
+    assert summary.statistics.channel_message_counts[state_id] == len(seqs)
+
+
+def test_two_robots_through_a_router(tmp_path: Path) -> None:
+    ends = {r: f"tcp/127.0.0.1:{free_port()}" for r in ("a", "b")}
+    procs = {r: DaemonProcess(derive_config(tmp_path / f"{r}.yaml", listen=[e], robot=r),
+                              tmp_path, "--duration", "60", name=r) for r, e in ends.items()}
+    router = own = None
+    try:
+        router = open_client(list(ends.values()), mode="router")
+        for r, p in procs.items():
+            p.wait_ready(router, r)
+        own = open_client([ends["a"]])
+        everyone = Collector(router, "wmm/*/state")
+        only_a = Collector(own, keys.key("a", keys.STATE))
+        assert everyone.wait(lambda s: {x.body["seq"] > 0 and x.key for x in s} >= {
+            "wmm/a/state", "wmm/b/state"}, timeout=15)
+        assert only_a.wait(lambda s: len(s) >= 10, timeout=10)
+        assert {x.key for x in only_a.samples} == {"wmm/a/state"}
+        st = query(router, "wmm/*/status")
+        assert sorted(b["robot"] for ok, b in st if ok) == ["a", "b"]
+        close_all(everyone, only_a)
+    finally:
+        close_all(own, router)
+        for p in procs.values():
+            assert p.stop() == 0
+
+
+def test_bad_endpoint_fails_cleanly(tmp_path: Path) -> None:
+    cfg = derive_config(tmp_path / "bad.yaml", listen=["tcp/127.0.0.1:not-a-port"])
+    out = run("wmmd.cli", "run", "--config", str(cfg), "--lockstep", "--duration", "0.1")
+    assert out.returncode != 0
+    assert "cannot open the Zenoh session" in out.stderr and "not-a-port" in out.stderr
