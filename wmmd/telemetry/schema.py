@@ -27,6 +27,11 @@ def _pose(p: Any) -> dict[str, float] | None:
     return None if p is None else {"x": p.x, "y": p.y, "theta": p.theta}
 
 
+def _base_ref(b: Any) -> dict[str, float] | None:
+    return None if b is None else {"x": b.x, "y": b.y, "theta": b.theta, "v": b.v,
+                                   "omega": b.omega}
+
+
 def state_payload(rec: CycleRecord, joints: Sequence[str], wall: float) -> dict[str, Any]:
     """The ``wmm/<robot>/state`` object of one cycle record.
 
@@ -51,6 +56,7 @@ def state_payload(rec: CycleRecord, joints: Sequence[str], wall: float) -> dict[
         "terms": {name: value.tolist() for name, value in rec.terms.items()},
         "odometry": _pose(rec.odometry),
         "true_pose": _pose(rec.true_pose),
+        "base_ref": _base_ref(rec.base_ref),
     }
 
 
@@ -130,6 +136,9 @@ SCHEMAS: dict[str, dict[str, Any]] = {
                       "description": "loop-side torque terms by name (gravity, feedback, "
                                      "fnn, robust, ...), N·m"},
             "odometry": _POSE, "true_pose": _POSE,
+            "base_ref": {"type": ["object", "null"], "description": "the platform's "
+                         "reference pose (x, y m; theta rad) and twist (v m/s, omega "
+                         "rad/s), where the trajectory plans one"},
         },
     },
     "loop": {
