@@ -119,7 +119,7 @@ class TaskPlan:
 @dataclass
 class TrackingStats:
     """Sum of squared reference − measured position per joint while RUNNING, over the
-    whole run and per lap (one run of a task to its end)."""
+    whole run and per lap (one run of a task to its end, without its approach move)."""
 
     n_joints: int
     sq: FloatArray = field(init=False)
@@ -134,14 +134,16 @@ class TrackingStats:
         self.peak = np.zeros(self.n_joints)
         self.lap_sq = np.zeros(self.n_joints)
 
-    def add(self, err: FloatArray) -> None:
-        """Add one cycle's position error (rad)."""
+    def add(self, err: FloatArray, lap: bool = True) -> None:
+        """Add one cycle's position error (rad); ``lap``: it counts for the lap too (the
+        task proper, not the arm's approach move to the task's start)."""
         sq = err * err
         self.sq += sq
-        self.lap_sq += sq
         np.maximum(self.peak, np.abs(err), out=self.peak)
         self.samples += 1
-        self.lap_samples += 1
+        if lap:
+            self.lap_sq += sq
+            self.lap_samples += 1
 
     def rms(self) -> FloatArray:
         """RMS error per joint (rad); zeros when nothing was tracked."""
@@ -338,7 +340,8 @@ class Daemon:
                 return
         self._ref = self._reference(snap.t)
         if self.state is S.RUNNING:
-            self.tracking.add(self._ref.q - snap.position)
+            proper = snap.t - self._traj_t0 >= getattr(self._traj, "task_start", 0.0)
+            self.tracking.add(self._ref.q - snap.position, lap=proper)
         if (v := self.supervisor.check_following(snap.position, self._ref.q)) is not None:
             self._violated(v, snap)
             if self.state not in (S.HOLD, S.RUNNING, S.STOPPING):

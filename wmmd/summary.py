@@ -81,7 +81,11 @@ def format_summary(s: dict[str, Any]) -> str:
         peak = s["tracking_max_rad"][name]
         lines.append(f"    {name:<8} rms {rms:.5f} rad ({math.degrees(rms):.3f}°)  "
                      f"max {peak:.5f} rad")
-    for i, lap in enumerate(s["laps"], 1):
+    laps = list(enumerate(s["laps"], 1))
+    if len(laps) > 8:  # a soak: the first and the last laps tell the story
+        lines.append(f"  laps        {len(laps)}; the first three and the last three:")
+        laps = laps[:3] + laps[-3:]
+    for i, lap in laps:
         arm = {n: v for n, v in lap["rms_rad"].items() if n.startswith("arm_")}
         worst = max(arm, key=arm.__getitem__)
         wheels = " / ".join(f"{v:.4f}" for n, v in lap["rms_rad"].items() if n.startswith("wheel"))
