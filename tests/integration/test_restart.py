@@ -6,11 +6,12 @@ import json
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def run(config: Path, laps: int, duration: float, summary: Path) -> tuple[dict, str]:
+def run(config: Path, laps: int, duration: float, summary: Path) -> tuple[dict[str, Any], str]:
     out = subprocess.run(
         [sys.executable, "-m", "wmmd.cli", "run", "--config", str(config), "--lockstep",
          "--laps", str(laps), "--duration", str(duration), "--summary-json", str(summary)],
