@@ -46,7 +46,9 @@ class Service:
             self.publisher = Publisher(
                 self.session, options.robot, daemon.layout.names,
                 queue_size=options.queue_size, stats_period_s=options.stats_period_s,
-                loop_stats=daemon.loop.stats.summary, fnn_stats=fnn,
+                # a lambda, not the bound method: it follows a replaced LoopStats
+                loop_stats=lambda: daemon.loop.stats.summary(),  # noqa: PLW0108
+                fnn_stats=fnn,
                 clock_t=lambda: daemon.elapsed)
             digest = {"config": config_source, "config_digest": config_digest,
                       "commands_enabled": options.commands.enabled}
