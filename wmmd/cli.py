@@ -42,7 +42,13 @@ def _config_or_exit(path: str | None) -> tuple[WmmdConfig, Path]:
 
 
 def cmd_check_config(args: argparse.Namespace) -> int:
-    """Validate a configuration file without running anything."""
+    """Validate a configuration file without running anything (or print the reference)."""
+    if args.reference:
+        from wmmd.config import reference_markdown
+        from wmmd.options import NOT_IN_FILE
+
+        print(reference_markdown(WmmdConfig, NOT_IN_FILE), end="")
+        return 0
     cfg, path = _config_or_exit(args.path)
     print(f"{path}: ok (backend {cfg.backend}, {len(cfg.robot.joints)} joints, "
           f"period {cfg.loop.period_s * 1e3:g} ms, tasks: {', '.join(sorted(cfg.tasks))})")
@@ -153,6 +159,8 @@ def _parser() -> argparse.ArgumentParser:
 
     chk = sub.add_parser("check-config", help="validate a configuration file")
     chk.add_argument("path", nargs="?", help=f"configuration file (default {DEFAULT_CONFIG})")
+    chk.add_argument("--reference", action="store_true",
+                     help="print the reference of every key (Markdown) instead")
     chk.set_defaults(func=cmd_check_config)
 
     snap = sub.add_parser("snapshot", help="render the simulated robot to a PNG")

@@ -14,10 +14,14 @@ out-of-range values. Nothing is half-built: a configuration either loads whole o
 
 from __future__ import annotations
 
+import ast
 import dataclasses
 import enum
 import hashlib
+import inspect
+import itertools
 import math
+import textwrap
 import types
 import typing
 from collections.abc import Mapping
@@ -243,26 +247,70 @@ def _check_range(f: dataclasses.Field[Any], value: Any, file: str, path: str) ->
             raise ConfigError(file, where, f"got {v!r}, expected <= {hi}{unit}")
 
 
-def _doc(f: dataclasses.Field[Any]) -> str:
-    return str(f.metadata.get("doc", f.name))
+def _doc(f: dataclasses.Field[Any], cls: type[Any] | None = None) -> str:
+    if "doc" in f.metadata:
+        return str(f.metadata["doc"])
+    return _attribute_docs(cls).get(f.name, f.name) if cls is not None else f.name
+
+
+def _item_dataclass(tp: Any) -> type[Any] | None:
+    """The dataclass of the items of a ``tuple[D, ...]`` or ``dict[str, D]``, else None."""
+    args = get_args(tp)
+    item = args[0] if get_origin(tp) is tuple else args[1] if get_origin(tp) is dict else None
+    return item if dataclasses.is_dataclass(item) and isinstance(item, type) else None
+
+
+def reference_markdown(cls: type[Any], skip: frozenset[str] = frozenset()) -> str:
+    """The reference of ``cls`` as a Markdown table."""
+    lines = ["| key | type | default | meaning |", "|---|---|---|---|"]
+    for key, tp, default, doc in reference(cls, skip=skip):
+        cells = [f"`{key}`", tp, f"`{default}`" if default else "", doc]
+        lines.append("| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _attribute_docs(cls: type[Any]) -> dict[str, str]:
+    """The string literal under each annotated field of ``cls``'s source (the attribute
+    docstrings of a layer that documents its fields that way)."""
+    try:
+        tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+    except (OSError, TypeError):
+        return {}
+    body = tree.body[0].body if tree.body and isinstance(tree.body[0], ast.ClassDef) else []
+    docs: dict[str, str] = {}
+    for node, nxt in itertools.pairwise(body):
+        if (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name)
+                and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant)
+                and isinstance(nxt.value.value, str)):
+            docs[node.target.id] = " ".join(nxt.value.value.split())
+    return docs
 
 
 def _join(path: str, key: str) -> str:
     return f"{path}.{key}" if path else key
 
 
-def reference(cls: type[Any], prefix: str = "") -> list[tuple[str, str, str, str]]:
-    """Rows (key path, type, default, doc) documenting every option under ``cls``."""
+def reference(cls: type[Any], prefix: str = "",
+              skip: frozenset[str] = frozenset()) -> list[tuple[str, str, str, str]]:
+    """Rows (key path, type, default, doc) documenting every option under ``cls``, but
+    the key paths in ``skip``."""
     rows: list[tuple[str, str, str, str]] = []
     hints = get_type_hints(cls)
     for f in dataclasses.fields(cls):
-        if not f.init:
-            continue
         key = _join(prefix, f.name)
+        if not f.init or key in skip:
+            continue
         tp = hints[f.name]
         if dataclasses.is_dataclass(tp) and isinstance(tp, type):
-            rows.append((key, "mapping", "", _doc(f)))
-            rows.extend(reference(tp, key))
+            rows.append((key, "mapping", "", _doc(f, cls)))
+            rows.extend(reference(tp, key, skip))
+            continue
+        item = _item_dataclass(tp)
+        if item is not None:
+            kind, sub = ("list", f"{key}[]") if get_origin(tp) is tuple else (
+                "mapping", f"{key}.<name>")
+            rows.append((key, f"a {kind} of mappings", "", _doc(f, cls)))
+            rows.extend(reference(item, sub, skip))
             continue
         if f.default is not dataclasses.MISSING:
             default = repr(f.default.value if isinstance(f.default, enum.Enum) else f.default)
@@ -271,5 +319,5 @@ def reference(cls: type[Any], prefix: str = "") -> list[tuple[str, str, str, str
         else:
             default = "required"
         unit = f" [{f.metadata['unit']}]" if "unit" in f.metadata else ""
-        rows.append((key, _describe(tp), default, _doc(f) + unit))
+        rows.append((key, _describe(tp), default, _doc(f, cls) + unit))
     return rows

@@ -158,13 +158,19 @@ class WmmdConfig:
     digest: str = field(default="", init=False)
 
 
+NOT_IN_FILE = frozenset({"mujoco.model", "mujoco.period", "mujoco.gains"})
+"""Driver options the configuration sets elsewhere (robot.model, loop.period_s,
+controller.gains): refused in the file, left out of the reference."""
+
+
 def load_config(path: Path) -> WmmdConfig:
     """Load, validate and cross-check one configuration file (raises ConfigError); a
     ``base: FILE`` key names a configuration the file overrides."""
     data = load_layered(path)
     section = data.get("mujoco") if isinstance(data, dict) else None
-    for key, owner in (("model", "robot.model"), ("period", "loop.period_s"),
-                       ("gains", "controller.gains (the drives' loops realise K_P ξ)")):
+    owners = {"model": "robot.model", "period": "loop.period_s",
+              "gains": "controller.gains (the drives' loops realise K_P ξ)"}
+    for key, owner in owners.items():
         if isinstance(section, dict) and key in section:
             raise ConfigError(str(path), f"mujoco.{key}", f"set by {owner}; remove it here")
     cfg = build(WmmdConfig, data, str(path))
