@@ -20,6 +20,6 @@ state:                   # the learned FNN-EKF state (saved by a helper thread, 
   period_s: 300.0        # checkpoint every 5 min, and at every stop
 
 telemetry:
-  enabled: false         # on (loopback only) once the telemetry service (issue 6) exists
+  enabled: true          # loopback only (docs/telemetry.md); commands: see wmmd-commands.yaml
   listen: ["tcp/127.0.0.1:7447"]
   multicast_scouting: false

@@ -93,3 +93,13 @@ mujoco:
       arm_1: {amplitude: 3.0, omega: 0.3}
       arm_2: {amplitude: 8.0, omega: 0.5}
       arm_3: {amplitude: 4.0, omega: 0.7}
+
+telemetry:
+  # Zenoh telemetry on loopback (keys wmm/rcamc1/...: docs/telemetry.md); commands are off
+  # here (config/wmmd-commands.yaml turns them on). Where a Zenoh router already holds
+  # 7447, join it instead: mode: client, listen: [], connect: [tcp/127.0.0.1:7447].
+  enabled: true
+  robot: rcamc1
+  mode: peer
+  listen: [tcp/127.0.0.1:7447]
+  multicast_scouting: false

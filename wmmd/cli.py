@@ -61,10 +61,13 @@ def cmd_run(args: argparse.Namespace) -> int:
     from wmmd import realtime
     from wmmd.build import build_daemon
     from wmmd.config import ConfigError
+    from wmmd.options import replace_config
     from wmmd.service import attach_service
     from wmmd.summary import MemoryProbe, format_summary, summarize
+    from wmmd.telemetry.session import daemon_options
 
     cfg, path = _config_or_exit(args.config)
+    cfg = replace_config(cfg, telemetry=daemon_options(cfg.telemetry, args))
     try:
         daemon = build_daemon(cfg, lockstep=args.lockstep)
     except ConfigError as exc:
@@ -81,9 +84,16 @@ def cmd_run(args: argparse.Namespace) -> int:
     service = attach_service(daemon, cfg, path)
     try:
         if cfg.telemetry.enabled:
+            from wmmd.telemetry.service import TelemetryError
             from wmmd.telemetry.service import start as start_telemetry
 
-            telemetry = start_telemetry(daemon, cfg)
+            try:
+                telemetry = start_telemetry(daemon, cfg)
+            except TelemetryError as exc:
+                print(f"wmmd: {exc}\nwmmd: if another wmmd or a Zenoh router holds the port, "
+                      "join it as a client (telemetry.mode: client, listen: [], connect: "
+                      "[its endpoint]) or listen elsewhere (--listen)", file=sys.stderr)
+                return EXIT_CONFIG
         daemon.start()
         if cfg.autostart:
             from wmmd.daemon import StartTask
@@ -155,6 +165,9 @@ def _parser() -> argparse.ArgumentParser:
                      "(default: the configuration's laps)")
     run.add_argument("--view", action="store_true", help="open MuJoCo's viewer (needs a display)")
     run.add_argument("--summary-json", metavar="FILE", help="also write the exit summary as JSON")
+    from wmmd.telemetry.session import add_daemon_arguments
+
+    add_daemon_arguments(run)
     run.set_defaults(func=cmd_run)
 
     chk = sub.add_parser("check-config", help="validate a configuration file")
@@ -196,9 +209,13 @@ def _add_optional(sub: argparse._SubParsersAction[argparse.ArgumentParser],
     from wmmd.bench import fnn as bench_fnn
     from wmmd.bench import realtime as bench_realtime
     from wmmd.bench import tracking as bench_tracking
+    from wmmd.telemetry import bench as bench_telemetry
+    from wmmd.telemetry import cli as telemetry_cli
 
     paper.add_parser(sub)
     statecli.add_parser(sub)
+    telemetry_cli.add_parser(sub)
+    bench_telemetry.add_parser(bsub)
     bench_fnn.add_parser(bsub)
     bench_realtime.add_parser(bsub)
     bench_tracking.add_parser(bsub)

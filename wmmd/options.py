@@ -8,6 +8,7 @@ the key path of the offending value.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -156,6 +157,14 @@ class WmmdConfig:
         "doc": "learned state: periodic and at-stop saving, loading at start"})
     source: str = field(default="", init=False)
     digest: str = field(default="", init=False)
+
+
+def replace_config(cfg: WmmdConfig, **changes: object) -> WmmdConfig:
+    """``cfg`` with some sections replaced, keeping where it came from (source, digest)."""
+    new = dataclasses.replace(cfg, **changes)  # type: ignore[arg-type]
+    object.__setattr__(new, "source", cfg.source)
+    object.__setattr__(new, "digest", cfg.digest)
+    return new
 
 
 NOT_IN_FILE = frozenset({"mujoco.model", "mujoco.period", "mujoco.gains"})

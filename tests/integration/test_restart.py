@@ -24,7 +24,8 @@ def test_first_lap_after_restart_within_1_2_of_the_last_before(tmp_path: Path) -
     state = tmp_path / "state"
     config = tmp_path / "wmmd.yaml"
     config.write_text(f"base: {ROOT / 'config' / 'wmmd.yaml'}\n"
-                      f"state: {{enabled: true, directory: {state}, period_s: 0}}\n")
+                      f"state: {{enabled: true, directory: {state}, period_s: 0}}\n"
+                      "telemetry: {enabled: false}\n")
     before, _ = run(config, laps=3, duration=70, summary=tmp_path / "a.json")
     assert [lap["task"] for lap in before["laps"]] == ["open_door"] * 3
     assert (state / "fnn.state").is_file()

@@ -15,7 +15,7 @@ from typing import Any
 
 from wmmd.build import build_daemon
 from wmmd.daemon import StartTask
-from wmmd.options import WmmdConfig
+from wmmd.options import WmmdConfig, replace_config
 from wmmd.states import DaemonState
 
 
@@ -37,7 +37,7 @@ def bench_loop(cfg: WmmdConfig, *, period: float | None, cycles: int,
         loop_opts = dataclasses.replace(loop_opts, period_s=period)
     if switch_interval is not None:
         loop_opts = dataclasses.replace(loop_opts, switch_interval_s=switch_interval)
-    cfg = dataclasses.replace(cfg, loop=loop_opts)
+    cfg = replace_config(cfg, loop=loop_opts)
     daemon = build_daemon(cfg, lockstep=False)
     daemon.loop.manage_gc = manage_gc
     stop = threading.Event()

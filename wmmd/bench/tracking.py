@@ -24,7 +24,7 @@ from drivers.base import FloatArray, Pose2D
 from wmmd.build import build_daemon
 from wmmd.daemon import Daemon, StartTask
 from wmmd.model import RobotModel
-from wmmd.options import DEFAULT_CONFIG, WmmdConfig, load_config
+from wmmd.options import DEFAULT_CONFIG, WmmdConfig, load_config, replace_config
 from wmmd.records import CycleRecord
 from wmmd.states import DaemonState
 
@@ -125,7 +125,7 @@ def bench_controller(cfg: WmmdConfig, kind: str, laps: int, task: str,
                      on_lap: Any = None) -> dict[str, Any]:
     """All laps of one controller: per-lap metrics, final rule count, update timing."""
     controller = dataclasses.replace(cfg.controller, kind=kind)  # type: ignore[arg-type]
-    cfg = dataclasses.replace(cfg, controller=controller)
+    cfg = replace_config(cfg, controller=controller)
     daemon = build_daemon(cfg, lockstep=True)
     model = RobotModel.from_mjcf(cfg.robot.model_path())
     arm = slice(2, 8)
