@@ -142,7 +142,7 @@ def cmd_bench_loop(args: argparse.Namespace) -> int:
     cfg, _ = _config_or_exit(args.config)
     result = bench_loop(cfg, period=args.period, cycles=args.cycles,
                         switch_interval=args.switch_interval, busy_thread=args.busy_thread,
-                        manage_gc=not args.interpreter_gc)
+                        manage_gc=not args.interpreter_gc, controller=args.controller)
     if args.json:
         print(json.dumps(result))
     else:
@@ -194,6 +194,9 @@ def _parser() -> argparse.ArgumentParser:
                       help="sys.setswitchinterval (s); default from config")
     loop.add_argument("--busy-thread", action="store_true",
                       help="run a busy Python thread beside the loop")
+    loop.add_argument("--controller", choices=["pd", "pd_gravity", "fnn_ekf", "fnn_ekf_paper",
+                                               "fnn_ekf_ff", "computed_torque"],
+                      help="controller kind (default: the configuration's)")
     loop.add_argument("--interpreter-gc", action="store_true",
                       help="leave garbage collection to the interpreter (the baseline)")
     loop.add_argument("--json", action="store_true")

@@ -30,8 +30,11 @@ def _spin(stop: threading.Event) -> None:
 
 def bench_loop(cfg: WmmdConfig, *, period: float | None, cycles: int,
                switch_interval: float | None, busy_thread: bool,
-               manage_gc: bool = True) -> dict[str, Any]:
+               manage_gc: bool = True, controller: str | None = None) -> dict[str, Any]:
     """Run ``cycles`` real-time cycles; return the timing summary as plain data."""
+    if controller is not None:
+        kind = dataclasses.replace(cfg.controller, kind=controller)  # type: ignore[arg-type]
+        cfg = replace_config(cfg, controller=kind)
     loop_opts = cfg.loop
     if period is not None:
         loop_opts = dataclasses.replace(loop_opts, period_s=period)
@@ -59,6 +62,7 @@ def bench_loop(cfg: WmmdConfig, *, period: float | None, cycles: int,
     s = stats.summary()
     return {
         "period_s": cfg.loop.period_s,
+        "controller": cfg.controller.kind,
         "cycles": s["cycles"],
         "overruns": s["overruns"],
         "missed_cycles": s["missed_cycles"],
