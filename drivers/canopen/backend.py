@@ -256,7 +256,7 @@ class SocketCanDriver(Driver):
         self._quick_stop_now()
 
     def _reset_fault(self) -> None:
-        lost = self._hb.lost()
+        lost = self._lost()
         if lost:
             raise DriverError("cannot reset: heartbeat still lost from " + ", ".join(
                 f"node {n} ({self._node(n).name}, {age * 1e3:.0f} ms)" for n, age in lost))
@@ -393,7 +393,7 @@ class SocketCanDriver(Driver):
 
     def _supervise_cycle(self) -> None:
         now = self._now()
-        for node_id, age in self._hb.lost():
+        for node_id, age in self._lost():
             self._detected(self._heartbeat_event(node_id, age))
             return
         for node in self.nodes:
@@ -416,6 +416,10 @@ class SocketCanDriver(Driver):
                                           f"(0x6041 statusword 0x{node.feedback.statusword:04X})",
                                           node.feedback.statusword, now))
                 return
+
+    def _lost(self) -> list[tuple[int, float]]:
+        net = self._net
+        return self._hb.lost(latest=net.monitor.latest if net is not None else None)
 
     def _heartbeat_event(self, node_id: int, age: float) -> FaultEvent:
         return FaultEvent(self._node(node_id).name, f"node {node_id}: heartbeat lost (none "
@@ -501,7 +505,7 @@ class SocketCanDriver(Driver):
         while not self._clock_stop.is_set():
             now = time.monotonic()
             if self._supervise:  # heartbeat loss at 5 ms granularity, not per cycle
-                for node_id, age in self._hb.lost(now):
+                for node_id, age in self._lost():
                     self._detected(self._heartbeat_event(node_id, age))
                     break
             background_last = self._last_sync > self._last_foreground + 0.1 * p
@@ -514,7 +518,7 @@ class SocketCanDriver(Driver):
                 except Exception:
                     logger.exception("background cycle failed")
                 continue
-            self._clock_stop.wait(min(due - now, 0.25 * p))
+            self._clock_stop.wait(max(0.0, min(due - now, 0.25 * p)))
 
     def _wait_cycles(self, n: int) -> None:
         """Let ``n`` cycles pass (run by the background clock)."""

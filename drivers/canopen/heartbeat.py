@@ -1,8 +1,12 @@
 """Heartbeat: a consumer that flags lost nodes, and the master's own producer.
 
 The canopen library's NMT master records heartbeats but never flags a timeout; this consumer
-keeps the monotonic arrival time and NMT state of every node's heartbeat (the callback only
-stores them) and :meth:`HeartbeatConsumer.lost` is checked once per cycle.
+keeps the kernel receive time and NMT state of every node's heartbeat (the callback only
+stores them). :meth:`HeartbeatConsumer.lost` measures each node's silence against the newest
+frame the receiving thread has processed (``latest``), not against the wall clock: when
+that thread is late (a loaded machine), heartbeats still queued in the socket are not
+mistaken for lost ones. Only when nothing at all arrived for longer than the timeout is the
+wall clock used (a silent bus loses every node).
 """
 
 from __future__ import annotations
@@ -41,7 +45,7 @@ class HeartbeatConsumer:
         self.timeout = timeout
         self.nodes = {n: NodeHeartbeat() for n in node_ids}
         self.malformed = 0
-        self._since = time.monotonic()
+        self._since = time.time()
         self._lock = threading.Lock()
 
     def on_frame(self, can_id: int, data: bytearray, timestamp: float) -> None:
@@ -52,9 +56,8 @@ class HeartbeatConsumer:
         if len(data) != 1:
             self.malformed += 1
             return
-        now = time.monotonic()
         with self._lock:
-            node.last = now
+            node.last = timestamp
             node.state = data[0] & 0x7F
             node.count += 1
             if node.state == NMT_BOOTUP:
@@ -64,16 +67,22 @@ class HeartbeatConsumer:
         """Start supervising now: a node never heard from counts as lost after the timeout
         from this moment."""
         with self._lock:
-            self._since = time.monotonic()
+            self._since = time.time()
 
-    def lost(self, now: float | None = None) -> list[tuple[int, float]]:
-        """Nodes whose last heartbeat is older than the timeout, with its age in s."""
-        now = time.monotonic() if now is None else now
+    def lost(self, now: float | None = None,
+             latest: float | None = None) -> list[tuple[int, float]]:
+        """Nodes silent for longer than the timeout, with the silence in s.
+
+        ``now`` is the wall-clock time (s, default ``time.time()``), ``latest`` the kernel
+        receive time of the newest frame processed (see the module docstring).
+        """
+        now = time.time() if now is None else now
+        ref = now if latest is None or now - latest > self.timeout else max(latest, 0.0)
         out = []
         with self._lock:
             for node_id, hb in self.nodes.items():
-                last = hb.last if hb.last is not None else self._since
-                age = now - max(last, self._since) if hb.last is None else now - last
+                last = self._since if hb.last is None else max(hb.last, self._since)
+                age = ref - last
                 if age > self.timeout:
                     out.append((node_id, age))
         return out

@@ -40,11 +40,14 @@ class BusMonitor(can.Listener):
         self.unexpected = 0
         self.error_frames = 0
         self.bus_off = False
+        self.latest = 0.0
+        """Kernel receive time (s, wall clock) of the newest frame processed."""
         self.on_bus_off: Callable[[], None] | None = None
 
     def on_message_received(self, msg: can.Message) -> None:
         """Count one frame; flag bus-off from an error frame."""
         self.received += 1
+        self.latest = msg.timestamp
         if msg.is_error_frame:
             self.error_frames += 1
             if msg.arbitration_id & CAN_ERR_BUSOFF:
@@ -108,7 +111,8 @@ class CanNetwork:
         self.send(NMT_ID, bytes((command, node_id)))
 
     def start_master_heartbeat(self, node_id: int, period: float) -> None:
-        """Produce the master's heartbeat (operational) every ``period`` s, kernel-timed."""
+        """Produce the master's heartbeat (operational) every ``period`` s, kernel-timed
+        (a hung daemon is caught by the drives' sync timeout, its SYNC stopping)."""
         self.stop_master_heartbeat()
         msg = can.Message(arbitration_id=0x700 + node_id, data=b"\x05", is_extended_id=False)
         self._heartbeat = self.bus.send_periodic(msg, period)

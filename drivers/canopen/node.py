@@ -214,13 +214,11 @@ class DriveNode:
                 # the cycle decodes TPDOs itself: drop the library's own subscription
                 if pdo_map in (remote.tpdo[1], remote.tpdo[2]):
                     net.unsubscribe(cob, pdo_map.on_message)
-            for pdo_map, cob in ((remote.rpdo[2], RPDO2_BASE + self.id),
-                                 (remote.tpdo[3], TPDO3_BASE + self.id),
-                                 (remote.tpdo[4], TPDO4_BASE + self.id)):
-                pdo_map.clear()
-                pdo_map.cob_id = cob
-                pdo_map.enabled = False
-                pdo_map.save()
+            # the others off: one SDO each (COB-ID with the invalid bit)
+            for comm, cob in ((od.RPDO_COMM + 1, RPDO2_BASE + self.id),
+                              (od.TPDO_COMM + 2, TPDO3_BASE + self.id),
+                              (od.TPDO_COMM + 3, TPDO4_BASE + self.id)):
+                self.write(comm, 1, 0xC0000000 | cob)
         except (SdoAbortedError, SdoCommunicationError) as exc:
             raise self.error(f"PDO configuration (0x1400/0x1600, 0x1800/0x1A00) failed: "
                              f"{exc}") from exc

@@ -86,6 +86,8 @@ class EmulatedDrive:
         self._tpdo_codecs: list[tuple[int, PdoCodec]] | None = None
         self.last_sync = 0.0
         self.last_master_heartbeat = 0.0
+        self.sync_timeout_factor = 6 if self.profile.lwa4 else 0
+        self.master_timeout = 0.0
         self.rpdo_count = 0
         self.sync_count = 0
         self._lock = threading.Lock()
@@ -123,7 +125,7 @@ class EmulatedDrive:
         assert isinstance(v, int)
         return v
 
-    def _on_read(self, index: int, subindex: int, od: object) -> int | None:
+    def _on_read(self, index: int, subindex: int, **_: object) -> int | None:
         live = {
             0x6041: self.statusword, 0x6064: self.position_raw, 0x606C: self.velocity_raw,
             0x606B: self.velocity_raw, 0x6077: self.torque_raw, 0x6061: self.mode,
@@ -136,7 +138,7 @@ class EmulatedDrive:
             return live[index]
         return None
 
-    def _on_write(self, index: int, subindex: int, od: object, data: bytes) -> None:
+    def _on_write(self, index: int, subindex: int, data: bytes, **_: object) -> None:
         if self.injected.silent:
             raise SdoAbortedError(0x05040000)
         if index == 0x6040:
@@ -146,6 +148,10 @@ class EmulatedDrive:
         elif 0x1400 <= index <= 0x1BFF:
             self._rpdo_codec = None
             self._tpdo_codecs = None
+        elif index == od.SYNC_TIMEOUT_FACTOR:
+            self.sync_timeout_factor = data[0]
+        elif index == od.CONSUMER_HEARTBEAT and subindex == 1:
+            self.master_timeout = (struct.unpack("<I", data)[0] & 0xFFFF) / 1000.0
 
     # -- state machine -------------------------------------------------------------------
     @property
@@ -260,7 +266,6 @@ class EmulatedDrive:
 
     def on_sync(self, now: float) -> None:
         """Apply the RPDO latched since the last SYNC."""
-        self.last_sync = now
         self.sync_count += 1
         if not self.operational:
             return
@@ -298,14 +303,13 @@ class EmulatedDrive:
         """Sync timeout (LWA4 0x200E) and master-heartbeat consumer (0x1016)."""
         if not self.operational or not self.enabled:
             return
-        factor = self.value(od.SYNC_TIMEOUT_FACTOR) if self.profile.lwa4 else 0
+        factor = self.sync_timeout_factor
         if factor and self.last_sync and now - self.last_sync > factor * period:
             logger.warning("node %d: no SYNC for %.0f ms: quick stop", self.id,
                            (now - self.last_sync) * 1e3)
             self.apply_controlword(cia402.CW_QUICK_STOP)
             self.send_emcy(EMCY_SYNC_TIMEOUT, 0x11, bytes((SCHUNK_ERROR, 0x00)))
-        consumer = self.value(od.CONSUMER_HEARTBEAT, 1)
-        timeout = (consumer & 0xFFFF) / 1000.0
+        timeout = self.master_timeout
         if timeout and self.last_master_heartbeat and \
                 now - self.last_master_heartbeat > timeout:
             logger.warning("node %d: master heartbeat lost: FAULT", self.id)

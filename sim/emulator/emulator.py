@@ -92,6 +92,8 @@ class Emulator:
         self._stop = threading.Event()
         self._floods: dict[int, threading.Event] = {}
         self.sync_count = 0
+        self.late_syncs = 0
+        """SYNCs whose physics was skipped because the plant fell behind real time."""
         self._closed = False
 
     # -- running -----------------------------------------------------------------------
@@ -147,7 +149,22 @@ class Emulator:
         return on_rpdo
 
     def _on_sync(self, can_id: int, data: bytearray, timestamp: float) -> None:
-        self._syncs.put(time.monotonic())
+        """Notifier thread: the TPDOs go out at once (the state as of this SYNC: packing
+        them is all the work done here); the rest of the SYNC's work is queued to the
+        worker."""
+        bus = self.network.bus
+        if bus is not None:
+            for d in self.drives:
+                for cob, payload in d.tpdo_frames():
+                    try:
+                        bus.send(can.Message(arbitration_id=cob, data=payload,
+                                             is_extended_id=False), timeout=0.0)
+                    except can.CanError as exc:
+                        logger.warning("node %d: TPDO 0x%03X not sent: %s", d.id, cob, exc)
+        now = time.monotonic()
+        for d in self.drives:
+            d.last_sync = now  # the sync timeout watches reception, not the physics
+        self._syncs.put(now)
 
     def _on_master_heartbeat(self, can_id: int, data: bytearray, timestamp: float) -> None:
         now = time.monotonic()
@@ -157,6 +174,9 @@ class Emulator:
     def _worker(self) -> None:
         while True:
             t = self._syncs.get()
+            while t is not None and not self._syncs.empty():  # physics behind: coalesce
+                self.late_syncs += 1
+                t = self._syncs.get()
             if t is None or self._stop.is_set():
                 return
             try:
@@ -166,15 +186,6 @@ class Emulator:
 
     def _handle_sync(self, now: float) -> None:
         self.sync_count += 1
-        bus = self.network.bus
-        assert bus is not None
-        for d in self.drives:
-            for cob, payload in d.tpdo_frames():
-                try:
-                    bus.send(can.Message(arbitration_id=cob, data=payload,
-                                         is_extended_id=False), timeout=0.0)
-                except can.CanError as exc:
-                    logger.warning("node %d: TPDO 0x%03X not sent: %s", d.id, cob, exc)
         for d in self.drives:
             d.on_sync(now)
             d.tick(now, self.period)
@@ -184,7 +195,7 @@ class Emulator:
             d.update_actuals(float(p[i]), float(v[i]), float(e[i]))
 
     def _watchdog(self) -> None:
-        while not self._stop.wait(0.005):
+        while not self._stop.wait(0.01):
             now = time.monotonic()
             for d in self.drives:
                 d.watchdog(now, self.period)

@@ -100,7 +100,7 @@ def test_heartbeat_loss_quick_stops_every_drive_and_recovers(bench: Bench) -> No
     t0 = time.monotonic()
     bench.cycles(30, until=lambda: d.state is LifecycleState.FAULT)
     assert d.state is LifecycleState.FAULT
-    assert time.monotonic() - t0 < 0.150 + 0.040
+    assert d.quick_stop_at - t0 < 0.150 + 0.040  # the last heartbeat ≤ 40 ms before t0
     fault = d.last_fault
     assert fault is not None and fault.joint == "arm_4" and "node 6" in fault.cause
     assert fault.code == 0x8130

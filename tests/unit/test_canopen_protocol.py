@@ -4,6 +4,7 @@ heartbeat consumer, object dictionaries."""
 from __future__ import annotations
 
 import struct
+import time
 
 import pytest
 
@@ -106,14 +107,16 @@ def test_dictionaries_hold_the_profile_objects() -> None:
 def test_heartbeat_consumer_flags_loss_after_timeout() -> None:
     hb = HeartbeatConsumer([3, 4], timeout=0.12)
     hb.arm()
-    hb.on_frame(0x703, bytearray(b"\x05"), 0.0)
-    hb.on_frame(0x704, bytearray(b"\x05\x05"), 0.0)  # malformed
+    t = time.time()
+    hb.on_frame(0x703, bytearray(b"\x05"), t)
+    hb.on_frame(0x704, bytearray(b"\x05\x05"), t)  # malformed
     assert hb.malformed == 1
-    t = hb.snapshot(3).last
-    assert t is not None
-    assert hb.lost(t + 0.1) == []
-    lost = dict(hb.lost(t + 0.2))
-    assert set(lost) == {3, 4}
+    assert hb.lost(t + 0.1, latest=t + 0.1) == []
+    assert set(dict(hb.lost(t + 0.2, latest=t + 0.19))) == {3, 4}
+    # the receiving thread is behind (newest frame processed 0.1 s after the heartbeat):
+    assert hb.lost(t + 0.2, latest=t + 0.1) == []
+    # nothing at all received for longer than the timeout: the wall clock decides
+    assert set(dict(hb.lost(t + 0.3, latest=t + 0.1))) == {3, 4}
     assert hb.state(3) == 5
 
 

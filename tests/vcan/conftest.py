@@ -9,15 +9,20 @@ from __future__ import annotations
 
 import contextlib
 import os
+import shutil
 import socket
 import subprocess
-from collections.abc import Iterator
+import sys
+from collections.abc import Callable, Iterator
 from functools import cache
 from pathlib import Path
 
 import pytest
 
+from tests.vcan.procs import EmulatorProcess
 from tests.vcan.record import BusRecorder
+
+sys.setswitchinterval(2e-4)  # as the daemon does (loop.switch_interval_s)
 
 CHANNEL = os.environ.get("WMMD_VCAN", "vcan0")
 RECORD_DIR = Path(os.environ.get("WMMD_CAN_RECORD_DIR", "out/can"))
@@ -82,9 +87,35 @@ def channel() -> str:
 
 
 @pytest.fixture
-def recorder(request: pytest.FixtureRequest) -> Iterator[BusRecorder]:
-    """Records this test's bus traffic into ``out/can/<test>.blf``."""
-    name = request.node.name.replace("/", "_").replace("[", "-").replace("]", "")
-    rec = BusRecorder(CHANNEL, RECORD_DIR / f"{name}.blf")
+def recorder(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[BusRecorder]:
+    """Records this test's bus traffic into ``out/can/<test>.blf`` (written to the local
+    tmp first: in UML the results directory is hostfs, slow to write)."""
+    rec = BusRecorder(CHANNEL, tmp_path / f"{_name(request)}.blf")
     yield rec
     rec.stop()
+    RECORD_DIR.mkdir(parents=True, exist_ok=True)
+    shutil.copy(rec.path, RECORD_DIR / rec.path.name)
+
+
+def _name(request: pytest.FixtureRequest) -> str:
+    return str(request.node.name).replace("/", "_").replace("[", "-").replace("]", "")
+
+
+@pytest.fixture
+def emulator_factory(request: pytest.FixtureRequest,
+                     tmp_path: Path) -> Iterator[Callable[..., EmulatorProcess]]:
+    """Starts emulator processes on the vcan (``factory(*args)``); stops them at the end
+    and copies their logs to ``out/can``."""
+    started: list[EmulatorProcess] = []
+
+    def start(*extra: str, plant: str = "mujoco") -> EmulatorProcess:
+        log = tmp_path / f"{_name(request)}.emulator{len(started) or ''}.log"
+        proc = EmulatorProcess(CHANNEL, log, *extra, plant=plant)
+        started.append(proc)
+        return proc
+
+    yield start
+    RECORD_DIR.mkdir(parents=True, exist_ok=True)
+    for proc in started:
+        proc.stop()
+        shutil.copy(proc.log, RECORD_DIR / proc.log.name)

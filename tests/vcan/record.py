@@ -97,3 +97,44 @@ def frames_between_syncs(frames: Sequence[can.Message], cob_id: int) -> list[int
         elif m.arbitration_id == cob_id and current is not None:
             current += 1
     return counts
+
+
+def rpdo_controlword(msg: can.Message) -> int:
+    """The controlword of an RPDO whose layout starts with 0x6040 (the profiles' default)."""
+    return int.from_bytes(msg.data[:2], "little")
+
+
+def frames_of(frames: Sequence[can.Message], cob_id: int) -> list[can.Message]:
+    """The frames with ``cob_id``, in order."""
+    return [m for m in frames if m.arbitration_id == cob_id and not m.is_error_frame]
+
+
+def first_sync_index(frames: Sequence[can.Message]) -> int:
+    """Index of the first SYNC in the record."""
+    for i, m in enumerate(frames):
+        if m.arbitration_id == SYNC_ID:
+            return i
+    raise AssertionError("no SYNC in the record")
+
+
+def quick_stop_window(frames: Sequence[can.Message], node_ids: Sequence[int],
+                      quick_stop: int = 0x0002) -> tuple[float, float, set[int]]:
+    """The first quick-stop RPDO (time), the next SYNC after it (time), and the nodes whose
+    quick-stop RPDO went out in between."""
+    start = None
+    for i, m in enumerate(frames):
+        if 0x201 <= m.arbitration_id <= 0x27F and m.arbitration_id - 0x200 in node_ids \
+                and len(m.data) >= 2 and rpdo_controlword(m) == quick_stop:
+            start = i
+            break
+    if start is None:
+        raise AssertionError("no quick-stop controlword in the record")
+    nodes: set[int] = set()
+    t_sync = float("inf")
+    for m in frames[start:]:
+        if m.arbitration_id == SYNC_ID:
+            t_sync = m.timestamp
+            break
+        if 0x201 <= m.arbitration_id <= 0x27F and rpdo_controlword(m) == quick_stop:
+            nodes.add(m.arbitration_id - 0x200)
+    return frames[start].timestamp, t_sync, nodes
