@@ -64,6 +64,10 @@ controller:
     arm_4: {kp: 15.0, lam: 33.3, d: 1.0, delta: 0.2, fnn_limit: 30.0}
     arm_5: {kp: 3.5, lam: 28.6, d: 0.3, delta: 0.2, fnn_limit: 10.0}
     arm_6: {kp: 3.0, lam: 26.7, d: 0.2, delta: 0.2, fnn_limit: 5.0}
+  fnn:
+    # every threshold of the network: docs/configuration.md (controller.fnn.*), docs/fnn.md
+    max_rules: 64          # the cap; at the cap growth stops (cap_policy: stop)
+    gf_interval: 10        # the growth test's QR at most every 10 cycles (0.2 s)
 
 tasks:
   open_door:               # Table 1 of the paper; reading and planning in docs/open_door.md

@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from drivers.base import DriveMode, Driver, JointSpec, Pose2D
+from drivers.base import DriveMode, Driver, FloatArray, JointSpec, Pose2D
 from drivers.mujoco import DriveGains, MujocoDriver
 from wmmd.config import ConfigError
 from wmmd.control.tracking import ModelTerms, TrackingController, drive_gains
@@ -52,6 +52,17 @@ def kinematic_limits(cfg: WmmdConfig) -> KinematicLimits:
                            np.array([j.jerk_max for j in js]))
 
 
+ORACLE_FRICTION_SMOOTH = 0.01
+"""rad/s: below this rate the oracle's dry-friction feed-forward fades (tanh) to zero."""
+
+
+def joint_inertia(cfg: WmmdConfig, model: RobotModel) -> FloatArray:
+    """Each joint's own inertia (kg·m²): M̃'s diagonal at the configured start pose."""
+    names = [j.name for j in cfg.robot.joints]
+    q0 = np.array([cfg.mujoco.initial_positions.get(n, 0.0) for n in names])
+    return np.diag(model.reduced_dynamics(Pose2D(), q0, np.zeros(len(names))).M).copy()
+
+
 def controller_model(cfg: WmmdConfig, nominal: RobotModel) -> ModelTerms:
     """The model terms the controller may use: the nominal model, or for the
     computed-torque baseline an oracle with the simulator's true payload, armature,
@@ -62,7 +73,8 @@ def controller_model(cfg: WmmdConfig, nominal: RobotModel) -> ModelTerms:
     oracle = RobotModel.from_mjcf(cfg.robot.model_path(), payload_mass=p.payload_mass,
                                   armature=p.armature, damping=p.damping,
                                   friction_loss=p.friction_loss)
-    return ModelTerms(oracle.gravity, oracle.inverse_dynamics, oracle.friction_torque)
+    return ModelTerms(oracle.gravity, oracle.inverse_dynamics,
+                      lambda v: oracle.friction_torque(v, smooth=ORACLE_FRICTION_SMOOTH))
 
 
 def task_plan(name: str, task: TaskOptions, joints: Sequence[JointSpec], model: RobotModel,
@@ -79,34 +91,20 @@ def task_plan(name: str, task: TaskOptions, joints: Sequence[JointSpec], model: 
     return waypoint_task(name, list(task.waypoints), names, limits, task.dwell_s, wheels)
 
 
-def check_boundary_layer(cfg: WmmdConfig, model: RobotModel) -> None:
-    """Refuse a robust term the 20 ms loop cannot realise: each joint needs
-    d·T/(δ·λ) < 2, λ its own inertia (M̃'s diagonal at the configured start pose, the
-    smallest over the arm's poses being near it for the wrist, where it matters)."""
-    names = [j.name for j in cfg.robot.joints]
-    q0 = np.array([cfg.mujoco.initial_positions.get(n, 0.0) for n in names])
-    inertia = np.diag(model.reduced_dynamics(Pose2D(), q0, np.zeros(len(names))).M)
-    for name, lam in zip(names, inertia, strict=True):
-        g = cfg.controller.gains[name]
-        ratio = g.d * cfg.loop.period_s / (g.delta * lam)
-        if ratio >= 2.0:
-            raise ConfigError(cfg.source, f"controller.gains.{name}.delta",
-                              f"d·T/(δ·λ) = {ratio:.2f} ≥ 2 with d = {g.d} N·m, T = "
-                              f"{cfg.loop.period_s} s, λ = {lam:.4f} kg·m²: the robust term "
-                              f"chatters; widen δ above {g.d * cfg.loop.period_s / (2 * lam):.3g}")
-
-
 def build_daemon(cfg: WmmdConfig, *, lockstep: bool = False) -> Daemon:
     """A daemon ready to ``start()``: interpreter settings applied, parts wired."""
     sys.setswitchinterval(cfg.loop.switch_interval_s)
     driver = make_driver(cfg)
     joints = driver.joints
     model = RobotModel.from_mjcf(cfg.robot.model_path())
-    check_boundary_layer(cfg, model)
     terms = controller_model(cfg, model)
     geometry = cfg.robot.geometry()
-    controller = TrackingController(joints, cfg.controller, terms,
-                                    (geometry.wheel_radius, geometry.track), model.digest)
+    try:
+        controller = TrackingController(
+            joints, cfg.controller, terms, (geometry.wheel_radius, geometry.track),
+            model.digest, inertia=joint_inertia(cfg, model), period_s=cfg.loop.period_s)
+    except ValueError as exc:
+        raise ConfigError(cfg.source, "", str(exc)) from exc
     limits = kinematic_limits(cfg)
     tasks = {name: task_plan(name, t, joints, model, limits) for name, t in cfg.tasks.items()}
     daemon = Daemon(driver, controller, Supervisor(joints, cfg.safety), limits, tasks,

@@ -39,7 +39,7 @@ class ConfigError(ValueError):
     def __init__(self, file: str, path: str, message: str) -> None:
         self.file = file
         self.path = path
-        super().__init__(f"{file}: {path or '<top>'}: {message}")
+        super().__init__(f"{file}: {path}: {message}" if path else f"{file}: {message}")
 
 
 def load_yaml(path: Path) -> Any:

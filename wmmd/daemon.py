@@ -348,8 +348,10 @@ class Daemon:
                 return
             self._ref = self._reference(snap.t)
         out = self.controller.update(snap, self._ref, self.period)
-        if (v := self.supervisor.check_command(self.layout.commanded_effort(out),
-                                               out.setpoint)) is not None:
+        v = self.supervisor.check_command(self.layout.commanded_effort(out), out.setpoint)
+        if v is None:
+            v = self.supervisor.check_bounds(out.terms, out.bounds)
+        if v is not None:
             self._violated(v, snap)
             return
         self._out = out

@@ -239,11 +239,14 @@ class RobotModel:
                        S @ _shaped(a8, 8, "a8"))
         return np.asarray(S.T @ tau, dtype=np.float64)
 
-    def friction_torque(self, v8: FloatArray) -> FloatArray:
+    def friction_torque(self, v8: FloatArray, smooth: float = 0.0) -> FloatArray:
         """Torque (8,, N·m) the actuators spend on the known damping and dry friction at
-        rates ``v8`` (rad/s): damping·v + friction_loss·sign(v); zero for the nominal model."""
+        rates ``v8`` (rad/s): damping·v + friction_loss·sign(v), the sign smoothed to
+        tanh(v/smooth) when ``smooth`` (rad/s) > 0 (a feed-forward must not flip ± the
+        friction at rest); zero for the nominal model."""
         v = _shaped(v8, 8, "v8")
-        return np.asarray(self.damping * v + self.friction_loss * np.sign(v), dtype=np.float64)
+        sign = np.tanh(v / smooth) if smooth > 0.0 else np.sign(v)
+        return np.asarray(self.damping * v + self.friction_loss * sign, dtype=np.float64)
 
     def flange_world_pose(self, pose: Pose2D, q_arm: FloatArray) -> FloatArray:
         """Homogeneous transform (4×4, m) of the ``flange`` frame in the world frame (the

@@ -10,7 +10,7 @@ FAULT, as configured).
 from __future__ import annotations
 
 import logging
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -111,6 +111,16 @@ class Supervisor:
         mag = np.abs(effort)
         return self._first("effort limit", ~(mag <= self.effort_max * (1 + 1e-9)), mag,
                            self.effort_max)
+
+    def check_bounds(self, terms: Mapping[str, FloatArray],
+                     bounds: Mapping[str, FloatArray]) -> Violation | None:
+        """Check each named torque term (N·m) against the bound its controller declares."""
+        for name, bound in bounds.items():
+            mag = np.abs(terms[name])
+            if (v := self._first(f"{name} bound", ~(mag <= bound * (1 + 1e-9)), mag,
+                                 bound)) is not None:
+                return v
+        return None
 
     def reset(self) -> None:
         """Forget stale-data counts (after a reset of the drives)."""

@@ -119,7 +119,7 @@ def test_broken_file_refused(tmp_path: Path, name: str,
 def test_malformed_yaml_names_the_line(tmp_path: Path) -> None:
     path = tmp_path / "bad.yaml"
     path.write_text("loop:\n  period_s: [0.02\n")
-    with pytest.raises(ConfigError, match=r"bad.yaml: <top>: not valid YAML at line \d+"):
+    with pytest.raises(ConfigError, match=r"bad.yaml: not valid YAML at line \d+"):
         load_config(path)
 
 
@@ -147,3 +147,15 @@ def test_robust_term_the_loop_cannot_realise_is_refused(tmp_path: Path) -> None:
     path = write(tmp_path, _set("controller.gains.arm_6.delta", 0.01))
     with pytest.raises(ConfigError, match=r"controller.gains.arm_6.delta: d·T/\(δ·λ\) = 1[23]"):
         build_daemon(load_config(path), lockstep=True)
+
+
+def test_reference_in_the_docs_is_current() -> None:
+    """docs/configuration.md holds the output of `wmmd check-config --reference`."""
+    out = subprocess.run([sys.executable, "-m", "wmmd.cli", "check-config", "--reference"],
+                         capture_output=True, text=True, check=True)
+    doc = (DEFAULT_CONFIG.parent.parent / "docs" / "configuration.md").read_text()
+    assert doc.endswith(out.stdout), "regenerate docs/configuration.md (see its header)"
+    for key in ("`controller.gains.<name>.kp`", "`robot.joints[].mode`", "`loop.period_s`",
+                "`tasks.<name>.kind`", "`state.period_s`", "`realtime.sched_fifo`"):
+        assert key in out.stdout
+    assert "`mujoco.gains`" not in out.stdout  # refused in a file: not documented as a key

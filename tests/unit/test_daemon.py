@@ -210,3 +210,23 @@ def test_violation_configured_as_fault_latches() -> None:
         assert daemon.state is S.HOLD
     finally:
         daemon.close()
+
+
+def test_stop_keeps_the_platform_on_its_path(daemon_parts) -> None:
+    """Driving a curve (wheel rates 2 and 4 rad/s), a stop ramps both wheels down in the
+    same proportion (phase-synchronised): the platform stops on the arc it was on."""
+    daemon, _, records = daemon_parts
+    daemon.submit(BaseVelocity(0.3, 0.4))
+    for _ in range(10):  # 2 s: the wheels reach their rates (5 rad/s², 20 rad/s³)
+        cycles(daemon, 10)
+        daemon.submit(BaseVelocity(0.3, 0.4))
+    cycles(daemon, 1)
+    daemon.submit(Stop())
+    start = len(records)
+    cycles(daemon, 100)
+    ramp = [r.v_ref[:2] for r in records[start:] if r.state == "stopping"]
+    assert len(ramp) > 5
+    moving = [v for v in ramp if abs(v[1]) > 1e-3]
+    ratios = [v[0] / v[1] for v in moving]
+    assert ratios == pytest.approx([0.5] * len(ratios), abs=1e-6)
+    assert daemon.state is S.HOLD

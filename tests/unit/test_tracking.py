@@ -26,12 +26,14 @@ GAINS = {n: JointGains(kp=6.0, lam=2.0, kd=0.5, d=0.4, delta=0.5, fnn_limit=3.0)
 GAINS |= {n: JointGains(kp=50.0, lam=20.0, kd=2.0, d=1.0, delta=0.2, fnn_limit=4.0)
           for n in NAMES[2:]}
 GRAVITY = np.array([10.0, -20.0, 5.0, 0.0, 1.0, 0.0])
+INERTIA = np.array([0.4, 0.4, 0.7, 1.9, 0.45, 0.15, 0.1, 0.1])  # kg·m²
 
 
 def controller(kind: str, **opts: object) -> TrackingController:
     options = TrackingOptions(gains=GAINS, kind=kind, **opts)  # type: ignore[arg-type]
     terms = ModelTerms(gravity=lambda q: GRAVITY, inverse_dynamics=None)
-    return TrackingController(JOINTS, options, terms, (0.1, 0.5), "digest")
+    return TrackingController(JOINTS, options, terms, (0.1, 0.5), "digest",
+                              inertia=INERTIA, period_s=0.02)
 
 
 def state(effort: float = 0.0) -> Snapshot:
@@ -131,3 +133,58 @@ def test_paper_inputs_hold_no_joint_position() -> None:
     assert ours.fnn.n_inputs == 30
     assert not any(n.startswith("q.") for n in paper.fnn.input_names)
 
+
+
+def test_robust_term_that_would_chatter_is_refused() -> None:
+    """d·T/(δ·λ) ≥ 2: arm_6 (λ = 0.1 kg·m²) with d = 4 N·m needs δ > 0.4 rad/s."""
+    gains = GAINS | {"arm_6": JointGains(kp=50.0, lam=20.0, d=4.0, delta=0.2, fnn_limit=4.0)}
+    options = TrackingOptions(gains=gains, kind="pd")
+    terms = ModelTerms(gravity=lambda q: GRAVITY, inverse_dynamics=None)
+    with pytest.raises(ValueError, match=r"controller.gains.arm_6.delta: d·T/\(δ·λ\) = 4.00 ≥ 2"):
+        TrackingController(JOINTS, options, terms, (0.1, 0.5), "d", inertia=INERTIA,
+                           period_s=0.02)
+
+
+def test_retune_keeps_the_network_and_refuses_what_it_cannot_take() -> None:
+    c = controller("fnn_ekf")
+    c.update(state(effort=5.0), REF, 0.02)
+    c.update(state(effort=5.0), REF, 0.02)
+    network = c.fnn
+    c.retune(TrackingOptions(gains=GAINS | {"arm_1": JointGains(
+        kp=50.0, lam=20.0, kd=2.0, d=3.0, delta=0.3, fnn_limit=4.0)}, kind="fnn_ekf"))
+    assert c.d[2] == 3.0 and c.fnn is network
+    before = c.d.copy()
+    for bad, message in (
+            (GAINS | {"arm_1": JointGains(kp=51.0, lam=20.0, fnn_limit=4.0)}, "kp and lam"),
+            (GAINS | {"arm_6": JointGains(kp=50.0, lam=20.0, d=19.0, delta=0.2,
+                                          fnn_limit=4.0)}, "arm_6.delta")):
+        with pytest.raises(ValueError, match=message):
+            c.retune(TrackingOptions(gains=bad, kind="fnn_ekf"))
+        assert np.array_equal(c.d, before)
+
+
+def test_fnn_kinds_need_a_bound() -> None:
+    gains = GAINS | {"arm_2": JointGains(kp=50.0, lam=20.0)}
+    with pytest.raises(ValueError, match=r"controller\.gains\.arm_2\.fnn_limit"):
+        TrackingController(JOINTS, TrackingOptions(gains=gains, kind="fnn_ekf"),
+                           ModelTerms(gravity=lambda q: GRAVITY, inverse_dynamics=None),
+                           (0.1, 0.5), "d", inertia=INERTIA, period_s=0.02)
+
+
+def test_fnn_bound_is_declared_for_the_supervisor() -> None:
+    out = controller("fnn_ekf").update(state(), REF, 0.02)
+    assert np.array_equal(out.bounds["fnn"], np.array([3.0] * 2 + [4.0] * 6))
+    assert controller("pd").update(state(), REF, 0.02).bounds == {}
+
+
+def test_learning_pairs_never_span_a_gap() -> None:
+    """After a gap (a hold, a fault) the first cycle only predicts: no stale pair learnt."""
+    c = controller("fnn_ekf")
+    c.update(state(effort=5.0), REF, 0.02)
+    assert c.fnn is not None
+    samples = c.fnn.stats()["samples"]
+    later = state(effort=5.0)
+    gap = Snapshot(1.0, later.position, later.velocity, later.effort, later.status,
+                   later.odometry)
+    c.update(gap, REF, 0.02)
+    assert c.fnn.stats()["samples"] == samples

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
@@ -26,6 +26,9 @@ class ControlOutput:
     setpoint: FloatArray
     effort_offset: FloatArray
     terms: Mapping[str, FloatArray]
+    bounds: Mapping[str, FloatArray] = field(default_factory=dict)
+    """The bound (N·m, per joint) a term must stay within, by term name; the supervisor
+    checks every term that has one."""
 
 
 class Controller(Protocol):

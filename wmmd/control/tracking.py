@@ -35,7 +35,6 @@ import logging
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Literal
 
 import numpy as np
@@ -131,7 +130,10 @@ class TrackingController:
     """Law (73) with the feed-forward of ``kind``; see the module docstring."""
 
     def __init__(self, joints: Sequence[JointSpec], options: TrackingOptions,
-                 model: ModelTerms, geometry: tuple[float, float], model_digest: str) -> None:
+                 model: ModelTerms, geometry: tuple[float, float], model_digest: str, *,
+                 inertia: FloatArray, period_s: float) -> None:
+        """``inertia``: each joint's own inertia λ (kg·m², M̃'s diagonal), against which the
+        robust term's boundary layer is checked at the loop period ``period_s`` (s)."""
         kind = options.kind
         missing = sorted({j.name for j in joints} - set(options.gains))
         if missing:
@@ -142,6 +144,8 @@ class TrackingController:
         self.kind = kind
         self.layout = JointLayout(joints)
         self.model = model
+        self.inertia = np.asarray(inertia, dtype=np.float64)
+        self.period = period_s
         self.wheel_radius, self.track = geometry
         names = self.layout.names
         self._set_gains(options)
@@ -151,8 +155,25 @@ class TrackingController:
         if kind in FNN_KINDS:
             self.fnn = self._make_fnn(joints, model_digest, with_q=kind != "fnn_ekf_paper")
         self._last: tuple[FloatArray, FloatArray, FloatArray] | None = None  # θ, ff, effort
+        self._last_t = -math.inf
+
+    def _check_gains(self, options: TrackingOptions) -> None:
+        """Raise ValueError naming the key unless every joint's robust term can be realised
+        at the loop period (d·T/(δ·λ) < 2) and, for a learning kind, its FNN is bounded."""
+        for name, lam in zip(self.layout.names, self.inertia, strict=True):
+            g = options.gains[name]
+            ratio = g.d * self.period / (g.delta * lam)
+            if ratio >= 2.0:
+                raise ValueError(
+                    f"controller.gains.{name}.delta: d·T/(δ·λ) = {ratio:.2f} ≥ 2 with d = "
+                    f"{g.d} N·m, T = {self.period} s, λ = {lam:.4f} kg·m²: the robust term "
+                    f"chatters; widen δ above {g.d * self.period / (2 * lam):.3g} rad/s")
+            if options.kind in FNN_KINDS and not g.fnn_limit > 0.0:
+                raise ValueError(f"controller.gains.{name}.fnn_limit: {g.fnn_limit} N·m; "
+                                 f"{options.kind} needs a bound > 0 on the FNN torque")
 
     def _set_gains(self, options: TrackingOptions) -> None:
+        self._check_gains(options)
         g = [options.gains[n] for n in self.layout.names]
         self.kp = np.array([x.kp for x in g])
         self.lam = np.array([x.lam for x in g])
@@ -175,6 +196,7 @@ class TrackingController:
             if (old.kp, old.lam) != (new.kp, new.lam):
                 raise ValueError(f"controller.gains.{name}: kp and lam set the drive's own "
                                  "loop; changing them needs a restart")
+        self._check_gains(options)
         if self.fnn is not None:
             shape = ("max_rules", "gf_window", "premise_mode")
             for key in shape:
@@ -208,24 +230,15 @@ class TrackingController:
             return {}
         return {**self.fnn.stats(), "fallbacks": self.fallbacks}
 
-    def save_state(self, path: Path) -> None:
-        """Write the learned state atomically (no-op without a network)."""
-        if self.fnn is not None:
-            self.fnn.save(path)
-
-    def load_state(self, path: Path) -> None:
-        """Load a learned state; raises FnnStateError and changes nothing if it does not
-        match this network."""
-        if self.fnn is not None:
-            self.fnn.load(path)
-
     # -- the law ---------------------------------------------------------------------
     def desired_velocity(self, snap: Snapshot, ref: Sample) -> tuple[FloatArray, FloatArray]:
         """v_d and v̇_d of the kinematic layer (rad/s, rad/s²)."""
         v_d = ref.v + self.lam * (ref.q - snap.position)
         dv_d = ref.a + self.lam * (ref.v - snap.velocity)
-        if ref.base is not None:
-            v_d[list(self.wheels)] = self._wheel_rates(snap.odometry, ref.base)
+        if ref.base is not None:  # the wheels follow the pose-tracking layer instead
+            wheels = list(self.wheels)
+            v_d[wheels] = self._wheel_rates(snap.odometry, ref.base)
+            dv_d[wheels] = ref.a[wheels]
         return v_d, dv_d
 
     def _wheel_rates(self, pose: Pose2D, ref: BaseRef) -> FloatArray:
@@ -256,8 +269,9 @@ class TrackingController:
         setpoint = np.where(lay.effort, np.clip(torque + feedback, -lay.effort_max,
                                                 lay.effort_max), setpoint)
         offset = np.where(lay.effort, 0.0, torque)
-        return ControlOutput(setpoint, offset, {
-            "feedforward": ff, "robust": robust, "fnn": fnn, "feedback": feedback})
+        terms = {"feedforward": ff, "robust": robust, "fnn": fnn, "feedback": feedback}
+        bounds = {"fnn": self.fnn_limit} if self.fnn is not None else {}
+        return ControlOutput(setpoint, offset, terms, bounds)
 
     def _model_feedforward(self, snap: Snapshot, v_d: FloatArray,
                            dv_d: FloatArray) -> FloatArray:
@@ -282,6 +296,9 @@ class TrackingController:
         fnn = self.fnn
         if fnn is None:
             return np.zeros_like(v_d)
+        if self._last is not None and snap.t - self._last_t > 1.5 * self.period:
+            self._last = None  # a gap (hold, fault, reset): the pair would span it
+        self._last_t = snap.t
         if self._last is not None and self.options.learn:
             theta_prev, other_prev, effort_prev = self._last
             target = 0.5 * (effort_prev + snap.effort) - other_prev

@@ -57,6 +57,12 @@ class FnnConfig:
     Long enough for a well-posed least squares at the cap (4 × 64 rows) and to span a motion
     segment: over a window much shorter than the motion, a few smooth firing columns fit any
     arc of targets, GF → 1 and growth stalls."""
+    gf_interval: int = 1
+    """Samples between two GF evaluations: when the error and distance criteria hold, the
+    QR (the costly part: 0.1–0.7 ms at 64–128 rules) runs at most once every
+    ``gf_interval`` samples; the samples in between do not grow. 1: every sample (the
+    paper). The daemon uses 10 (0.2 s at 50 Hz), where the two cheap criteria hold on most
+    cycles of a trajectory the network has not yet covered."""
     gf_firing_eps: float = 1e-4
     """QR columns (rules) whose peak firing over the window is below this are dropped."""
     k_overlap: float = 1.2
@@ -174,6 +180,8 @@ def _check_range(name: str, value: Any, where: str) -> None:
         expected = "an integer in [1, 4096]"
     elif name == "gf_window" and not 2 <= value <= 65536:
         expected = "an integer in [2, 65536]"
+    elif name == "gf_interval" and not 1 <= value <= 65536:
+        expected = "an integer in [1, 65536]"
     elif name == "cap_policy" and value not in CAP_POLICIES:
         expected = f"one of {CAP_POLICIES}"
     elif name == "parameter_learning" and value not in PARAMETER_LEARNING:

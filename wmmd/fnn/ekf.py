@@ -91,12 +91,16 @@ def global_premise_step(
     """One global premise-EKF step over all premise parameters.
 
     delta (n,) flattened premise parameters, P (n×n), G (m×n) the full Jacobian ∂y/∂δ,
-    e (m,) innovation. Returns the proposed (delta, P).
+    e (m,) innovation. Returns the proposed (delta, P); NaN when the innovation covariance
+    is not positive definite, so that the caller's finiteness check rejects the step.
     """
     GP = G @ P
     A = GP @ G.T
     A.flat[:: A.shape[0] + 1] += r
-    L = np.linalg.cholesky(A)
+    try:
+        L = np.linalg.cholesky(A)
+    except np.linalg.LinAlgError:
+        return np.full_like(delta, np.nan), P
     B = np.linalg.solve(L, GP)
     delta_new = delta + B.T @ np.linalg.solve(L, e)
     P_new = P - B.T @ B

@@ -43,7 +43,8 @@ logger = logging.getLogger(__name__)
 _V_MAX = 1e100
 """Bound on a downdate vector entry: with |P_ab| ≤ p_max the downdate stays finite."""
 
-_COUNTERS = ("samples", "rules_added", "rules_replaced", "rejected", "nonfinite_inputs")
+_COUNTERS = ("samples", "rules_added", "rules_replaced", "rejected", "nonfinite_inputs",
+             "nonfinite_outputs")
 
 
 @dataclass(frozen=True)
@@ -92,6 +93,7 @@ class Fnn:
         self.window = SampleWindow.empty(config.gf_window, r, m)
         self.counters = dict.fromkeys(_COUNTERS, 0)
         self.last_gf = -1.0
+        self._last_gf_sample = -(1 << 62)
 
     @property
     def rules(self) -> int:
@@ -134,7 +136,7 @@ class Fnn:
         phi, _ = firing(self.normalised(x), self.C, self.S)
         y = self.W @ phi
         if not np.isfinite(y).all():
-            self.counters["nonfinite_inputs"] += 1
+            self.counters["nonfinite_outputs"] += 1
             return np.zeros(self.n_outputs)
         return y
 
@@ -182,6 +184,9 @@ class Fnn:
         d_min = float(np.sqrt(np.min(np.einsum("ji,ji->j", z - self.C, z - self.C))))
         if not distance_criterion(d_min, i, cfg):
             return None
+        if i - self._last_gf_sample < cfg.gf_interval:
+            return None
+        self._last_gf_sample = i
         H = np.vstack([self.window.firing(self.C, self.S), phi])
         D = np.vstack([self.window.targets(), target])
         self.last_gf = generalisation_factor(H, D, cfg.gf_firing_eps)

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
-from ruckig import ControlInterface, InputParameter, Result, Ruckig
+from ruckig import ControlInterface, InputParameter, Result, Ruckig, Synchronization
 from ruckig import Trajectory as RuckigTrajectory
 
 from drivers.base import FloatArray
@@ -103,6 +103,9 @@ class RuckigMove:
         inp.target_acceleration = [0.0] * n
         if goal is None:
             inp.control_interface = ControlInterface.Velocity
+            # phase-synchronised: every coordinate's profile is the same curve scaled, so
+            # wheel rates keep their ratio and the platform stops on its own path
+            inp.synchronization = Synchronization.Phase
         else:
             if not np.all(np.isfinite(goal)):
                 raise PlanningError(f"goal is not finite: {goal.tolist()}")
@@ -131,17 +134,10 @@ class RuckigMove:
         return self._sample_raw(max(t, 0.0))
 
 
-def stop_ramp(start: Sample, limits: KinematicLimits) -> RuckigMove:
-    """A jerk-limited ramp from ``start`` to rest (velocity and acceleration zero)."""
-    return RuckigMove(start, limits)
-
-
 class Chain:
-    """Trajectories played one after another, each planned when the previous ends.
-
-    ``goals`` are absolute targets; each leg starts from where the previous ended,
-    at rest, and is followed by ``dwell`` s of standing still.
-    """
+    """Jerk-limited moves through ``goals`` (absolute targets), all planned at once: each
+    leg starts from where the previous ended, at rest, and is followed by ``dwell`` s of
+    standing still."""
 
     def __init__(self, start: FloatArray, goals: Sequence[FloatArray],
                  limits: KinematicLimits, dwell: float = 0.0) -> None:
