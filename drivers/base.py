@@ -369,8 +369,8 @@ class Driver(ABC):
 class DiffDriveOdometry:
     """Dead-reckoning of a differential-drive base from its two wheel angles.
 
-    Integrated with the exact arc (midpoint heading) per update, so a backend that
-    updates it once per snapshot gets the same pose as any other at the same rate.
+    Second-order (midpoint heading) integration per update, so a backend that updates it
+    once per snapshot gets the same pose as any other at the same rate.
     """
 
     geometry: BaseGeometry

@@ -203,11 +203,18 @@ class MujocoDriver(Driver):
         self._kv = np.where(vel, [g.kv for g in gains], 0.0)
         self._kdamp = np.where(pos, [g.kd for g in gains], self._kv)
         self._ki = np.where(vel, [g.ki for g in gains], 0.0)
-        self._integrate = np.where(vel, model.opt.timestep, 0.0)
         self._emax = np.array([j.effort_max for j in self.joints])
         self._integral_max = np.divide(self._emax, self._ki, out=np.full(len(names), np.inf),
                                        where=self._ki > 0)
         self._torque_drive = np.array([m is DriveMode.EFFORT for m in modes])
+        act = self._act
+        model.actuator_gaintype[act] = mujoco.mjtGain.mjGAIN_FIXED
+        model.actuator_gainprm[act, 0] = 1.0
+        model.actuator_biastype[act] = mujoco.mjtBias.mjBIAS_AFFINE
+        model.actuator_ctrllimited[act] = 0
+        model.actuator_forcelimited[act] = 1
+        limit = self._emax * self._inv_gear  # actuator space: joint torque = gear · force
+        model.actuator_forcerange[act] = np.column_stack([-limit, limit])
         dist = self.options.perturbations.disturbance
         self._dist_dof = np.array([model.joint(n).dofadr[0] for n in dist], dtype=np.int64)
         self._dist_amp = np.array([d.amplitude for d in dist.values()])
@@ -219,7 +226,16 @@ class MujocoDriver(Driver):
         self._v_ref = np.zeros(n)
         self._feedforward = np.zeros(n)
         self._integral = np.zeros(n)
-        self._enabled = np.zeros(n)
+        self._enable(np.zeros(n))
+
+    def _enable(self, enabled: npt.NDArray[np.float64]) -> None:
+        """Power stages on (1) or off (0) per joint: a drive that is off applies no force,
+        neither its command nor its own feedback."""
+        self._enabled = enabled
+        scale = enabled * self._inv_gear
+        bias = self.model.actuator_biasprm
+        bias[self._act, 1] = -self._kp * scale
+        bias[self._act, 2] = -self._kdamp * scale
 
     def _activate(self) -> None:
         data = self.data
@@ -227,7 +243,7 @@ class MujocoDriver(Driver):
         self._q_ref = data.qpos[self._qadr].copy()
         # bumpless: position drives take over the torque their brake was holding
         self._feedforward = np.where(self._kp > 0, data.qfrc_constraint[self._dadr], 0.0)
-        self._enabled = (~self._torque_drive).astype(np.float64)
+        self._enable((~self._torque_drive).astype(np.float64))
         self._set_brakes(self._torque_drive)
         self._commanded = False
 
@@ -289,28 +305,25 @@ class MujocoDriver(Driver):
             return self._snapshot()
 
     def _step_period(self) -> None:
-        """Advance one control period: the drive laws at every physics step."""
+        """Advance one control period. The drive laws run inside MuJoCo at every physics
+        step: each actuator is an affine servo, force = ctrl − kp·q − kd·q̇ (saturated at
+        the effort limit), with ctrl = offset + kp·q_ref + kv·v_ref (+ the velocity drive's
+        integral term, updated once per period); the physics steps run in C."""
         model, data = self.model, self.data
-        qpos, qvel, ctrl = data.qpos, data.qvel, data.ctrl
-        qadr, dadr, act = self._qadr, self._dadr, self._act
-        bias = self._feedforward + self._kp * self._q_ref + self._kv * self._v_ref
-        kp, kdamp, ki, emax, emin = self._kp, self._kdamp, self._ki, self._emax, -self._emax
-        scale = self._enabled * self._inv_gear
-        rate_gain, v_ref = self._integrate, self._v_ref
-        integral, imax, imin = self._integral, self._integral_max, -self._integral_max
-        integrating = bool(ki.any())
-        for _ in range(self.substeps):
-            q = qpos[qadr]
-            v = qvel[dadr]
-            tau = bias - kp * q - kdamp * v + ki * integral
-            np.minimum(np.maximum(tau, emin, out=tau), emax, out=tau)  # np.clip is slower
-            ctrl[act] = tau * scale
-            if integrating:
-                integral += rate_gain * (v_ref - v)
-                np.minimum(np.maximum(integral, imin, out=integral), imax, out=integral)
-            if self._dist_dof.size:
+        data.ctrl[self._act] = self._enabled * self._inv_gear * (
+            self._feedforward + self._kp * self._q_ref + self._kv * self._v_ref
+            + self._ki * self._integral)
+        if self._dist_dof.size:
+            for _ in range(self.substeps):
                 self._apply_disturbance()
-            mujoco.mj_step(model, data)
+                mujoco.mj_step(model, data)
+        else:
+            mujoco.mj_step(model, data, nstep=self.substeps)
+        if self._ki.any():
+            period = self.substeps * model.opt.timestep
+            self._integral += period * (self._v_ref - data.qvel[self._dadr])
+            np.clip(self._integral, -self._integral_max, self._integral_max,
+                    out=self._integral)
 
     def _apply_disturbance(self) -> None:
         """Disturbance torques amplitude·sin(ω t) at the present sim time."""
@@ -379,7 +392,7 @@ class MujocoDriver(Driver):
                 else:
                     self._feedforward[i] = jc.effort
             if not self._commanded and self._torque_drive.any():
-                self._enabled[:] = 1.0
+                self._enable(np.ones(len(self.joints)))
                 self._set_brakes(np.zeros(len(self.joints), dtype=bool))
             self._commanded = True
 

@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
+from xml.etree import ElementTree
 
 import numpy as np
 
@@ -19,7 +21,7 @@ from wmmd.daemon import Daemon, TaskPlan, waypoint_task
 from wmmd.loop import LockstepClock
 from wmmd.model import RobotModel
 from wmmd.options import TaskOptions, WmmdConfig
-from wmmd.plan.moves import KinematicLimits
+from wmmd.plan.moves import KinematicLimits, PlanningError
 from wmmd.plan.open_door import OpenDoorTask, load_task
 from wmmd.safety import Supervisor
 
@@ -78,17 +80,48 @@ def controller_model(cfg: WmmdConfig, nominal: RobotModel) -> ModelTerms:
 
 
 def task_plan(name: str, task: TaskOptions, joints: Sequence[JointSpec], model: RobotModel,
-              limits: KinematicLimits) -> TaskPlan:
+              limits: KinematicLimits, source: str) -> TaskPlan:
     """A task ready to start at a cycle boundary: the open-door task is planned here, once
     (about 0.1 s), so that a start only places it and adds the approach move."""
     if task.kind == "open_door":
         spec = load_task(task.file_path())
         spec = dataclasses.replace(spec, times=spec.times / task.speed)
-        door = OpenDoorTask(spec, model, limits)
+        try:
+            door = OpenDoorTask(spec, model, limits)
+        except PlanningError as exc:
+            raise ConfigError(source, f"tasks.{name}", str(exc)) from exc
         return TaskPlan(name, door)
     names = tuple(j.name for j in joints)
     wheels = frozenset(j.name for j in joints if j.name.startswith("wheel"))
     return waypoint_task(name, list(task.waypoints), names, limits, task.dwell_s, wheels)
+
+
+def check_against_model(cfg: WmmdConfig, model: RobotModel) -> None:
+    """One source of truth: the configuration's geometry, arm limits and period must agree
+    with the robot description (ConfigError naming the key otherwise)."""
+    for key, mine, theirs in (("robot.wheel_radius", cfg.robot.wheel_radius, model.wheel_radius),
+                              ("robot.track", cfg.robot.track, model.track)):
+        if abs(mine - theirs) > 1e-9:
+            raise ConfigError(cfg.source, key, f"got {mine} m, but {model.path.name} has "
+                              f"{theirs:.6g} m")
+    lim = model.arm_limits
+    arm = [(k, j) for k, j in enumerate(cfg.robot.joints) if j.name.startswith("arm_")]
+    for i, (k, j) in enumerate(arm):
+        lo, hi = float(lim.position_min[i]), float(lim.position_max[i])
+        if j.position_min < lo - 1e-9 or j.position_max > hi + 1e-9:
+            raise ConfigError(cfg.source, f"robot.joints[{k}]",
+                              f"{j.name}: limits [{j.position_min}, {j.position_max}] rad "
+                              f"exceed the model's [{lo:.4g}, {hi:.4g}]")
+    step = mujoco_timestep(model.path)
+    if abs(cfg.loop.period_s / step - round(cfg.loop.period_s / step)) > 1e-6:
+        raise ConfigError(cfg.source, "loop.period_s", f"got {cfg.loop.period_s} s, expected a "
+                          f"multiple of the model's physics step {step} s")
+
+
+def mujoco_timestep(path: Path) -> float:
+    """The physics step of an MJCF file (s; MuJoCo's default 0.002 without <option>)."""
+    option = ElementTree.parse(path).getroot().find("option")
+    return float(option.get("timestep", 0.002)) if option is not None else 0.002
 
 
 def build_daemon(cfg: WmmdConfig, *, lockstep: bool = False) -> Daemon:
@@ -97,6 +130,7 @@ def build_daemon(cfg: WmmdConfig, *, lockstep: bool = False) -> Daemon:
     driver = make_driver(cfg)
     joints = driver.joints
     model = RobotModel.from_mjcf(cfg.robot.model_path())
+    check_against_model(cfg, model)
     terms = controller_model(cfg, model)
     geometry = cfg.robot.geometry()
     try:
@@ -106,7 +140,8 @@ def build_daemon(cfg: WmmdConfig, *, lockstep: bool = False) -> Daemon:
     except ValueError as exc:
         raise ConfigError(cfg.source, "", str(exc)) from exc
     limits = kinematic_limits(cfg)
-    tasks = {name: task_plan(name, t, joints, model, limits) for name, t in cfg.tasks.items()}
+    tasks = {name: task_plan(name, t, joints, model, limits, cfg.source)
+             for name, t in cfg.tasks.items()}
     daemon = Daemon(driver, controller, Supervisor(joints, cfg.safety), limits, tasks,
                     period_s=cfg.loop.period_s, on_violation=cfg.safety.on_violation,
                     clock=LockstepClock() if lockstep else None,
@@ -146,6 +181,8 @@ def open_viewer(daemon: Daemon) -> Any:
     driver = daemon.driver
     if not isinstance(driver, MujocoDriver):
         raise RuntimeError("--view needs the MuJoCo backend")
+    if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        raise RuntimeError("no display (DISPLAY is not set)")  # GLFW would end the process
     viewer = driver.open_viewer()
     daemon.cycle_hooks.append(viewer.sync)
     return viewer

@@ -17,12 +17,15 @@ if not os.environ.get("DISPLAY"):
 import argparse  # noqa: E402
 import json  # noqa: E402
 import logging  # noqa: E402
+import logging.handlers  # noqa: E402
+import queue  # noqa: E402
 import signal  # noqa: E402
 import sys  # noqa: E402
-from collections.abc import Sequence  # noqa: E402
+from collections.abc import Callable, Sequence  # noqa: E402
 from pathlib import Path  # noqa: E402
 from types import FrameType  # noqa: E402
 
+from wmmd.daemon import Daemon  # noqa: E402
 from wmmd.options import DEFAULT_CONFIG, WmmdConfig, load_config  # noqa: E402
 
 logger = logging.getLogger("wmmd")
@@ -50,17 +53,29 @@ def cmd_check_config(args: argparse.Namespace) -> int:
         print(reference_markdown(WmmdConfig, NOT_IN_FILE), end="")
         return 0
     cfg, path = _config_or_exit(args.path)
+    _built_or_exit(cfg, lockstep=True).close()  # the model, the controller, every task
     print(f"{path}: ok (backend {cfg.backend}, {len(cfg.robot.joints)} joints, "
           f"period {cfg.loop.period_s * 1e3:g} ms, tasks: {', '.join(sorted(cfg.tasks))})")
     return 0
+
+
+def _built_or_exit(cfg: WmmdConfig, lockstep: bool) -> Daemon:
+    """The daemon built from ``cfg``, or exit 2 with what does not fit: checks that need
+    the robot model (geometry, limits, the robust term) and the planning of every task."""
+    from wmmd.build import build_daemon
+    from wmmd.config import ConfigError
+
+    try:
+        return build_daemon(cfg, lockstep=lockstep)
+    except ConfigError as exc:
+        print(f"wmmd: configuration error: {exc}", file=sys.stderr)
+        raise SystemExit(EXIT_CONFIG) from exc
 
 
 def cmd_run(args: argparse.Namespace) -> int:
     """Run the daemon until SIGINT / SIGTERM or ``--duration`` (the service's command too:
     notify, SIGHUP reload and learned state are attached; see wmmd/service.py)."""
     from wmmd import realtime
-    from wmmd.build import build_daemon
-    from wmmd.config import ConfigError
     from wmmd.options import replace_config
     from wmmd.service import attach_service
     from wmmd.summary import MemoryProbe, format_summary, summarize
@@ -68,11 +83,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     cfg, path = _config_or_exit(args.config)
     cfg = replace_config(cfg, telemetry=daemon_options(cfg.telemetry, args))
-    try:
-        daemon = build_daemon(cfg, lockstep=args.lockstep)
-    except ConfigError as exc:
-        print(f"wmmd: configuration error: {exc}", file=sys.stderr)
-        return EXIT_CONFIG
+    daemon = _built_or_exit(cfg, lockstep=args.lockstep)
     memory = MemoryProbe(daemon)
 
     def on_signal(signum: int, frame: FrameType | None) -> None:
@@ -103,7 +114,11 @@ def cmd_run(args: argparse.Namespace) -> int:
         if args.view:
             from wmmd.build import open_viewer
 
-            viewer = open_viewer(daemon)
+            try:
+                viewer = open_viewer(daemon)
+            except Exception as exc:  # GLFW without a display raises one of several kinds
+                logger.warning("--view: cannot open MuJoCo's viewer (%s); running without it",
+                               exc)
         realtime.apply(cfg.realtime)  # last: only this thread becomes real-time (logged)
         logger.info("running %s (%s, %s clock), pid %d", path, cfg.backend,
                     "lockstep" if args.lockstep else "real-time", os.getpid())
@@ -130,8 +145,12 @@ def cmd_snapshot(args: argparse.Namespace) -> int:
     from wmmd.build import snapshot
 
     cfg, _ = _config_or_exit(args.config)
-    snapshot(cfg, at=args.at, out=Path(args.out), width=args.width, height=args.height)
-    print(f"wrote {args.out}")
+    out = Path(args.out)
+    if not out.parent.is_dir():
+        print(f"wmmd snapshot: {out.parent} is not a directory", file=sys.stderr)
+        return EXIT_CONFIG
+    snapshot(cfg, at=args.at, out=out, width=args.width, height=args.height)
+    print(f"wrote {out}")
     return 0
 
 
@@ -151,6 +170,21 @@ def cmd_bench_loop(args: argparse.Namespace) -> int:
     return 0
 
 
+def _positive(kind: type[int] | type[float]) -> Callable[[str], int | float]:
+    """An argparse type: a number of ``kind`` > 0."""
+
+    def parse(text: str) -> int | float:
+        try:
+            value = kind(text)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(f"{text!r} is not {kind.__name__}") from exc
+        if not value > 0:
+            raise argparse.ArgumentTypeError(f"{text} must be > 0")
+        return value
+
+    return parse
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="wmmd", description=__doc__.splitlines()[0])
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -158,10 +192,10 @@ def _parser() -> argparse.ArgumentParser:
 
     run = sub.add_parser("run", help="run the daemon")
     run.add_argument("--config", help=f"configuration file (default {DEFAULT_CONFIG})")
-    run.add_argument("--duration", type=float, help="stop after this many seconds (s)")
+    run.add_argument("--duration", type=_positive(float), help="stop after this many seconds (s)")
     run.add_argument("--lockstep", action="store_true",
                      help="advance simulated time one period per cycle, as fast as possible")
-    run.add_argument("--laps", type=int, help="autostart: run the task this many times "
+    run.add_argument("--laps", type=_positive(int), help="autostart: run the task this many times "
                      "(default: the configuration's laps)")
     run.add_argument("--view", action="store_true", help="open MuJoCo's viewer (needs a display)")
     run.add_argument("--summary-json", metavar="FILE", help="also write the exit summary as JSON")
@@ -180,16 +214,17 @@ def _parser() -> argparse.ArgumentParser:
     snap.add_argument("--config")
     snap.add_argument("--at", type=float, default=0.0, help="simulated time of the picture (s)")
     snap.add_argument("--out", required=True, help="PNG file to write")
-    snap.add_argument("--width", type=int, default=800)
-    snap.add_argument("--height", type=int, default=600)
+    snap.add_argument("--width", type=_positive(int), default=800)
+    snap.add_argument("--height", type=_positive(int), default=600)
     snap.set_defaults(func=cmd_snapshot)
 
     bench = sub.add_parser("bench", help="benchmarks (print JSON with --json)")
     bsub = bench.add_subparsers(dest="bench", required=True, metavar="BENCH")
     loop = bsub.add_parser("loop", help="the control loop in real time (MuJoCo backend)")
     loop.add_argument("--config")
-    loop.add_argument("--period", type=float, help="loop period (s); default from config")
-    loop.add_argument("--cycles", type=int, default=3000)
+    loop.add_argument("--period", type=_positive(float),
+                      help="loop period (s); default from config")
+    loop.add_argument("--cycles", type=_positive(int), default=3000)
     loop.add_argument("--switch-interval", type=float,
                       help="sys.setswitchinterval (s); default from config")
     loop.add_argument("--busy-thread", action="store_true",
@@ -227,10 +262,25 @@ def _add_optional(sub: argparse._SubParsersAction[argparse.ArgumentParser],
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``wmmd`` console script."""
     args = _parser().parse_args(argv)
-    logging.basicConfig(
-        level=logging.DEBUG if args.verbose else logging.INFO,
-        format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
-    return int(args.func(args))
+    listener = _log_through_a_queue(logging.DEBUG if args.verbose else logging.INFO)
+    try:
+        return int(args.func(args))
+    finally:
+        listener.stop()
+
+
+def _log_through_a_queue(level: int) -> logging.handlers.QueueListener:
+    """Log records go to a queue; a listener thread writes them to stderr, so that a
+    log line on the control thread never waits on the terminal or the journal."""
+    records: queue.SimpleQueue[logging.LogRecord] = queue.SimpleQueue()
+    stream = logging.StreamHandler(sys.stderr)
+    stream.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    root = logging.getLogger()
+    root.setLevel(level)
+    root.addHandler(logging.handlers.QueueHandler(records))
+    listener = logging.handlers.QueueListener(records, stream)
+    listener.start()
+    return listener
 
 
 if __name__ == "__main__":

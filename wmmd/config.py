@@ -235,11 +235,15 @@ def _convert_dataclass(cls: type[Any], value: Any, file: str, path: str) -> Any:
 
 def _check_range(f: dataclasses.Field[Any], value: Any, file: str, path: str) -> None:
     lo, hi = f.metadata.get("min"), f.metadata.get("max")
-    items = value if isinstance(value, tuple) else (value,)
-    for i, v in enumerate(items):
+    if isinstance(value, tuple):
+        items = [(f"{path}[{i}]", v) for i, v in enumerate(value)]
+    elif isinstance(value, dict):
+        items = [(f"{path}.{k}", v) for k, v in value.items()]
+    else:
+        items = [(path, value)]
+    for where, v in items:
         if not isinstance(v, int | float) or isinstance(v, bool):
             continue
-        where = f"{path}[{i}]" if isinstance(value, tuple) else path
         unit = f" {f.metadata['unit']}" if "unit" in f.metadata else ""
         if lo is not None and v < lo:
             raise ConfigError(file, where, f"got {v!r}, expected >= {lo}{unit}")

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -212,6 +213,25 @@ def _cross_check(cfg: WmmdConfig, file: str) -> None:
     missing = [n for n in names if n not in cfg.controller.gains]
     if missing:
         raise ConfigError(file, "controller.gains", f"no gains for joint(s) {', '.join(missing)}")
+    joint_keyed: dict[str, Mapping[str, object]] = {
+        "controller.gains": cfg.controller.gains,
+        "mujoco.initial_positions": cfg.mujoco.initial_positions,
+        "mujoco.perturbations.friction_loss": cfg.mujoco.perturbations.friction_loss,
+        "mujoco.perturbations.damping": cfg.mujoco.perturbations.damping,
+        "mujoco.perturbations.armature": cfg.mujoco.perturbations.armature,
+        "mujoco.perturbations.disturbance": cfg.mujoco.perturbations.disturbance,
+    }
+    for where, mapping in joint_keyed.items():
+        for key in mapping:
+            if key not in names:
+                raise ConfigError(file, f"{where}.{key}",
+                                  f"unknown joint (joints: {', '.join(names)})")
+    for spec in cfg.robot.joints:
+        q0 = cfg.mujoco.initial_positions.get(spec.name)
+        if q0 is not None and not spec.position_min <= q0 <= spec.position_max:
+            raise ConfigError(file, f"mujoco.initial_positions.{spec.name}",
+                              f"got {q0}, expected within the joint's limits "
+                              f"[{spec.position_min}, {spec.position_max}] rad")
     if cfg.task not in cfg.tasks:
         raise ConfigError(file, "task", f"got {cfg.task!r}, expected one of the tasks: "
                           f"{', '.join(sorted(cfg.tasks)) or '(none defined)'}")

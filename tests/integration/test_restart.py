@@ -38,4 +38,4 @@ def test_first_lap_after_restart_within_1_2_of_the_last_before(tmp_path: Path) -
     (state / "fnn.state").rename(state / "away")
     (state / "fnn.state.prev").unlink(missing_ok=True)
     fresh, _ = run(config, laps=1, duration=25, summary=tmp_path / "c.json")
-    assert fresh["learning"]["rules"] < after["learning"]["rules"]
+    assert after["learning"]["samples"] > fresh["learning"]["samples"] + 3000  # it went on

@@ -92,6 +92,15 @@ CASES = [
      "robot.model: no such file"),
     ("NaN", _set("safety.following_error_arm", float("nan")),
      "safety.following_error_arm: got NaN"),
+    ("unknown joint in the perturbations", _set("mujoco.perturbations.friction_loss",
+                                                 {"arm_9": 1.0}),
+     "mujoco.perturbations.friction_loss.arm_9: unknown joint"),
+    ("negative damping", _set("mujoco.perturbations.damping", {"arm_1": -100.0}),
+     "mujoco.perturbations.damping.arm_1: got -100.0, expected >= 0.0"),
+    ("initial position beyond a limit", _set("mujoco.initial_positions", {"arm_3": 3.0}),
+     "mujoco.initial_positions.arm_3: got 3.0, expected within the joint's limits"),
+    ("gains for an unknown joint", _set("controller.gains.arm_7", {"kp": 1.0}),
+     "controller.gains.arm_7: unknown joint"),
     ("duplicated source of truth", _set("mujoco.period", 0.01),
      "mujoco.period: set by loop.period_s"),
     ("negative gain", _set("controller.gains.arm_1.kp", -1.0),
@@ -159,3 +168,30 @@ def test_reference_in_the_docs_is_current() -> None:
                 "`tasks.<name>.kind`", "`state.period_s`", "`realtime.sched_fifo`"):
         assert key in out.stdout
     assert "`mujoco.gains`" not in out.stdout  # refused in a file: not documented as a key
+
+
+BUILD_CASES = [
+    ("period off the physics step", _set("loop.period_s", 0.0015),
+     "loop.period_s: got 0.0015 s, expected a multiple of the model's physics step 0.001 s"),
+    ("wheel radius unlike the model's", _set("robot.wheel_radius", 0.12),
+     "robot.wheel_radius: got 0.12 m, but wmm.xml has 0.1 m"),
+    ("arm limits beyond the model's", _set("robot.joints.4.position_max", 3.0),
+     "robot.joints[4]: arm_3: limits [-2.694, 3.0] rad exceed the model's"),
+    ("a task that breaks a limit", _set("tasks.open_door.speed", 2.0),
+     "tasks.open_door: "),
+]
+
+
+@pytest.mark.parametrize(("name", "mutate", "message"), BUILD_CASES,
+                         ids=[c[0] for c in BUILD_CASES])
+def test_check_config_builds_everything(tmp_path: Path, name: str,
+                                        mutate: Callable[[dict[str, Any]], None],
+                                        message: str) -> None:
+    """What needs the robot model or the planner is checked by check-config too (exit 2),
+    not found only when the daemon starts."""
+    path = write(tmp_path, mutate)  # relative paths resolve against the repository
+    out = subprocess.run([sys.executable, "-m", "wmmd.cli", "check-config", str(path)],
+                         capture_output=True, text=True, check=False)
+    assert out.returncode == 2, out.stderr
+    assert message in out.stderr, out.stderr
+    assert "Traceback" not in out.stderr

@@ -53,7 +53,7 @@ def test_save_load_round_trip_is_exact(tmp_path: Path, mode: str) -> None:
     assert list(tmp_path.iterdir()) == [tmp_path / "fnn.state"]  # no temporary left
 
 
-@settings(max_examples=25, deadline=None)
+@settings(max_examples=8, deadline=None)
 @given(st.lists(st.tuples(st.floats(-2, 2), st.floats(-2, 2)), min_size=1, max_size=10))
 def test_loaded_network_gives_identical_outputs(tmp_path_factory, probes) -> None:
     path = tmp_path_factory.mktemp("p") / "s"

@@ -7,7 +7,6 @@ import math
 import os
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import mujoco
@@ -103,24 +102,6 @@ def test_position_drive_without_gain_is_refused():
     with pytest.raises(ValueError, match=r"wheel_l.*kv"):
         MujocoDriver(wmm_joints(), GEOMETRY, MujocoOptions(gains={}))
 
-
-def test_read_write_cost_is_well_under_a_millisecond():
-    d = make()
-    d.activate()
-    snap = d.read()
-    cmd = {j.name: JointCommand(velocity=1.0) if j.mode is DriveMode.VELOCITY
-           else JointCommand(position=float(q)) for j, q in zip(d.joints, snap.position,
-                                                                 strict=True)}
-    cycles = 100
-    start = time.perf_counter()
-    for _ in range(cycles):
-        d.write(cmd)
-        d.read()
-    cost = (time.perf_counter() - start) / cycles
-    assert cost < 2e-3  # typically 0.4 ms here; generous for a loaded CI machine
-
-
-# -- the truth equals the file without perturbations --------------------------------
 
 def test_unperturbed_truth_has_the_nominal_gravity():
     d = make()

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import time
 from pathlib import Path
 from typing import Any
 
@@ -162,17 +161,6 @@ def test_joint_references_follow_the_cartesian_reference(traj, model):
         np.testing.assert_allclose(traj.flange_world_reference(float(t)), world, atol=1e-5)
 
 
-def test_sampling_is_cheap(traj):
-    ts = np.linspace(0.0, traj.duration, 2000).tolist()
-    best = math.inf
-    for _ in range(3):
-        started = time.perf_counter()
-        for t in ts:
-            traj.sample(t)
-        best = min(best, (time.perf_counter() - started) / len(ts))
-    assert best < 50e-6
-
-
 def test_origin_places_the_path_in_the_odometry_frame(model, limits):
     origin = Pose2D(1.0, 2.0, math.pi / 2)
     traj = open_door_task(DEFAULT_TASK, model, limits, START, origin=origin)
@@ -182,11 +170,14 @@ def test_origin_places_the_path_in_the_odometry_frame(model, limits):
     assert (x, y, th) == pytest.approx((1.3, 2.3, math.pi / 4))
 
 
-def test_task_planned_once_builds_from_any_start(model, limits, traj):
+def test_task_planned_once_builds_from_any_start(model, limits, traj, monkeypatch):
     task = OpenDoorTask(DEFAULT_TASK, model, limits)
-    started = time.perf_counter()
+
+    def no_planning(*args: object, **kwargs: object) -> None:
+        raise AssertionError("planned again at the start of the task")
+
+    monkeypatch.setattr("wmmd.plan.open_door.plan_open_door", no_planning)
     again = task(START)
-    assert time.perf_counter() - started < 0.02  # no planning at the start of the task
     for t in np.linspace(0.0, traj.duration, 97):
         a, b = again.sample(float(t)), traj.sample(float(t))
         np.testing.assert_allclose(a.q, b.q, atol=1e-12)

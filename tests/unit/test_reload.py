@@ -172,6 +172,6 @@ def test_sighup_change_the_running_parts_cannot_take_is_refused(tmp_path: Path) 
     kp_before = h.daemon.controller.kp.copy()  # type: ignore[attr-defined]
     event = h.reload_with("controller: {gains: {arm_2: {kp: 70.0, lam: 33.3}}}\n")
     assert event.reason.startswith("reload failed, configuration unchanged: "), event.reason
-    assert "controller.gains.arm_2: kp and lam set the drive's own loop" in event.reason
+    assert "controller.gains.arm_2: kp, lam and ki set the drive's own loop" in event.reason
     assert h.reloader.running is before
     assert (h.daemon.controller.kp == kp_before).all()  # type: ignore[attr-defined]

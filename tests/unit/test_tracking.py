@@ -51,6 +51,8 @@ def test_drive_gains_realise_kp_xi() -> None:
     g = drive_gains(JOINTS, GAINS)
     assert g["arm_1"] == (50.0 * 20.0, 50.0)  # stiffness K_P·Λ, damping K_P
     assert g["wheel_l"] == (6.0, 0.0)  # gain K_P on the rate error, no integral
+    with_i = drive_gains(JOINTS, GAINS | {"wheel_r": JointGains(kp=6.0, ki=30.0)})
+    assert with_i["wheel_r"] == (6.0, 30.0)  # a PI when configured
 
 
 def test_pd_terms_by_hand() -> None:
@@ -155,7 +157,7 @@ def test_retune_keeps_the_network_and_refuses_what_it_cannot_take() -> None:
     assert c.d[2] == 3.0 and c.fnn is network
     before = c.d.copy()
     for bad, message in (
-            (GAINS | {"arm_1": JointGains(kp=51.0, lam=20.0, fnn_limit=4.0)}, "kp and lam"),
+            (GAINS | {"arm_1": JointGains(kp=51.0, lam=20.0, fnn_limit=4.0)}, "kp, lam and ki"),
             (GAINS | {"arm_6": JointGains(kp=50.0, lam=20.0, d=19.0, delta=0.2,
                                           fnn_limit=4.0)}, "arm_6.delta")):
         with pytest.raises(ValueError, match=message):

@@ -60,6 +60,9 @@ class JointGains:
         "doc": "Λ: position feedback of the kinematic layer", "unit": "1/s", "min": 0.0})
     kd: float = field(default=0.0, metadata={
         "doc": "K_D: its K_D·v̇_d part as feed-forward", "unit": "N·m·s²/rad", "min": 0.0})
+    ki: float = field(default=0.0, metadata={
+        "doc": "velocity drives: integral gain of the drive's PI on the rate error (0: the "
+               "drive realises K_P ξ exactly)", "unit": "N·m/rad", "min": 0.0})
     d: float = field(default=0.0, metadata={
         "doc": "robust gain (bound on the approximation error and disturbance)",
         "unit": "N·m", "min": 0.0})
@@ -110,14 +113,15 @@ def drive_gains(joints: Sequence[JointSpec], gains: dict[str, JointGains]
     """Each drive's own loop gains that realise K_P ξ exactly.
 
     Position drives: (stiffness K_P·Λ in N·m/rad, damping K_P in N·m·s/rad); velocity
-    drives: (gain K_P on the rate error, no integral); torque drives: none."""
+    drives: (gain K_P on the rate error, the configured integral gain, 0 by default);
+    torque drives: none."""
     out: dict[str, tuple[float, float]] = {}
     for j in joints:
         g = gains[j.name]
         if j.mode is DriveMode.POSITION:
             out[j.name] = (g.kp * g.lam, g.kp)
         elif j.mode is DriveMode.VELOCITY:
-            out[j.name] = (g.kp, 0.0)
+            out[j.name] = (g.kp, g.ki)
     return out
 
 
@@ -193,9 +197,9 @@ class TrackingController:
             raise ValueError(f"controller.kind {self.kind} → {options.kind} needs a restart")
         for name in self.layout.names:
             old, new = self.options.gains[name], options.gains[name]
-            if (old.kp, old.lam) != (new.kp, new.lam):
-                raise ValueError(f"controller.gains.{name}: kp and lam set the drive's own "
-                                 "loop; changing them needs a restart")
+            if (old.kp, old.lam, old.ki) != (new.kp, new.lam, new.ki):
+                raise ValueError(f"controller.gains.{name}: kp, lam and ki set the drive's "
+                                 "own loop; changing them needs a restart")
         self._check_gains(options)
         if self.fnn is not None:
             shape = ("max_rules", "gf_window", "premise_mode")

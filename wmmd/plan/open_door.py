@@ -1,6 +1,6 @@
 """The paper's open-door task (Sect. 5.2, Table 1) planned into joint references.
 
-Pipeline, run once at task start (docs/open_door.md):
+Pipeline, run once when the daemon is built (docs/open_door.md):
 
 1. load and validate ``config/tasks/open_door.yaml`` (paper units mm and deg, converted here
    once to m and rad);
