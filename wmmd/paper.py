@@ -387,6 +387,26 @@ def _print_human(result: dict[str, Any]) -> None:
           f"N·m, valid NRMSE {result['valid_nrmse']:.4f}")
     print(f"tracking RMS: PD {t['pd']:.5f} rad, FNN-EKF {t['fnn_ekf']:.5f} rad, "
           f"frozen {t['fnn_frozen']:.5f} rad")
+    if "compare" in result:
+        _print_compare(result["compare"])
+
+
+def _print_compare(c: dict[str, Any]) -> None:
+    print(f"\ncompare: the same stream ({c['stream_samples']} samples, "
+          f"{c['train_samples']} train), samples to a trailing RMSE of {c['rmse_goal_nm']} N·m")
+    print(f"  {'method':<34} {'rules':>5} {'NRMSE frozen':>12} {'NRMSE learning':>14} "
+          f"{'to goal':>8} {'µs/update':>9}")
+    best = c["gradient_best"]
+    rows = [("EKF pair", c["ekf_pair"]), ("weight KF alone", c["weights_kf_only"]),
+            (f"gradient (η_w {best['rate_weight']}, η_p {best['rate_premise']})", best)]
+    for name, r in rows:
+        goal = r["samples_to_rmse_goal"]
+        print(f"  {name:<34} {r['rules']:>5} {r['valid_nrmse_frozen']:>12.4f} "
+              f"{r['valid_nrmse_learning']:>14.4f} {goal if goal is not None else 'never':>8} "
+              f"{r['us_per_update']:>9.0f}")
+    print(f"  learning curves, RMSE (N·m) per {c['curve_block_samples']} training samples:")
+    for name, r in rows:
+        print(f"    {name:<32} " + " ".join(f"{x:.3f}" for x in r["learning_curve_rmse"]))
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:

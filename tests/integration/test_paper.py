@@ -38,3 +38,15 @@ def test_bad_sample_count_is_refused() -> None:
                          cwd=Path(__file__).resolve().parents[2])
     assert out.returncode == 2
     assert "--samples must be ≥ 60" in out.stderr
+
+
+def test_compare_prints_its_table_without_json() -> None:
+    out = subprocess.run([sys.executable, "-m", "wmmd.cli", "paper", "--compare", "--samples",
+                          "600"], capture_output=True, text=True, timeout=300, check=True,
+                         cwd=Path(__file__).resolve().parents[2])
+    lines = out.stdout.splitlines()
+    assert any(line.startswith("compare: the same stream (600 samples, 500 train)")
+               for line in lines)
+    for method in ("EKF pair", "weight KF alone", "gradient (η_w"):
+        rows = [line for line in lines if line.strip().startswith(method)]
+        assert len(rows) == 2, method  # its table row and its learning curve
