@@ -24,10 +24,11 @@ lint: setup
 	$(BIN)/mypy
 
 # pytest exits 5 when it collected nothing: for us that is a failure, said as such.
+PYTEST = run() { $(BIN)/pytest "$$@"; rc=$$?; if [ $$rc -eq 5 ]; then \
+	echo "make test: pytest collected no tests: failing" >&2; return 1; fi; return $$rc; }; run
+
 unit: setup
-	@$(BIN)/pytest -q -m "not vcan and not systemd" $(ARGS); rc=$$?; \
-	if [ $$rc -eq 5 ]; then echo "make test: pytest collected no tests: failing" >&2; exit 1; fi; \
-	exit $$rc
+	@$(PYTEST) -q -m "not vcan and not systemd" $(ARGS)
 
 # The vcan tests on a real vcan0: the host's when it has one, else inside User-Mode-Linux.
 vcan: setup system-deps
@@ -35,7 +36,7 @@ vcan: setup system-deps
 
 # The shipped unit under a real systemd (PID 1 in User-Mode-Linux); skips loudly without UML.
 systemd: setup system-deps
-	$(BIN)/pytest -q -m systemd tests/systemd
+	@$(PYTEST) -q -m systemd tests/systemd
 
 test: lint unit vcan systemd
 
