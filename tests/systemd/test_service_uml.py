@@ -12,7 +12,7 @@ from typing import Any
 
 import pytest
 
-from tests.uml.systemd_guest import GUEST_PYTHON, TARGET, run_systemd
+from tests.uml.systemd_guest import GUEST_PYTHON, GUEST_SRC, TARGET, run_systemd
 
 pytestmark = [pytest.mark.systemd, pytest.mark.slow]
 
@@ -28,7 +28,8 @@ def _units() -> dict[str, str]:
         # only paths (and the stall test hook) overridden
         "wmmd.service.d/test-paths.conf": (
             "[Service]\n"
-            f"Environment=WMMD_CONFIG={ROOT}/config/wmmd-service.yaml\n"
+            f"Environment=WMMD_CONFIG={GUEST_SRC}/config/wmmd-service.yaml\n"
+            f"Environment=PYTHONPATH={GUEST_SRC}\n"
             "Environment=WMMD_DEBUG_STALL=1\n"
             "ExecStart=\n"
             f"ExecStart={PYTHON} -m wmmd.cli run --config ${{WMMD_CONFIG}}\n"),
@@ -36,7 +37,7 @@ def _units() -> dict[str, str]:
         "wmmd-canprobe.service": shipped,
         "wmmd-canprobe.service.d/test-paths.conf": (
             "[Service]\n"
-            f"Environment=PYTHONPATH={ROOT}\n"
+            f"Environment=PYTHONPATH={GUEST_SRC}\n"
             "ExecStart=\n"
             f"ExecStart={PYTHON} -m tests.systemd.canprobe vcan0\n"),
         "wmmd-check.service": (

@@ -74,6 +74,9 @@ class SystemdRun:
 GUEST_VENV = "/run/wmmd-venv"
 """A virtual environment a sandboxed unit can use (see :func:`venv_setup`)."""
 GUEST_PYTHON = f"{GUEST_VENV}/bin/python"
+GUEST_SRC = "/run/wmmd-src"
+"""The checkout under test, bound where a ``PrivateTmp=`` / ``ProtectHome=`` unit can read it
+(CI may clone into /tmp, which such a unit does not see)."""
 _GUEST_BASE = "/run/wmmd-python"
 
 
@@ -92,16 +95,18 @@ def venv_setup(venv: Path) -> list[str]:
         f"mkdir -p {_GUEST_BASE} {GUEST_VENV}/bin {GUEST_VENV}/lib",
         f"mount --bind {q(str(base))} {_GUEST_BASE}",
         f"ln -s {_GUEST_BASE}/bin/{exe} {GUEST_VENV}/bin/python",
-        f"ln -s {q(str(venv / 'lib' / version))} {GUEST_VENV}/lib/{version}",
+        f"mkdir -p {GUEST_VENV}/lib/{version}",
+        f"mount --bind {q(str(venv / 'lib' / version))} {GUEST_VENV}/lib/{version}",
         f"printf 'home = {_GUEST_BASE}/bin\\ninclude-system-site-packages = false\\n' >"
         f" {GUEST_VENV}/pyvenv.cfg",
     ]
 
 
-def _setup(units_dir: str, venv: Path) -> str:
+def _setup(units_dir: str, venv: Path, src: Path) -> str:
     """Shell run by PID 1 before ``exec systemd`` (units are in ``units_dir``)."""
     lines = [f"{MODPROBE} {m} || true" for m in ("can", "can-raw", "vcan")]
     lines += venv_setup(venv)
+    lines += [f"mkdir -p {GUEST_SRC}", f"mount --bind {shlex.quote(str(src))} {GUEST_SRC}"]
     lines += [
         "mkdir -p /etc/systemd/system /etc/tmpfiles.d",
         f"cp -r {units_dir}/. /etc/systemd/system/",
@@ -117,7 +122,8 @@ def _setup(units_dir: str, venv: Path) -> str:
 def run_systemd(units: Mapping[str, str], *, cwd: Path, venv: Path, timeout: float = 240.0,
                 mem_mb: int = 1536, env: Mapping[str, str] | None = None) -> SystemdRun:
     """Boot systemd with ``units`` (relative path under /etc/systemd/system → text); the
-    units run ``venv``'s packages as :data:`GUEST_PYTHON`.
+    units run ``venv``'s packages as :data:`GUEST_PYTHON`, the checkout ``cwd`` being at
+    :data:`GUEST_SRC` too.
 
     Returns the guest's ``results.json`` (empty if it wrote none), its console and the
     duration. ``timeout`` (s) ends the guest with TERM, then KILL."""
@@ -136,7 +142,7 @@ def run_systemd(units: Mapping[str, str], *, cwd: Path, venv: Path, timeout: flo
                                                       **(env or {})}),
                          writable=(), vcan=(), overlays=("/etc", "/tmp", "/var", "/root",
                                                          "/home"),
-                         extra_setup=_setup(f"{GUEST_RESULTS}/units", venv))
+                         extra_setup=_setup(f"{GUEST_RESULTS}/units", venv, cwd))
         init = results / "init.sh"
         init.write_text(init_script(spec))
         init.chmod(0o755)
