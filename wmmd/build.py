@@ -29,9 +29,16 @@ logger = logging.getLogger(__name__)
 
 
 def make_driver(cfg: WmmdConfig) -> Driver:
-    """The configured backend's driver (not yet configured), its drives' own loops set to
-    realise the controller's K_P ξ."""
+    """The configured backend's driver (not yet configured); the simulated drives' own loops
+    set to realise the controller's K_P ξ."""
     joints = [j.spec() for j in cfg.robot.joints]
+    if cfg.backend == "socketcan":
+        from drivers.canopen import make_driver as make_socketcan
+
+        try:
+            return make_socketcan(cfg.socketcan, joints, cfg.robot.geometry())
+        except ValueError as exc:
+            raise ConfigError(cfg.source, "socketcan", str(exc)) from exc
     gains = {}
     for joint in joints:
         a, b = drive_gains(joints, cfg.controller.gains).get(joint.name, (0.0, 0.0))

@@ -243,6 +243,7 @@ def _parser() -> argparse.ArgumentParser:
 def _add_optional(sub: argparse._SubParsersAction[argparse.ArgumentParser],
                   bsub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Subcommands owned by other modules, each registering itself."""
+    from sim.emulator.cli import add_parser as add_emulate
     from wmmd import paper, statecli
     from wmmd.bench import fnn as bench_fnn
     from wmmd.bench import realtime as bench_realtime
@@ -252,6 +253,7 @@ def _add_optional(sub: argparse._SubParsersAction[argparse.ArgumentParser],
 
     paper.add_parser(sub)
     statecli.add_parser(sub)
+    add_emulate(sub)
     telemetry_cli.add_parser(sub)
     bench_telemetry.add_parser(bsub)
     bench_fnn.add_parser(bsub)

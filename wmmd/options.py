@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Literal
 
 from drivers.base import BaseGeometry, DriveMode, JointSpec
+from drivers.canopen.options import SocketCanOptions
 from drivers.mujoco import MujocoOptions
 from wmmd.config import ConfigError, build, digest, load_layered
 from wmmd.control.tracking import TrackingOptions
@@ -136,8 +137,9 @@ class WmmdConfig:
 
     robot: RobotOptions = field(metadata={"doc": "the robot"})
     controller: TrackingOptions = field(metadata={"doc": "the controller and its gains"})
-    backend: Literal["mujoco"] = field(default="mujoco", metadata={
-        "doc": "driver backend: mujoco (simulation)"})
+    backend: Literal["mujoco", "socketcan"] = field(default="mujoco", metadata={
+        "doc": "driver backend: mujoco (simulation) or socketcan (CANopen CiA 402 drives, "
+               "docs/can.md)"})
     autostart: bool = field(default=False, metadata={
         "doc": "start `task` right after start-up; off: stay in HOLD until commanded"})
     task: str = field(default="demo", metadata={"doc": "the task autostart runs"})
@@ -150,6 +152,8 @@ class WmmdConfig:
         "doc": "tasks by name"})
     mujoco: MujocoOptions = field(default_factory=MujocoOptions, metadata={
         "doc": "MuJoCo backend: drive models and perturbations of the simulated truth"})
+    socketcan: SocketCanOptions = field(default_factory=SocketCanOptions, metadata={
+        "doc": "SocketCAN backend: bus, timing, start-up, the drive of every joint"})
     telemetry: TelemetryOptions = field(default_factory=TelemetryOptions, metadata={
         "doc": "Zenoh telemetry and commands"})
     realtime: RealtimeOptions = field(default_factory=RealtimeOptions, metadata={

@@ -66,9 +66,9 @@ def _load(path: Path | None) -> tuple[SocketCanOptions, list[JointSpec] | None,
             return SocketCanOptions(channel="vcan0"), None, None, None
         path = DEFAULT_CONFIG
     # the daemon's generic mapper (imported here only: the emulator is a wmmd subcommand)
-    from wmmd.config import build, load_yaml
+    from wmmd.config import build, load_layered
 
-    data = load_yaml(path) or {}
+    data = load_layered(path) or {}
     file = str(path)
     bus = build(SocketCanOptions, data.get("socketcan", {}), file, "socketcan")
     joints = None

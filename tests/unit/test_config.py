@@ -195,3 +195,32 @@ def test_check_config_builds_everything(tmp_path: Path, name: str,
     assert out.returncode == 2, out.stderr
     assert message in out.stderr, out.stderr
     assert "Traceback" not in out.stderr
+
+
+SHIPPED = sorted(DEFAULT_CONFIG.parent.glob("*.yaml"))
+
+
+@pytest.mark.parametrize("path", SHIPPED, ids=[p.name for p in SHIPPED])
+def test_every_shipped_configuration_builds(path: Path) -> None:
+    from wmmd.build import build_daemon
+
+    cfg = load_config(path)
+    daemon = build_daemon(cfg, lockstep=True)
+    try:
+        assert daemon.driver.joint_names == tuple(j.name for j in cfg.robot.joints)
+        assert set(daemon.tasks) == set(cfg.tasks)
+    finally:
+        daemon.close()
+
+
+def test_vcan_configuration_drives_the_socketcan_backend() -> None:
+    from drivers.canopen import SocketCanDriver
+    from wmmd.build import build_daemon
+
+    cfg = load_config(DEFAULT_CONFIG.parent / "wmmd-vcan.yaml")
+    daemon = build_daemon(cfg, lockstep=True)
+    try:
+        assert isinstance(daemon.driver, SocketCanDriver)
+        assert cfg.socketcan.channel == "vcan0" and cfg.autostart is False
+    finally:
+        daemon.close()
