@@ -155,8 +155,11 @@ class JointCommand:
 
     def interfaces(self) -> frozenset[Interface]:
         """The interfaces this command sets."""
-        return frozenset(i for i in Interface if getattr(self, i.value) is not None)
+        return frozenset(i for name, i in _FIELDS if getattr(self, name) is not None)
 
+
+_FIELDS = tuple((i.value, i) for i in Interface)
+"""(JointCommand field, interface) pairs, resolved once (enum access is slow per cycle)."""
 
 Command = Mapping[str, JointCommand]
 """A command for every joint of a driver, by joint name."""
@@ -220,9 +223,9 @@ def validate_command(joints: Sequence[JointSpec], command: Command) -> None:
             raise CommandError(
                 f"joint {joint.name!r}: command lacks {PRIMARY_INTERFACE[joint.mode]!s}"
             )
-        for interface in given:
-            value = getattr(jc, interface.value)
-            if not math.isfinite(value):
+        for name, interface in _FIELDS:
+            value = getattr(jc, name)
+            if value is not None and not math.isfinite(value):
                 raise CommandError(f"joint {joint.name!r}: {interface} = {value} is not finite")
 
 
