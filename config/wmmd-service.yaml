@@ -20,6 +20,9 @@ state:                   # the learned FNN-EKF state (saved by a helper thread, 
   period_s: 300.0        # checkpoint every 5 min, and at every stop
 
 telemetry:
-  enabled: true          # loopback only (docs/telemetry.md); commands: see wmmd-commands.yaml
+  enabled: true          # loopback only (docs/telemetry.md)
   listen: ["tcp/127.0.0.1:7447"]
   multicast_scouting: false
+  commands:
+    enabled: true        # the service moves only on a command (wmmd cmd start open_door);
+                         # off the robot PC, add access control (config/wmmd-acl.yaml)

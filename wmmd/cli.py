@@ -81,8 +81,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     from wmmd.summary import MemoryProbe, format_summary, summarize
     from wmmd.telemetry.session import daemon_options
 
+    def with_overrides(loaded: WmmdConfig) -> WmmdConfig:
+        return replace_config(loaded, telemetry=daemon_options(loaded.telemetry, args))
+
     cfg, path = _config_or_exit(args.config)
-    cfg = replace_config(cfg, telemetry=daemon_options(cfg.telemetry, args))
+    cfg = with_overrides(cfg)
     daemon = _built_or_exit(cfg, lockstep=args.lockstep)
     memory = MemoryProbe(daemon)
 
@@ -92,7 +95,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     viewer = None
     telemetry = None
-    service = attach_service(daemon, cfg, path)
+    service = attach_service(daemon, cfg, path, adjust=with_overrides)
     try:
         if cfg.telemetry.enabled:
             from wmmd.telemetry.service import TelemetryError

@@ -17,6 +17,7 @@ import math
 import queue
 import sys
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
@@ -49,7 +50,7 @@ from wmmd.plan.moves import (
 from wmmd.records import CycleRecord, Event
 from wmmd.reload import ConfigDiff
 from wmmd.safety import Supervisor, Violation
-from wmmd.states import DaemonState, StateMachine
+from wmmd.states import DaemonState, StateMachine, TransitionError
 
 if TYPE_CHECKING:
     from wmmd.options import WmmdConfig
@@ -200,6 +201,7 @@ class Daemon:
         self._out: ControlOutput | None = None
         self._t_start: float | None = None
         self._seq = 0
+        self._loop_summary: tuple[float, dict[str, object]] | None = None
 
     # -- life ------------------------------------------------------------------------
     @property
@@ -305,9 +307,20 @@ class Daemon:
             "fault": None if fault is None else {
                 "joint": fault.joint, "cause": fault.cause, "code": fault.code},
             "last_violation": str(self.last_violation) if self.last_violation else None,
-            "loop": self.loop.stats.summary(),
+            "loop": self.loop_summary(),
             "tasks": sorted(self.tasks),
         }
+
+    def loop_summary(self, max_age_s: float = 1.0) -> dict[str, object]:
+        """The loop's timing summary, recomputed at most every ``max_age_s`` (wall clock):
+        its percentiles hold the interpreter lock ≈ 0.3 ms, which a client polling
+        ``status`` must not be able to multiply; any thread."""
+        now = time.monotonic()
+        cached = self._loop_summary
+        if cached is None or now - cached[0] >= max_age_s:
+            cached = (now, self.loop.stats.summary())
+            self._loop_summary = cached
+        return cached[1]
 
     # -- the cycle -------------------------------------------------------------------
     def read(self) -> None:
@@ -538,7 +551,7 @@ class Daemon:
         try:
             self._precheck(request)
             self._carry_out(request)
-        except (RequestError, PlanningError) as exc:
+        except (RequestError, PlanningError, TransitionError) as exc:
             logger.warning("request %s dropped: %s", type(request).__name__, exc)
             t = self._snap.t if self._snap else 0.0
             self._emit(Event(t, "command", self.state.value,
@@ -572,7 +585,8 @@ class Daemon:
                 self._enter(S.RUNNING, "base_velocity", "command")
         elif isinstance(request, EStop):
             self.driver.fault(FaultEvent("", request.reason))
-            self._enter(S.ESTOP, request.reason, "command")
+            if self.state is not S.ESTOP:  # a repeated e-stop: already latched
+                self._enter(S.ESTOP, request.reason, "command")
         else:
             self._reset()
 

@@ -92,11 +92,13 @@ class RingStats:
 
     def percentiles_us(self) -> dict[str, float]:
         """p50 / p99 over the window and the all-time max, in microseconds."""
-        window = self._buf[: min(self._n, self._buf.size)]
-        if window.size == 0:
+        n = min(self._n, self._buf.size)
+        if n == 0:
             return {"p50": 0.0, "p99": 0.0, "max": 0.0}
-        p50, p99 = np.percentile(window, [50.0, 99.0])
-        return {"p50": float(p50) / 1e3, "p99": float(p99) / 1e3, "max": self.max / 1e3}
+        k50, k99 = (n - 1) // 2, min(n - 1, (99 * n) // 100)  # nearest-rank, one partition
+        part = np.partition(self._buf[:n], (k50, k99))
+        return {"p50": float(part[k50]) / 1e3, "p99": float(part[k99]) / 1e3,
+                "max": self.max / 1e3}
 
 
 @dataclass

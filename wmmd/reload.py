@@ -29,7 +29,7 @@ RULES: tuple[tuple[str, bool], ...] = (
     ("backend", False),
     ("robot", False),  # joints, limits, model, geometry: the driver and model are built once
     ("mujoco", False),  # the simulated robot
-    ("canopen", False),
+    ("socketcan", False),  # the bus
     ("loop", False),  # period and statistics window
     ("loop.switch_interval_s", True),  # sys.setswitchinterval at a cycle boundary
     ("loop.gc_collect_every", True),
@@ -39,7 +39,6 @@ RULES: tuple[tuple[str, bool], ...] = (
     ("safety", True),  # supervisor thresholds and the violation policy
     ("telemetry", False),  # the session: endpoints, mode, robot id, queue
     ("telemetry.commands.teleop_timeout_s", True),
-    ("telemetry.rates", True),  # publication rates (when the telemetry service has them)
     ("autostart", True),  # only read at start-up: no effect until the next start
     ("laps", True),  # likewise
     ("task", True),  # likewise

@@ -20,6 +20,7 @@ import os
 import queue
 import signal
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from types import FrameType
@@ -44,10 +45,14 @@ class Reloader:
     ``Event(kind="config")`` saying what happened and why."""
 
     def __init__(self, daemon: Daemon, path: Path, running: WmmdConfig,
-                 checkpointer: Checkpointer | None = None) -> None:
+                 checkpointer: Checkpointer | None = None,
+                 adjust: Callable[[WmmdConfig], WmmdConfig] | None = None) -> None:
+        """``adjust`` applies to every re-read file what the command line overrode at
+        start (``wmmd run --listen …``), so that those keys compare equal."""
         self.daemon = daemon
         self.path = path
         self.running = running
+        self._adjust = adjust or (lambda cfg: cfg)
         self.checkpointer = checkpointer
         self.outcomes: list[ReloadOutcome] = []
         self._requests: queue.SimpleQueue[int] = queue.SimpleQueue()
@@ -76,7 +81,10 @@ class Reloader:
         realtime.demote_current_thread()
         while self._requests.get() >= 0:
             logger.info("reload requested: reading %s", self.path)
-            self._results.put(plan_reload(self.path, self.running, load_config, diff))
+            self._results.put(plan_reload(self.path, self.running, self._load, diff))
+
+    def _load(self, path: Path) -> WmmdConfig:
+        return self._adjust(load_config(path))
 
     def cycle_hook(self) -> None:
         """Control thread: apply a reload outcome, if one is waiting."""
@@ -87,8 +95,8 @@ class Reloader:
         message = outcome.message
         if outcome.accepted:
             message = self._apply(outcome)
-        (logger.info if outcome.verdict in ("apply", "unchanged") else logger.warning)(
-            "%s", message)
+        applied = outcome.verdict in ("apply", "unchanged") and message == outcome.message
+        (logger.info if applied else logger.warning)("%s", message)
         self.outcomes.append(dataclasses.replace(outcome, message=message))
         snap = self.daemon.last_snapshot
         event = Event(snap.t if snap is not None else 0.0, "config", self.daemon.state.value,
@@ -139,7 +147,8 @@ def learned_state_source(daemon: Daemon) -> Persistable | None:
 
 
 def attach_service(daemon: Daemon, cfg: WmmdConfig, path: Path,
-                   env: dict[str, str] | None = None) -> Service:
+                   env: dict[str, str] | None = None,
+                   adjust: Callable[[WmmdConfig], WmmdConfig] | None = None) -> Service:
     """Attach notify, reload and learned state to ``daemon`` (main thread, before start)."""
     environ = dict(os.environ) if env is None else env
     notifier = systemd.attach(daemon, environ)
@@ -150,7 +159,7 @@ def attach_service(daemon: Daemon, cfg: WmmdConfig, path: Path,
     elif cfg.state.enabled:
         logger.info("learned state: controller %s has none to save",
                     getattr(daemon.controller, "name", type(daemon.controller).__name__))
-    reloader = Reloader(daemon, path, cfg, checkpointer)
+    reloader = Reloader(daemon, path, cfg, checkpointer, adjust)
     if threading.current_thread() is threading.main_thread():
         reloader.install_signal()
     return Service(notifier, reloader, checkpointer, state_load)

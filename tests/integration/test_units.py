@@ -100,7 +100,7 @@ def test_service_configuration() -> None:
     assert cfg.autostart is False
     assert cfg.realtime.sched_fifo and cfg.realtime.mlockall
     assert cfg.state.enabled
-    assert cfg.telemetry.enabled and not cfg.telemetry.commands.enabled
+    assert cfg.telemetry.enabled and cfg.telemetry.commands.enabled  # it moves on commands
     assert all(e.startswith("tcp/127.0.0.1:") for e in cfg.telemetry.listen)
 
 

@@ -99,8 +99,7 @@ def test_stops_cleanly(guest: dict[str, Any]) -> None:
     assert stopped["ExecMainCode"] == "1" and stopped["ExecMainStatus"] == "0", stopped
     assert "driver finalized" in guest["journal"]
     # the learned state was saved at stop into StateDirectory= (the FNN-EKF controller)
-    if "learned state: controller" not in guest["journal"]:
-        assert "fnn.state" in guest["state_dir"]["out"], guest["state_dir"]
+    assert "fnn.state" in guest["state_dir"]["out"], guest["state_dir"]
 
 
 def test_hardening_keeps_can(guest: dict[str, Any]) -> None:

@@ -230,3 +230,20 @@ def test_stop_keeps_the_platform_on_its_path(daemon_parts) -> None:
     ratios = [v[0] / v[1] for v in moving]
     assert ratios == pytest.approx([0.5] * len(ratios), abs=1e-6)
     assert daemon.state is S.HOLD
+
+
+def test_repeated_estop_stays_latched_and_never_stops_the_loop(daemon_parts) -> None:
+    daemon, events, _ = daemon_parts
+    daemon.submit(StartTask("reach"))
+    cycles(daemon, 5)
+    daemon.submit(EStop("first"))
+    daemon.submit(EStop("second, same cycle"))
+    cycles(daemon, 1)
+    daemon.submit(EStop("third, a cycle later"))
+    cycles(daemon, 3)
+    assert daemon.state is S.ESTOP
+    assert daemon.loop.stats.cycles >= 9  # the loop went on
+    assert [e.state for e in events].count("estop") == 1
+    daemon.submit(Reset())
+    cycles(daemon, 1)
+    assert daemon.state is S.HOLD

@@ -72,9 +72,9 @@ class Harness:
     """A lockstep daemon whose cycle hook sends SIGHUP once, then runs until the reload
     outcome came back through the event sinks; its reconfigure is the real one, watched."""
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, adjust: Any = None) -> None:
         self.path = path
-        self.cfg = load_config(path)
+        self.cfg = load_config(path) if adjust is None else adjust(load_config(path))
         self.daemon = build_daemon(self.cfg, lockstep=True)
         self.events: list[Event] = []
         self.reconfigured: list[tuple[Any, ConfigDiff, str, int]] = []
@@ -87,7 +87,7 @@ class Harness:
             self.reconfigured.append((cfg, d, threading.current_thread().name, self.cycle))
 
         self.daemon.reconfigure = reconfigure  # type: ignore[method-assign,assignment]
-        self.reloader = Reloader(self.daemon, path, self.cfg)
+        self.reloader = Reloader(self.daemon, path, self.cfg, adjust=adjust)
         self.reloader.install_signal()
 
     def reload_with(self, overrides: str) -> Event:
@@ -175,3 +175,21 @@ def test_sighup_change_the_running_parts_cannot_take_is_refused(tmp_path: Path) 
     assert "controller.gains.arm_2: kp, lam and ki set the drive's own loop" in event.reason
     assert h.reloader.running is before
     assert (h.daemon.controller.kp == kp_before).all()  # type: ignore[attr-defined]
+
+
+@pytest.mark.usefixtures("old_handler")
+def test_sighup_keeps_the_command_line_overrides(tmp_path: Path) -> None:
+    """A daemon started with `--listen …`: the re-read file gets the same override, so a
+    live change applies instead of reading as a restart-requiring listen change."""
+    import dataclasses
+
+    from wmmd.options import replace_config
+
+    def override(cfg: Any) -> Any:
+        tele = dataclasses.replace(cfg.telemetry, listen=("tcp/127.0.0.1:7601",))
+        return replace_config(cfg, telemetry=tele)
+
+    h = Harness(_write(tmp_path / "svc.yaml"), adjust=override)
+    event = h.reload_with("safety: {following_error_arm: 0.3}\n")
+    assert event.reason.startswith("reload: applying 1 change(s)"), event.reason
+    assert h.daemon.supervisor.options.following_error_arm == 0.3

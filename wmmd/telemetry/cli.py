@@ -248,10 +248,13 @@ def run_record(args: argparse.Namespace) -> int:
     """Record every telemetry key into an MCAP file until SIGINT or ``--duration``."""
     from wmmd.telemetry.record import Recorder
 
+    out = Path(args.out)
+    if not out.parent.is_dir():
+        raise UsageError(f"--out {out}: {out.parent} is not a directory")
     session, opts = _open(args)
     stop = _stop_on_signals()
     try:
-        recorder = Recorder(session, opts.robot, Path(args.out))
+        recorder = Recorder(session, opts.robot, out)
         try:
             if args.ready_file:
                 Path(args.ready_file).write_text("ready\n")

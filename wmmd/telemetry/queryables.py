@@ -56,7 +56,8 @@ class CommandContext:
 
 
 def _reject_constant(name: str) -> float:
-    raise CommandError(f"{name} is not a number JSON allows (send a finite number)")
+    raise CommandError(f"payload holds {name}, which is not a finite number (JSON has no "
+                       "NaN or Infinity): send finite numbers only")
 
 
 def parse_payload(raw: bytes | None) -> dict[str, Any]:

@@ -41,6 +41,8 @@ class Recorder:
                 data=json.dumps(schema.SCHEMAS[name]).encode())
             for name in keys.PUBLISHED}
         self._channels: dict[str, int] = {}
+        for name in keys.PUBLISHED:  # every key has its channel, samples or not
+            self._channel(keys.key(robot, name))
         self._inbox: queue.SimpleQueue[tuple[str, bytes, int]] = queue.SimpleQueue()
         self.counts: dict[str, int] = {}
         self._subs = [session.declare_subscriber(keys.key(robot, name), self._on_sample)

@@ -47,7 +47,7 @@ class Service:
                 self.session, options.robot, daemon.layout.names,
                 queue_size=options.queue_size, stats_period_s=options.stats_period_s,
                 # a lambda, not the bound method: it follows a replaced LoopStats
-                loop_stats=lambda: daemon.loop.stats.summary(),  # noqa: PLW0108
+                loop_stats=daemon.loop_summary,
                 fnn_stats=fnn,
                 clock_t=lambda: daemon.elapsed)
             digest = {"config": config_source, "config_digest": config_digest,
