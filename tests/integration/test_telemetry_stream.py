@@ -70,13 +70,13 @@ def test_state_fields_schema_and_sequence(daemon: tuple[DaemonProcess, str]) -> 
         assert s.encoding.startswith("application/json")
         assert b["schema"] == SCHEMA_VERSION
         assert set(SCHEMAS["state"]["required"]) <= set(b)
-        for name in ("q", "v", "effort", "q_ref", "v_ref", "xi", "xi_dot", "setpoint",
+        for name in ("q", "v", "effort", "q_ref", "v_ref", "q_error", "v_error", "setpoint",
                      "effort_offset"):
             assert len(b[name]) == n, name
         assert all(len(v) == n for v in b["terms"].values())
         assert {"x", "y", "theta"} <= set(b["odometry"])
         assert b["true_pose"] is not None  # simulation: the true pose is published
-        assert all(math.isclose(b["xi"][i], b["q_ref"][i] - b["q"][i], abs_tol=1e-12)
+        assert all(math.isclose(b["q_error"][i], b["q_ref"][i] - b["q"][i], abs_tol=1e-12)
                    for i in range(n))
     seqs = [s.body["seq"] for s in states]
     assert seqs == list(range(seqs[0], seqs[0] + len(seqs))), "sequence gap"

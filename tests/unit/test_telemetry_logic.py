@@ -52,8 +52,8 @@ def test_state_payload_fields_and_units() -> None:
     body = json.loads(schema.encode(schema.state_payload(record(), ("wheel_l", "arm_1"), 9.0)))
     assert body["schema"] == schema.SCHEMA_VERSION and body["seq"] == 7
     assert set(schema.SCHEMAS["state"]["required"]) <= set(body)
-    assert body["xi"] == pytest.approx([0.01, 0.01])
-    assert body["xi_dot"] == pytest.approx([-0.1, -0.2])  # v_ref − v
+    assert body["q_error"] == pytest.approx([0.01, 0.01])
+    assert body["v_error"] == pytest.approx([-0.1, -0.2])  # v_ref − v
     assert body["terms"]["gravity"] == pytest.approx([0.1, 0.2])
     assert body["odometry"] == {"x": 1.0, "y": 2.0, "theta": 0.5}
     assert body["true_pose"] is None and body["wall"] == 9.0

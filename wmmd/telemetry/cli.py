@@ -90,11 +90,11 @@ def _key_expr(robot: str, key: str | None) -> str:
 
 def _row(body: dict[str, Any]) -> str:
     q = body.get("q") or []
-    xi = body.get("xi") or []
-    err = max((abs(x) for x in xi if x is not None), default=0.0)
+    q_error = body.get("q_error") or []
+    err = max((abs(x) for x in q_error if x is not None), default=0.0)
     odo = body.get("odometry") or {}
     return (f"seq {body.get('seq', 0):>8}  t {body.get('t', 0.0):9.3f} s  "
-            f"{body.get('state', ''):<8}  |xi|max {err:8.5f} rad  "
+            f"{body.get('state', ''):<8}  |q_error|max {err:8.5f} rad  "
             f"odom ({odo.get('x', 0.0):+.3f}, {odo.get('y', 0.0):+.3f}, "
             f"{odo.get('theta', 0.0):+.3f})  q "
             + " ".join(f"{v:+.3f}" for v in q if v is not None))
