@@ -48,6 +48,18 @@ class Bench:
             out.append(m)
         return out
 
+    def quick_stops(self, nodes: set[int], timeout: float = 2.0) -> set[int]:
+        """Nodes whose quick-stop RPDO (controlword 0x0002) the tap has seen, waiting up
+        to ``timeout`` s for all of ``nodes`` (the tap's notifier delivers in its thread)."""
+        seen: set[int] = set()
+        deadline = time.monotonic() + timeout
+        while not nodes <= seen and time.monotonic() < deadline:
+            m = self.frames.get_message(0.05)
+            if m is not None and 0x201 <= m.arbitration_id <= 0x208 and \
+                    m.data[:2] == b"\x02\x00":
+                seen.add(m.arbitration_id - 0x200)
+        return seen
+
     def cycles(self, n: int, until: object = None) -> None:
         d = self.driver
         for _ in range(n):
@@ -104,9 +116,7 @@ def test_heartbeat_loss_quick_stops_every_drive_and_recovers(bench: Bench) -> No
     fault = d.last_fault
     assert fault is not None and fault.joint == "arm_4" and "node 6" in fault.cause
     assert fault.code == 0x8130
-    quick = {m.arbitration_id - 0x200 for m in bench.messages()
-             if 0x201 <= m.arbitration_id <= 0x208 and m.data[:2] == b"\x02\x00"}
-    assert quick == set(range(1, 9))
+    assert bench.quick_stops(set(range(1, 9))) == set(range(1, 9))
     with pytest.raises(DriverError, match=r"node 6 \(arm_4"):
         d.reset_fault()
     bench.emulator.inject("clear", 6)
