@@ -9,11 +9,13 @@ heartbeat (a kernel-timed periodic frame).
 from __future__ import annotations
 
 import logging
+import select
 import threading
 from collections.abc import Callable
 
 import can
 import canopen
+from can.interfaces.socketcan.socketcan import SocketcanBus, build_can_frame
 
 logger = logging.getLogger(__name__)
 
@@ -29,6 +31,33 @@ CAN_ERR_LOSTARB = 0x00000002
 CAN_ERR_CRTL = 0x00000004
 CAN_ERR_BUSOFF = 0x00000040
 CAN_ERR_RESTARTED = 0x00000100
+
+
+FrameSender = Callable[[int, bytes], None]
+"""Sends one standard frame (COB-ID, payload) now; raises OSError or can.CanError."""
+
+
+def frame_sender(bus: can.BusABC) -> FrameSender:
+    """A sender for the cycle's frames on ``bus``.
+
+    On SocketCAN it writes to the bus's raw socket (one system call); python-can's
+    ``send`` adds a ``select`` for writability and two debug-log lookups per frame, which
+    is ~5x the cost where system calls are dear (350 vs 74 us a frame in User-Mode-Linux).
+    A full transmit queue raises OSError (ENOBUFS) at once either way. Other interfaces
+    (``virtual`` in the unit tests) go through ``bus.send`` without waiting.
+    """
+    if isinstance(bus, SocketcanBus):
+        sock = bus.socket
+
+        def send_raw(can_id: int, data: bytes) -> None:
+            sock.send(build_can_frame(can.Message(arbitration_id=can_id, data=data,
+                                                  is_extended_id=False)))
+        return send_raw
+
+    def send_bus(can_id: int, data: bytes) -> None:
+        bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False),
+                 timeout=0.0)
+    return send_bus
 
 
 class BusMonitor(can.Listener):
@@ -74,7 +103,7 @@ class CanNetwork:
         self.monitor = BusMonitor()
         self.network.listeners.append(self.monitor)  # type: ignore[arg-type]
         self._heartbeat: can.broadcastmanager.CyclicSendTaskABC | None = None
-        self._sync = can.Message(arbitration_id=SYNC_ID, data=b"", is_extended_id=False)
+        self._send: FrameSender | None = None
         self._send_lock = threading.Lock()
         self._closed = False
 
@@ -88,6 +117,7 @@ class CanNetwork:
         except (OSError, can.CanError) as exc:
             raise ConnectionError(f"cannot open CAN interface {self.channel!r} "
                                   f"({self.interface}): {exc}") from exc
+        self._send = frame_sender(self.bus)
 
     @property
     def bus(self) -> can.BusABC:
@@ -96,15 +126,26 @@ class CanNetwork:
         return self.network.bus
 
     def send(self, can_id: int, data: bytes) -> None:
-        """Send one frame now; raises can.CanError on failure (e.g. a full queue)."""
-        msg = can.Message(arbitration_id=can_id, data=data, is_extended_id=False)
+        """Send one frame now; raises can.CanError or OSError on failure (e.g. a full
+        transmit queue)."""
+        assert self._send is not None, "not connected"
         with self._send_lock:
-            self.bus.send(msg, timeout=0.0)
+            self._send(can_id, data)
 
     def send_sync(self) -> None:
         """Send one SYNC (no counter)."""
-        with self._send_lock:
-            self.bus.send(self._sync, timeout=0.0)
+        self.send(SYNC_ID, b"")
+
+    def backlog(self) -> bool:
+        """True when received frames wait in the socket (the receiving thread is behind);
+        False when none do or the interface cannot tell (not SocketCAN)."""
+        bus = self.network.bus
+        if not isinstance(bus, SocketcanBus):
+            return False
+        try:
+            return bool(select.select([bus.socket], [], [], 0.0)[0])
+        except (OSError, ValueError):
+            return False
 
     def nmt(self, command: int, node_id: int = 0) -> None:
         """An NMT command to ``node_id`` (0: every node)."""

@@ -20,6 +20,7 @@ import can
 import canopen
 
 from drivers.base import BaseGeometry, DriveMode, JointSpec
+from drivers.canopen.network import FrameSender, frame_sender
 from drivers.canopen.options import SocketCanOptions
 from drivers.canopen.profiles import PROFILES
 from sim.emulator.device import EmulatedDrive
@@ -95,6 +96,7 @@ class Emulator:
         self.late_syncs = 0
         """SYNCs whose physics was skipped because the plant fell behind real time."""
         self._closed = False
+        self._send: FrameSender | None = None
 
     # -- running -----------------------------------------------------------------------
     def start(self, bus: can.BusABC | None = None) -> None:
@@ -105,7 +107,9 @@ class Emulator:
             self.network.connect()
         else:
             self.network.connect(interface=o.interface, channel=o.channel,
-                                 receive_own_messages=False)
+                                 receive_own_messages=False, can_filters=self._filters())
+        assert self.network.bus is not None
+        self._send = frame_sender(self.network.bus)
         for d in self.drives:
             self.network.add_node(d.local)
             self.network.subscribe(0x200 + d.id, self._rpdo_callback(d))
@@ -122,6 +126,15 @@ class Emulator:
         logger.info("emulating nodes %s on %s (%s plant, %.0f ms per SYNC)",
                     [d.id for d in self.drives], o.channel, type(self.plant).__name__,
                     self.period * 1e3)
+
+    def _filters(self) -> list[can.typechecking.CanFilter]:
+        """Kernel receive filters: only what a drive consumes (NMT, SYNC, its RPDO and SDO
+        requests, the master's heartbeat). Not the other drives' heartbeats, TPDOs or SDO
+        responses: under User-Mode-Linux each frame costs the notifier ~0.15 ms of CPU."""
+        ids = [0x000, 0x080, 0x700 + self.options.bus.master_node_id]
+        for d in self.drives:
+            ids += [0x200 + d.id, 0x600 + d.id]
+        return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids]
 
     def close(self) -> None:
         """Stop serving, heartbeats and the bus (idempotent)."""
@@ -152,14 +165,13 @@ class Emulator:
         """Notifier thread: the TPDOs go out at once (the state as of this SYNC: packing
         them is all the work done here); the rest of the SYNC's work is queued to the
         worker."""
-        bus = self.network.bus
-        if bus is not None:
+        send = self._send
+        if send is not None:
             for d in self.drives:
                 for cob, payload in d.tpdo_frames():
                     try:
-                        bus.send(can.Message(arbitration_id=cob, data=payload,
-                                             is_extended_id=False), timeout=0.0)
-                    except can.CanError as exc:
+                        send(cob, payload)
+                    except (can.CanError, OSError) as exc:
                         logger.warning("node %d: TPDO 0x%03X not sent: %s", d.id, cob, exc)
         now = time.monotonic()
         for d in self.drives:
