@@ -299,9 +299,23 @@ class SocketCanDriver(Driver):
 
     # -- the cycle ---------------------------------------------------------------------
     def _read(self) -> Snapshot:
-        self._cycle(foreground=True)
+        if not self._took_over_recently():
+            self._cycle(foreground=True)
         self._check_pending()
         return self._snapshot()
+
+    def _took_over_recently(self) -> bool:
+        """True when the background clock ran the last cycle less than half a period ago
+        (the control loop was late): the caller gets that cycle's feedback at once, and the
+        next cycle keeps the bus's period. Waiting instead would make the loop late again."""
+        with self._cycle_lock:
+            now = time.monotonic()
+            background_last = self._last_sync > self._last_foreground + 0.1 * self._period
+            if not background_last or now - self._last_sync >= 0.5 * self._period:
+                return False
+            self._last_foreground = now
+            self._stalled = 0
+            return True
 
     def _write(self, command: Command) -> None:
         if self._stop_latch.is_set():
@@ -321,8 +335,8 @@ class SocketCanDriver(Driver):
             now = time.monotonic()
             if foreground:
                 early = self._last_sync + 0.5 * self._period - now
-                if early > 0:  # called again too soon (a tight loop): keep the period
-                    time.sleep(early + 0.5 * self._period)
+                if early > 0:  # called again too soon (a tight loop): SYNCs stay at least
+                    time.sleep(early)  # half a period apart; a late loop is not delayed
                 self._last_foreground = time.monotonic()
                 self._stalled = 0
             else:
@@ -418,8 +432,17 @@ class SocketCanDriver(Driver):
                 return
 
     def _lost(self) -> list[tuple[int, float]]:
+        """Nodes whose heartbeat is lost. When frames still wait in the socket, the
+        receiving thread is behind (a loaded machine), not the bus silent: silence is then
+        measured up to the newest frame processed only."""
         net = self._net
-        return self._hb.lost(latest=net.monitor.latest if net is not None else None)
+        if net is None:
+            return self._hb.lost()
+        latest = net.monitor.latest
+        lost = self._hb.lost(latest=latest)
+        if lost and net.backlog():
+            return self._hb.lost(now=latest, latest=latest)
+        return lost
 
     def _heartbeat_event(self, node_id: int, age: float) -> FaultEvent:
         return FaultEvent(self._node(node_id).name, f"node {node_id}: heartbeat lost (none "
@@ -653,6 +676,10 @@ class SocketCanDriver(Driver):
 def make_driver(options: SocketCanOptions, joints: Sequence[JointSpec],
                 geometry: BaseGeometry) -> SocketCanDriver:
     """The daemon's factory: a SocketCanDriver for ``joints`` (not yet configured)."""
+    if options.tpdo_deadline >= options.sync_period:
+        raise ValueError(f"socketcan.tpdo_deadline ({options.tpdo_deadline * 1e3:g} ms) must "
+                         f"be shorter than the SYNC period ({options.sync_period * 1e3:g} ms, "
+                         f"the loop's period)")
     for joint in joints:
         bus = options.joint(joint.name)
         from drivers.canopen.profiles import PROFILES

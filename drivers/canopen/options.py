@@ -146,8 +146,6 @@ class SocketCanOptions:
             raise ValueError(f"socketcan.joints: node ID(s) {dup} used twice")
         if self.master_node_id in ids:
             raise ValueError(f"socketcan.master_node_id {self.master_node_id} is a drive's ID")
-        if self.tpdo_deadline >= self.sync_period:
-            raise ValueError("socketcan.tpdo_deadline must be shorter than sync_period")
 
     def joint(self, name: str) -> JointBusOptions:
         """The bus options of joint ``name``."""

@@ -181,6 +181,27 @@ def test_control_loop_stall_faults() -> None:
         b.close()
 
 
+def test_a_late_read_takes_the_background_cycle_instead_of_waiting(bench: Bench) -> None:
+    d = bench.driver
+    d.configure()
+    d.activate()
+    bench.cycles(3)
+    period = bench.options.sync_period
+    taken_over = d.counters.background_cycles
+    with d._cycle_done:  # the clock's next cycle: the loop is 1.25 periods late
+        d._cycle_done.wait(2.0)
+    assert d.counters.background_cycles == taken_over + 1
+    cycles = d.counters.cycles
+    t0 = time.monotonic()
+    snap = d.read()
+    assert time.monotonic() - t0 < 0.25 * period  # no bus cycle, no wait
+    assert d.counters.cycles == cycles
+    assert not snap.status.any()
+    d.read()  # the next read runs the next cycle
+    assert d.counters.cycles == cycles + 1
+    assert d.state is LifecycleState.ACTIVE
+
+
 def test_start_in_fault_is_reset_at_startup() -> None:
     b = Bench(start_in_fault=(4, 7))
     try:
