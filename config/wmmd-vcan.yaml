@@ -12,5 +12,4 @@ backend: socketcan
 autostart: false         # on the bus, move only when told to
 
 socketcan:
-  channel: vcan0
-  sync_period: 0.02      # s, the loop period
+  channel: vcan0         # the SYNC period is loop.period_s (20 ms)

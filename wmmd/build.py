@@ -36,7 +36,8 @@ def make_driver(cfg: WmmdConfig) -> Driver:
         from drivers.canopen import make_driver as make_socketcan
 
         try:
-            return make_socketcan(cfg.socketcan, joints, cfg.robot.geometry())
+            bus = dataclasses.replace(cfg.socketcan, sync_period=cfg.loop.period_s)
+            return make_socketcan(bus, joints, cfg.robot.geometry())
         except ValueError as exc:
             raise ConfigError(cfg.source, "socketcan", str(exc)) from exc
     gains = {}

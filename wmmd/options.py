@@ -172,21 +172,26 @@ def replace_config(cfg: WmmdConfig, **changes: object) -> WmmdConfig:
     return new
 
 
-NOT_IN_FILE = frozenset({"mujoco.model", "mujoco.period", "mujoco.gains"})
-"""Driver options the configuration sets elsewhere (robot.model, loop.period_s,
-controller.gains): refused in the file, left out of the reference."""
+OWNED_ELSEWHERE = {
+    "mujoco.model": "robot.model",
+    "mujoco.period": "loop.period_s",
+    "mujoco.gains": "controller.gains (the drives' loops realise K_P ξ)",
+    "socketcan.sync_period": "loop.period_s (the SYNC period is the loop's)",
+}
+"""Driver options the configuration sets elsewhere, with the key that sets them."""
+NOT_IN_FILE = frozenset(OWNED_ELSEWHERE)
+"""Refused in the file, left out of the reference."""
 
 
 def load_config(path: Path) -> WmmdConfig:
     """Load, validate and cross-check one configuration file (raises ConfigError); a
     ``base: FILE`` key names a configuration the file overrides."""
     data = load_layered(path)
-    section = data.get("mujoco") if isinstance(data, dict) else None
-    owners = {"model": "robot.model", "period": "loop.period_s",
-              "gains": "controller.gains (the drives' loops realise K_P ξ)"}
-    for key, owner in owners.items():
-        if isinstance(section, dict) and key in section:
-            raise ConfigError(str(path), f"mujoco.{key}", f"set by {owner}; remove it here")
+    for where, owner in OWNED_ELSEWHERE.items():
+        section, key = where.split(".")
+        part = data.get(section) if isinstance(data, dict) else None
+        if isinstance(part, dict) and key in part:
+            raise ConfigError(str(path), where, f"set by {owner}; remove it here")
     cfg = build(WmmdConfig, data, str(path))
     _cross_check(cfg, str(path))
     object.__setattr__(cfg, "source", str(path))

@@ -71,6 +71,9 @@ def _load(path: Path | None) -> tuple[SocketCanOptions, list[JointSpec] | None,
     data = load_layered(path) or {}
     file = str(path)
     bus = build(SocketCanOptions, data.get("socketcan", {}), file, "socketcan")
+    period = (data.get("loop") or {}).get("period_s")
+    if period is not None:  # the daemon's SYNC period is its loop period
+        bus = dataclasses.replace(bus, sync_period=float(period))
     joints = None
     geometry = None
     robot = data.get("robot") or {}
