@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 import subprocess
 import sys
 from collections.abc import Callable
@@ -103,6 +104,8 @@ CASES = [
      "controller.gains.arm_7: unknown joint"),
     ("duplicated source of truth", _set("mujoco.period", 0.01),
      "mujoco.period: set by loop.period_s"),
+    ("the SYNC period is the loop's", _set("socketcan", {"sync_period": 0.01}),
+     "socketcan.sync_period: set by loop.period_s"),
     ("negative gain", _set("controller.gains.arm_1.kp", -1.0),
      "controller.gains.arm_1.kp: got -1.0, expected >= 0.0"),
     ("drive gains have one source", _set("mujoco.gains", {}),
@@ -224,3 +227,12 @@ def test_vcan_configuration_drives_the_socketcan_backend() -> None:
         assert cfg.socketcan.channel == "vcan0" and cfg.autostart is False
     finally:
         daemon.close()
+
+
+def test_the_vcan_tests_drivers_use_the_benchs_bus_options() -> None:
+    from tests.vcan.procs import ROOT, bus_options
+
+    for uml, file in ((False, "config/wmmd-vcan.yaml"), (True, "tests/vcan/wmmd-vcan-uml.yaml")):
+        cfg = load_config(ROOT / file)
+        daemon = dataclasses.replace(cfg.socketcan, sync_period=cfg.loop.period_s)
+        assert bus_options("vcan0", uml=uml) == daemon, file
