@@ -653,6 +653,7 @@ class SocketCanDriver(Driver):
         n = len(self.nodes)
         pos, vel, eff = np.empty(n), np.empty(n), np.empty(n)
         status = np.zeros(n, dtype=np.int32)
+        stopping = self._stop_latch.is_set()
         for i, node in enumerate(self.nodes):
             fb = node.feedback
             pos[i], vel[i], eff[i] = fb.position, fb.velocity, fb.effort
@@ -663,8 +664,8 @@ class SocketCanDriver(Driver):
                 s |= JointStatus.STALE
             if node.state in (State.FAULT, State.FAULT_REACTION_ACTIVE):
                 s |= JointStatus.FAULT
-            if node.state is not State.OPERATION_ENABLED:
-                s |= JointStatus.NOT_ENABLED
+            if node.state is not State.OPERATION_ENABLED or stopping:
+                s |= JointStatus.NOT_ENABLED  # quick-stopped: commands no longer apply
             status[i] = s
         left = self.joint_names.index(self.geometry.left_wheel)
         right = self.joint_names.index(self.geometry.right_wheel)

@@ -82,8 +82,13 @@ class MujocoPlant:
 
 
 class IdealPlant:
-    """Joints that follow their commands with a first-order lag (``tau`` s): for tests
-    of the protocol, where MuJoCo's dynamics do not matter."""
+    """Joints that follow their commands with a first-order lag (``tau`` s) through a
+    compliant drive loop: a torque offset at the joint's peak torque shifts a position
+    joint's rest point by ``OFFSET_SHIFT`` rad, a velocity joint's rate by that fraction of
+    its top speed. For tests of the protocol and of the driver contract, where MuJoCo's
+    dynamics do not matter (and where MuJoCo is too slow: under User-Mode-Linux)."""
+
+    OFFSET_SHIFT = 0.25
 
     def __init__(self, joints: Sequence[JointSpec], period: float, tau: float = 0.04,
                  initial: Sequence[float] | None = None) -> None:
@@ -103,15 +108,18 @@ class IdealPlant:
                 self.velocity[i] = 0.0
                 self.effort[i] = 0.0
                 continue
+            shift = self.OFFSET_SHIFT * (c.effort_offset or 0.0) / j.effort_max
             if j.mode is DriveMode.POSITION:
                 assert c.position is not None
-                q = self.position[i] + self.alpha * (c.position - self.position[i])
+                target = c.position + shift
+                q = self.position[i] + self.alpha * (target - self.position[i])
                 self.velocity[i] = (q - self.position[i]) / dt
                 self.position[i] = q
                 self.effort[i] = c.effort_offset or 0.0
             elif j.mode is DriveMode.VELOCITY:
                 assert c.velocity is not None
-                self.velocity[i] += self.alpha * (c.velocity - self.velocity[i])
+                target = c.velocity + shift * j.velocity_max
+                self.velocity[i] += self.alpha * (target - self.velocity[i])
                 self.position[i] += self.velocity[i] * dt
                 self.effort[i] = c.effort_offset or 0.0
             else:
