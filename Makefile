@@ -41,11 +41,13 @@ systemd: setup system-deps
 test: lint unit vcan systemd
 
 # Debian packages the tests need beyond Python: User-Mode-Linux (a kernel with vcan), kmod,
-# systemd (systemd-analyze, and the PID 1 of the service tests), iproute2.
-SYSTEM_PACKAGES := user-mode-linux kmod systemd iproute2
+# systemd (systemd-analyze, and the PID 1 of the service tests), iproute2, can-utils (candump
+# records the vcan tests' bus traffic).
+SYSTEM_PACKAGES := user-mode-linux kmod systemd iproute2 can-utils
 system-deps:
 	@if command -v linux.uml >/dev/null && command -v modprobe >/dev/null \
-	    && command -v systemd-analyze >/dev/null && command -v ip >/dev/null; then :; \
+	    && command -v systemd-analyze >/dev/null && command -v ip >/dev/null \
+	    && command -v candump >/dev/null; then :; \
 	elif [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
 	  echo "installing $(SYSTEM_PACKAGES) (apt)"; \
 	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq \

@@ -1,18 +1,26 @@
 """Backend factories for the driver contract suite.
 
 Each factory builds a fresh driver of the WMM's default joint setup and knows how to provoke
-and remove a fault on that backend. A later backend (SocketCAN) adds its factory here and
-passes the same suite.
+and remove a fault on that backend. The SocketCAN factory needs a vcan and the emulator
+process: its cases are marked ``vcan`` and run with the vcan tests (``python -m tests.vcan``,
+inside User-Mode-Linux where the kernel has no CAN).
 """
 
 from __future__ import annotations
 
+import atexit
 import math
+import os
+import time
 from collections.abc import Callable
-from typing import Protocol
+from typing import ClassVar, Protocol
 
-from drivers.base import BaseGeometry, DriveMode, Driver, JointSpec
+import pytest
+
+from drivers.base import BaseGeometry, DriveMode, Driver, JointSpec, LifecycleState
 from drivers.mujoco import MujocoDriver, MujocoOptions
+from tests.vcan.conftest import RECORD_DIR
+from tests.vcan.procs import EmulatorProcess, bus_options
 
 WHEEL_RADIUS = 0.10  # m, as in sim/models/wmm.xml
 TRACK = 0.50  # m
@@ -64,5 +72,47 @@ class MujocoBackend:
         driver.clear_injected_fault()
 
 
-BACKENDS: dict[str, Callable[[], BackendFactory]] = {"mujoco": MujocoBackend}
+class SocketCanBackend:
+    """The SocketCAN backend against one emulator process on the vcan, shared by the suite;
+    the fault is a persistent drive FAULT (EMCY + statusword) of the joint's node."""
+
+    emulator: ClassVar[EmulatorProcess | None] = None
+    FAULT_TIMEOUT = 2.0
+    """s: from the injection to the driver's FAULT (read() cycles run meanwhile)."""
+
+    def __init__(self) -> None:
+        self.options = bus_options(os.environ.get("WMMD_VCAN", "vcan0"))
+        for joint in self.options.joints:  # a fresh bench: no fault left from a test
+            self._emulator().inject(f"clear {joint.node_id}")
+
+    def _emulator(self) -> EmulatorProcess:
+        if SocketCanBackend.emulator is None:
+            emu = EmulatorProcess(self.options.channel, RECORD_DIR / "contract.emulator.log",
+                                  plant="ideal")
+            atexit.register(emu.stop)
+            SocketCanBackend.emulator = emu
+        return SocketCanBackend.emulator
+
+    def make(self) -> Driver:
+        from drivers.canopen import make_driver
+
+        return make_driver(self.options, wmm_joints(), GEOMETRY)
+
+    def _node(self, joint: str) -> int:
+        return self.options.joint(joint).node_id
+
+    def inject_fault(self, driver: Driver, joint: str) -> None:
+        self._emulator().inject(f"fault {self._node(joint)}")
+        deadline = time.monotonic() + self.FAULT_TIMEOUT
+        while driver.state is not LifecycleState.FAULT and time.monotonic() < deadline:
+            driver.read()
+
+    def clear_fault(self, driver: Driver, joint: str) -> None:
+        self._emulator().inject(f"clear {self._node(joint)}")
+
+
+BACKENDS: dict[str, Callable[[], BackendFactory]] = {"mujoco": MujocoBackend,
+                                                     "socketcan": SocketCanBackend}
 """Backend factories by name: the contract suite runs once per entry."""
+MARKS: dict[str, pytest.MarkDecorator] = {"socketcan": pytest.mark.vcan}
+"""Marks of a backend's cases (``vcan``: needs a vcan interface and the emulator)."""

@@ -24,14 +24,14 @@ from drivers.base import (
     Pose2D,
     Snapshot,
 )
-from tests.contract.backends import BACKENDS, GEOMETRY, BackendFactory
+from tests.contract.backends import BACKENDS, GEOMETRY, MARKS, BackendFactory
 
 S = LifecycleState
 HOLD_TOLERANCE = 2e-3  # rad: how far a joint may creep while held (brake or servo hold)
 FAULT_JOINT = "arm_3"
 
 
-@pytest.fixture(params=sorted(BACKENDS))
+@pytest.fixture(params=[pytest.param(name, marks=MARKS.get(name, ())) for name in sorted(BACKENDS)])
 def backend(request: pytest.FixtureRequest) -> BackendFactory:
     return BACKENDS[request.param]()
 

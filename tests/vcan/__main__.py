@@ -2,7 +2,8 @@
 
 On a host with a usable vcan (or root on a kernel with CAN: it is created) they run here;
 otherwise, when User-Mode-Linux is installed, inside a guest with a real vcan0; otherwise they
-are skipped with one loud line. Extra arguments go to pytest (default: ``-m vcan tests/vcan``).
+are skipped with one loud line. Extra arguments go to pytest (default:
+``-m vcan tests/vcan tests/contract``).
 """
 
 from __future__ import annotations
@@ -14,11 +15,14 @@ from pathlib import Path
 from tests import uml
 from tests.vcan.conftest import HOW_TO, vcan_unavailable
 
+GUEST_TIMEOUT = 2400.0
+"""s: the whole vcan job in one guest (about 12 min here)."""
+
 
 def main(argv: list[str]) -> int:
     """Run pytest on the host, in UML, or skip loudly; return pytest's exit code."""
     argv = argv[1:] if argv[:1] == ["--"] else argv
-    pytest_args = argv or ["-m", "vcan", "tests/vcan"]
+    pytest_args = argv or ["-m", "vcan", "tests/vcan", "tests/contract"]
     python = str(Path(sys.executable))
     command = [python, "-m", "pytest", *pytest_args]
     why = vcan_unavailable()
@@ -26,7 +30,7 @@ def main(argv: list[str]) -> int:
         return subprocess.call(command)
     if uml.uml_available():
         print(f"tests.vcan: {why}: running in User-Mode-Linux", file=sys.stderr)
-        return uml.run(command)
+        return uml.run(command, timeout=GUEST_TIMEOUT)
     print(f"!!! vcan tests SKIPPED: {why} and no linux.uml; {HOW_TO}", file=sys.stderr)
     return 0
 

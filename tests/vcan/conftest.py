@@ -27,7 +27,7 @@ sys.setswitchinterval(2e-4)  # as the daemon does (loop.switch_interval_s)
 CHANNEL = os.environ.get("WMMD_VCAN", "vcan0")
 RECORD_DIR = Path(os.environ.get("WMMD_CAN_RECORD_DIR", "out/can"))
 HOW_TO = ("run them with `.venv/bin/python -m tests.vcan` (boots User-Mode-Linux: "
-          "apt-get install -y --no-install-recommends user-mode-linux kmod)")
+          "apt-get install -y --no-install-recommends user-mode-linux kmod can-utils)")
 
 
 def _socket_works(channel: str) -> bool:
@@ -88,9 +88,9 @@ def channel() -> str:
 
 @pytest.fixture
 def recorder(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[BusRecorder]:
-    """Records this test's bus traffic into ``out/can/<test>.blf`` (written to the local
+    """Records this test's bus traffic into ``out/can/<test>.log`` (written to the local
     tmp first: in UML the results directory is hostfs, slow to write)."""
-    rec = BusRecorder(CHANNEL, tmp_path / f"{_name(request)}.blf")
+    rec = BusRecorder(CHANNEL, tmp_path / f"{_name(request)}.log")
     yield rec
     rec.stop()
     RECORD_DIR.mkdir(parents=True, exist_ok=True)

@@ -12,24 +12,53 @@ import threading
 from collections.abc import Sequence
 from pathlib import Path
 
+from drivers.canopen import SocketCanOptions
+
+ROOT = Path(__file__).resolve().parents[2]
+UML = bool(os.environ.get("WMMD_UML"))
+"""Inside User-Mode-Linux (tests.uml sets it): one CPU, ~50 us per system call."""
+BENCH = ROOT / ("tests/vcan/wmmd-vcan-uml.yaml" if UML else "config/wmmd-vcan.yaml")
+"""The bench's daemon configuration; the emulator mirrors it."""
+PERIOD = 0.05 if UML else 0.02
+"""s: the SYNC period of the bench (loop.period_s of BENCH)."""
+TPDO_DEADLINE = 0.03 if UML else 0.008
+"""s: the emulator's 16 TPDOs arrive 4-10 ms after SYNC in UML (on a host, under 2 ms)."""
+
+
+def bus_options(channel: str, uml: bool = UML) -> SocketCanOptions:
+    """The bench's options for a driver in the test process (tests/vcan, tests/contract):
+    those the daemon takes from BENCH (kept in step by hand: tests/unit/test_config.py
+    checks it)."""
+    if not uml:
+        return SocketCanOptions(channel=channel)
+    return SocketCanOptions(channel=channel, sync_period=0.05, tpdo_deadline=0.03,
+                            sync_timeout_factor=20, master_heartbeat_timeout=1.0,
+                            state_timeout=10.0, sdo_timeout=2.0, boot_timeout=10.0)
+
 
 class LineProcess:
     """A child process whose stdout lines are queued; stderr goes to ``log``."""
 
     def __init__(self, argv: Sequence[str], log: Path, env: dict[str, str] | None = None,
-                 cwd: Path | None = None) -> None:
+                 cwd: Path | None = None, *, merge_stderr: bool = False) -> None:
         log.parent.mkdir(parents=True, exist_ok=True)
         self.log = log
         self._log = log.open("w")
+        self._tee = merge_stderr
         self.proc = subprocess.Popen(list(argv), stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                     stderr=self._log, text=True, bufsize=1,
+                                     stderr=subprocess.STDOUT if merge_stderr else self._log,
+                                     text=True, bufsize=1,
                                      env={**os.environ, **(env or {})}, cwd=cwd)
         self.lines: queue.Queue[str] = queue.Queue()
-        threading.Thread(target=self._pump, daemon=True).start()
+        self._pumping = threading.Thread(target=self._pump, daemon=True)
+        self._pumping.start()
 
     def _pump(self) -> None:
         assert self.proc.stdout is not None
         for line in self.proc.stdout:
+            if self._tee:
+                self._log.write(line)
+                self._log.flush()
             self.lines.put(line.rstrip("\n"))
 
     def expect(self, prefix: str, timeout: float) -> str:
@@ -37,7 +66,7 @@ class LineProcess:
         try:
             while True:
                 line = self.lines.get(timeout=timeout)
-                if line.startswith(prefix):
+                if line.startswith(prefix) or (self._tee and prefix in line):
                     return line
                 if line.startswith("error"):
                     raise AssertionError(f"{line} (log {self.log})")
@@ -61,8 +90,17 @@ class LineProcess:
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait()
+        self._pumping.join(timeout=5.0)
         self._log.close()
         return self.proc.returncode
+
+    def wait(self, timeout: float) -> int:
+        """Wait for the process to end by itself; AssertionError after ``timeout`` s."""
+        try:
+            return self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            raise AssertionError(f"{self.proc.args!r} still running after {timeout} s; log "
+                                 f"{self.log}") from None
 
 
 class EmulatorProcess(LineProcess):
@@ -70,10 +108,20 @@ class EmulatorProcess(LineProcess):
 
     def __init__(self, channel: str, log: Path, *extra: str, plant: str = "mujoco") -> None:
         super().__init__([sys.executable, "-m", "sim.emulator", "--channel", channel,
-                          "--plant", plant, *extra], log)
+                          "--config", str(BENCH), "--plant", plant, *extra], log)
         self.expect("ready", 60.0)
 
     def inject(self, command: str) -> None:
         """A fault-injection line; waits for its ``ok``."""
         self.send(command)
         self.expect(f"ok {command}", 5.0)
+
+
+class DaemonProcess(LineProcess):
+    """``wmmd run --config CONFIG ARGS``; its log (stderr) is read line by line: ``expect``
+    matches a substring of a log line."""
+
+    def __init__(self, config: Path, log: Path, *extra: str) -> None:
+        wmmd = Path(sys.executable).with_name("wmmd")
+        super().__init__([str(wmmd), "run", "--config", str(config), *extra], log,
+                         merge_stderr=True)

@@ -1,14 +1,20 @@
 """Recording the bus traffic of a vcan test and checking it from the record.
 
-:class:`BusRecorder` listens on its own socket (so it sees every frame on the interface, from
-every process) and writes a python-can log file (``.blf`` keeps the kernel's receive
-timestamps in ns). The checks below read that file back with :class:`can.LogReader`:
-they are independent of the daemon's or the driver's own counters.
+:class:`BusRecorder` runs can-utils' ``candump`` on the interface (its own socket, so it sees
+every frame from every process, with the kernel's receive timestamps) and writes the candump
+log format, which python-can reads and writes (``.log``). A C recorder costs the bus's
+processes nothing; in User-Mode-Linux a Python recorder took ~150 us of CPU per frame, a
+third of the single CPU at the bench's ~1600 frames/s. The checks below read the file back
+with :class:`can.LogReader`: they are independent of the daemon's or the driver's counters.
 """
 
 from __future__ import annotations
 
 import logging
+import shutil
+import signal
+import subprocess
+import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,26 +26,64 @@ logger = logging.getLogger(__name__)
 
 SYNC_ID = 0x080
 NMT_ID = 0x000
+CANDUMP = "candump"
+"""can-utils' recorder (Debian package ``can-utils``)."""
+
+
+READY_TIMEOUT = 5.0
+"""s for candump to bind its socket."""
+RCVLIST = Path("/proc/net/can/rcvlist_all")
+
+
+def _receivers(channel: str) -> int:
+    """How many sockets receive every frame of ``channel`` (from the kernel's list)."""
+    text = RCVLIST.read_text() if RCVLIST.exists() else ""
+    return sum(1 for line in text.splitlines() if line.split()[:1] == [channel])
 
 
 class BusRecorder:
-    """Records every frame on ``channel`` into ``path`` until :meth:`stop` (idempotent)."""
+    """Records every frame on ``channel`` into ``path`` (candump log format, ``.log``)
+    until :meth:`stop` (idempotent)."""
 
     def __init__(self, channel: str, path: Path) -> None:
+        if shutil.which(CANDUMP) is None:
+            raise FileNotFoundError("candump not found: apt-get install -y can-utils")
         self.path = path
         path.parent.mkdir(parents=True, exist_ok=True)
-        self._bus = can.Bus(interface="socketcan", channel=channel, receive_own_messages=False)
-        self._writer = can.Logger(str(path))
-        self._notifier = can.Notifier(self._bus, [self._writer], timeout=0.05)
+        self._out = path.open("wb")
+        before = _receivers(channel)
+        # -L: log format on stdout; -d: report frames the socket dropped (on stderr)
+        self._proc = subprocess.Popen([CANDUMP, "-L", "-d", channel], stdout=self._out,
+                                      stderr=subprocess.PIPE)
         self._stopped = False
+        self._errors = ""
+        deadline = time.monotonic() + READY_TIMEOUT
+        while _receivers(channel) <= before:  # bound: recording from here on
+            if self._proc.poll() is not None or time.monotonic() > deadline:
+                self._terminate()
+                raise AssertionError(f"candump did not start on {channel}: {self._errors}")
+            time.sleep(0.01)
 
     def stop(self) -> list[can.Message]:
-        """Stop recording, close the file and return its frames (read back from the file)."""
-        if not self._stopped:
-            self._stopped = True
-            self._notifier.stop()  # also stops (flushes and closes) the writer
-            self._bus.shutdown()
+        """Stop recording, close the file and return its frames (read back from the file).
+        AssertionError when candump dropped frames or failed."""
+        self._terminate()
+        if self._errors:
+            raise AssertionError(f"candump: {self._errors}")
         return read_record(self.path)
+
+    def _terminate(self) -> None:
+        if self._stopped:
+            return
+        self._stopped = True
+        self._proc.send_signal(signal.SIGINT)  # candump flushes and exits on SIGINT
+        try:
+            _, err = self._proc.communicate(timeout=10)
+        except subprocess.TimeoutExpired:
+            self._proc.kill()
+            _, err = self._proc.communicate()
+        self._out.close()
+        self._errors = err.decode(errors="replace").strip()
 
     def __enter__(self) -> BusRecorder:
         return self

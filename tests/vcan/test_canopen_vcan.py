@@ -1,0 +1,258 @@
+"""The SocketCAN backend against the emulator process on a real vcan.
+
+Each test records the bus (``out/can/<test>.log``) and checks the record, independently of
+the driver's own counters: SYNC period, one RPDO per node per cycle, SDO before SYNC,
+quick-stop controlwords after a fault, disabled drives and NMT stop at shutdown.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Iterator
+
+import numpy as np
+import pytest
+
+from drivers.base import (
+    BaseGeometry,
+    DriveMode,
+    DriverError,
+    JointCommand,
+    JointStatus,
+    LifecycleState,
+    Snapshot,
+)
+from drivers.canopen import SocketCanDriver, make_driver
+from sim.emulator.emulator import default_joints
+from tests.vcan.conftest import RECORD_DIR
+from tests.vcan.procs import PERIOD, TPDO_DEADLINE, UML, EmulatorProcess, bus_options
+from tests.vcan.record import (
+    BusRecorder,
+    frames_between_syncs,
+    frames_of,
+    quick_stop_window,
+    rpdo_controlword,
+    sync_period_stats,
+)
+
+pytestmark = pytest.mark.vcan
+
+NODES = (1, 2, 3, 4, 5, 6, 7, 8)
+BAD = JointStatus.FAULT | JointStatus.NOT_ENABLED | JointStatus.MISSING
+TARGETS = not UML
+"""The issue's timing targets are asserted on a host vcan; under User-Mode-Linux (one CPU,
+~0.2 ms per frame, a shared host) they are measured and recorded (out/can/figures.txt)
+and only checked against looser bounds."""
+PLANT = "ideal" if UML else "mujoco"
+"""MuJoCo steps ~200x slower under User-Mode-Linux (mj_step 2 ms instead of 10 us): there
+the emulator cannot hold 20 ms per SYNC with MuJoCo physics, so it runs the ideal plant."""
+FIGURES = RECORD_DIR / "figures.txt"
+
+
+def figure(line: str) -> None:
+    """Append a measured figure to out/can/figures.txt (for docs/can.md)."""
+    FIGURES.parent.mkdir(parents=True, exist_ok=True)
+    with FIGURES.open("a") as f:
+        f.write(line + "\n")
+
+
+@pytest.fixture
+def driver(channel: str) -> Iterator[SocketCanDriver]:
+    d = make_driver(bus_options(channel), default_joints(), BaseGeometry(0.10, 0.50))
+    yield d
+    d.shutdown()
+
+
+def motion(driver: SocketCanDriver, start: Snapshot, k: int) -> dict[str, JointCommand]:
+    """A small sinusoid about the start pose (arm) and a slow drive (wheels)."""
+    out = {}
+    for i, j in enumerate(driver.joints):
+        s = math.sin(2 * math.pi * 0.5 * k * PERIOD)
+        if j.mode is DriveMode.POSITION:
+            out[j.name] = JointCommand(position=float(start.position[i]) + 0.05 * s)
+        else:
+            out[j.name] = JointCommand(velocity=0.5 * s)
+    return out
+
+
+def run(driver: SocketCanDriver, cycles: int,
+        until: Callable[[SocketCanDriver], bool] | None = None) -> list[Snapshot]:
+    """Read/write ``cycles`` times (or until ``until``), commanding while ACTIVE, on an
+    absolute 20 ms schedule as the daemon's loop does (late cycles are skipped, never
+    caught up)."""
+    snaps = [driver.read()]
+    start = snaps[0]
+    deadline = time.monotonic()
+    for k in range(cycles):
+        if driver.state is LifecycleState.ACTIVE:
+            driver.write(motion(driver, start, k))
+        deadline += PERIOD
+        now = time.monotonic()
+        if now < deadline:
+            time.sleep(deadline - now)
+        else:
+            deadline = now
+        snaps.append(driver.read())
+        if until is not None and until(driver):
+            break
+    return snaps
+
+
+def test_startup_cycle_and_shutdown(emulator_factory: Callable[..., EmulatorProcess],
+                                    recorder: BusRecorder, driver: SocketCanDriver) -> None:
+    emulator_factory(plant=PLANT)
+    t0 = time.monotonic()
+    driver.configure()
+    driver.activate()
+    startup = time.monotonic() - t0
+    assert startup < (2.0 if TARGETS else 10.0), f"start-up took {startup:.2f} s"
+    t_run = time.time()
+    snaps = run(driver, 250)
+    t_end = time.time()
+    assert driver.state is LifecycleState.ACTIVE, driver.last_fault
+    status = np.array([s.status for s in snaps[5:]])
+    assert not (status & BAD).any(), f"joint status bits set: {np.unique(status)}"
+    stale = float((status & JointStatus.STALE).any(axis=1).mean())
+    figure(f"cycles with a STALE joint: {stale:.1%} (tpdo_deadline {TPDO_DEADLINE * 1e3:g} ms)")
+    last = snaps[-1]
+    assert np.all(np.isfinite(last.position))
+    driver.shutdown()
+    frames = recorder.stop()
+
+    # start-up: SDO before SYNC (except the commutation check 0x2050), NMT start before SYNC
+    first_sync = next(i for i, m in enumerate(frames) if m.arbitration_id == 0x80)
+    nmt_start = [i for i, m in enumerate(frames) if m.arbitration_id == 0 and
+                 bytes(m.data[:1]) == b"\x01"]
+    assert nmt_start and nmt_start[0] < first_sync
+    late_sdo = [m for m in frames[first_sync:] if 0x601 <= m.arbitration_id <= 0x67F]
+    assert late_sdo, "the commutation check should read 0x2050 after SYNC started"
+    assert all(m.data[0] == 0x40 and bytes(m.data[1:3]) == b"\x50\x20" for m in late_sdo), \
+        "only 0x2050 uploads may follow the first SYNC"
+    # the cycle (while ACTIVE under the control loop): SYNC period, one RPDO per node
+    everything = sync_period_stats(frames[first_sync:], PERIOD)
+    stats = sync_period_stats([m for m in frames if t_run <= m.timestamp <= t_end], PERIOD)
+    where = "UML" if UML else "host"
+    figure(f"[{where}] SYNC while ACTIVE: {stats}; whole record incl. start-up and "
+           f"shutdown: {everything}; start-up to Operation Enabled {startup:.3f} s")
+    assert abs(stats.mean - PERIOD) <= (0.0002 if TARGETS else 0.001), stats
+    assert stats.p99_deviation <= (0.002 if TARGETS else 0.020), stats
+    for node in NODES:
+        counts = frames_between_syncs(frames[first_sync:], 0x200 + node)
+        assert min(counts) >= 1, f"node {node} missed its RPDO in a cycle"
+    # shutdown: every drive disabled (controlword 0), reported so, then NMT stop
+    nmt_stop = [i for i, m in enumerate(frames) if m.arbitration_id == 0 and
+                bytes(m.data[:1]) == b"\x02"]
+    assert nmt_stop
+    for node in NODES:
+        rpdos = [m for m in frames[:nmt_stop[-1]] if m.arbitration_id == 0x200 + node]
+        assert rpdo_controlword(rpdos[-1]) == 0x0000, f"node {node} not disabled"
+        tpdos = [m for m in frames[:nmt_stop[-1]] if m.arbitration_id == 0x180 + node]
+        assert int.from_bytes(tpdos[-1].data[:2], "little") & 0x4F == 0x40, \
+            f"node {node} not in switch on disabled"
+
+
+FAULTS = {
+    "heartbeat-stop": "heartbeat lost",
+    "emcy": "EMCY 0xFF00",
+    "fault": "EMCY 0xFF00",
+    "silence": "heartbeat lost",
+}
+
+
+@pytest.mark.parametrize("kind", sorted(FAULTS))
+def test_fault_detected_quick_stop_and_reset(
+        kind: str, emulator_factory: Callable[..., EmulatorProcess], recorder: BusRecorder,
+        driver: SocketCanDriver) -> None:
+    emu = emulator_factory(plant="ideal")
+    driver.configure()
+    driver.activate()
+    run(driver, 20)
+    t_inject = time.time()
+    emu.inject(f"{kind} 5")
+    run(driver, 50, until=lambda d: d.state is LifecycleState.FAULT)
+    assert driver.state is LifecycleState.FAULT
+    fault = driver.last_fault
+    assert fault is not None
+    assert fault.joint == "arm_3" and "node 5" in fault.cause and FAULTS[kind] in fault.cause, \
+        fault
+    snaps = run(driver, 10)
+    assert snaps[-1].status[0] & JointStatus.NOT_ENABLED
+    if kind == "fault":
+        with pytest.raises(DriverError, match="node 5"):
+            driver.reset_fault()
+    emu.inject("clear 5")
+    deadline = time.monotonic() + 2.0
+    while True:  # the heartbeat comes back within a producer period or two
+        try:
+            driver.reset_fault()
+            break
+        except DriverError:
+            if time.monotonic() > deadline:
+                raise
+            run(driver, 2)
+    assert driver.state is LifecycleState.INACTIVE
+    driver.activate()
+    snaps = run(driver, 20)
+    assert not any((s.status & BAD).any() for s in snaps[-5:])
+    driver.shutdown()
+    frames = recorder.stop()
+    t_qs, t_next_sync, nodes = quick_stop_window(frames, NODES)
+    assert t_qs > t_inject - 0.001
+    assert nodes == set(NODES), f"quick stop missing for nodes {set(NODES) - nodes}"
+    assert t_next_sync - t_qs <= (PERIOD + 0.005 if TARGETS else 2 * PERIOD)
+    if kind in ("heartbeat-stop", "silence"):
+        beats = [m.timestamp for m in frames_of(frames, 0x705) if m.timestamp < t_qs]
+        latency = t_qs - beats[-1]
+        figure(f"heartbeat loss ({kind}) detected {latency * 1e3:.1f} ms after the last "
+               f"heartbeat; quick stop on all nodes before the next SYNC "
+               f"({(t_next_sync - t_qs) * 1e3:.1f} ms later)")
+        assert latency <= (0.150 if TARGETS else 0.600), \
+            f"heartbeat loss detected after {latency * 1e3:.0f} ms"
+
+
+def test_malformed_flood_is_counted_not_fatal(
+        emulator_factory: Callable[..., EmulatorProcess], recorder: BusRecorder,
+        driver: SocketCanDriver) -> None:
+    emu = emulator_factory(plant="ideal")
+    driver.configure()
+    driver.activate()
+    emu.inject("flood 5 duration=1.0")
+    snaps = run(driver, 75)
+    assert driver.state is LifecycleState.ACTIVE
+    assert driver.counters.malformed > 0
+    assert not (snaps[-1].status & BAD).any()
+    frames = recorder.stop()
+    assert len(frames_of(frames, 0x185)) > 75 + 10  # the flood is on the bus
+
+
+def test_start_in_fault_is_reset_by_sdo_before_sync(
+        emulator_factory: Callable[..., EmulatorProcess], recorder: BusRecorder,
+        driver: SocketCanDriver) -> None:
+    emulator_factory("--start-in-fault", "5", "--start-in-fault", "6", plant="ideal")
+    driver.configure()
+    driver.activate()
+    assert not (run(driver, 10)[-1].status & BAD).any()
+    frames = recorder.stop()
+    first_sync = next(i for i, m in enumerate(frames) if m.arbitration_id == 0x80)
+    for node in (5, 6):
+        resets = [m for m in frames[:first_sync] if m.arbitration_id == 0x600 + node
+                  and bytes(m.data[1:4]) == b"\x40\x60\x00" and m.data[4] == 0x80]
+        assert resets, f"no fault reset of node {node} by SDO before SYNC"
+
+
+def test_unsupported_mode_refuses_to_start(
+        emulator_factory: Callable[..., EmulatorProcess], channel: str) -> None:
+    emulator_factory(plant="ideal")
+    opts = bus_options(channel)
+    from dataclasses import replace
+    joints = tuple(replace(j, profile="cia402_csv") if j.name == "arm_1" else j
+                   for j in opts.joints)
+    specs = [replace(s, mode=DriveMode.VELOCITY) if s.name == "arm_1" else s
+             for s in default_joints()]
+    d = make_driver(replace(opts, joints=joints), specs, BaseGeometry(0.1, 0.5))
+    try:
+        with pytest.raises(DriverError, match=r"node 3 \(arm_1\).*mode 9.*0x6502"):
+            d.configure()
+    finally:
+        d.shutdown()

@@ -1,0 +1,182 @@
+"""The daemon on the SocketCAN backend against the emulator, as separate processes on a vcan.
+
+``wmmd emulate`` plays the drives, ``wmmd run`` drives them, candump records the bus; every
+check of the bus is made from the record (``out/can/<test>.log``), not from the daemon's
+own counters. On a host vcan the bench is ``config/wmmd-vcan.yaml`` (20 ms, MuJoCo physics
+in the emulator) and the issue's targets are asserted; under User-Mode-Linux it is
+``tests/vcan/wmmd-vcan-uml.yaml`` (50 ms, the ideal plant: MuJoCo steps ~200x slower there)
+and the figures are measured, recorded in ``out/can/figures.txt`` and held to looser bounds.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import can
+import pytest
+
+from tests.vcan.conftest import RECORD_DIR
+from tests.vcan.procs import BENCH, PERIOD, UML, DaemonProcess, EmulatorProcess
+from tests.vcan.record import (
+    BusRecorder,
+    frames_between_syncs,
+    frames_of,
+    quick_stop_window,
+    rpdo_controlword,
+    sync_period_stats,
+)
+
+pytestmark = pytest.mark.vcan
+
+TARGETS = not UML
+PLANT = "ideal" if UML else "mujoco"
+NODES = tuple(range(1, 9))
+START_TIMEOUT = 180.0
+"""s: a cold start of the daemon under User-Mode-Linux (imports, planning, bus start-up)."""
+FIGURES = RECORD_DIR / "figures.txt"
+
+
+def figure(line: str) -> None:
+    """Append a measured figure to out/can/figures.txt (for docs/can.md)."""
+    FIGURES.parent.mkdir(parents=True, exist_ok=True)
+    with FIGURES.open("a") as f:
+        f.write(("[UML] " if UML else "[host] ") + line + "\n")
+
+
+def config(tmp_path: Path, name: str, text: str) -> Path:
+    """A configuration in ``tmp_path`` on top of the bench's."""
+    path = tmp_path / f"{name}.yaml"
+    path.write_text(f"base: {BENCH}\n{text}")
+    return path
+
+
+def mujoco_lap_rms(tmp_path: Path) -> float:
+    """Arm RMS error (rad) of the same task and controller on the MuJoCo backend (lockstep):
+    the baseline."""
+    cfg = config(tmp_path, "mujoco", "backend: mujoco\nautostart: true\nlaps: 1\n"
+                                     "telemetry: {enabled: false}\n")
+    summary = tmp_path / "mujoco.json"
+    wmmd = Path(sys.executable).with_name("wmmd")
+    subprocess.run([str(wmmd), "run", "--config", str(cfg), "--lockstep", "--duration", "25",
+                    "--summary-json", str(summary)], check=True, capture_output=True,
+                   timeout=600)
+    laps = json.loads(summary.read_text())["laps"]
+    assert laps, "the MuJoCo baseline ran no lap"
+    return float(laps[0]["arm_rms_rad"])
+
+
+def check_shutdown(frames: list[can.Message]) -> None:
+    """Every drive disabled (controlword 0, statusword 'switch on disabled'), then NMT stop."""
+    nmt_stop = [i for i, m in enumerate(frames) if m.arbitration_id == 0 and
+                bytes(m.data[:1]) == b"\x02"]
+    assert nmt_stop, "no NMT stop in the record"
+    before = frames[:nmt_stop[-1]]
+    for node in NODES:
+        rpdos = frames_of(before, 0x200 + node)
+        assert rpdo_controlword(rpdos[-1]) == 0x0000, f"node {node} not disabled"
+        tpdos = frames_of(before, 0x180 + node)
+        assert int.from_bytes(tpdos[-1].data[:2], "little") & 0x4F == 0x40, \
+            f"node {node} does not report switch on disabled"
+
+
+def test_daemon_tracks_the_open_door_task_over_the_bus(
+        emulator_factory: Callable[..., EmulatorProcess], recorder: BusRecorder,
+        tmp_path: Path) -> None:
+    emulator_factory(plant=PLANT)
+    summary = tmp_path / "summary.json"
+    daemon = DaemonProcess(config(tmp_path, "run", "autostart: true\nlaps: 1\n"),
+                           RECORD_DIR / "daemon-open-door.log", "--summary-json", str(summary))
+    try:
+        daemon.expect("state IDLE -> HOLD", START_TIMEOUT)
+        daemon.expect("state HOLD -> RUNNING", 30)
+        t_run = time.time()
+        daemon.expect("task open_door done", 120)
+        t_done = time.time()
+    finally:
+        rc = daemon.stop(timeout=60)
+    assert rc == 0, f"wmmd run exited {rc}; log {daemon.log}"
+    frames = recorder.stop()
+    bus_rms = float(json.loads(summary.read_text())["laps"][0]["arm_rms_rad"])
+    mujoco_rms = mujoco_lap_rms(tmp_path)
+    ratio = bus_rms / mujoco_rms
+    figure(f"open door over the bus ({PLANT} plant, {PERIOD * 1e3:.0f} ms): arm RMS "
+           f"{bus_rms:.5f} rad vs MuJoCo backend {mujoco_rms:.5f} rad: {ratio:.2f}x")
+    assert ratio <= (1.5 if TARGETS else 4.0), f"tracking {ratio:.2f}x the MuJoCo backend's"
+
+    running = [m for m in frames if t_run <= m.timestamp <= t_done]
+    stats = sync_period_stats(running, PERIOD)
+    figure(f"SYNC while the task ran: {stats}")
+    assert abs(stats.mean - PERIOD) <= (0.0002 if TARGETS else 0.005), stats
+    assert stats.p99_deviation <= (0.002 if TARGETS else PERIOD), stats
+    for node in NODES:
+        counts = frames_between_syncs(running, 0x200 + node)
+        missed = sum(1 for c in counts if c == 0)
+        assert missed <= (0 if TARGETS else len(counts) // 100), \
+            f"node {node} missed its RPDO in {missed} of {len(counts)} cycles"
+    check_shutdown(frames)
+
+
+FAULTS = (  # (injected on node 5 = arm_3, what the daemon's FAULT names)
+    ("heartbeat-stop", "heartbeat lost"),
+    ("emcy", "EMCY 0xFF00"),
+    ("fault", "EMCY 0xFF00"),
+    ("silence", "heartbeat lost"),
+)
+
+
+def test_daemon_faults_quick_stop_every_drive_and_reset_recovers(
+        emulator_factory: Callable[..., EmulatorProcess], recorder: BusRecorder,
+        tmp_path: Path) -> None:
+    emu = emulator_factory(plant=PLANT)
+    cfg = config(tmp_path, "faults", "telemetry:\n  enabled: true\n  listen: "
+                 "[tcp/127.0.0.1:7561]\n  commands: {enabled: true}\n")
+    daemon = DaemonProcess(cfg, RECORD_DIR / "daemon-faults.log")
+    wmmd = Path(sys.executable).with_name("wmmd")
+    injected: list[tuple[str, float, float]] = []
+    try:
+        daemon.expect("state IDLE -> HOLD", START_TIMEOUT)
+        for kind, cause in FAULTS:
+            t_inject = time.time()
+            emu.inject(f"{kind} 5")
+            line = daemon.expect("-> FAULT", 10)
+            assert "node 5" in line and cause in line, line
+            emu.inject("clear 5")
+            deadline = time.monotonic() + 20
+            while True:  # the heartbeat comes back within a producer period or two
+                reply = subprocess.run([str(wmmd), "cmd", "reset", "--config", str(cfg)],
+                                       check=False, capture_output=True, text=True,
+                                       timeout=60)
+                if reply.returncode == 0:
+                    break
+                assert time.monotonic() < deadline, reply.stdout + reply.stderr
+            daemon.expect("state IDLE -> HOLD", 30)
+            injected.append((kind, t_inject, time.time()))
+    finally:
+        rc = daemon.stop(timeout=60)
+    assert rc == 0, f"wmmd run exited {rc} on SIGTERM; log {daemon.log}"
+    frames = recorder.stop()
+    for kind, t0, t1 in injected:
+        window = [m for m in frames if t0 - 0.001 <= m.timestamp <= t1]
+        t_qs, _, nodes = quick_stop_window(window, NODES)
+        assert nodes == set(NODES), f"{kind}: no quick stop for nodes {set(NODES) - nodes}"
+        if kind in ("heartbeat-stop", "silence"):  # evidence: the last heartbeat + 120 ms
+            beats = [m.timestamp for m in frames_of(window, 0x705) if m.timestamp < t_qs]
+            latency = t_qs - (beats[-1] if beats else t0)
+            figure(f"{kind}: quick stop on all 8 nodes (before the next SYNC) "
+                   f"{latency * 1e3:.0f} ms after the last heartbeat (40 ms producer time, "
+                   f"lost after 3 periods)")
+            assert latency <= (0.150 if TARGETS else 0.400), f"{kind}: {latency * 1e3:.0f} ms"
+        else:  # evidence: the node's EMCY
+            emcys = [m.timestamp for m in frames_of(window, 0x85)]
+            assert emcys, f"{kind}: no EMCY from node 5 in the record"
+            latency = t_qs - emcys[0]
+            figure(f"{kind}: quick stop on all 8 nodes (before the next SYNC) "
+                   f"{latency * 1e3:.1f} ms after the EMCY")
+            assert latency <= (PERIOD if TARGETS else 2 * PERIOD), \
+                f"{kind}: quick stop {latency * 1e3:.0f} ms after the EMCY"
+    check_shutdown(frames)

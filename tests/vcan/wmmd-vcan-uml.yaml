@@ -1,0 +1,24 @@
+# The bench of config/wmmd-vcan.yaml with the margins User-Mode-Linux needs (tests/vcan):
+# there a system call costs ~50 us (0.3 us on the host) and the daemon, the emulator and the
+# recorder share one CPU, so the bus runs at 50 ms instead of 20 ms and every start-up step
+# gets more time. On a host vcan the tests use config/wmmd-vcan.yaml unchanged.
+
+base: ../../config/wmmd-vcan.yaml
+
+loop:
+  period_s: 0.05           # the SYNC period too
+
+controller:
+  gains:
+    arm_5: {delta: 0.25}   # keeps d·T/(δ·λ) < 2 at T = 50 ms (0.20 at 20 ms)
+
+socketcan:
+  tpdo_deadline: 0.03      # the emulator's 16 TPDOs take 4-10 ms to arrive here
+  sdo_timeout: 2.0
+  boot_timeout: 10.0
+  state_timeout: 10.0
+  master_heartbeat_timeout: 1.0
+  sync_timeout_factor: 20  # 1 s without SYNC quick-stops an LWA4 module
+
+telemetry:
+  enabled: false
