@@ -113,6 +113,7 @@ class SocketCanDriver(Driver):
         self._last_foreground = 0.0
         self._consecutive_send_errors = 0
         self._stalled = 0
+        self._loop_reading = False
         self._clock: threading.Thread | None = None
         self._clock_stop = threading.Event()
         self._received_once = np.zeros(len(self.nodes), dtype=bool)
@@ -245,6 +246,7 @@ class SocketCanDriver(Driver):
         self._walk(State.OPERATION_ENABLED, self.options.state_timeout)
         self._wait_cycles(self.options.hold_cycles)
         self._stalled = 0
+        self._loop_reading = False  # the stall count starts with the loop's first read()
 
     def _deactivate(self) -> None:
         self._commanded = False
@@ -315,6 +317,7 @@ class SocketCanDriver(Driver):
                 return False
             self._last_foreground = now
             self._stalled = 0
+            self._loop_reading = True
             return True
 
     def _write(self, command: Command) -> None:
@@ -339,9 +342,11 @@ class SocketCanDriver(Driver):
                     time.sleep(early)  # half a period apart; a late loop is not delayed
                 self._last_foreground = time.monotonic()
                 self._stalled = 0
+                self._loop_reading = True
             else:
                 self.counters.background_cycles += 1
-                if self.state is LifecycleState.ACTIVE and self._supervise:
+                if self.state is LifecycleState.ACTIVE and self._supervise and \
+                        self._loop_reading:
                     self._stalled += 1
                     for node in self.nodes:
                         if node.profile.op_mode != 7:

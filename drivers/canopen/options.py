@@ -124,8 +124,8 @@ class SocketCanOptions:
         "doc": "cycles the setpoint is held at the measured position after enabling",
         "min": 1, "max": 1000})
     stall_cycles: int = field(default=5, metadata={
-        "doc": "while ACTIVE, cycles the bus may run without the control loop (holding) "
-               "before the backend faults", "min": 1, "max": 1000})
+        "doc": "while ACTIVE, once the control loop has read, cycles the bus may run "
+               "without it (holding) before the backend faults", "min": 1, "max": 1000})
     send_error_limit: int = field(default=5, metadata={
         "doc": "consecutive failed sends that fault the backend", "min": 1, "max": 1000})
     stop_deceleration: float = field(default=2.0, metadata={

@@ -12,7 +12,10 @@ import time
 from pathlib import Path
 from typing import Any
 
+from tests.uml.systemd_guest import GUEST_SRC
+
 UNIT = "wmmd.service"
+VCAN_CONFIG = f"{GUEST_SRC}/tests/systemd/wmmd-service-vcan.yaml"
 
 
 def sh(*cmd: str, timeout: float = 120.0) -> dict[str, Any]:
@@ -52,6 +55,27 @@ def wait_for(unit: str, pred: Any, timeout: float, *props: str) -> tuple[bool, d
 
 PROPS = ("ActiveState", "SubState", "Result", "NRestarts", "MainPID", "StatusText",
          "ExecMainCode", "ExecMainStatus")
+
+
+VCAN_DROP_IN = Path("/run/systemd/system/wmmd.service.d/vcan.conf")
+
+
+def vcan_scenario(r: dict[str, Any]) -> None:
+    """The same unit against the emulator (wmmd-emulator.service) on vcan0: only the
+    configuration path changes, by a runtime drop-in."""
+    VCAN_DROP_IN.parent.mkdir(parents=True, exist_ok=True)
+    VCAN_DROP_IN.write_text(f"[Service]\nEnvironment=WMMD_CONFIG={VCAN_CONFIG}\n")
+    r["vcan_reload"] = sh("systemctl", "daemon-reload")
+    r["emulator_start"] = sh("systemctl", "start", "wmmd-emulator.service")
+    t = time.monotonic()
+    r["vcan_unit_start"] = sh("systemctl", "start", UNIT)
+    r["vcan_unit_start_s"] = round(time.monotonic() - t, 2)
+    r["vcan_started"] = show(UNIT, *PROPS)
+    r["vcan_unit_stop"] = sh("systemctl", "stop", UNIT)
+    r["vcan_stopped"] = show(UNIT, *PROPS)
+    r["vcan_journal"] = journal(UNIT)
+    r["emulator_journal"] = journal("wmmd-emulator.service")
+    r["emulator_stop"] = sh("systemctl", "stop", "wmmd-emulator.service")
 
 
 def main() -> int:
@@ -94,6 +118,7 @@ def main() -> int:
         r["stopped"] = show(UNIT, *PROPS)
         r["journal"] = journal(UNIT)
         r["state_dir"] = sh("ls", "-la", "/var/lib/private/wmmd")
+        vcan_scenario(r)
     except Exception as exc:  # the host reports it
         r["error"] = f"{type(exc).__name__}: {exc}"
     r["seconds"] = round(time.monotonic() - r.pop("t0"), 2)

@@ -51,6 +51,13 @@ def _units() -> dict[str, str]:
             "StandardOutput=journal+console\n"
             "ExecStopPost=/bin/sh -c 'journalctl -b --no-pager -o short-monotonic > "
             "/run/wmmd-uml/results/journal.txt; sync'\n"),
+        # the drives of the vcan scenario (tests/vcan's bench, the ideal plant)
+        "wmmd-emulator.service": (
+            "[Unit]\nDescription=wmmd drive emulator on vcan0\nRequires=wmmd-vcan0.service\n"
+            "After=wmmd-vcan0.service\n[Service]\nType=simple\n"
+            f"Environment=PYTHONPATH={GUEST_SRC} PYTHONDONTWRITEBYTECODE=1\n"
+            f"ExecStart={PYTHON} -m sim.emulator --channel vcan0 --plant ideal "
+            f"--config {GUEST_SRC}/tests/vcan/wmmd-vcan-uml.yaml\n"),
         TARGET: "[Unit]\nDescription=wmmd systemd tests\nRequires=wmmd-check.service\n"
                 "After=wmmd-check.service\n",
     }
@@ -58,7 +65,7 @@ def _units() -> dict[str, str]:
 
 @pytest.fixture(scope="module")
 def guest() -> dict[str, Any]:
-    run = run_systemd(_units(), cwd=ROOT, venv=Path(sys.prefix), timeout=240)
+    run = run_systemd(_units(), cwd=ROOT, venv=Path(sys.prefix), timeout=420)
     r = run.results
     assert r, (f"the guest wrote no results (status {run.exit_status}):\n{run.console[-3000:]}"
                 f"\n{run.journal[-6000:]}")
@@ -111,3 +118,17 @@ def test_hardening_keeps_can(guest: dict[str, Any]) -> None:
     assert line.startswith("canprobe: ok on vcan0 as uid "), line
     assert not line.startswith("canprobe: ok on vcan0 as uid 0:")  # a dynamic user, not root
     assert guest["probe_after"]["Result"] == "success"
+
+
+def test_runs_the_drives_of_the_emulator_on_vcan0(guest: dict[str, Any]) -> None:
+    assert guest["emulator_start"]["rc"] == 0, guest["emulator_journal"]
+    assert guest["vcan_unit_start"]["rc"] == 0, guest["vcan_journal"][-3000:]
+    started = guest["vcan_started"]
+    assert (started["ActiveState"], started["SubState"]) == ("active", "running"), started
+    assert started["StatusText"].startswith("HOLD"), started  # READY=1 once the drives are on
+    journal = guest["vcan_journal"]
+    assert "start-up of 8 nodes on vcan0" in journal
+    assert "emulating nodes [1, 2, 3, 4, 5, 6, 7, 8] on vcan0" in guest["emulator_journal"]
+    assert guest["vcan_unit_stop"]["rc"] == 0
+    stopped = guest["vcan_stopped"]
+    assert stopped["Result"] == "success" and stopped["ExecMainStatus"] == "0", stopped

@@ -104,7 +104,7 @@ def venv_setup(venv: Path) -> list[str]:
 
 def _setup(units_dir: str, venv: Path, src: Path) -> str:
     """Shell run by PID 1 before ``exec systemd`` (units are in ``units_dir``)."""
-    lines = [f"{MODPROBE} {m} || true" for m in ("can", "can-raw", "vcan")]
+    lines = [f"{MODPROBE} {m} || true" for m in ("can", "can-raw", "can-bcm", "vcan")]
     lines += venv_setup(venv)
     lines += [f"mkdir -p {GUEST_SRC}", f"mount --bind {shlex.quote(str(src))} {GUEST_SRC}"]
     lines += [

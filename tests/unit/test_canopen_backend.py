@@ -172,6 +172,7 @@ def test_control_loop_stall_faults() -> None:
         d = b.driver
         d.configure()
         d.activate()
+        b.cycles(3)  # the loop runs, then stops reading
         deadline = time.monotonic() + 1.0
         while d.state is LifecycleState.ACTIVE and time.monotonic() < deadline:
             time.sleep(0.02)  # the control loop is "stalled": nobody calls read()
@@ -200,6 +201,19 @@ def test_a_late_read_takes_the_background_cycle_instead_of_waiting(bench: Bench)
     d.read()  # the next read runs the next cycle
     assert d.counters.cycles == cycles + 1
     assert d.state is LifecycleState.ACTIVE
+
+
+def test_no_stall_before_the_loop_first_reads(bench: Bench) -> None:
+    d = bench.driver
+    d.configure()
+    d.activate()  # the daemon then sets up (mlockall, telemetry) before its loop starts
+    target = d.counters.background_cycles + 3 * bench.options.stall_cycles
+    while d.counters.background_cycles < target:
+        with d._cycle_done:
+            d._cycle_done.wait(1.0)
+    assert d.state is LifecycleState.ACTIVE, d.last_fault
+    bench.cycles(3)
+    assert not d.read().status.any()
 
 
 def test_start_in_fault_is_reset_at_startup() -> None:
