@@ -108,6 +108,7 @@ def cmd_run(args: argparse.Namespace) -> int:
                       "join it as a client (telemetry.mode: client, listen: [], connect: "
                       "[its endpoint]) or listen elsewhere (--listen)", file=sys.stderr)
                 return EXIT_CONFIG
+        realtime.lock_memory(cfg.realtime)  # before the drives are enabled: it takes a while
         daemon.start()
         if cfg.autostart:
             from wmmd.daemon import StartTask
@@ -122,7 +123,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             except Exception as exc:  # GLFW without a display raises one of several kinds
                 logger.warning("--view: cannot open MuJoCo's viewer (%s); running without it",
                                exc)
-        realtime.apply(cfg.realtime)  # last: only this thread becomes real-time (logged)
+        realtime.apply(cfg.realtime, memory_locked=True)  # last: only this thread (logged)
         logger.info("running %s (%s, %s clock), pid %d", path, cfg.backend,
                     "lockstep" if args.lockstep else "real-time", os.getpid())
         daemon.run(duration=args.duration)

@@ -84,18 +84,32 @@ def apply_affinity(cpus: tuple[int, ...]) -> str:
     return f"cpu_affinity: applied (CPUs {sorted(os.sched_getaffinity(0))})"
 
 
-def apply(options: RealtimeOptions) -> list[str]:
-    """Apply ``options`` to the calling (control) thread; one report line per setting,
-    each also logged (info when applied, warning when refused). Never raises on refusal."""
+def lock_memory(options: RealtimeOptions) -> list[str]:
+    """``mlockall`` now when configured (it is process-wide, and locking ~1 GB can take half
+    a second: done before the drives are enabled, not between their activation and the
+    loop); the report line, logged."""
+    if not options.mlockall:
+        return []
+    return _report([apply_mlockall()])
+
+
+def apply(options: RealtimeOptions, memory_locked: bool = False) -> list[str]:
+    """Apply ``options`` to the calling (control) thread (and ``mlockall`` unless
+    ``memory_locked``: :func:`lock_memory` did it); one report line per setting, each also
+    logged (info when applied, warning when refused). Never raises on refusal."""
     lines: list[str] = []
     if options.cpu_affinity:
         lines.append(apply_affinity(options.cpu_affinity))
-    if options.mlockall:
+    if options.mlockall and not memory_locked:
         lines.append(apply_mlockall())
     if options.sched_fifo:
         lines.append(apply_sched_fifo(options.priority))
-    if not lines:
+    if not lines and not options.mlockall:
         lines.append("realtime: all settings off (time-shared control thread)")
+    return _report(lines)
+
+
+def _report(lines: list[str]) -> list[str]:
     for line in lines:
         (logger.warning if ": refused:" in line else logger.info)("%s", line)
     return lines

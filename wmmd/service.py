@@ -5,7 +5,8 @@
 
 1. build the daemon; attach notify (cycle hook + event sink), the reloader (SIGHUP), the
    learned-state checkpointer (loads the saved state first): their threads start here;
-2. ``daemon.start()`` (drives ACTIVE, HOLD); autostart only if configured (off for the service);
+2. :func:`wmmd.realtime.lock_memory` (``mlockall``, process-wide and slow), then
+   ``daemon.start()`` (drives ACTIVE, HOLD); autostart only if configured (off for the service);
 3. :func:`wmmd.realtime.apply` on the control (main) thread, *after* every helper thread
    started, so that only the control thread is real-time;
 4. ``daemon.run()``: READY=1 from the first cycle, watchdog pings, STATUS per state change;
