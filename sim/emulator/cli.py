@@ -49,6 +49,10 @@ def _arguments(p: argparse.ArgumentParser) -> None:
                         f"emulator mirrors (default: {DEFAULT_CONFIG.name} if present)")
     p.add_argument("--plant", choices=("mujoco", "ideal"), default="mujoco",
                    help="physics: the MuJoCo model, or ideal first-order joints")
+    p.add_argument("--offset-shift", type=float, default=0.0, metavar="RAD",
+                   help="ideal plant: how far a torque offset at a joint's peak torque moves "
+                        "its rest point (rad; or its rate, as a fraction of top speed). 0: "
+                        "offsets cancel loads the ideal plant does not have (gravity)")
     p.add_argument("--start-in-fault", type=int, action="append", default=[],
                    metavar="NODE", help="node that comes up in FAULT (repeatable)")
     p.add_argument("--commutated", action="store_true",
@@ -109,7 +113,7 @@ def run(args: argparse.Namespace) -> int:
         mujoco = dataclasses.replace(mujoco, period=period)  # type: ignore[type-var]
     options = EmulatorOptions(bus=bus, plant=args.plant,
                               start_in_fault=tuple(args.start_in_fault),
-                              commutated=args.commutated)
+                              commutated=args.commutated, offset_shift=args.offset_shift)
     try:
         emulator = Emulator(options, joints, geometry, mujoco_options=mujoco)
         emulator.start()

@@ -45,6 +45,9 @@ class EmulatorOptions:
     """LWA4 modules come up with the commutation search done (0x2050 bit 0)."""
     period: float = 0.0
     """Physics advanced per SYNC (s); 0: the bus options' SYNC period."""
+    offset_shift: float = 0.0
+    """Ideal plant: the shift of a joint's rest point (rad) by a torque offset at its peak
+    torque (see :class:`IdealPlant`)."""
 
 
 def default_joints() -> tuple[JointSpec, ...]:
@@ -82,7 +85,8 @@ class Emulator:
         self._by_id = {d.id: d for d in self.drives}
         geometry = geometry or BaseGeometry(0.10, 0.50)
         if plant is None:
-            plant = (IdealPlant(self.joints, self.period) if options.plant == "ideal"
+            plant = (IdealPlant(self.joints, self.period, offset_shift=options.offset_shift)
+                     if options.plant == "ideal"
                      else MujocoPlant(self.joints, geometry, mujoco_options))
         self.plant = plant
         for d, q in zip(self.drives, self.plant.position, strict=True):

@@ -82,16 +82,17 @@ class MujocoPlant:
 
 
 class IdealPlant:
-    """Joints that follow their commands with a first-order lag (``tau`` s) through a
-    compliant drive loop: a torque offset at the joint's peak torque shifts a position
-    joint's rest point by ``OFFSET_SHIFT`` rad, a velocity joint's rate by that fraction of
-    its top speed. For tests of the protocol and of the driver contract, where MuJoCo's
-    dynamics do not matter (and where MuJoCo is too slow: under User-Mode-Linux)."""
-
-    OFFSET_SHIFT = 0.25
+    """Joints that follow their commands with a first-order lag (``tau`` s). With an
+    ``offset_shift`` the drive loop is compliant: a torque offset at the joint's peak torque
+    shifts a position joint's rest point by that many rad, a velocity joint's rate by that
+    fraction of its top speed (the driver contract's torque-offset cases); with 0 the
+    offsets cancel loads this plant does not have (the controller's gravity feed-forward).
+    For tests of the protocol, where MuJoCo's dynamics do not matter (and where MuJoCo is
+    too slow: under User-Mode-Linux)."""
 
     def __init__(self, joints: Sequence[JointSpec], period: float, tau: float = 0.04,
-                 initial: Sequence[float] | None = None) -> None:
+                 initial: Sequence[float] | None = None, offset_shift: float = 0.0) -> None:
+        self.offset_shift = offset_shift
         self.joints = tuple(joints)
         self.period = period
         self.alpha = 1.0 - math.exp(-period / tau)
@@ -108,7 +109,7 @@ class IdealPlant:
                 self.velocity[i] = 0.0
                 self.effort[i] = 0.0
                 continue
-            shift = self.OFFSET_SHIFT * (c.effort_offset or 0.0) / j.effort_max
+            shift = self.offset_shift * (c.effort_offset or 0.0) / j.effort_max
             if j.mode is DriveMode.POSITION:
                 assert c.position is not None
                 target = c.position + shift

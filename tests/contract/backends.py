@@ -72,6 +72,11 @@ class MujocoBackend:
         driver.clear_injected_fault()
 
 
+OFFSET_SHIFT = 0.25
+"""rad: the ideal plant's drive loops are compliant, so that a torque offset moves a joint
+(as it does on MuJoCo's servos and a real drive)."""
+
+
 class SocketCanBackend:
     """The SocketCAN backend against one emulator process on the vcan, shared by the suite;
     the fault is a persistent drive FAULT (EMCY + statusword) of the joint's node."""
@@ -88,7 +93,7 @@ class SocketCanBackend:
     def _emulator(self) -> EmulatorProcess:
         if SocketCanBackend.emulator is None:
             emu = EmulatorProcess(self.options.channel, RECORD_DIR / "contract.emulator.log",
-                                  plant="ideal")
+                                  "--offset-shift", str(OFFSET_SHIFT), plant="ideal")
             atexit.register(emu.stop)
             SocketCanBackend.emulator = emu
         return SocketCanBackend.emulator

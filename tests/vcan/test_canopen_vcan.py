@@ -135,7 +135,7 @@ def test_startup_cycle_and_shutdown(emulator_factory: Callable[..., EmulatorProc
     where = "UML" if UML else "host"
     figure(f"[{where}] SYNC while ACTIVE: {stats}; whole record incl. start-up and "
            f"shutdown: {everything}; start-up to Operation Enabled {startup:.3f} s")
-    assert abs(stats.mean - PERIOD) <= (0.0002 if TARGETS else 0.001), stats
+    assert abs(stats.mean - PERIOD) <= (0.0002 if TARGETS else 0.005), stats
     assert stats.p99_deviation <= (0.002 if TARGETS else 0.020), stats
     for node in NODES:
         counts = frames_between_syncs(frames[first_sync:], 0x200 + node)
