@@ -33,7 +33,10 @@ class Bench:
 
     def __init__(self, **emulator: object) -> None:
         self.channel = f"wmmd-unit-{next(_channels)}"
-        self.options = SocketCanOptions(channel=self.channel, interface="virtual")
+        # margins for a shared machine (the process was once seen stalled for 148 ms, which
+        # the default 6 x 20 ms sync timeout turned into a quick stop): protocol, not timing
+        self.options = SocketCanOptions(channel=self.channel, interface="virtual",
+                                        sync_timeout_factor=20, state_timeout=3.0)
         self.emulator = Emulator(EmulatorOptions(bus=self.options, plant="ideal",
                                                  **emulator))  # type: ignore[arg-type]
         self.emulator.start(can.Bus(interface="virtual", channel=self.channel))
