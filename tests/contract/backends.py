@@ -19,8 +19,7 @@ import pytest
 
 from drivers.base import BaseGeometry, DriveMode, Driver, JointSpec, LifecycleState
 from drivers.mujoco import MujocoDriver, MujocoOptions
-from tests.vcan.conftest import RECORD_DIR
-from tests.vcan.procs import EmulatorProcess, bus_options
+from tests.vcan.procs import RECORD_DIR, EmulatorProcess, bus_options
 
 WHEEL_RADIUS = 0.10  # m, as in sim/models/wmm.xml
 TRACK = 0.50  # m

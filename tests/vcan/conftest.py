@@ -19,13 +19,12 @@ from pathlib import Path
 
 import pytest
 
-from tests.vcan.procs import EmulatorProcess
+from tests.vcan.procs import RECORD_DIR, EmulatorProcess
 from tests.vcan.record import BusRecorder
 
 sys.setswitchinterval(2e-4)  # as the daemon does (loop.switch_interval_s)
 
 CHANNEL = os.environ.get("WMMD_VCAN", "vcan0")
-RECORD_DIR = Path(os.environ.get("WMMD_CAN_RECORD_DIR", "out/can"))
 HOW_TO = ("run them with `.venv/bin/python -m tests.vcan` (boots User-Mode-Linux: "
           "apt-get install -y --no-install-recommends user-mode-linux kmod can-utils)")
 

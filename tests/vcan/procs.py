@@ -21,8 +21,27 @@ BENCH = ROOT / ("tests/vcan/wmmd-vcan-uml.yaml" if UML else "config/wmmd-vcan.ya
 """The bench's daemon configuration; the emulator mirrors it."""
 PERIOD = 0.05 if UML else 0.02
 """s: the SYNC period of the bench (loop.period_s of BENCH)."""
+TARGETS = not UML
+"""The issue's timing targets are asserted on a host vcan; under User-Mode-Linux they are
+measured, recorded (out/can/figures.txt) and only checked against looser bounds."""
+PLANT = "ideal" if UML else "mujoco"
+"""MuJoCo steps ~200x slower under User-Mode-Linux (mj_step 2 ms instead of 10 us): there
+the emulator cannot hold a SYNC period with MuJoCo physics, so it runs the ideal plant."""
+NODES = tuple(range(1, 9))
+"""The bench's node IDs: the wheels on 1 and 2, the LWA4 modules on 3...8."""
+RECORD_DIR = Path(os.environ.get("WMMD_CAN_RECORD_DIR", "out/can"))
+"""Where the tests' bus records, process logs and figures go."""
+FIGURES = RECORD_DIR / "figures.txt"
 TPDO_DEADLINE = 0.03 if UML else 0.008
 """s: the emulator's 16 TPDOs arrive 4-10 ms after SYNC in UML (on a host, under 2 ms)."""
+
+
+def figure(line: str) -> None:
+    """Append a measured figure, tagged with where it was measured, to out/can/figures.txt
+    (for docs/can.md)."""
+    FIGURES.parent.mkdir(parents=True, exist_ok=True)
+    with FIGURES.open("a") as f:
+        f.write(("[UML] " if UML else "[host] ") + line + "\n")
 
 
 def bus_options(channel: str, uml: bool = UML) -> SocketCanOptions:

@@ -182,3 +182,18 @@ def quick_stop_window(frames: Sequence[can.Message], node_ids: Sequence[int],
         if 0x201 <= m.arbitration_id <= 0x27F and rpdo_controlword(m) == quick_stop:
             nodes.add(m.arbitration_id - 0x200)
     return frames[start].timestamp, t_sync, nodes
+
+
+def assert_shutdown(frames: Sequence[can.Message], node_ids: Sequence[int]) -> None:
+    """Every node disabled (last RPDO controlword 0, last statusword 'switch on disabled')
+    before the last NMT stop of the record."""
+    nmt_stop = [i for i, m in enumerate(frames) if m.arbitration_id == NMT_ID and
+                bytes(m.data[:1]) == b"\x02"]
+    assert nmt_stop, "no NMT stop in the record"
+    before = frames[:nmt_stop[-1]]
+    for node in node_ids:
+        rpdos = frames_of(before, 0x200 + node)
+        assert rpdo_controlword(rpdos[-1]) == 0x0000, f"node {node} not disabled"
+        tpdos = frames_of(before, 0x180 + node)
+        assert int.from_bytes(tpdos[-1].data[:2], "little") & 0x4F == 0x40, \
+            f"node {node} does not report switch on disabled"

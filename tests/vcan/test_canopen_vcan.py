@@ -25,36 +25,29 @@ from drivers.base import (
 )
 from drivers.canopen import SocketCanDriver, make_driver
 from sim.emulator.emulator import default_joints
-from tests.vcan.conftest import RECORD_DIR
-from tests.vcan.procs import PERIOD, TPDO_DEADLINE, UML, EmulatorProcess, bus_options
+from tests.vcan.procs import (
+    NODES,
+    PERIOD,
+    PLANT,
+    TARGETS,
+    TPDO_DEADLINE,
+    EmulatorProcess,
+    bus_options,
+    figure,
+)
 from tests.vcan.record import (
     BusRecorder,
+    assert_shutdown,
     frames_between_syncs,
     frames_of,
     quick_stop_window,
-    rpdo_controlword,
     sync_period_stats,
 )
 
 pytestmark = pytest.mark.vcan
 
-NODES = (1, 2, 3, 4, 5, 6, 7, 8)
 BAD = JointStatus.FAULT | JointStatus.NOT_ENABLED | JointStatus.MISSING
-TARGETS = not UML
-"""The issue's timing targets are asserted on a host vcan; under User-Mode-Linux (one CPU,
-~0.2 ms per frame, a shared host) they are measured and recorded (out/can/figures.txt)
-and only checked against looser bounds."""
-PLANT = "ideal" if UML else "mujoco"
-"""MuJoCo steps ~200x slower under User-Mode-Linux (mj_step 2 ms instead of 10 us): there
-the emulator cannot hold 20 ms per SYNC with MuJoCo physics, so it runs the ideal plant."""
-FIGURES = RECORD_DIR / "figures.txt"
 
-
-def figure(line: str) -> None:
-    """Append a measured figure to out/can/figures.txt (for docs/can.md)."""
-    FIGURES.parent.mkdir(parents=True, exist_ok=True)
-    with FIGURES.open("a") as f:
-        f.write(line + "\n")
 
 
 @pytest.fixture
@@ -132,24 +125,14 @@ def test_startup_cycle_and_shutdown(emulator_factory: Callable[..., EmulatorProc
     # the cycle (while ACTIVE under the control loop): SYNC period, one RPDO per node
     everything = sync_period_stats(frames[first_sync:], PERIOD)
     stats = sync_period_stats([m for m in frames if t_run <= m.timestamp <= t_end], PERIOD)
-    where = "UML" if UML else "host"
-    figure(f"[{where}] SYNC while ACTIVE: {stats}; whole record incl. start-up and "
+    figure(f"SYNC while ACTIVE: {stats}; whole record incl. start-up and "
            f"shutdown: {everything}; start-up to Operation Enabled {startup:.3f} s")
     assert abs(stats.mean - PERIOD) <= (0.0002 if TARGETS else 0.005), stats
     assert stats.p99_deviation <= (0.002 if TARGETS else 0.020), stats
     for node in NODES:
         counts = frames_between_syncs(frames[first_sync:], 0x200 + node)
         assert min(counts) >= 1, f"node {node} missed its RPDO in a cycle"
-    # shutdown: every drive disabled (controlword 0), reported so, then NMT stop
-    nmt_stop = [i for i, m in enumerate(frames) if m.arbitration_id == 0 and
-                bytes(m.data[:1]) == b"\x02"]
-    assert nmt_stop
-    for node in NODES:
-        rpdos = [m for m in frames[:nmt_stop[-1]] if m.arbitration_id == 0x200 + node]
-        assert rpdo_controlword(rpdos[-1]) == 0x0000, f"node {node} not disabled"
-        tpdos = [m for m in frames[:nmt_stop[-1]] if m.arbitration_id == 0x180 + node]
-        assert int.from_bytes(tpdos[-1].data[:2], "little") & 0x4F == 0x40, \
-            f"node {node} not in switch on disabled"
+    assert_shutdown(frames, NODES)  # every drive disabled, reported so, then NMT stop
 
 
 FAULTS = {

@@ -17,35 +17,33 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-import can
 import pytest
 
-from tests.vcan.conftest import RECORD_DIR
-from tests.vcan.procs import BENCH, PERIOD, UML, DaemonProcess, EmulatorProcess
+from tests.vcan.procs import (
+    BENCH,
+    NODES,
+    PERIOD,
+    PLANT,
+    RECORD_DIR,
+    TARGETS,
+    DaemonProcess,
+    EmulatorProcess,
+    figure,
+)
 from tests.vcan.record import (
     BusRecorder,
+    assert_shutdown,
     frames_between_syncs,
     frames_of,
     quick_stop_window,
-    rpdo_controlword,
     sync_period_stats,
 )
 
 pytestmark = pytest.mark.vcan
 
-TARGETS = not UML
-PLANT = "ideal" if UML else "mujoco"
-NODES = tuple(range(1, 9))
 START_TIMEOUT = 180.0
 """s: a cold start of the daemon under User-Mode-Linux (imports, planning, bus start-up)."""
-FIGURES = RECORD_DIR / "figures.txt"
 
-
-def figure(line: str) -> None:
-    """Append a measured figure to out/can/figures.txt (for docs/can.md)."""
-    FIGURES.parent.mkdir(parents=True, exist_ok=True)
-    with FIGURES.open("a") as f:
-        f.write(("[UML] " if UML else "[host] ") + line + "\n")
 
 
 def config(tmp_path: Path, name: str, text: str) -> Path:
@@ -69,19 +67,6 @@ def mujoco_lap_rms(tmp_path: Path) -> float:
     assert laps, "the MuJoCo baseline ran no lap"
     return float(laps[0]["arm_rms_rad"])
 
-
-def check_shutdown(frames: list[can.Message]) -> None:
-    """Every drive disabled (controlword 0, statusword 'switch on disabled'), then NMT stop."""
-    nmt_stop = [i for i, m in enumerate(frames) if m.arbitration_id == 0 and
-                bytes(m.data[:1]) == b"\x02"]
-    assert nmt_stop, "no NMT stop in the record"
-    before = frames[:nmt_stop[-1]]
-    for node in NODES:
-        rpdos = frames_of(before, 0x200 + node)
-        assert rpdo_controlword(rpdos[-1]) == 0x0000, f"node {node} not disabled"
-        tpdos = frames_of(before, 0x180 + node)
-        assert int.from_bytes(tpdos[-1].data[:2], "little") & 0x4F == 0x40, \
-            f"node {node} does not report switch on disabled"
 
 
 def test_daemon_tracks_the_open_door_task_over_the_bus(
@@ -118,7 +103,7 @@ def test_daemon_tracks_the_open_door_task_over_the_bus(
         missed = sum(1 for c in counts if c == 0)
         assert missed <= (0 if TARGETS else len(counts) // 100), \
             f"node {node} missed its RPDO in {missed} of {len(counts)} cycles"
-    check_shutdown(frames)
+    assert_shutdown(frames, NODES)
 
 
 FAULTS = (  # (injected on node 5 = arm_3, what the daemon's FAULT names)
@@ -179,4 +164,4 @@ def test_daemon_faults_quick_stop_every_drive_and_reset_recovers(
                    f"{latency * 1e3:.1f} ms after the EMCY")
             assert latency <= (PERIOD if TARGETS else 2 * PERIOD), \
                 f"{kind}: quick stop {latency * 1e3:.0f} ms after the EMCY"
-    check_shutdown(frames)
+    assert_shutdown(frames, NODES)
