@@ -42,12 +42,13 @@ test: lint unit vcan systemd
 
 # Debian packages the tests need beyond Python: User-Mode-Linux (a kernel with vcan), kmod,
 # systemd (systemd-analyze, and the PID 1 of the service tests), iproute2, can-utils (candump
-# records the vcan tests' bus traffic).
-SYSTEM_PACKAGES := user-mode-linux kmod systemd iproute2 can-utils
+# records the vcan tests' bus traffic), patchelf (points a newer UML kernel fetched by
+# tests/uml at its own glibc where the distribution's kernel does not boot).
+SYSTEM_PACKAGES := user-mode-linux kmod systemd iproute2 can-utils patchelf
 system-deps:
 	@if command -v linux.uml >/dev/null && command -v modprobe >/dev/null \
 	    && command -v systemd-analyze >/dev/null && command -v ip >/dev/null \
-	    && command -v candump >/dev/null; then :; \
+	    && command -v candump >/dev/null && command -v patchelf >/dev/null; then :; \
 	elif [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
 	  echo "installing $(SYSTEM_PACKAGES) (apt)"; \
 	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq \

@@ -3,7 +3,7 @@
 On a host with a usable vcan (or root on a kernel with CAN: it is created) they run here;
 otherwise, when User-Mode-Linux is installed, inside a guest with a real vcan0; otherwise they
 are skipped with one loud line. Extra arguments go to pytest (default:
-``-m vcan --reruns 1 tests/vcan tests/contract``).
+``-m vcan tests/vcan tests/contract``).
 """
 
 from __future__ import annotations
@@ -17,17 +17,12 @@ from tests.vcan.conftest import HOW_TO, vcan_unavailable
 
 GUEST_TIMEOUT = 2400.0
 """s: the whole vcan job in one guest (about 15 min here)."""
-RERUNS = 1
-"""A failed vcan test is run once more (pytest-rerunfailures; the summary counts reruns):
-under User-Mode-Linux one start-up in ~60 lost an SDO answer for 4 s (not understood yet,
-docs/can.md); a second failure fails the job."""
 
 
 def main(argv: list[str]) -> int:
     """Run pytest on the host, in UML, or skip loudly; return pytest's exit code."""
     argv = argv[1:] if argv[:1] == ["--"] else argv
-    pytest_args = argv or ["-m", "vcan", "--reruns", str(RERUNS), "tests/vcan",
-                           "tests/contract"]
+    pytest_args = argv or ["-m", "vcan", "tests/vcan", "tests/contract"]
     python = str(Path(sys.executable))
     command = [python, "-m", "pytest", *pytest_args]
     why = vcan_unavailable()
