@@ -4,8 +4,8 @@ Built from :mod:`tests.uml`'s pieces (mounts, overlays, the init script, the ker
 line, the environment that crosses); what this adds runs in the init script just before it
 ``exec``\\ s systemd (``/../shared/notes/systemd-in-uml.md``): an overlay on /etc, the units
 put into /etc/systemd/system, what a read-only device-less root cannot use masked, a fresh
-machine id, CAN modules loaded (the guest has no /lib/modules for ``modprobe`` by name), and
-``container=`` emptied so that systemd does not take the host's /.dockerenv for Docker.
+machine id, and ``container=`` emptied so that systemd does not take the host's /.dockerenv
+for Docker.
 
 The guest boots ``wmmd-test.target``, which must pull a unit that writes its results into
 ``$WMMD_RESULTS`` (:data:`tests.uml.GUEST_RESULTS`) and powers the guest off
@@ -14,32 +14,17 @@ The guest boots ``wmmd-test.target``, which must pull a unit that writes its res
 
 from __future__ import annotations
 
-import contextlib
 import json
 import logging
-import os
 import shlex
 import shutil
-import signal
-import subprocess
 import tempfile
-import time
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from tests.uml import (
-    ENV_FILE,
-    GUEST_RESULTS,
-    MODPROBE,
-    UML_KERNEL,
-    GuestSpec,
-    guest_environment,
-    init_script,
-    kernel_cmdline,
-    uml_available,
-)
+from tests.uml import CONSOLE_FILE, GUEST_RESULTS, GuestSpec, boot, guest_environment, kernel
 
 logger = logging.getLogger(__name__)
 
@@ -103,9 +88,10 @@ def venv_setup(venv: Path) -> list[str]:
 
 
 def _setup(units_dir: str, venv: Path, src: Path) -> str:
-    """Shell run by PID 1 before ``exec systemd`` (units are in ``units_dir``)."""
-    lines = [f"{MODPROBE} {m} || true" for m in ("can", "can-raw", "can-bcm", "vcan")]
-    lines += venv_setup(venv)
+    """Shell run by PID 1 before ``exec systemd`` (units are in ``units_dir``). No module is
+    loaded here: the kernel loads vcan, can, can-raw on demand through the helper that
+    :func:`tests.uml.module_commands` installs."""
+    lines = venv_setup(venv)
     lines += [f"mkdir -p {GUEST_SRC}", f"mount --bind {shlex.quote(str(src))} {GUEST_SRC}"]
     lines += [
         "mkdir -p /etc/systemd/system /etc/tmpfiles.d",
@@ -126,10 +112,9 @@ def run_systemd(units: Mapping[str, str], *, cwd: Path, venv: Path, timeout: flo
     :data:`GUEST_SRC` too.
 
     Returns the guest's ``results.json`` (empty if it wrote none), its console and the
-    duration. ``timeout`` (s) ends the guest with TERM, then KILL."""
-    if not uml_available():
-        raise FileNotFoundError(f"{UML_KERNEL} not found: apt-get install -y "
-                                "--no-install-recommends user-mode-linux kmod")
+    duration. ``timeout`` (s) ends the guest with TERM, then KILL; SIGTERM/SIGINT are
+    forwarded to it. NoKernelError when no kernel boots here (:func:`tests.uml.kernel`)."""
+    chosen = kernel().kernel
     results = Path(tempfile.mkdtemp(prefix="wmmd-uml-systemd-"))
     try:
         units_dir = results / "units"
@@ -143,35 +128,14 @@ def run_systemd(units: Mapping[str, str], *, cwd: Path, venv: Path, timeout: flo
                          writable=(), vcan=(), overlays=("/etc", "/tmp", "/var", "/root",
                                                          "/home"),
                          extra_setup=_setup(f"{GUEST_RESULTS}/units", venv, cwd))
-        init = results / "init.sh"
-        init.write_text(init_script(spec))
-        init.chmod(0o755)
-        with (results / ENV_FILE).open("w") as f:
-            for key, value in sorted(spec.env.items()):
-                f.write(f"export {key}={shlex.quote(value)}\n")
-        argv = ["timeout", "--kill-after=10", f"{timeout:.0f}", UML_KERNEL,
-                *kernel_cmdline(init, results / "uml", mem_mb)]
-        uml_env = {"PATH": os.environ.get("PATH", "/usr/bin:/bin"), "TERM": "dumb",
-                   "TMPDIR": "/dev/shm", "HOME": str(results)}
-        console = results / "console.log"
-        t0 = time.monotonic()
-        with console.open("wb") as out:
-            proc = subprocess.Popen(argv, env=uml_env, stdin=subprocess.DEVNULL, stdout=out,
-                                    stderr=subprocess.STDOUT, start_new_session=True)
-            try:
-                status = proc.wait()
-            except BaseException:
-                with contextlib.suppress(ProcessLookupError):
-                    os.killpg(proc.pid, signal.SIGTERM)
-                proc.wait()
-                raise
-        seconds = time.monotonic() - t0
+        console = results / CONSOLE_FILE
+        b = boot(chosen, spec, timeout=timeout, mem_mb=mem_mb, console=console)
         data: dict[str, Any] = {}
         if (results / RESULTS_FILE).exists():
             data = json.loads((results / RESULTS_FILE).read_text())
-        logger.info("systemd guest ran %.1f s (linux.uml status %d)", seconds, status)
+        logger.info("systemd guest ran %.1f s (linux.uml status %d)", b.seconds, b.status)
         saved = results / "journal.txt"
-        return SystemdRun(status, data, console.read_text(errors="replace"), seconds,
+        return SystemdRun(b.status, data, console.read_text(errors="replace"), b.seconds,
                           saved.read_text(errors="replace") if saved.exists() else "")
     finally:
         shutil.rmtree(results, ignore_errors=True)

@@ -1,8 +1,9 @@
 """``python -m tests.vcan [PYTEST ARGS]``: run the vcan tests where they can run.
 
 On a host with a usable vcan (or root on a kernel with CAN: it is created) they run here;
-otherwise, when User-Mode-Linux is installed, inside a guest with a real vcan0; otherwise they
-are skipped with one loud line. Extra arguments go to pytest (default:
+otherwise inside a User-Mode-Linux guest with a real vcan0 (the kernel chosen at run time:
+:mod:`tests.uml.kernel`); when no kernel boots here they are skipped with one loud line, and in
+CI (``CI=true``) the run fails with that line instead. Extra arguments go to pytest (default:
 ``-m vcan tests/vcan tests/contract``).
 """
 
@@ -28,11 +29,16 @@ def main(argv: list[str]) -> int:
     why = vcan_unavailable()
     if why is None:
         return subprocess.call(command)
-    if uml.uml_available():
-        print(f"tests.vcan: {why}: running in User-Mode-Linux", file=sys.stderr)
-        return uml.run(command, timeout=GUEST_TIMEOUT)
-    print(f"!!! vcan tests SKIPPED: {why} and no linux.uml; {HOW_TO}", file=sys.stderr)
-    return 0
+    try:
+        uml.kernel()
+    except uml.NoKernelError as e:
+        if uml.in_ci():
+            print(f"!!! vcan tests FAILED (CI=true): {why}, and {e}", file=sys.stderr)
+            return 1
+        print(f"!!! vcan tests SKIPPED: {why}, and {e}; {HOW_TO}", file=sys.stderr)
+        return 0
+    print(f"tests.vcan: {why}: running in User-Mode-Linux", file=sys.stderr)
+    return uml.run(command, timeout=GUEST_TIMEOUT)
 
 
 if __name__ == "__main__":

@@ -26,7 +26,8 @@ sys.setswitchinterval(2e-4)  # as the daemon does (loop.switch_interval_s)
 
 CHANNEL = os.environ.get("WMMD_VCAN", "vcan0")
 HOW_TO = ("run them with `.venv/bin/python -m tests.vcan` (boots User-Mode-Linux: "
-          "apt-get install -y --no-install-recommends user-mode-linux kmod can-utils)")
+          "apt-get install -y --no-install-recommends user-mode-linux kmod can-utils patchelf;"
+          " where its kernel does not boot a newer one is fetched, docs/can.md)")
 
 
 def _socket_works(channel: str) -> bool:
