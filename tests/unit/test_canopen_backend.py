@@ -6,6 +6,7 @@ Protocol logic only: the SocketCAN path itself is tested on a real vcan (tests/v
 from __future__ import annotations
 
 import itertools
+import logging
 import time
 from collections.abc import Iterator
 from dataclasses import replace
@@ -24,19 +25,36 @@ from drivers.canopen import SocketCanDriver, SocketCanOptions, make_driver
 from drivers.canopen.cia402 import State
 from sim.emulator.emulator import Emulator, EmulatorOptions, default_joints
 
+logger = logging.getLogger(__name__)
 _channels = itertools.count()
 GEOMETRY = BaseGeometry(0.10, 0.50)
+
+
+def bench_options(channel: str, sync_period: float = 0.02) -> SocketCanOptions:
+    """The bench's options: supervision times >= 10x the frames' normal spacing (a
+    heartbeat every 0.1 s, lost after 1 s; the drives' sync timeout 1 s; the master's
+    heartbeat lost after 2 s). Emulator, driver and tap share this process and python-can's
+    in-process bus, where a stall of the process (a loaded machine, a first import) stops
+    the emulator's heartbeats and the driver's SYNC alike: the production times (0.12 s,
+    0.12 s, 0.2 s) would turn it into a real loss. These tests check the protocol; the
+    times are measured on vcan (tests/vcan)."""
+    return SocketCanOptions(channel=channel, interface="virtual", sync_period=sync_period,
+                            heartbeat_producer_time=0.1, heartbeat_loss_periods=10.0,
+                            master_heartbeat_timeout=2.0,
+                            sync_timeout_factor=round(1.0 / sync_period), state_timeout=3.0)
+
+
+def is_quick_stop(m: can.Message) -> bool:
+    """An RPDO1 (0x201...0x208) whose controlword is quick stop (0x0002)."""
+    return 0x201 <= m.arbitration_id <= 0x208 and bytes(m.data[:2]) == b"\x02\x00"
 
 
 class Bench:
     """An emulator and a driver on one private virtual channel, plus a frame log."""
 
-    def __init__(self, **emulator: object) -> None:
+    def __init__(self, sync_period: float = 0.02, **emulator: object) -> None:
         self.channel = f"wmmd-unit-{next(_channels)}"
-        # margins for a shared machine (the process was once seen stalled for 148 ms, which
-        # the default 6 x 20 ms sync timeout turned into a quick stop): protocol, not timing
-        self.options = SocketCanOptions(channel=self.channel, interface="virtual",
-                                        sync_timeout_factor=20, state_timeout=3.0)
+        self.options = bench_options(self.channel, sync_period)
         self.emulator = Emulator(EmulatorOptions(bus=self.options, plant="ideal",
                                                  **emulator))  # type: ignore[arg-type]
         self.emulator.start(can.Bus(interface="virtual", channel=self.channel))
@@ -45,23 +63,21 @@ class Bench:
         self.notifier = can.Notifier(self.tap, [self.frames], timeout=0.05)
         self.driver = make_driver(self.options, default_joints(), GEOMETRY)
 
-    def messages(self) -> list[can.Message]:
-        out = []
-        while (m := self.frames.get_message(0.0)) is not None:
-            out.append(m)
-        return out
-
-    def quick_stops(self, nodes: set[int], timeout: float = 2.0) -> set[int]:
-        """Nodes whose quick-stop RPDO (controlword 0x0002) the tap has seen, waiting up
-        to ``timeout`` s for all of ``nodes`` (the tap's notifier delivers in its thread)."""
+    def frames_until_quick_stop(self, nodes: set[int], timeout: float = 10.0
+                                ) -> list[can.Message]:
+        """The tap's frames not yet taken until the quick-stop RPDO of every node in ``nodes``
+        was among them (waiting up to ``timeout`` s: the tap's notifier delivers in its
+        thread)."""
+        out: list[can.Message] = []
         seen: set[int] = set()
         deadline = time.monotonic() + timeout
         while not nodes <= seen and time.monotonic() < deadline:
             m = self.frames.get_message(0.05)
-            if m is not None and 0x201 <= m.arbitration_id <= 0x208 and \
-                    m.data[:2] == b"\x02\x00":
-                seen.add(m.arbitration_id - 0x200)
-        return seen
+            if m is not None:
+                out.append(m)
+                if is_quick_stop(m):
+                    seen.add(m.arbitration_id - 0x200)
+        return out
 
     def cycles(self, n: int, until: object = None) -> None:
         d = self.driver
@@ -110,16 +126,28 @@ def test_heartbeat_loss_quick_stops_every_drive_and_recovers(bench: Bench) -> No
     d.configure()
     d.activate()
     bench.cycles(5)
-    bench.messages()
     bench.emulator.inject("heartbeat-stop", 6)
-    t0 = time.monotonic()
-    bench.cycles(30, until=lambda: d.state is LifecycleState.FAULT)
+    timeout = bench.options.heartbeat_producer_time * bench.options.heartbeat_loss_periods
+    bench.cycles(round(10 * timeout / bench.options.sync_period),
+                 until=lambda: d.state is LifecycleState.FAULT)
     assert d.state is LifecycleState.FAULT
-    assert d.quick_stop_at - t0 < 0.150 + 0.040  # the last heartbeat ≤ 40 ms before t0
     fault = d.last_fault
     assert fault is not None and fault.joint == "arm_4" and "node 6" in fault.cause
     assert fault.code == 0x8130
-    assert bench.quick_stops(set(range(1, 9))) == set(range(1, 9))
+    # from the tap's record since the start: node 6's last heartbeat, then (no sooner than the loss
+    # timeout) the quick stop to all 8 nodes, all of it before the next SYNC
+    frames = bench.frames_until_quick_stop(set(range(1, 9)))
+    beats = [m.timestamp for m in frames if m.arbitration_id == 0x706]
+    assert beats, "node 6's heartbeat before the injection is in the record"
+    stops = [i for i, m in enumerate(frames) if is_quick_stop(m)]
+    assert {frames[i].arbitration_id - 0x200 for i in stops} == set(range(1, 9))
+    assert not [m for m in frames[stops[0]:stops[-1]] if m.arbitration_id == 0x080], \
+        "a SYNC between the quick stops of two nodes"
+    latency = frames[stops[0]].timestamp - beats[-1]
+    assert latency >= timeout  # not declared lost before its timeout
+    assert latency < timeout + 5.0  # only a hang breaks this bound
+    logger.info("heartbeat loss: quick stop %.0f ms after the last heartbeat (timeout "
+                "%.0f ms)", latency * 1e3, timeout * 1e3)
     with pytest.raises(DriverError, match=r"node 6 \(arm_4"):
         d.reset_fault()
     bench.emulator.inject("clear", 6)
@@ -185,25 +213,28 @@ def test_control_loop_stall_faults() -> None:
         b.close()
 
 
-def test_a_late_read_takes_the_background_cycle_instead_of_waiting(bench: Bench) -> None:
-    d = bench.driver
-    d.configure()
-    d.activate()
-    bench.cycles(3)
-    period = bench.options.sync_period
-    taken_over = d.counters.background_cycles
-    with d._cycle_done:  # the clock's next cycle: the loop is 1.25 periods late
-        d._cycle_done.wait(2.0)
-    assert d.counters.background_cycles == taken_over + 1
-    cycles = d.counters.cycles
-    t0 = time.monotonic()
-    snap = d.read()
-    assert time.monotonic() - t0 < 0.25 * period  # no bus cycle, no wait
-    assert d.counters.cycles == cycles
-    assert not snap.status.any()
-    d.read()  # the next read runs the next cycle
-    assert d.counters.cycles == cycles + 1
-    assert d.state is LifecycleState.ACTIVE
+def test_a_late_read_takes_the_background_cycle_instead_of_waiting() -> None:
+    # a 100 ms period: the read below comes within half a period (50 ms) of the background
+    # cycle it takes over however loaded the machine (normally < 1 ms later)
+    b = Bench(sync_period=0.1, commutated=True)
+    try:
+        d = b.driver
+        d.configure()
+        d.activate()
+        b.cycles(3)
+        taken_over = d.counters.background_cycles
+        with d._cycle_done:  # the clock's next cycle: the loop is 1.25 periods late
+            d._cycle_done.wait(2.0)
+        assert d.counters.background_cycles == taken_over + 1
+        cycles = d.counters.cycles
+        snap = d.read()
+        assert d.counters.cycles == cycles  # no bus cycle of its own: no wait for one
+        assert not snap.status.any()
+        d.read()  # the next read runs the next cycle
+        assert d.counters.cycles == cycles + 1
+        assert d.state is LifecycleState.ACTIVE
+    finally:
+        b.close()
 
 
 def test_no_stall_before_the_loop_first_reads(bench: Bench) -> None:
