@@ -249,16 +249,30 @@ def test_stalled_loop_stops_the_pings(
 
 
 def test_full_socket_drops_without_blocking(tmp_path: Path) -> None:
+    """Nobody reads the socket: once its queue is full every further datagram is dropped
+    (counted) at once. A blocking send would wait forever for a reader: the sends run in a
+    thread given a generous deadline that only such a hang would miss."""
     path = tmp_path / "small"
     fake = FakeSystemd(str(path))
+    notifier = Notifier(str(path))
+    first_drop: list[int] = []
+
+    def fill() -> None:
+        for i in range(100_000):  # the kernel queues a few hundred datagrams
+            if not notifier.send("STATUS=" + "x" * 150) and not first_drop:
+                first_drop.append(i)
+            if first_drop and i >= first_drop[0] + 1000:
+                return
+
+    sender = threading.Thread(target=fill, daemon=True)
     try:
-        notifier = Notifier(str(path))
-        t0 = time.perf_counter()
-        for _ in range(10_000):
-            notifier.status("x" * 150)
-        elapsed = time.perf_counter() - t0
-        notifier.close()
+        sender.start()
+        sender.join(60.0)
+        assert not sender.is_alive(), "a send blocked on the full socket"
     finally:
-        fake.sock.close()
-    assert notifier.dropped > 0  # nobody read: the queue filled up, sends were dropped
-    assert elapsed < 2.0
+        fake.sock.close()  # a blocked send would fail now (no reader) and end the thread
+        sender.join(5.0)
+        notifier.close()
+    assert first_drop, "the socket's queue never filled"
+    assert notifier.dropped >= 1001  # the first drop and every send after it
+    assert notifier.sent == first_drop[0]
