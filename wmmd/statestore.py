@@ -11,8 +11,8 @@ Layout of the state directory (``$STATE_DIRECTORY`` from systemd's ``StateDirect
 A save first hard-links the current file to ``.prev`` (atomic rename of the link), then
 writes the new file with :func:`wmmd.fnn.persist.write` (temp file, fsync, rename, directory
 fsync): at every instant ``fnn.state`` is a whole old or new file and ``.prev`` a whole older
-one. A ``kill -9`` at any moment leaves at most a ``.fnn.state.*.tmp``, removed at the next
-open.
+one. A ``kill -9`` at any moment leaves at most a ``.fnn.state.*.tmp`` or the link
+``.fnn.state.prev.link``, removed at the next open.
 
 The control thread never touches the disk: :class:`Checkpointer` runs as a cycle hook that,
 when a checkpoint is due, asks the source for a *copy* of its state
@@ -136,16 +136,23 @@ class StateStore:
         self.saves = 0
 
     def open(self) -> None:
-        """Create the directory and remove temp files a killed writer left behind."""
+        """Create the directory and remove the temp files a killed writer left behind."""
         self.directory.mkdir(parents=True, exist_ok=True)
-        for stale in self.directory.glob(f".{self.path.name}.*.tmp"):
-            logger.info("removing %s left by an interrupted save", stale)
-            stale.unlink(missing_ok=True)
+        stale = [*self.directory.glob(f".{self.path.name}.*.tmp"), self._link]
+        for path in stale:
+            if path.exists():
+                logger.info("removing %s left by an interrupted save", path)
+                path.unlink(missing_ok=True)
+
+    @property
+    def _link(self) -> Path:
+        """The new hard link to the current file, renamed to ``.prev`` by a save."""
+        return self.directory / f".{self.previous.name}.link"
 
     def save(self, header: dict[str, Any], arrays: Mapping[str, Array]) -> None:
         """Keep the current file as ``.prev``, then write the new one atomically."""
         if self.path.exists():
-            link = self.directory / f".{self.previous.name}.link"
+            link = self._link
             link.unlink(missing_ok=True)
             os.link(self.path, link)
             os.replace(link, self.previous)

@@ -163,10 +163,74 @@ WRITER = textwrap.dedent("""
         print(seq, flush=True)
 """)
 
+PAUSING_WRITER = textwrap.dedent("""
+    import os, sys, threading
+    from pathlib import Path
+    import numpy as np
+    from wmmd.statestore import StateStore
+    directory, saves, call, nth = Path(sys.argv[1]), int(sys.argv[2]), sys.argv[3], int(sys.argv[4])
+    armed, calls = [False], [0]
+    real = getattr(os, call)
+
+    def pausing(*args, **kwargs):
+        if armed[0]:
+            calls[0] += 1
+            if calls[0] == nth:
+                print("paused", flush=True)
+                threading.Event().wait()  # until kill -9
+        return real(*args, **kwargs)
+
+    setattr(os, call, pausing)
+    store = StateStore(directory)
+    store.open()
+    for seq in range(saves):
+        armed[0] = seq == saves - 1
+        store.save({"seq": seq}, {"a": np.full(1000, float(seq))})
+""")
+
+
+def _loads_whole(directory: Path) -> int:
+    """Open the store as the next start does; the seq of the file it reads (whole)."""
+    store = StateStore(directory)
+    store.open()
+    path, header, arrays = store.read()
+    assert path == store.path, "the newest file itself must always be whole"
+    n = int(header["seq"])
+    assert np.all(arrays["a"] == n)
+    assert not [p.name for p in directory.iterdir() if p.name.startswith(".")], \
+        "open() leaves no temp file of the interrupted save"
+    return n
+
+
+@pytest.mark.parametrize(("call", "nth", "loads"), [
+    ("link", 1, "old"),     # the current file not yet linked as .prev
+    ("replace", 1, "old"),  # the link made, not yet renamed to .prev
+    ("fsync", 1, "old"),    # the new file written to its temp file, not yet synced
+    ("replace", 2, "old"),  # the temp file synced, not yet renamed over the current one
+    ("fsync", 2, "new"),    # renamed, the directory not yet synced
+])
+def test_kill_9_at_each_step_of_a_save_loads_a_whole_file(
+        tmp_path: Path, call: str, nth: int, loads: str) -> None:
+    """The writer stops itself before the ``nth`` call of ``os.<call>`` in its third save
+    and is killed there: the state loads whole, the old file or the new one."""
+    env = {**os.environ, "PYTHONPATH": os.getcwd()}
+    proc = subprocess.Popen([sys.executable, "-c", PAUSING_WRITER, str(tmp_path), "3", call,
+                             str(nth)], stdout=subprocess.PIPE, text=True, env=env)
+    try:
+        assert proc.stdout is not None
+        assert proc.stdout.readline().strip() == "paused"
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+    assert _loads_whole(tmp_path) == (1 if loads == "old" else 2)
+    assert StateStore(tmp_path).previous.exists()
+
 
 def test_kill_9_during_checkpoint_writes_always_loads(tmp_path: Path) -> None:
     """``kill -9`` the writer at random moments over at least 100 checkpoint writes: after
-    each kill the state loads, whole (every value from one and the same write)."""
+    each kill the state loads, whole (every value from one and the same write). How many
+    kills land inside a write depends on the machine's load (a figure, printed); each step
+    of a save is killed for certain by the test above."""
     rng = random.Random(7)
     env = {**os.environ, "PYTHONPATH": os.getcwd()}
     written, kills, seq, interrupted = 0, 0, 0, 0
@@ -191,18 +255,12 @@ def test_kill_9_during_checkpoint_writes_always_loads(tmp_path: Path) -> None:
             written += 1
         if written == 0:
             continue  # killed before the first file existed: nothing to load yet
-        interrupted += bool(list(tmp_path.glob(".fnn.state.*.tmp")))
-        store = StateStore(tmp_path)
-        store.open()  # removes the temp file of the interrupted write
-        path, header, arrays = store.read()
-        assert path == store.path, "the newest file itself must always be whole"
-        n = header["seq"]
+        interrupted += bool([p for p in tmp_path.iterdir() if p.name.startswith(".")])
+        n = _loads_whole(tmp_path)
         assert n in (seq - 1, seq), (n, seq)  # the last completed write or the one in flight
-        assert np.all(arrays["a"] == n) and np.all(arrays["b"] == -n)
-        assert not list(tmp_path.glob(".*.tmp"))
+        assert np.all(StateStore(tmp_path).read()[2]["b"] == -n)
     assert written >= 100 and kills >= 20
     print(f"{written} writes, {kills} kills, {interrupted} inside a write")
-    assert interrupted >= 3  # the kills did land inside writes
 
 
 def test_state_directory_from_systemd(tmp_path: Path) -> None:
