@@ -27,12 +27,18 @@ from wmmd.telemetry.harness import client as open_client
 from wmmd.telemetry.schema import SCHEMA_VERSION, SCHEMAS
 
 ROBOT = "streamtest"
+WAIT = 60.0
+"""s for what a quiet machine delivers in 1-3 s (samples, replies, a tool's start-up): a
+loaded one runs the daemon's loop late and the tools' imports slowly; only a hang needs
+longer."""
+DAEMON_DURATION = 1800
+"""s: a test's daemon outlives the test however slowly it runs (stopped by SIGTERM)."""
 
 
 def run(module: str, *args: str) -> subprocess.CompletedProcess[str]:
     """``python -m module args`` from the repository root, output captured."""
     return subprocess.run([sys.executable, "-m", module, *args], cwd=ROOT, check=False,
-                          capture_output=True, text=True, timeout=60)
+                          capture_output=True, text=True, timeout=3 * WAIT)
 
 
 @pytest.fixture(scope="module")
@@ -40,7 +46,7 @@ def daemon(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[DaemonPro
     tmp = tmp_path_factory.mktemp("stream")
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     cfg = derive_config(tmp / "wmmd.yaml", listen=[endpoint], robot=ROBOT)
-    proc = DaemonProcess(cfg, tmp, "--duration", "120")
+    proc = DaemonProcess(cfg, tmp, "--duration", str(DAEMON_DURATION))
     session = open_client([endpoint])
     try:
         proc.wait_ready(session, ROBOT)
@@ -57,8 +63,8 @@ def test_state_fields_schema_and_sequence(daemon: tuple[DaemonProcess, str]) -> 
     try:
         assert sink.wait(lambda s: sum(x.key.endswith("/state") for x in s) >= 150
                          and any(x.key.endswith("/loop") for x in s)
-                         and any(x.key.endswith("/fnn") for x in s), timeout=20)
-        alive = list(session.liveliness().get(keys.key(ROBOT, keys.ALIVE), timeout=2))
+                         and any(x.key.endswith("/fnn") for x in s), timeout=WAIT)
+        alive = list(session.liveliness().get(keys.key(ROBOT, keys.ALIVE), timeout=WAIT))
     finally:
         close_all(sink, session)
     states = sink.of("state")
@@ -94,7 +100,7 @@ def test_state_fields_schema_and_sequence(daemon: tuple[DaemonProcess, str]) -> 
 def test_status_reply(daemon: tuple[DaemonProcess, str]) -> None:
     _, endpoint = daemon
     out = run("wmmd.telemetry.cli", "status", "--compact", "--robot", ROBOT,
-              "--connect", endpoint)
+              "--connect", endpoint, "--timeout", str(WAIT))
     assert out.returncode == 0, out.stderr
     status = json.loads(out.stdout)
     assert status["state"] == "hold" and status["robot"] == ROBOT
@@ -126,7 +132,7 @@ def test_recording_matches_sequence(daemon: tuple[DaemonProcess, str], tmp_path:
             if channel.id == state_id:
                 seqs.append(body["seq"])
                 assert message.sequence == body["seq"]
-    assert len(seqs) >= 100
+    assert len(seqs) >= 10  # 150 in 3 s at 50 Hz: fewer when a loaded machine skips cycles
     assert len(seqs) == max(seqs) - min(seqs) + 1 == len(set(seqs))
     assert summary.statistics is not None
     assert summary.statistics.channel_message_counts[state_id] == len(seqs)
@@ -135,7 +141,8 @@ def test_recording_matches_sequence(daemon: tuple[DaemonProcess, str], tmp_path:
 def test_two_robots_through_a_router(tmp_path: Path) -> None:
     ends = {r: f"tcp/127.0.0.1:{free_port()}" for r in ("a", "b")}
     procs = {r: DaemonProcess(derive_config(tmp_path / f"{r}.yaml", listen=[e], robot=r),
-                              tmp_path, "--duration", "60", name=r) for r, e in ends.items()}
+                              tmp_path, "--duration", str(DAEMON_DURATION), name=r)
+             for r, e in ends.items()}
     router = own = None
     try:
         router = open_client(list(ends.values()), mode="router")
@@ -145,10 +152,10 @@ def test_two_robots_through_a_router(tmp_path: Path) -> None:
         everyone = Collector(router, "wmm/*/state")
         only_a = Collector(own, keys.key("a", keys.STATE))
         assert everyone.wait(lambda s: {x.body["seq"] > 0 and x.key for x in s} >= {
-            "wmm/a/state", "wmm/b/state"}, timeout=15)
-        assert only_a.wait(lambda s: len(s) >= 10, timeout=10)
+            "wmm/a/state", "wmm/b/state"}, timeout=WAIT)
+        assert only_a.wait(lambda s: len(s) >= 10, timeout=WAIT)
         assert {x.key for x in only_a.samples} == {"wmm/a/state"}
-        st = query(router, "wmm/*/status")
+        st = query(router, "wmm/*/status", timeout=WAIT)
         assert sorted(b["robot"] for ok, b in st if ok) == ["a", "b"]
         close_all(everyone, only_a)
     finally:

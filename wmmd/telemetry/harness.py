@@ -6,13 +6,16 @@ Nothing here runs in a daemon; it is for tests and benchmarks only.
 
 from __future__ import annotations
 
+import fcntl
 import json
 import logging
 import os
+import random
 import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Callable, Mapping
@@ -34,11 +37,52 @@ COMMANDS_CONFIG = ROOT / "config" / "wmmd-commands.yaml"
 ACL_CONFIG = ROOT / "config" / "wmmd-acl.yaml"
 
 
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 nobody listens on now."""
+PORT_LOCKS = Path(tempfile.gettempdir()) / "wmmd-test-ports"
+"""One lock file per port handed out by :func:`free_port` (shared by every test process)."""
+_reserved: list[int] = []
+"""Descriptors of this process's port locks (held until it exits)."""
+
+
+def _port_candidates() -> range:
+    """Ports outside the kernel's ephemeral range (``ip_local_port_range``, from which every
+    ``connect`` and every bind to port 0 on the machine takes its port)."""
+    try:
+        low, high = (int(v) for v in Path("/proc/sys/net/ipv4/ip_local_port_range")
+                     .read_text().split())
+    except (OSError, ValueError):
+        low, high = 32768, 60999
+    return range(10000, low) if low - 10000 >= 2000 else range(high + 1, 65536)
+
+
+def _bindable(port: int) -> bool:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nobody listens on now and nobody else will be given
+    while this process runs: outside the ephemeral range, so that no connection or
+    port-0 listener elsewhere takes it before the daemon binds it (seconds later on a
+    loaded machine), and locked (``flock`` on ``PORT_LOCKS/<port>``) against every other
+    test process using this function."""
+    PORT_LOCKS.mkdir(exist_ok=True)
+    candidates = _port_candidates()
+    for port in random.sample(candidates, min(len(candidates), 500)):
+        fd = os.open(PORT_LOCKS / str(port), os.O_CREAT | os.O_RDWR, 0o666)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            continue
+        if _bindable(port):
+            _reserved.append(fd)
+            return port
+        os.close(fd)
+    raise RuntimeError(f"no free loopback port in {candidates}")
 
 
 def _merge(base: dict[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
@@ -70,14 +114,20 @@ def client(connect: list[str], *, tls: TlsOptions | None = None,
 
 def query(session: zenoh.Session, selector: str, payload: bytes | str | None = None,
           timeout: float = 2.0) -> list[tuple[bool, dict[str, Any]]]:
-    """(ok, decoded JSON body) of every reply to one get."""
+    """(ok, decoded JSON body) of every reply to one get. An error reply that is not JSON
+    (Zenoh's own, e.g. ``Timeout`` when no queryable answered in time) comes as
+    ``(False, {"error": text})``."""
     out: list[tuple[bool, dict[str, Any]]] = []
     data = payload.encode() if isinstance(payload, str) else payload
     for reply in session.get(selector, payload=data, timeout=timeout):
         if reply.ok is not None:
             out.append((True, json.loads(reply.ok.payload.to_bytes())))
         elif reply.err is not None:
-            out.append((False, json.loads(reply.err.payload.to_bytes())))
+            text = reply.err.payload.to_bytes().decode("utf-8", "replace")
+            try:
+                out.append((False, json.loads(text)))
+            except json.JSONDecodeError:
+                out.append((False, {"error": text}))
     return out
 
 
@@ -121,6 +171,11 @@ class Collector:
         undeclare(self._sub)
 
 
+READY_TIMEOUT = 180.0
+"""s for a daemon subprocess to answer its status query: 3-4 s on a quiet machine, over
+30 s seen with two daemons starting at once on a loaded one (imports, MuJoCo, planning)."""
+
+
 class DaemonProcess:
     """``python -m wmmd.cli run --config CFG ARGS`` in a subprocess, output to files."""
 
@@ -132,15 +187,15 @@ class DaemonProcess:
                 [sys.executable, "-m", "wmmd.cli", "run", "--config", str(config), *args],
                 stdout=log, stderr=subprocess.STDOUT, cwd=ROOT, env=env)
 
-    def wait_ready(self, session: zenoh.Session, robot: str, timeout: float = 30.0) -> dict[
-            str, Any]:
+    def wait_ready(self, session: zenoh.Session, robot: str, timeout: float = READY_TIMEOUT
+                   ) -> dict[str, Any]:
         """Poll ``wmm/<robot>/status`` until it answers; return the status."""
         end = time.monotonic() + timeout
         while time.monotonic() < end:
             if self.proc.poll() is not None:
                 raise RuntimeError(f"daemon exited with {self.proc.returncode}:\n"
                                    + self.log.read_text()[-3000:])
-            replies = query(session, keys.key(robot, keys.STATUS), timeout=0.5)
+            replies = query(session, keys.key(robot, keys.STATUS), timeout=2.0)
             if replies and replies[0][0]:
                 return replies[0][1]
         raise TimeoutError(f"daemon not ready within {timeout} s:\n"
