@@ -107,3 +107,25 @@ def test_command_not_finite(sup: Supervisor) -> None:
     assert v is not None and (v.check, v.joint) == ("effort limit", "arm_1")
     v = sup.check_command(np.zeros(3), np.array([math.nan, 0.0, 0.0]))
     assert v is not None and (v.check, v.joint) == ("non-finite setpoint", "wheel_l")
+
+
+def test_term_within_its_bound_passes(sup: Supervisor) -> None:
+    bound = np.array([1.0, 4.0, 2.0])
+    terms = {"fnn": np.array([-1.0, 3.9, 0.0]), "robust": np.array([50.0, 50.0, 50.0])}
+    assert sup.check_bounds(terms, {"fnn": bound}) is None  # at the bound; unbounded term
+    assert sup.check_bounds(terms, {}) is None
+
+
+@pytest.mark.parametrize("value", [4.01, -4.01, math.nan, math.inf])
+def test_term_beyond_its_bound_trips(sup: Supervisor, value: float) -> None:
+    terms = {"fnn": np.array([0.5, value, 0.0])}
+    v = sup.check_bounds(terms, {"fnn": np.array([1.0, 4.0, 2.0])})
+    assert v is not None and (v.check, v.joint, v.limit) == ("fnn bound", "arm_1", 4.0)
+    assert v.value == abs(value) or math.isnan(v.value)
+
+
+def test_every_bounded_term_is_checked(sup: Supervisor) -> None:
+    terms = {"fnn": np.zeros(3), "robust": np.array([0.0, 0.0, -2.5])}
+    bounds = {"fnn": np.ones(3), "robust": np.array([1.0, 1.0, 2.0])}
+    v = sup.check_bounds(terms, bounds)
+    assert v is not None and (v.check, v.joint, v.value) == ("robust bound", "arm_2", 2.5)
