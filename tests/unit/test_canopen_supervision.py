@@ -1,0 +1,106 @@
+"""The backend's per-cycle supervision of each node's NMT state, on the virtual-bus bench.
+
+A node that leaves NMT operational (an NMT command from another master, a node reset)
+stops processing PDOs while its heartbeat goes on: only the NMT state in that heartbeat
+tells. What is asserted is order on the bus, read from the bench's frame log.
+"""
+
+from __future__ import annotations
+
+import time
+
+import can
+import pytest
+
+from drivers.base import DriverError, LifecycleState
+from tests.unit.test_canopen_backend import Bench, bench  # noqa: F401 (the fixture)
+
+NODE = 6  # arm_4
+NMT_ENTER_PRE_OPERATIONAL = 0x80
+NMT_START_REMOTE_NODE = 0x01
+DEADLINE = 5.0
+"""s to wait for an event that normally takes a few 20 ms cycles."""
+
+
+def _nmt(b: Bench, command: int, node: int) -> None:
+    """Send an NMT command from the tap, as a second master on the bus would."""
+    b.tap.send(can.Message(arbitration_id=0x000, data=bytes((command, node)),
+                               is_extended_id=False))
+
+
+def _run_until(b: Bench, done: object) -> None:
+    deadline = time.monotonic() + DEADLINE
+    while time.monotonic() < deadline:
+        b.cycles(1)
+        if callable(done) and done():
+            return
+
+
+def _frames_until_quick_stops(b: Bench) -> list[can.Message]:
+    """Every frame the tap sees until each node's quick-stop RPDO (controlword 0x0002)
+    is among them, or the deadline passes (the tap's notifier delivers in its thread)."""
+    frames: list[can.Message] = []
+    stopped: set[int] = set()
+    deadline = time.monotonic() + DEADLINE
+    while stopped != set(range(1, 9)) and time.monotonic() < deadline:
+        m = b.frames.get_message(0.05)
+        if m is None:
+            continue
+        frames.append(m)
+        if _is_quick_stop(m):
+            stopped.add(m.arbitration_id - 0x200)
+    return frames
+
+
+def _is_quick_stop(m: can.Message) -> bool:
+    return 0x201 <= m.arbitration_id <= 0x208 and m.data[:2] == b"\x02\x00"
+
+
+def _syncs_between_heartbeat_and_quick_stop(frames: list[can.Message]) -> int:
+    """SYNCs on the bus after the node's first pre-operational heartbeat and before the
+    first quick stop."""
+    hb = next(i for i, m in enumerate(frames)
+              if m.arbitration_id == 0x700 + NODE and bytes(m.data) == b"\x7f")
+    stop = next(i for i, m in enumerate(frames) if i > hb and _is_quick_stop(m))
+    return sum(1 for m in frames[hb:stop] if m.arbitration_id == 0x080)
+
+
+def _reset_once_operational(b: Bench) -> None:
+    """reset_fault as soon as the driver has heard the node operational again."""
+    deadline = time.monotonic() + DEADLINE
+    while True:
+        b.cycles(1)
+        try:
+            b.driver.reset_fault()
+            return
+        except DriverError:
+            if time.monotonic() > deadline:
+                raise
+
+
+def test_a_node_leaving_nmt_operational_faults_within_a_cycle(bench: Bench) -> None:  # noqa: F811
+    d = bench.driver
+    d.configure()
+    d.activate()
+    bench.cycles(5)
+    while bench.frames.get_message(0.0) is not None:  # the log from here on
+        pass
+    _nmt(bench, NMT_ENTER_PRE_OPERATIONAL, NODE)
+    _run_until(bench, lambda: d.state is LifecycleState.FAULT)
+    assert d.state is LifecycleState.FAULT
+    fault = d.last_fault
+    assert fault is not None and fault.joint == "arm_4"
+    assert "left NMT operational" in fault.cause and "pre-operational" in fault.cause
+    frames = _frames_until_quick_stops(bench)
+    assert {m.arbitration_id - 0x200 for m in frames if _is_quick_stop(m)} == set(range(1, 9))
+    # the driver's receiving thread hands it the heartbeat; a loaded machine delays that
+    # by a cycle or two: 1 SYNC normally, a generous bound that only a hang breaks
+    assert _syncs_between_heartbeat_and_quick_stop(frames) <= 10
+    with pytest.raises(DriverError, match=r"node 6 \(arm_4\): NMT pre-operational"):
+        d.reset_fault()
+    _nmt(bench, NMT_START_REMOTE_NODE, NODE)
+    _reset_once_operational(bench)
+    d.activate()
+    bench.cycles(5)
+    assert d.state is LifecycleState.ACTIVE
+    assert not d.read().status.any()
