@@ -26,6 +26,7 @@ def systemd_unavailable() -> str | None:
     return None
 
 
+@pytest.hookimpl(trylast=True)  # after `-m` deselection: a unit run never probes a kernel
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     """Skip the systemd tests loudly where they cannot run; in CI, fail the run."""
     marked = [i for i in items if i.get_closest_marker("systemd") is not None]

@@ -265,7 +265,8 @@ wait $!
 
 
 def _run_job(argv: list[str], tmp_path: Path, ci: bool) -> subprocess.CompletedProcess[str]:
-    """A job with a panicking kernel forced and no usable vcan (a name ``ip`` refuses)."""
+    """A job with a panicking kernel forced (``tmp_path/k``) and no usable vcan (a name
+    ``ip`` refuses)."""
     panics = fake_kernel(tmp_path / "k", PANICS)
     env = {k: v for k, v in os.environ.items() if k != "CI"}
     env.update({"WMMD_UML_KERNEL": str(panics), "WMMD_UML_CACHE": str(tmp_path / "cache"),
@@ -301,3 +302,11 @@ def test_the_systemd_job_without_a_bootable_kernel(tmp_path: Path, ci: bool) -> 
     else:
         assert done.returncode == 0, output
         assert "systemd tests SKIPPED" in output and "Kernel panic" in output
+
+
+def test_a_run_that_deselects_the_systemd_tests_never_probes_a_kernel(tmp_path: Path) -> None:
+    """The unit job (``-m "not vcan and not systemd"``) collects tests/systemd too."""
+    done = _run_job([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
+                     "-m", "not systemd", "tests/systemd"], tmp_path, ci=True)
+    assert done.returncode == 5, done.stdout + done.stderr  # nothing selected, nothing failed
+    assert boots(tmp_path / "k/usr/bin/linux.uml") == 0
