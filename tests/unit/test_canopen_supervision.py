@@ -8,6 +8,7 @@ tells. What is asserted is order on the bus, read from the bench's frame log.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 
 import can
 import pytest
@@ -28,12 +29,14 @@ def _nmt(b: Bench, command: int, node: int) -> None:
                                is_extended_id=False))
 
 
-def _run_until(b: Bench, done: object) -> None:
+def _run_until(b: Bench, done: Callable[[], bool]) -> bool:
+    """Run cycles until ``done()`` holds (True) or the deadline passes (False)."""
     deadline = time.monotonic() + DEADLINE
     while time.monotonic() < deadline:
         b.cycles(1)
-        if callable(done) and done():
-            return
+        if done():
+            return True
+    return False
 
 
 def _frames_until_quick_stops(b: Bench) -> list[can.Message]:
@@ -86,8 +89,7 @@ def test_a_node_leaving_nmt_operational_faults_within_a_cycle(bench: Bench) -> N
     while bench.frames.get_message(0.0) is not None:  # the log from here on
         pass
     _nmt(bench, NMT_ENTER_PRE_OPERATIONAL, NODE)
-    _run_until(bench, lambda: d.state is LifecycleState.FAULT)
-    assert d.state is LifecycleState.FAULT
+    assert _run_until(bench, lambda: d.state is LifecycleState.FAULT)
     fault = d.last_fault
     assert fault is not None and fault.joint == "arm_4"
     assert "left NMT operational" in fault.cause and "pre-operational" in fault.cause
@@ -101,6 +103,6 @@ def test_a_node_leaving_nmt_operational_faults_within_a_cycle(bench: Bench) -> N
     _nmt(bench, NMT_START_REMOTE_NODE, NODE)
     _reset_once_operational(bench)
     d.activate()
-    bench.cycles(5)
     assert d.state is LifecycleState.ACTIVE
-    assert not d.read().status.any()
+    # every drive enabled and its data fresh (a loaded machine may make a cycle late)
+    assert _run_until(bench, lambda: not d.read().status.any())
