@@ -318,13 +318,16 @@ def _console_reason(console: str, status: int) -> str:
 
 
 def probe_boot(kernel: Kernel, timeout: float = PROBE_TIMEOUT) -> Verdict:
-    """Boot ``kernel`` with ``true`` and the usual setup (modules, overlays, vcan0)."""
+    """Boot ``kernel`` with ``true`` and the usual setup (modules, overlays, vcan0).
+    KeyboardInterrupt when SIGTERM/SIGINT ended the probe."""
     results = Path(tempfile.mkdtemp(prefix="wmmd-uml-probe-"))
     try:
         spec = GuestSpec(command=["true"], cwd=Path("/"), results=results,
                          env=guest_environment())
         console = results / CONSOLE_FILE
         b = boot(kernel, spec, timeout=timeout, console=console)
+        if b.signalled:  # the user, not the kernel: stop here rather than fetch another
+            raise KeyboardInterrupt("interrupted during the UML kernel probe")
         if b.rc == 0:
             return Verdict(True, "", b.seconds)
         if b.status == EXIT_TIMEOUT:
@@ -333,7 +336,7 @@ def probe_boot(kernel: Kernel, timeout: float = PROBE_TIMEOUT) -> Verdict:
         if b.rc is not None:
             return Verdict(False, f"`true` exited {b.rc} in the guest", b.seconds)
         return Verdict(False, _console_reason(console.read_text(errors="replace"), b.status),
-                       b.seconds, definite=not b.signalled)
+                       b.seconds)
     finally:
         shutil.rmtree(results, ignore_errors=True)
 
