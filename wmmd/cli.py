@@ -19,14 +19,13 @@ import json  # noqa: E402
 import logging  # noqa: E402
 import logging.handlers  # noqa: E402
 import queue  # noqa: E402
-import signal  # noqa: E402
 import sys  # noqa: E402
 from collections.abc import Callable, Sequence  # noqa: E402
 from pathlib import Path  # noqa: E402
-from types import FrameType  # noqa: E402
 
 from wmmd.daemon import Daemon  # noqa: E402
 from wmmd.options import DEFAULT_CONFIG, WmmdConfig, load_config  # noqa: E402
+from wmmd.signals import stop_signals  # noqa: E402
 
 logger = logging.getLogger("wmmd")
 
@@ -89,10 +88,13 @@ def cmd_run(args: argparse.Namespace) -> int:
     daemon = _built_or_exit(cfg, lockstep=args.lockstep)
     memory = MemoryProbe(daemon)
 
-    def on_signal(signum: int, frame: FrameType | None) -> None:
-        daemon.request_shutdown()
+    stop = stop_signals()  # every signal only counted: the controlled stop always runs
 
-    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    def stop_on_signal() -> None:  # cycle hook: the loop notices the handler's flag
+        if stop.is_set():
+            daemon.request_shutdown()
+
+    daemon.cycle_hooks.append(stop_on_signal)
     viewer = None
     telemetry = None
     service = attach_service(daemon, cfg, path, adjust=with_overrides)
@@ -135,8 +137,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             telemetry.close()
         if viewer is not None:
             viewer.close()
-        for s, handler in previous.items():
-            signal.signal(s, handler)
+        stop.restore()
     summary = summarize(daemon, memory)
     if args.summary_json:
         Path(args.summary_json).write_text(json.dumps(summary, indent=2) + "\n")

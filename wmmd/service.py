@@ -24,7 +24,6 @@ import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from types import FrameType
 
 from wmmd import realtime, systemd
 from wmmd.daemon import Daemon
@@ -32,6 +31,7 @@ from wmmd.fnn.model import Fnn
 from wmmd.options import WmmdConfig, load_config
 from wmmd.records import Event
 from wmmd.reload import ReloadOutcome, diff, plan_reload
+from wmmd.signals import Flag, SignalFlags, Wakeup
 from wmmd.statestore import Checkpointer, FnnState, LoadResult, Persistable
 from wmmd.statestore import attach as attach_state
 
@@ -40,8 +40,10 @@ logger = logging.getLogger(__name__)
 class Reloader:
     """SIGHUP → re-read and validate off the control thread → apply at a cycle boundary.
 
-    The signal handler only enqueues (``SimpleQueue.put`` is reentrant); a helper thread loads
-    and compares; :meth:`cycle_hook` (control thread, end of a cycle) takes the outcome,
+    The signal handler only counts the signal and writes a wake-up byte
+    (:class:`wmmd.signals.SignalFlags`); a helper thread, woken by it, loads and compares
+    (requests that arrive while it reads are served by one reload: it reads the file as it
+    is after them); :meth:`cycle_hook` (control thread, end of a cycle) takes the outcome,
     applies an accepted one through ``daemon.reconfigure(cfg, diff)`` and publishes an
     ``Event(kind="config")`` saying what happened and why."""
 
@@ -56,33 +58,44 @@ class Reloader:
         self._adjust = adjust or (lambda cfg: cfg)
         self.checkpointer = checkpointer
         self.outcomes: list[ReloadOutcome] = []
-        self._requests: queue.SimpleQueue[int] = queue.SimpleQueue()
+        self._wakeup = Wakeup()
+        self._requested = Flag()  # request(): any thread
+        self._closing = Flag()
+        self._signals: SignalFlags | None = None
         self._results: queue.SimpleQueue[ReloadOutcome] = queue.SimpleQueue()
         self._thread = threading.Thread(target=self._run, name="wmmd-reload", daemon=True)
         self._thread.start()
         daemon.cycle_hooks.append(self.cycle_hook)
 
     def install_signal(self, signum: int = signal.SIGHUP) -> None:
-        """Reload on ``signum`` (main thread only)."""
-        signal.signal(signum, self._on_signal)
-
-    def _on_signal(self, signum: int, _frame: FrameType | None) -> None:
-        self._requests.put(signum)
+        """Reload on ``signum`` (main thread only; the handler stays after :meth:`close`,
+        waking nothing, so that a late SIGHUP does not end the process)."""
+        self._signals = SignalFlags((signum,), wakeup=self._wakeup)
 
     def request(self) -> None:
         """Ask for a reload (any thread)."""
-        self._requests.put(0)
+        self._requested.set()
+        self._wakeup.set()
 
     def close(self) -> None:
-        """End the helper thread."""
-        self._requests.put(-1)
+        """End the helper thread (waits up to 5 s for a reload in progress)."""
+        self._closing.set()
+        self._wakeup.set()
         self._thread.join(5.0)
+        if not self._thread.is_alive():
+            self._wakeup.close()
 
     def _run(self) -> None:
         realtime.demote_current_thread()
-        while self._requests.get() >= 0:
-            logger.info("reload requested: reading %s", self.path)
-            self._results.put(plan_reload(self.path, self.running, self._load, diff))
+        while True:
+            self._wakeup.wait()
+            if self._closing.is_set():
+                return
+            signalled = self._signals is not None and self._signals.take() > 0
+            if self._requested.is_set() or signalled:
+                self._requested.clear()  # before reading: a later request reads again
+                logger.info("reload requested: reading %s", self.path)
+                self._results.put(plan_reload(self.path, self.running, self._load, diff))
 
     def _load(self, path: Path) -> WmmdConfig:
         return self._adjust(load_config(path))

@@ -29,11 +29,11 @@ import socket
 import threading
 import time
 from collections.abc import Callable, Mapping
-from types import FrameType
 from typing import TYPE_CHECKING
 
 from drivers.base import LifecycleState
 from wmmd.records import Event
+from wmmd.signals import SignalFlags
 
 if TYPE_CHECKING:
     from wmmd.daemon import Daemon
@@ -230,16 +230,20 @@ def attach(daemon: Daemon, env: Mapping[str, str] | None = None) -> DaemonNotifi
 
 
 class Stall:
-    """The stall test hook: ``trigger`` set (by SIGUSR1) blocks the next cycle until
-    ``release`` is set (never, in the service: the watchdog kills the process first)."""
+    """The stall test hook: ``trigger`` set (by a thread, or at the cycle after ``signals``
+    received one) blocks the next cycle until ``release`` is set (never, in the service:
+    the watchdog kills the process first)."""
 
-    def __init__(self) -> None:
+    def __init__(self, signals: SignalFlags | None = None) -> None:
         self.trigger = threading.Event()
         self.release = threading.Event()
         self.stalled = threading.Event()
+        self._signals = signals
 
     def hook(self) -> None:
         """Cycle hook: block while triggered and not released."""
+        if self._signals is not None and self._signals.take():
+            self.trigger.set()
         if self.trigger.is_set() and not self.release.is_set():
             logger.warning("stalling the control loop on purpose (%s)", STALL_VARIABLE)
             self.stalled.set()
@@ -250,13 +254,10 @@ class Stall:
 def install_stall_hook(daemon: Daemon, signum: int | None = signal.SIGUSR1) -> Stall:
     """Test hook: after ``signum`` (installed only from the main thread; None: none) the
     next cycle blocks until the returned :class:`Stall` is released."""
-    stall = Stall()
-
-    def handler(_signum: int, _frame: FrameType | None) -> None:
-        stall.trigger.set()
-
+    signals = None
     if signum is not None and threading.current_thread() is threading.main_thread():
-        signal.signal(signum, handler)
+        signals = SignalFlags((signum,))  # the handler only counts; the hook acts
         logger.warning("%s=1: signal %d stalls the control loop", STALL_VARIABLE, signum)
+    stall = Stall(signals)
     daemon.cycle_hooks.append(stall.hook)
     return stall

@@ -16,12 +16,12 @@ import signal
 import sys
 import threading
 from pathlib import Path
-from types import FrameType
 from typing import Any
 
 from drivers.base import BaseGeometry, DriveMode, JointSpec
 from drivers.canopen.options import SocketCanOptions
 from sim.emulator.emulator import FAULT_KINDS, Emulator, EmulatorOptions
+from wmmd.signals import TOOL_FORCE_EXIT_AFTER, SignalFlags, Wakeup
 
 logger = logging.getLogger(__name__)
 
@@ -120,37 +120,38 @@ def run(args: argparse.Namespace) -> int:
     except (OSError, ValueError) as exc:
         print(f"wmmd emulate: cannot start on {bus.channel}: {exc}", file=sys.stderr)
         return 1
+    # The handlers only count (a third SIGINT/SIGTERM ends the process at once); this
+    # thread injects what SIGUSR1/SIGUSR2 asked for and stops on the others or "quit".
+    wakeup = Wakeup()
+    stop = SignalFlags((signal.SIGINT, signal.SIGTERM), wakeup=wakeup,
+                       force_exit_after=TOOL_FORCE_EXIT_AFTER)
+    faults = SignalFlags((signal.SIGUSR1, signal.SIGUSR2), wakeup=wakeup)
     done = threading.Event()
-
-    def on_signal(signum: int, _frame: FrameType | None) -> None:
-        if signum == signal.SIGUSR1:
-            emulator.inject("fault", args.signal_node)
-        elif signum == signal.SIGUSR2:
-            emulator.inject("heartbeat-stop", args.signal_node)
-        else:
-            done.set()
-
-    for s in (signal.SIGINT, signal.SIGTERM, signal.SIGUSR1, signal.SIGUSR2):
-        signal.signal(s, on_signal)
-    threading.Thread(target=_commands, args=(emulator, done), name="emulator-stdin",
+    threading.Thread(target=_commands, args=(emulator, done, wakeup), name="emulator-stdin",
                      daemon=True).start()
     print("ready", flush=True)
     try:
-        while not done.wait(0.5):
-            pass
+        while not (stop.is_set() or done.is_set()):
+            wakeup.wait()
+            for _ in range(faults.take(signal.SIGUSR1)):
+                emulator.inject("fault", args.signal_node)
+            for _ in range(faults.take(signal.SIGUSR2)):
+                emulator.inject("heartbeat-stop", args.signal_node)
     finally:
         emulator.close()
     return 0
 
 
-def _commands(emulator: Emulator, done: threading.Event) -> None:
-    """Fault injection from stdin lines; EOF leaves the emulator running."""
+def _commands(emulator: Emulator, done: threading.Event, wakeup: Wakeup) -> None:
+    """Fault injection from stdin lines; EOF leaves the emulator running; "quit" sets
+    ``done`` and wakes the main thread."""
     for line in sys.stdin:
         words = line.split()
         if not words:
             continue
         if words[0] == "quit":
             done.set()
+            wakeup.set()
             return
         try:
             kind, node = words[0], int(words[1], 0)

@@ -28,8 +28,9 @@ import sys
 import threading
 import time
 from pathlib import Path
-from types import FrameType
 from typing import Any
+
+from wmmd.signals import TOOL_FORCE_EXIT_AFTER, stop_signals
 
 logger = logging.getLogger(__name__)
 
@@ -43,13 +44,7 @@ def run_subscriber(args: argparse.Namespace) -> int:
     from wmmd.telemetry.harness import client
     from wmmd.telemetry.session import close, undeclare
 
-    stop = threading.Event()
-
-    def on_signal(signum: int, frame: FrameType | None) -> None:
-        stop.set()
-
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
+    stop = stop_signals(force_exit_after=TOOL_FORCE_EXIT_AFTER)
     seqs: list[int] = []
     lat: list[float] = []
     ready = Path(args.ready)

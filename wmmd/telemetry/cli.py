@@ -11,17 +11,16 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import signal
 import sys
 import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from types import FrameType
-from typing import Any
+from typing import Any, cast
 
 import zenoh
 
+from wmmd.signals import TOOL_FORCE_EXIT_AFTER, SignalFlags, stop_signals
 from wmmd.telemetry import keys
 from wmmd.telemetry.options import TelemetryOptions
 from wmmd.telemetry.session import (
@@ -71,15 +70,10 @@ def _open(args: argparse.Namespace) -> tuple[zenoh.Session, TelemetryOptions]:
         raise UsageError(f"cannot open a Zenoh session: {exc}") from exc
 
 
-def _stop_on_signals() -> threading.Event:
-    stop = threading.Event()
-
-    def on_signal(signum: int, frame: FrameType | None) -> None:
-        stop.set()
-
-    for s in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(s, on_signal)
-    return stop
+def _stop_on_signals() -> SignalFlags:
+    """SIGINT/SIGTERM ask the tool to finish (the loops look at the flag at least every
+    0.2 s); a third signal ends it at once (:data:`wmmd.signals.TOOL_FORCE_EXIT_AFTER`)."""
+    return stop_signals(force_exit_after=TOOL_FORCE_EXIT_AFTER)
 
 
 def _key_expr(robot: str, key: str | None) -> str:
@@ -102,8 +96,8 @@ def _row(body: dict[str, Any]) -> str:
 
 def run_echo(args: argparse.Namespace) -> int:
     """Print every sample of KEY (default every key of the robot) as one JSON line."""
+    stop = _stop_on_signals()  # first: a signal while the session opens is noticed
     session, opts = _open(args)
-    stop = _stop_on_signals()
     sel = _key_expr(opts.robot, args.key)
     concrete = "*" not in sel
     lines: list[str] = []
@@ -221,8 +215,8 @@ def run_cmd(args: argparse.Namespace) -> int:
     except UsageError as exc:
         print(f"wmmd cmd: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    stop = _stop_on_signals()  # first: a signal while the session opens is noticed
     session, opts = _open(args)
-    stop = _stop_on_signals()
     selector = keys.cmd(opts.robot, args.verb)
     code = EXIT_OK
     end = time.monotonic() + (args.for_s or 0.0)
@@ -251,14 +245,14 @@ def run_record(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if not out.parent.is_dir():
         raise UsageError(f"--out {out}: {out.parent} is not a directory")
+    stop = _stop_on_signals()  # first: a signal while the session opens is noticed
     session, opts = _open(args)
-    stop = _stop_on_signals()
     try:
         recorder = Recorder(session, opts.robot, out)
         try:
             if args.ready_file:
                 Path(args.ready_file).write_text("ready\n")
-            counts = recorder.run(args.duration, stop)
+            counts = recorder.run(args.duration, cast(threading.Event, stop))  # is_set only
         finally:
             recorder.close()
     finally:
