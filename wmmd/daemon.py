@@ -16,7 +16,6 @@ import logging
 import math
 import queue
 import sys
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -50,6 +49,7 @@ from wmmd.plan.moves import (
 from wmmd.records import CycleRecord, Event
 from wmmd.reload import ConfigDiff
 from wmmd.safety import Supervisor, Violation
+from wmmd.signals import Flag
 from wmmd.states import DaemonState, StateMachine, TransitionError
 
 if TYPE_CHECKING:
@@ -192,7 +192,7 @@ class Daemon:
         self.last_violation: Violation | None = None
         self.task_name = ""
         self._requests: queue.SimpleQueue[Request] = queue.SimpleQueue()
-        self._shutdown = threading.Event()
+        self._shutdown = Flag()  # set by request_shutdown (any thread, signal handlers)
         self._n = len(driver.joints)
         self._traj: Trajectory = Hold(np.zeros(self._n))
         self._traj_t0 = 0.0
@@ -249,10 +249,10 @@ class Daemon:
         return self.loop.run(max_cycles=max_cycles, until=done)
 
     def request_shutdown(self) -> None:
-        """Ask for a controlled stop and exit (signal-safe: sets flags, enqueues)."""
-        if not self._shutdown.is_set():
-            self._shutdown.set()
-            self._requests.put(Stop())
+        """Ask for a controlled stop and exit; any thread, safe in a signal handler: it
+        only sets a flag, which each cycle's :meth:`read` turns into a Stop while a task
+        runs (so that a task started after the request is stopped too)."""
+        self._shutdown.set()
 
     def close(self) -> None:
         """Deactivate (brakes on) and shut the driver down; idempotent."""
@@ -339,6 +339,8 @@ class Daemon:
             except queue.Empty:
                 break
             self._apply(request)
+        if self._shutdown.is_set() and self.state is S.RUNNING:
+            self._apply(Stop())
 
     def update(self) -> None:
         """Phase 2: supervise, sample the reference, run the controller."""
