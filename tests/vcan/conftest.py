@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.vcan.procs import RECORD_DIR, EmulatorProcess
+from tests.vcan.procs import RECORD_DIR, UML, EmulatorProcess
 from tests.vcan.record import BusRecorder
 
 sys.setswitchinterval(2e-4)  # as the daemon does (loop.switch_interval_s)
@@ -78,6 +78,33 @@ def pytest_terminal_summary(terminalreporter: pytest.TerminalReporter,
     line = config.stash.get(_SKIPPED, None)
     if line:
         terminalreporter.write_line(f"!!! {line}", red=True, bold=True)
+
+
+GUEST_RECEIVE_BUFFER = 8 << 20
+"""bytes: every socket's receive buffer in the User-Mode-Linux guest (the kernel's default,
+208 KiB, holds ~250 CAN frames: half a second of the bench's traffic)."""
+
+
+def enlarge_receive_buffers() -> None:
+    """In the User-Mode-Linux guest (as root): raise ``net.core.rmem_default`` and
+    ``rmem_max`` for the sockets opened from now on (driver, emulator, candump).
+
+    On a loaded host the guest gets less CPU than the bench's bus needs and a receiving
+    thread falls seconds behind; with the default buffer its socket then drops frames
+    (measured: 270-2859 per start-up, SDO answers among them that candump recorded on the
+    bus: the "lost SDO answer"). A large buffer turns that loss into lateness, which the
+    protocol's timeouts and the driver's backlog-aware heartbeat check absorb. Nothing is
+    changed on a host: its vcan tests run with the host's settings."""
+    if not UML or os.geteuid() != 0:
+        return
+    for name in ("rmem_max", "rmem_default"):
+        Path(f"/proc/sys/net/core/{name}").write_text(f"{GUEST_RECEIVE_BUFFER}\n")
+
+
+@pytest.fixture(scope="session", autouse=True)
+def receive_buffers() -> None:
+    """:func:`enlarge_receive_buffers` before the first test."""
+    enlarge_receive_buffers()
 
 
 @pytest.fixture
