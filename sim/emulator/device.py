@@ -85,7 +85,9 @@ class EmulatedDrive:
         self._rpdo_codec: PdoCodec | None = None
         self._tpdo_codecs: list[tuple[int, PdoCodec]] | None = None
         self.last_sync = 0.0
+        """Receive time (wall clock, s) of the last SYNC; 0 before the first."""
         self.last_master_heartbeat = 0.0
+        """Receive time (wall clock, s) of the master's last heartbeat; 0 before the first."""
         self.sync_timeout_factor = 6 if self.profile.lwa4 else 0
         self.master_timeout = 0.0
         self.rpdo_count = 0
@@ -300,7 +302,8 @@ class EmulatedDrive:
                 logger.info("node %d: commutation search done", self.id)
 
     def watchdog(self, now: float, period: float) -> None:
-        """Sync timeout (LWA4 0x200E) and master-heartbeat consumer (0x1016)."""
+        """Sync timeout (LWA4 0x200E) and master-heartbeat consumer (0x1016); ``now`` on
+        the frames' clock (see :meth:`Emulator.bus_time`)."""
         if not self.operational or not self.enabled:
             return
         factor = self.sync_timeout_factor

@@ -3,7 +3,10 @@
 Frames are received by python-can's notifier (through the canopen network, whose callbacks
 only latch data or queue the SYNC); one worker thread handles each SYNC: TPDOs out (the
 state as it is), RPDOs applied, one period of physics. A watchdog thread plays the drives'
-sync timeout and master-heartbeat consumer. Faults are injected with :meth:`Emulator.inject`.
+sync timeout and master-heartbeat consumer, counting silence on the bus as a drive's timer
+does: by the frames' receive times, and while frames still wait in this process's socket
+(the process was not scheduled: a loaded machine), only up to the newest frame handled.
+Faults are injected with :meth:`Emulator.inject`.
 """
 
 from __future__ import annotations
@@ -11,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import queue
+import select
 import threading
 import time
 from collections.abc import Sequence
@@ -18,6 +22,7 @@ from dataclasses import dataclass, field
 
 import can
 import canopen
+from can.interfaces.socketcan.socketcan import SocketcanBus
 
 from drivers.base import BaseGeometry, DriveMode, JointSpec
 from drivers.canopen.network import FrameSender, frame_sender
@@ -48,6 +53,21 @@ class EmulatorOptions:
     offset_shift: float = 0.0
     """Ideal plant: the shift of a joint's rest point (rad) by a torque offset at its peak
     torque (see :class:`IdealPlant`)."""
+
+
+class Receipts(can.Listener):
+    """The receive time (s, the frames' wall clock) of the newest frame handled; runs in
+    the notifier thread."""
+
+    def __init__(self) -> None:
+        self.latest = 0.0
+
+    def on_message_received(self, msg: can.Message) -> None:
+        """Note the frame's receive time."""
+        self.latest = msg.timestamp
+
+    def stop(self) -> None:
+        """Nothing to release."""
 
 
 def default_joints() -> tuple[JointSpec, ...]:
@@ -92,6 +112,8 @@ class Emulator:
         for d, q in zip(self.drives, self.plant.position, strict=True):
             d.update_actuals(float(q), 0.0, 0.0)
         self.network = canopen.Network()
+        self.receipts = Receipts()
+        self.network.listeners.append(self.receipts)  # type: ignore[arg-type]
         self._syncs: queue.SimpleQueue[float | None] = queue.SimpleQueue()
         self._threads: list[threading.Thread] = []
         self._stop = threading.Event()
@@ -177,15 +199,13 @@ class Emulator:
                         send(cob, payload)
                     except (can.CanError, OSError) as exc:
                         logger.warning("node %d: TPDO 0x%03X not sent: %s", d.id, cob, exc)
-        now = time.monotonic()
         for d in self.drives:
-            d.last_sync = now  # the sync timeout watches reception, not the physics
-        self._syncs.put(now)
+            d.last_sync = timestamp  # the sync timeout watches reception, not the physics
+        self._syncs.put(time.monotonic())
 
     def _on_master_heartbeat(self, can_id: int, data: bytearray, timestamp: float) -> None:
-        now = time.monotonic()
         for d in self.drives:
-            d.last_master_heartbeat = now
+            d.last_master_heartbeat = timestamp
 
     def _worker(self) -> None:
         while True:
@@ -212,9 +232,23 @@ class Emulator:
 
     def _watchdog(self) -> None:
         while not self._stop.wait(0.01):
-            now = time.monotonic()
+            now = self.bus_time()
             for d in self.drives:
                 d.watchdog(now, self.period)
+
+    def bus_time(self) -> float:
+        """Now on the frames' clock (wall, s); while received frames still wait in the
+        socket, the receive time of the newest frame handled (the drives' timeouts count
+        silence on the bus, not this process's lateness)."""
+        now = time.time()
+        bus = self.network.bus
+        if isinstance(bus, SocketcanBus):
+            try:
+                if select.select([bus.socket], [], [], 0.0)[0]:
+                    return self.receipts.latest
+            except (OSError, ValueError):  # closing
+                pass
+        return now
 
     # -- fault injection -----------------------------------------------------------------
     def drive(self, node_id: int) -> EmulatedDrive:

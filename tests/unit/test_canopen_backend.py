@@ -7,8 +7,9 @@ from __future__ import annotations
 
 import itertools
 import logging
+import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import replace
 
 import can
@@ -19,7 +20,9 @@ from drivers.base import (
     DriveMode,
     DriverError,
     JointCommand,
+    JointStatus,
     LifecycleState,
+    Snapshot,
 )
 from drivers.canopen import SocketCanDriver, SocketCanOptions, make_driver
 from drivers.canopen.cia402 import State
@@ -28,20 +31,43 @@ from sim.emulator.emulator import Emulator, EmulatorOptions, default_joints
 logger = logging.getLogger(__name__)
 _channels = itertools.count()
 GEOMETRY = BaseGeometry(0.10, 0.50)
+BAD = JointStatus.FAULT | JointStatus.NOT_ENABLED | JointStatus.MISSING
+WAIT = 10.0
+"""s: the deadline of anything that takes 0.1-0.5 s on a quiet machine."""
 
 
 def bench_options(channel: str, sync_period: float = 0.02) -> SocketCanOptions:
-    """The bench's options: supervision times >= 10x the frames' normal spacing (a
-    heartbeat every 0.1 s, lost after 1 s; the drives' sync timeout 1 s; the master's
-    heartbeat lost after 2 s). Emulator, driver and tap share this process and python-can's
-    in-process bus, where a stall of the process (a loaded machine, a first import) stops
-    the emulator's heartbeats and the driver's SYNC alike: the production times (0.12 s,
-    0.12 s, 0.2 s) would turn it into a real loss. These tests check the protocol; the
-    times are measured on vcan (tests/vcan)."""
+    """The bench's options: every supervision time >= 10x what it normally takes, at least
+    1 s: heartbeats every 0.1 s, lost after 1 s; the drives' sync timeout and the loop's
+    stall limit 1 s of cycles; the master's heartbeat lost after 2 s; SDO answers awaited
+    3 s. Emulator, driver, tap and test loop share this process and python-can's in-process
+    bus, where a stall of the process (a loaded machine, a first import) stops the
+    emulator's heartbeats, the driver's SYNC and the test's reads alike: the production
+    times (0.12 s, 0.12 s, 5 cycles, 0.2 s, 0.3 s) would turn it into a real fault, and a
+    late SDO answer taken for the next request's. These tests check the protocol; the times
+    are measured on vcan (tests/vcan)."""
+    cycles_per_s = round(1.0 / sync_period)
     return SocketCanOptions(channel=channel, interface="virtual", sync_period=sync_period,
                             heartbeat_producer_time=0.1, heartbeat_loss_periods=10.0,
-                            master_heartbeat_timeout=2.0,
-                            sync_timeout_factor=round(1.0 / sync_period), state_timeout=3.0)
+                            master_heartbeat_timeout=2.0, sync_timeout_factor=cycles_per_s,
+                            stall_cycles=cycles_per_s, sdo_timeout=3.0, boot_timeout=10.0,
+                            state_timeout=3.0)
+
+
+def healthy(snap: Snapshot) -> bool:
+    """No joint missing, faulted or disabled. STALE (a TPDO later than tpdo_deadline, 8 ms)
+    is timing, not protocol: on a loaded machine the in-process bus is that late at times."""
+    return not (snap.status & BAD).any()
+
+
+def wait_for(done: Callable[[], bool], timeout: float = WAIT) -> bool:
+    """Poll ``done`` (every 10 ms) until true; False after ``timeout`` s."""
+    deadline = time.monotonic() + timeout
+    while not done():
+        if time.monotonic() > deadline:
+            return False
+        threading.Event().wait(0.01)
+    return True
 
 
 def is_quick_stop(m: can.Message) -> bool:
@@ -79,15 +105,27 @@ class Bench:
                     seen.add(m.arbitration_id - 0x200)
         return out
 
-    def cycles(self, n: int, until: object = None) -> None:
-        d = self.driver
+    def cycles(self, n: int) -> Snapshot:
+        """``n`` cycles of a loop commanding arm 0.1 rad, wheels 0.2 rad/s; the last read."""
+        snap = self.driver.read()
         for _ in range(n):
-            if d.state is LifecycleState.ACTIVE:
-                d.write({j.name: JointCommand(position=0.1) if j.mode is DriveMode.POSITION
-                         else JointCommand(velocity=0.2) for j in d.joints})
-            d.read()
-            if callable(until) and until():
-                return
+            snap = self._cycle()
+        return snap
+
+    def cycles_until(self, done: Callable[[Snapshot], bool], timeout: float = WAIT) -> bool:
+        """Cycles as :meth:`cycles` until ``done(snapshot)``; False after ``timeout`` s."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if done(self._cycle()):
+                return True
+        return False
+
+    def _cycle(self) -> Snapshot:
+        d = self.driver
+        if d.state is LifecycleState.ACTIVE:
+            d.write({j.name: JointCommand(position=0.1) if j.mode is DriveMode.POSITION
+                     else JointCommand(velocity=0.2) for j in d.joints})
+        return d.read()
 
     def close(self) -> None:
         self.driver.shutdown()
@@ -109,15 +147,18 @@ def test_startup_activate_track_and_shutdown(bench: Bench) -> None:
     assert d.state is LifecycleState.INACTIVE
     assert all(dr.state is State.READY_TO_SWITCH_ON for dr in bench.emulator.drives)
     d.activate()
-    bench.cycles(40)
-    snap = d.read()
-    assert not snap.status.any()
     arm = [i for i, j in enumerate(d.joints) if j.mode is DriveMode.POSITION]
-    assert abs(snap.position[arm] - 0.1).max() < 0.01
-    assert abs(snap.velocity[0] - 0.2) < 0.02
+
+    def tracking(snap: Snapshot) -> bool:  # ~40 cycles (the emulator's ideal plant)
+        return healthy(snap) and abs(snap.position[arm] - 0.1).max() < 0.01 and \
+            abs(snap.velocity[0] - 0.2) < 0.02
+
+    assert bench.cycles_until(tracking), d.read()
     d.shutdown()
     assert all(dr.state is State.SWITCH_ON_DISABLED for dr in bench.emulator.drives)
-    assert all(dr.local.nmt.state == "STOPPED" for dr in bench.emulator.drives)
+    # the NMT stop is the driver's last frame: the emulator's notifier takes it in its time
+    assert wait_for(lambda: all(dr.local.nmt.state == "STOPPED"
+                                for dr in bench.emulator.drives))
     d.shutdown()  # idempotent
 
 
@@ -128,9 +169,7 @@ def test_heartbeat_loss_quick_stops_every_drive_and_recovers(bench: Bench) -> No
     bench.cycles(5)
     bench.emulator.inject("heartbeat-stop", 6)
     timeout = bench.options.heartbeat_producer_time * bench.options.heartbeat_loss_periods
-    bench.cycles(round(10 * timeout / bench.options.sync_period),
-                 until=lambda: d.state is LifecycleState.FAULT)
-    assert d.state is LifecycleState.FAULT
+    assert bench.cycles_until(lambda _: d.state is LifecycleState.FAULT, 10 * timeout)
     fault = d.last_fault
     assert fault is not None and fault.joint == "arm_4" and "node 6" in fault.cause
     assert fault.code == 0x8130
@@ -151,11 +190,10 @@ def test_heartbeat_loss_quick_stops_every_drive_and_recovers(bench: Bench) -> No
     with pytest.raises(DriverError, match=r"node 6 \(arm_4"):
         d.reset_fault()
     bench.emulator.inject("clear", 6)
-    bench.cycles(5)
+    assert bench.cycles_until(lambda _: not d._lost())  # node 6's heartbeat is back
     d.reset_fault()
     d.activate()
-    bench.cycles(5)
-    assert not d.read().status.any()
+    assert healthy(bench.cycles(5))
 
 
 def test_emcy_faults_with_schunk_code(bench: Bench) -> None:
@@ -163,7 +201,7 @@ def test_emcy_faults_with_schunk_code(bench: Bench) -> None:
     d.configure()
     d.activate()
     bench.emulator.inject("emcy", 3, code=0xFF00, schunk_code=0xDF)
-    bench.cycles(10, until=lambda: d.state is LifecycleState.FAULT)
+    assert bench.cycles_until(lambda _: d.state is LifecycleState.FAULT)
     fault = d.last_fault
     assert fault is not None and fault.joint == "arm_1" and fault.code == 0xFF00
     assert "SCHUNK error 0xDF (I²t)" in fault.cause
@@ -176,7 +214,7 @@ def test_persistent_drive_fault_blocks_reset_until_cleared(bench: Bench) -> None
     d.configure()
     d.activate()
     bench.emulator.inject("fault", 8, code=0x2310, schunk_code=0)
-    bench.cycles(10, until=lambda: d.state is LifecycleState.FAULT)
+    assert bench.cycles_until(lambda _: d.state is LifecycleState.FAULT)
     assert d.last_fault is not None and d.last_fault.joint == "arm_6"
     with pytest.raises(DriverError, match=r"node 8 \(arm_6\).*fault"):
         d.reset_fault()
@@ -191,10 +229,10 @@ def test_malformed_flood_is_counted_and_ignored(bench: Bench) -> None:
     d.configure()
     d.activate()
     bench.emulator.inject("flood", 4, duration=0.3)
+    assert bench.cycles_until(lambda _: d.counters.malformed > 0)
     bench.cycles(25)
     assert d.state is LifecycleState.ACTIVE
-    assert d.counters.malformed > 0
-    assert not d.read().status.any()
+    assert healthy(d.read())
 
 
 def test_control_loop_stall_faults() -> None:
@@ -203,34 +241,42 @@ def test_control_loop_stall_faults() -> None:
         d = b.driver
         d.configure()
         d.activate()
-        b.cycles(3)  # the loop runs, then stops reading
-        deadline = time.monotonic() + 1.0
-        while d.state is LifecycleState.ACTIVE and time.monotonic() < deadline:
-            time.sleep(0.02)  # the control loop is "stalled": nobody calls read()
-        assert d.state is LifecycleState.FAULT
+        b.cycles(3)  # the loop runs, then stops reading: nobody calls read()
+        assert wait_for(lambda: d.state is LifecycleState.FAULT)  # after ~6 cycles
         assert d.last_fault is not None and "stalled" in d.last_fault.cause
     finally:
         b.close()
 
 
 def test_a_late_read_takes_the_background_cycle_instead_of_waiting() -> None:
-    # a 100 ms period: the read below comes within half a period (50 ms) of the background
-    # cycle it takes over however loaded the machine (normally < 1 ms later)
-    b = Bench(sync_period=0.1, commutated=True)
+    # The loop is 1.25 periods late: the clock has run the cycle. The late read is made
+    # right after that cycle, from the clock's on_cycle hook (a read from the test thread
+    # would come whenever the machine's load lets it, and the driver rightly runs a cycle
+    # of its own for a read more than half a period late). A 200 ms period leaves 100 ms
+    # for the hook's read against the ~8 ms a cycle takes.
+    b = Bench(sync_period=0.2, commutated=True)
     try:
         d = b.driver
         d.configure()
         d.activate()
         b.cycles(3)
+        late: list[tuple[int, int, Snapshot]] = []
+
+        def read_late() -> None:
+            if not late and d.counters.background_cycles > taken_over:
+                cycles = d.counters.cycles
+                snap = d.read()
+                late.append((cycles, d.counters.cycles, snap))
+
         taken_over = d.counters.background_cycles
-        with d._cycle_done:  # the clock's next cycle: the loop is 1.25 periods late
-            d._cycle_done.wait(2.0)
-        assert d.counters.background_cycles == taken_over + 1
+        d.on_cycle = read_late
+        assert wait_for(lambda: bool(late))
+        d.on_cycle = None
+        before, after, snap = late[0]
+        assert after == before  # no bus cycle of its own: no wait for one
+        assert healthy(snap)
         cycles = d.counters.cycles
-        snap = d.read()
-        assert d.counters.cycles == cycles  # no bus cycle of its own: no wait for one
-        assert not snap.status.any()
-        d.read()  # the next read runs the next cycle
+        d.read()  # the loop's next read runs the next cycle
         assert d.counters.cycles == cycles + 1
         assert d.state is LifecycleState.ACTIVE
     finally:
@@ -246,8 +292,7 @@ def test_no_stall_before_the_loop_first_reads(bench: Bench) -> None:
         with d._cycle_done:
             d._cycle_done.wait(1.0)
     assert d.state is LifecycleState.ACTIVE, d.last_fault
-    bench.cycles(3)
-    assert not d.read().status.any()
+    assert healthy(bench.cycles(3))
 
 
 def test_start_in_fault_is_reset_at_startup() -> None:

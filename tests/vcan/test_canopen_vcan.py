@@ -8,6 +8,8 @@ quick-stop controlwords after a fault, disabled drives and NMT stop at shutdown.
 from __future__ import annotations
 
 import math
+import os
+import signal
 import time
 from collections.abc import Callable, Iterator
 
@@ -200,6 +202,36 @@ def test_fault_detected_quick_stop_and_reset(
         assert latency >= timeout - 0.001, "declared lost before its timeout"
         assert latency < HANG
     figure(line)
+
+
+def test_a_stalled_emulator_counts_silence_on_the_bus_not_its_own(
+        emulator_factory: Callable[..., EmulatorProcess], recorder: BusRecorder,
+        driver: SocketCanDriver) -> None:
+    """The emulator is stopped (SIGSTOP) for 1.5x its drives' sync timeout and master
+    heartbeat timeout while the driver keeps the bus running, as a loaded machine stalls a
+    process. SYNC and heartbeats wait in its socket: after SIGCONT no drive quick-stops or
+    faults (a real drive's timers count silence on the wire, not in a stalled process)."""
+    emu = emulator_factory(plant="ideal")
+    driver.configure()
+    driver.activate()
+    run(driver, 10)
+    opts = driver.options
+    stall = 1.5 * max(opts.sync_timeout_factor * PERIOD, opts.master_heartbeat_timeout)
+    t_stop = time.time()
+    os.kill(emu.proc.pid, signal.SIGSTOP)
+    try:
+        run(driver, round(stall / PERIOD))
+    finally:
+        os.kill(emu.proc.pid, signal.SIGCONT)
+    snaps = run(driver, round(2.0 / PERIOD))
+    assert driver.state is LifecycleState.ACTIVE, driver.last_fault
+    assert not (snaps[-1].status & BAD).any(), snaps[-1].status
+    frames = recorder.stop()
+    emcy = [f"0x{m.arbitration_id:03X} {bytes(m.data).hex()}" for m in frames
+            if 0x81 <= m.arbitration_id <= 0x88 and m.timestamp > t_stop]
+    assert not emcy, f"EMCY after the stall: {emcy}"
+    figure(f"emulator stopped {stall:.2f} s (sync timeout "
+           f"{opts.sync_timeout_factor * PERIOD:.2f} s): no quick stop, no fault")
 
 
 def test_malformed_flood_is_counted_not_fatal(
