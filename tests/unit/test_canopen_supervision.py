@@ -7,6 +7,7 @@ tells. What is asserted is order on the bus, read from the bench's frame log.
 
 from __future__ import annotations
 
+import re
 import time
 from collections.abc import Callable
 
@@ -14,6 +15,7 @@ import can
 import pytest
 
 from drivers.base import DriverError, LifecycleState
+from drivers.canopen.heartbeat import HeartbeatConsumer, NodeHeartbeat
 from tests.unit.test_canopen_backend import Bench, bench  # noqa: F401 (the fixture)
 
 NODE = 6  # arm_4
@@ -106,3 +108,35 @@ def test_a_node_leaving_nmt_operational_faults_within_a_cycle(bench: Bench) -> N
     assert d.state is LifecycleState.ACTIVE
     # every drive enabled and its data fresh (a loaded machine may make a cycle late)
     assert _run_until(bench, lambda: not d.read().status.any())
+
+
+def test_heartbeat_loss_names_the_silence_and_the_time(bench: Bench) -> None:  # noqa: F811
+    """The fault event says how long the node was silent (at least the loss timeout) and
+    when it was seen, on the driver's clock."""
+    d = bench.driver
+    d.configure()
+    d.activate()
+    bench.cycles(5)
+    t0 = d.read().t
+    bench.emulator.inject("heartbeat-stop", NODE)
+    assert _run_until(bench, lambda: d.state is LifecycleState.FAULT)
+    t1 = d.read().t
+    fault = d.last_fault
+    assert fault is not None and fault.joint == "arm_4"
+    m = re.fullmatch(r"node 6: heartbeat lost \(none for (\d+) ms\)", fault.cause)
+    assert m is not None, fault.cause
+    timeout_ms = d.options.heartbeat_producer_time * d.options.heartbeat_loss_periods * 1e3
+    assert timeout_ms <= int(m.group(1)) <= timeout_ms + DEADLINE * 1e3
+    assert t0 < fault.t <= t1
+
+
+def test_the_consumer_keeps_what_it_knows_of_each_node() -> None:
+    hb = HeartbeatConsumer([5, 6], timeout=0.5)
+    hb.on_frame(0x705, bytearray(b"\x00"), 10.0)  # boot-up
+    hb.on_frame(0x705, bytearray(b"\x85"), 10.1)  # operational, toggle bit set
+    hb.on_frame(0x705, bytearray(b"\x05\x05"), 10.2)  # malformed: ignored, counted
+    hb.on_frame(0x707, bytearray(b"\x05"), 10.2)  # not supervised
+    assert hb.snapshot(5) == NodeHeartbeat(last=10.1, state=0x05, boots=1, count=2)
+    assert hb.snapshot(6) == NodeHeartbeat()
+    assert hb.state(5) == 0x05 and hb.state(6) is None
+    assert hb.malformed == 1

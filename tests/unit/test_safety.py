@@ -129,3 +129,54 @@ def test_every_bounded_term_is_checked(sup: Supervisor) -> None:
     bounds = {"fnn": np.ones(3), "robust": np.array([1.0, 1.0, 2.0])}
     v = sup.check_bounds(terms, bounds)
     assert v is not None and (v.check, v.joint, v.value) == ("robust bound", "arm_2", 2.5)
+
+
+def test_a_violation_names_its_limit_in_words(sup: Supervisor) -> None:
+    v = sup.check_command(np.zeros(3), np.array([0.0, 0.0, math.inf]))
+    assert v is not None and v.limit == 0.0
+    assert str(v) == "non-finite setpoint on arm_2: inf (limit 0)"
+
+
+def test_reset_restarts_the_stale_count(sup: Supervisor) -> None:
+    """After a reset of the drives, a joint gets its full tolerance of stale samples."""
+    stale = snap(status=[0, int(JointStatus.STALE), 0])
+    sup.check_state(stale)
+    sup.check_state(stale)
+    sup.reset()
+    assert sup.check_state(stale) is None
+    assert sup.check_state(stale) is None
+    v = sup.check_state(stale)
+    assert v is not None and (v.check, v.joint, v.value) == ("stale data", "arm_1", 3.0)
+
+
+def test_a_fresh_sample_gives_back_the_full_stale_tolerance(sup: Supervisor) -> None:
+    stale, fresh = snap(status=[int(JointStatus.MISSING), 0, 0]), snap()
+    sup.check_state(stale)
+    sup.check_state(stale)
+    assert sup.check_state(fresh) is None
+    assert sup.check_state(stale) is None
+    assert sup.check_state(stale) is None
+    v = sup.check_state(stale)
+    assert v is not None and (v.check, v.value, v.limit) == ("stale data", 3.0, 2.0)
+
+
+def test_drive_fault_reports_the_status_word(sup: Supervisor) -> None:
+    v = sup.check_state(snap(status=[0, int(JointStatus.FAULT), 0]))
+    assert v is not None
+    assert (v.check, v.joint, v.value, v.limit) == ("drive fault", "arm_1",
+                                                    float(JointStatus.FAULT), 0.0)
+
+
+@pytest.mark.parametrize("field, name", [("q", "position"), ("v", "velocity"),
+                                         ("effort", "effort")])
+def test_non_finite_names_the_quantity(sup: Supervisor, field: str, name: str) -> None:
+    kwargs: dict[str, list[float]] = {field: [math.inf, 0.0, 0.0]}
+    v = sup.check_state(snap(**kwargs))  # type: ignore[arg-type]
+    assert v is not None and (v.check, v.joint, v.limit) == (f"non-finite {name}", "wheel_l",
+                                                             0.0)
+
+
+def test_following_error_at_its_limit_passes(sup: Supervisor) -> None:
+    measured = np.zeros(3)
+    assert sup.check_following(measured, np.array([5.0, 0.2, -0.2])) is None
+    assert sup.check_following(measured, np.array([math.nan, 0.0, 0.0])) is not None
