@@ -63,6 +63,8 @@ logger = logging.getLogger(__name__)
 
 HEARTBEAT_ERROR = 0x8130
 """Code of a heartbeat-loss FaultEvent (the CiA 301 EMCY code for it)."""
+REST_VELOCITY = 1e-3
+"""rad/s (m/s): a quick-stopping joint at most this fast is at rest; shutdown disables it."""
 
 
 @dataclass
@@ -279,15 +281,43 @@ class SocketCanDriver(Driver):
     def _shutdown(self) -> None:
         try:
             if self._net is not None and self._clock is not None:
-                if self.state is LifecycleState.ACTIVE:
-                    self._controlled_stop()
-                self._supervise = False
-                try:  # disabled: power stage off, brakes engaged
-                    self._walk(State.SWITCH_ON_DISABLED, self.options.state_timeout)
-                except DriverError as exc:
-                    logger.error("shutdown: %s", exc)
+                self._disable()
         finally:
             self._teardown()
+
+    def _disable(self) -> None:
+        """Shutdown's one path to disabled drives, whatever the state: motion ends first (a
+        jerk-limited ramp when ACTIVE, or the latched quick stop runs until the joints rest),
+        then disable operation and shut down (as deactivate), then disable voltage (switch
+        on disabled: power stage off, brakes engaged). A drive in FAULT has its power stage
+        off already: it gets the disabling controlword and keeps its fault for the next
+        start-up to report and reset. What fails is logged; the bus closes after."""
+        o = self.options
+        try:
+            if self.state is LifecycleState.ACTIVE and not self._stop_latch.is_set():
+                self._controlled_stop()
+                self._walk(State.READY_TO_SWITCH_ON, o.state_timeout)
+            self._supervise = False
+            if self._stop_latch.is_set():
+                self._finish_quick_stop()
+            self._walk(State.SWITCH_ON_DISABLED, o.state_timeout, disable=True)
+        except DriverError as exc:
+            logger.error("shutdown: %s", exc)
+
+    def _finish_quick_stop(self) -> None:
+        """Let the latched quick stop bring every joint to rest (at most ``stop_timeout``),
+        then lift the latch so that the disabling controlwords go out."""
+        def resting() -> bool:
+            return all(n.state is not State.QUICK_STOP_ACTIVE
+                       or abs(n.feedback.velocity) <= REST_VELOCITY for n in self.nodes)
+
+        try:
+            self._wait(resting, self.options.stop_timeout, lambda: "; ".join(
+                f"node {n.id} ({n.name}) quick-stopping at {n.feedback.velocity:.3g}"
+                for n in self.nodes if n.state is State.QUICK_STOP_ACTIVE))
+        except DriverError as exc:
+            logger.warning("shutdown: quick stop not finished, disabling anyway: %s", exc)
+        self._stop_latch.clear()
 
     def _teardown(self) -> None:
         self._stop_clock()
@@ -346,7 +376,7 @@ class SocketCanDriver(Driver):
             else:
                 self.counters.background_cycles += 1
                 if self.state is LifecycleState.ACTIVE and self._supervise and \
-                        self._loop_reading:
+                        self._loop_reading and not self._walking:  # a walk: the loop's own
                     self._stalled += 1
                     for node in self.nodes:
                         if node.profile.op_mode != 7:
@@ -567,17 +597,25 @@ class SocketCanDriver(Driver):
                 self._cycle_done.wait(min(remaining, self._period * 2))
 
     def _walk(self, target: State, timeout: float,
-              nodes: Sequence[DriveNode] | None = None) -> None:
+              nodes: Sequence[DriveNode] | None = None, *, disable: bool = False) -> None:
         """Walk the drives' state machines to ``target`` through the cycle's controlwords
-        (fault reset edges included), holding their setpoints at the measured position."""
+        (fault reset edges included), holding their setpoints at the measured position.
+
+        A fault seen on the bus during the walk latches the quick stop, which the walk
+        cannot override: it ends at once with the lifecycle in FAULT (or, starting up or
+        resetting, with the fault's DriverError). ``disable`` (shutdown): a drive in FAULT
+        counts as arrived (power stage off) and gets ``target``'s controlword, no reset."""
         nodes = list(self.nodes if nodes is None else nodes)
+        arrived = {target, State.FAULT} if disable else {target}
         self._walking = True
 
         def step() -> bool:
+            if self._stop_latch.is_set() and not disable:
+                return True
             done = True
             with self._cycle_lock:
                 for node in nodes:
-                    if node.state is target:
+                    if node.state in arrived:
                         cw = cia402.step_towards(target, target, node.profile.enable_bits)
                     else:
                         done = False
@@ -591,14 +629,25 @@ class SocketCanDriver(Driver):
             self._wait(step, timeout, lambda: "; ".join(
                 f"node {n.id} ({n.name}) in {n.state.value} (0x6041 statusword "
                 f"0x{n.feedback.statusword:04X}), not {target.value}"
-                for n in nodes if n.state is not target))
+                for n in nodes if n.state not in arrived))
+            if self._stop_latch.is_set() and not disable:
+                self._interrupted(target)
         except DriverError as exc:
-            bad = [n for n in nodes if n.state is not target]
-            if bad:
+            bad = [n for n in nodes if n.state not in arrived]
+            if bad and not self._stop_latch.is_set():
                 raise NodeError(bad[0].id, bad[0].name, str(exc)) from exc
             raise
         finally:
             self._walking = False
+
+    def _interrupted(self, target: State) -> None:
+        """A walk to ``target`` met the quick-stop latch: the fault behind it moves the
+        lifecycle from INACTIVE or ACTIVE to FAULT; otherwise (starting up, resetting)
+        the walk fails with the fault's DriverError."""
+        before = self.state
+        self._check_pending()
+        if before is LifecycleState.FAULT or self.state is not LifecycleState.FAULT:
+            raise DriverError(f"walk to {target.value} stopped by a quick stop")
 
     def _controlled_stop(self) -> None:
         """Jerk-limited ramp of every joint to rest, then hold (shutdown while ACTIVE)."""
