@@ -255,10 +255,15 @@ class Daemon:
         self._shutdown.set()
 
     def close(self) -> None:
-        """Deactivate (brakes on) and shut the driver down; idempotent."""
-        if self.driver.state is LifecycleState.ACTIVE:
-            self.driver.deactivate()
-        self.driver.shutdown()
+        """Leave the drives disabled and release the driver; idempotent. From ACTIVE the
+        drives are deactivated first (operation disabled, shut down: brakes on), then the
+        driver's shutdown disables them and closes the bus, also when the deactivation
+        failed (its error is raised after). A fault met on the way shows as FAULT."""
+        try:
+            self._deactivate()
+            self._follow_driver_fault()
+        finally:
+            self.driver.shutdown()
 
     @property
     def shutdown_requested(self) -> bool:
@@ -329,10 +334,7 @@ class Daemon:
         self._snap = snap
         if self._t_start is None:
             self._t_start = snap.t
-        if self.driver.state is LifecycleState.FAULT and self.state not in (S.FAULT, S.ESTOP):
-            f = self.driver.last_fault
-            self._enter(S.FAULT, f"driver fault: {f.cause if f else 'unknown'}", "fault",
-                        joint=f.joint if f else "", code=f.code if f else 0)
+        self._follow_driver_fault()
         while True:
             try:
                 request = self._requests.get_nowait()
@@ -493,6 +495,13 @@ class Daemon:
     def _deactivate(self) -> None:
         if self.driver.state is LifecycleState.ACTIVE:
             self.driver.deactivate()
+
+    def _follow_driver_fault(self) -> None:
+        """FAULT when the driver has faulted (and the daemon is not stopped already)."""
+        if self.driver.state is LifecycleState.FAULT and self.state not in (S.FAULT, S.ESTOP):
+            f = self.driver.last_fault
+            self._enter(S.FAULT, f"driver fault: {f.cause if f else 'unknown'}", "fault",
+                        joint=f.joint if f else "", code=f.code if f else 0)
 
     def _precheck(self, request: Request) -> None:
         state = self.state
