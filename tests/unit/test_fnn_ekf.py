@@ -152,3 +152,19 @@ def test_baseline_learning_modes(mode: str) -> None:
         np.testing.assert_array_equal(f.S, S0)
     else:
         assert not np.array_equal(f.C, C0)
+
+
+def test_global_step_without_a_positive_definite_innovation_proposes_nan() -> None:
+    """A covariance gone indefinite (A = G P Gᵀ + R not positive definite): the proposed
+    parameters are all NaN, of their shape, and P is handed back as it was, so that the
+    network's finiteness check rejects the step."""
+    rng = np.random.default_rng(7)
+    r, m = 2, 2
+    C, S, W = rng.uniform(-1, 1, (1, r)), np.full((1, r), 0.5), rng.normal(size=(m, 1)) + 3.0
+    z = C[0] + 0.2
+    delta = np.hstack([C, S]).ravel()
+    P = -np.eye(2 * r) * 1e3
+    new, P_new = global_premise_step(delta, P, premise_jacobian(z, C, S, W),
+                                     rng.normal(size=m), r=1e-3, q=1e-6, p_max=1.0)
+    assert new.shape == delta.shape and np.isnan(new).all()
+    assert P_new is P

@@ -34,6 +34,11 @@ NOMINAL = np.array([0.0, 0.0, 2.0, -12.0, 6.0, 0.5, 1.0, 0.0])  # N·m the model
 TRUE = np.array([0.3, -0.3, 3.5, -14.0, 5.0, 0.5, 2.0, -1.0])  # N·m the load needs
 
 
+def _still(t: float, effort: np.ndarray) -> Snapshot:
+    """The joints at rest at Q at time t (s), the drives applying ``effort`` (N·m)."""
+    return Snapshot(t, Q.copy(), np.zeros(8), effort, np.zeros(8, dtype=np.int32), Pose2D())
+
+
 def _controller() -> TrackingController:
     terms = ModelTerms(gravity=lambda q: NOMINAL[2:],
                        inverse_dynamics=lambda pose, q, v, dv: NOMINAL.copy())
@@ -46,15 +51,40 @@ def test_the_network_learns_the_model_error_not_the_whole_load() -> None:
     give NOMINAL + robust; the network must supply the rest, TRUE − NOMINAL − robust."""
     c = _controller()
     ref = Sample(q=Q + OFFSET, v=np.zeros(8), a=np.zeros(8))
-    for k in range(200):
-        snap = Snapshot(k * PERIOD, Q.copy(), np.zeros(8), TRUE.copy(),
-                        np.zeros(8, dtype=np.int32), Pose2D())
-        out = c.update(snap, ref, PERIOD)
+    for k in range(200):  # the first 10 cycles the brakes still hold the load: no effort
+        effort = TRUE.copy() if k >= 10 else np.zeros(8)
+        out = c.update(_still(k * PERIOD, effort), ref, PERIOD)
     robust, ff = out.terms["robust"], out.terms["feedforward"]
     assert np.abs(robust).min() > 0.1 and np.array_equal(ff, NOMINAL)  # both in play
     residual = TRUE - NOMINAL - robust
     np.testing.assert_allclose(out.terms["fnn"], residual, atol=0.02)
     assert c.fallbacks == 0
+
+
+def test_a_missed_cycle_is_not_learnt_across() -> None:
+    """A cycle missed (2 periods between samples) is a gap: the pair spanning it is not
+    learnt; the next regular pair is."""
+    c = _controller()
+    ref = Sample(q=Q + OFFSET, v=np.zeros(8), a=np.zeros(8))
+    c.update(_still(0.0, TRUE.copy()), ref, PERIOD)
+    c.update(_still(PERIOD, TRUE.copy()), ref, PERIOD)
+    assert c.fnn is not None
+    learnt = c.fnn.counters["samples"]
+    c.update(_still(3 * PERIOD, TRUE.copy()), ref, PERIOD)
+    assert c.fnn.counters["samples"] == learnt
+    c.update(_still(4 * PERIOD, TRUE.copy()), ref, PERIOD)
+    assert c.fnn.counters["samples"] == learnt + 1
+
+
+def test_every_rejected_update_is_counted_and_learning_goes_on() -> None:
+    c = _controller()
+    ref = Sample(q=Q + OFFSET, v=np.zeros(8), a=np.zeros(8))
+    nan = np.full(8, math.nan)
+    for k, effort in enumerate([TRUE, nan, TRUE, nan, TRUE, TRUE]):
+        out = c.update(_still(k * PERIOD, effort.copy()), ref, PERIOD)
+    assert c.fallbacks == 2
+    assert c.fnn is not None and c.fnn.counters["rejected"] == 2
+    assert np.isfinite(out.terms["fnn"]).all()
 
 
 def _one_rule_network() -> Fnn:

@@ -180,3 +180,17 @@ def test_following_error_at_its_limit_passes(sup: Supervisor) -> None:
     measured = np.zeros(3)
     assert sup.check_following(measured, np.array([5.0, 0.2, -0.2])) is None
     assert sup.check_following(measured, np.array([math.nan, 0.0, 0.0])) is not None
+
+
+def test_position_below_limit_names_value_and_limit(sup: Supervisor) -> None:
+    assert sup.check_state(snap(q=[0.0, 0.0, -1.005])) is None  # within the margin
+    v = sup.check_state(snap(q=[0.0, 0.0, -1.05]))
+    assert v is not None and (v.check, v.joint, v.value) == ("position below limit", "arm_2",
+                                                             -1.05)
+    assert v.limit == pytest.approx(-1.01)
+
+
+def test_state_exactly_at_its_limits_passes(sup: Supervisor) -> None:
+    """The limits are inclusive: positions at limit ± margin, speed at factor × limit."""
+    at = snap(q=[0.0, 2.0 + 0.01, -1.0 - 0.01], v=[12.5, -1.25, 1.25])
+    assert sup.check_state(at) is None
