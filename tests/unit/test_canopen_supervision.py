@@ -12,9 +12,9 @@ import time
 from collections.abc import Callable
 
 import can
-import pytest
 
 from drivers.base import DriverError, LifecycleState
+from drivers.canopen import SocketCanDriver
 from drivers.canopen.heartbeat import HeartbeatConsumer, NodeHeartbeat
 from tests.unit.test_canopen_backend import Bench, bench  # noqa: F401 (the fixture)
 
@@ -70,6 +70,15 @@ def _syncs_between_heartbeat_and_quick_stop(frames: list[can.Message]) -> int:
     return sum(1 for m in frames[hb:stop] if m.arbitration_id == 0x080)
 
 
+def _refusal(d: SocketCanDriver) -> str:
+    """Why reset_fault refuses ("" if it did not)."""
+    try:
+        d.reset_fault()
+    except DriverError as exc:
+        return str(exc)
+    return ""
+
+
 def _reset_once_operational(b: Bench) -> None:
     """reset_fault as soon as the driver has heard the node operational again."""
     deadline = time.monotonic() + DEADLINE
@@ -100,9 +109,12 @@ def test_a_node_leaving_nmt_operational_faults_within_a_cycle(bench: Bench) -> N
     # the driver's receiving thread hands it the heartbeat; a loaded machine delays that
     # by a cycle or two: 1 SYNC normally, a generous bound that only a hang breaks
     assert _syncs_between_heartbeat_and_quick_stop(frames) <= 10
-    with pytest.raises(DriverError, match=r"node 6 \(arm_4\): NMT pre-operational"):
-        d.reset_fault()
-    _nmt(bench, NMT_START_REMOTE_NODE, NODE)
+    pre_op = "NMT pre-operational (0x1017 heartbeat)"
+    assert _refusal(d) == f"cannot reset: node 6 (arm_4): {pre_op}"
+    _nmt(bench, NMT_ENTER_PRE_OPERATIONAL, NODE + 1)  # a second node leaves too
+    assert _run_until(bench, lambda: "node 7" in _refusal(d))
+    assert _refusal(d) == f"cannot reset: node 6 (arm_4): {pre_op}; node 7 (arm_5): {pre_op}"
+    _nmt(bench, NMT_START_REMOTE_NODE, 0)  # every node
     _reset_once_operational(bench)
     d.activate()
     assert d.state is LifecycleState.ACTIVE
@@ -128,6 +140,9 @@ def test_heartbeat_loss_names_the_silence_and_the_time(bench: Bench) -> None:  #
     timeout_ms = d.options.heartbeat_producer_time * d.options.heartbeat_loss_periods * 1e3
     assert timeout_ms <= int(m.group(1)) <= timeout_ms + DEADLINE * 1e3
     assert t0 < fault.t <= t1
+    refused = re.fullmatch(r"cannot reset: heartbeat still lost from node 6 \(arm_4, (\d+) ms\)",
+                           _refusal(d))
+    assert refused is not None and int(refused.group(1)) >= int(m.group(1))
 
 
 def test_the_consumer_keeps_what_it_knows_of_each_node() -> None:

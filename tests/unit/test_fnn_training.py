@@ -87,6 +87,17 @@ def test_every_rejected_update_is_counted_and_learning_goes_on() -> None:
     assert np.isfinite(out.terms["fnn"]).all()
 
 
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_the_network_torque_stays_within_its_bound_both_ways(sign: float) -> None:
+    """A load far beyond what the network may supply (fnn_limit 5 N·m): its torque
+    saturates at the bound, on either side."""
+    c = _controller()
+    ref = Sample(q=Q + OFFSET, v=np.zeros(8), a=np.zeros(8))
+    for k in range(30):
+        out = c.update(_still(k * PERIOD, NOMINAL + sign * 50.0), ref, PERIOD)
+    np.testing.assert_array_equal(out.terms["fnn"], np.full(8, sign * 5.0))
+
+
 def _one_rule_network() -> Fnn:
     """One rule (the cap) at the one input the test uses: only its weights learn."""
     cfg = FnnConfig(max_rules=1)
