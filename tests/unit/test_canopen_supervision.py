@@ -99,11 +99,14 @@ def test_a_node_leaving_nmt_operational_faults_within_a_cycle(bench: Bench) -> N
     bench.cycles(5)
     while bench.frames.get_message(0.0) is not None:  # the log from here on
         pass
+    t0, sent = d.read().t, time.monotonic()
     _nmt(bench, NMT_ENTER_PRE_OPERATIONAL, NODE)
     assert _run_until(bench, lambda: d.state is LifecycleState.FAULT)
     fault = d.last_fault
     assert fault is not None and fault.joint == "arm_4"
     assert "left NMT operational" in fault.cause and "pre-operational" in fault.cause
+    assert t0 < fault.t <= d.read().t  # on the driver's clock
+    assert sent < d.quick_stop_at <= time.monotonic()
     frames = _frames_until_quick_stops(bench)
     assert {m.arbitration_id - 0x200 for m in frames if _is_quick_stop(m)} == set(range(1, 9))
     # the driver's receiving thread hands it the heartbeat; a loaded machine delays that
@@ -120,6 +123,9 @@ def test_a_node_leaving_nmt_operational_faults_within_a_cycle(bench: Bench) -> N
     assert d.state is LifecycleState.ACTIVE
     # every drive enabled and its data fresh (a loaded machine may make a cycle late)
     assert _run_until(bench, lambda: not d.read().status.any())
+    _nmt(bench, NMT_ENTER_PRE_OPERATIONAL, NODE)  # supervised again after the reset
+    assert _run_until(bench, lambda: d.state is LifecycleState.FAULT)
+    assert d.last_fault is not None and "left NMT operational" in d.last_fault.cause
 
 
 def test_heartbeat_loss_names_the_silence_and_the_time(bench: Bench) -> None:  # noqa: F811
@@ -155,3 +161,4 @@ def test_the_consumer_keeps_what_it_knows_of_each_node() -> None:
     assert hb.snapshot(6) == NodeHeartbeat()
     assert hb.state(5) == 0x05 and hb.state(6) is None
     assert hb.malformed == 1
+
