@@ -6,7 +6,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 ARGS   ?=
 
-.PHONY: setup run test lint unit vcan systemd system-deps clean
+.PHONY: setup run test lint unit vcan systemd system-deps clean mutate
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -39,6 +39,20 @@ systemd: setup system-deps
 	@$(PYTEST) -q -m systemd tests/systemd
 
 test: lint unit vcan systemd
+
+# Mutation testing (mutmut, config in pyproject.toml, figures in docs/mutation.md): the safety
+# checks, the CAN backend's supervision and the FNN's training path, against a fast subset of
+# the host tests; not part of `make test` (its duration: docs/mutation.md). Starts afresh;
+# mutants/ (gitignored) is left for `mutmut results` and `mutmut show NAME`.
+MUTANTS := 'wmmd.safety.*' 'drivers.canopen.heartbeat.*' \
+	$(foreach f,_supervise_cycle _lost _heartbeat_event _detected _quick_stop_now \
+	  _describe_not_operational _reset_fault,'drivers.canopen.backend.*$(f)__mutmut_*') \
+	'wmmd.fnn.ekf.*' 'wmmd.fnn.model.*learn__mutmut_*' 'wmmd.fnn.model.*_filter_step__mutmut_*' \
+	'wmmd.control.tracking.*_fnn_term__mutmut_*'
+mutate: setup
+	rm -rf mutants
+	$(BIN)/mutmut run --max-children 2 $(MUTANTS)
+	$(BIN)/mutmut results
 
 # Debian packages the tests need beyond Python: User-Mode-Linux (a kernel with vcan), kmod,
 # systemd (systemd-analyze, and the PID 1 of the service tests), iproute2, can-utils (candump
