@@ -83,7 +83,7 @@ class Child:
     def signal_and_wait(self, signum: signal.Signals, count: int) -> tuple[int, float]:
         """Send ``count`` signals back to back; (exit code, s from the first to the exit).
         A child still running after :data:`EXIT_S` gets SIGABRT (its threads' stacks land
-        in the log) and fails the test."""
+        in the log; exit -6) and fails the test; one that ends meanwhile was slow, not hung."""
         t0 = time.monotonic()
         for _ in range(count):
             os.kill(self.proc.pid, signum)
@@ -91,10 +91,10 @@ class Child:
             code = self.proc.wait(EXIT_S)
         except subprocess.TimeoutExpired:
             self.proc.send_signal(signal.SIGABRT)
-            self.proc.wait(30)
+            late = self.proc.wait(30)
             self.join()
-            pytest.fail(f"still running {EXIT_S} s after {count} x {signum.name}\n"
-                        + self.log())
+            pytest.fail(f"still running {EXIT_S} s after {count} x {signum.name}; then exit "
+                        f"{late} {time.monotonic() - t0:.2f} s after the first\n" + self.log())
         elapsed = time.monotonic() - t0
         self.join()
         return code, elapsed
@@ -107,8 +107,8 @@ class Child:
     def log(self) -> str:
         """The tail of both streams."""
         with self._cond:
-            return ("--- stdout\n" + "".join(self.out[-20:]) + "--- stderr\n"
-                    + "".join(self.err[-60:]))
+            return ("--- stdout\n" + "".join(line[:160] for line in self.out[-5:])
+                    + "--- stderr\n" + "".join(self.err[-80:]))
 
     def kill(self) -> None:
         """Whatever the test did: no child outlives it."""
@@ -215,7 +215,7 @@ def test_record_exits_with_a_readable_file(child: Callable[[list[str]], Child],
     out, ready = tmp_path / "rec.mcap", tmp_path / "rec.ready"
     c = child(_tool("record", "--out", str(out), "--ready-file", str(ready), "--robot", ROBOT,
                     "--connect", publisher))
-    c.wait_for(ready.exists, "the recorder's ready file")  # written by the tool itself
+    assert wait_until(ready.exists, READY_S), c.log()  # written by the tool itself
     code, elapsed = c.signal_and_wait(signum, count)
     assert _tool_code_ok(code, signum, count), f"exit {code}\n" + c.log()
     if code == 0:  # a clean stop finished the file: summary and index
