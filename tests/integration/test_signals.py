@@ -107,7 +107,7 @@ class Child:
     def log(self) -> str:
         """The tail of both streams."""
         with self._cond:
-            return ("--- stdout\n" + "".join(line[:160] for line in self.out[-5:])
+            return ("--- stdout\n" + "".join(line[:160].rstrip() + "\n" for line in self.out[-5:])
                     + "--- stderr\n" + "".join(self.err[-80:]))
 
     def kill(self) -> None:
