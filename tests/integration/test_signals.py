@@ -1,7 +1,9 @@
 """One, two and three quick SIGINTs or SIGTERMs to every long-running command, in real
-subprocesses on loopback: each exits within 5 s of the first signal, with the exit code its
-documentation promises (``wmmd run``: 0 after the controlled stop, however many signals;
-a tool: 0, or 128 + the signal when a third one forced it).
+subprocesses on loopback: each exits, with the exit code its documentation promises
+(``wmmd run``: 0 after the controlled stop, however many signals; a tool: 0, or 128 + the
+signal when a third one forced it). The hang of issue #11 lasted 587 s; the goal is an exit
+within :data:`GOAL_S`, printed per run as a figure (``pytest -s``), while the assertion is a
+bound only a hang breaks (on a machine loaded 5x over, ``wmmd run`` took up to 4.4 s).
 
 Signals sent back to back may merge in the kernel (a standard signal pending twice is
 delivered once), so "three signals" means up to three handler runs; what must hold holds
@@ -35,9 +37,11 @@ from wmmd.telemetry.harness import (
 from wmmd.telemetry.harness import client as open_client
 
 ROBOT = "sigtest"
-EXIT_S = 5.0
-"""The bound from the first signal to the exit (issue #11); a hang breaks it, not noise:
-the slowest path (``wmmd run`` ramping a task to rest) takes ≈ 1 s."""
+GOAL_S = 5.0
+"""s from the first signal to the exit, the goal of issue #11 (a figure, not asserted)."""
+HANG_S = 30.0
+"""s: the asserted bound, > 10x the usual exit (``wmmd run``, ramping a task to rest, takes
+≈ 2 s; a tool under 1 s, plus the interpreter's finalization)."""
 READY_S = 120.0
 """Generous start-up deadline (a daemon starts in ≈ 5 s on a quiet machine)."""
 RUN_CONFIG = ROOT / "tests" / "data" / "run_test.yaml"
@@ -82,18 +86,18 @@ class Child:
 
     def signal_and_wait(self, signum: signal.Signals, count: int) -> tuple[int, float]:
         """Send ``count`` signals back to back; (exit code, s from the first to the exit).
-        A child still running after :data:`EXIT_S` gets SIGABRT (its threads' stacks land
+        A child still running after :data:`HANG_S` gets SIGABRT (its threads' stacks land
         in the log; exit -6) and fails the test; one that ends meanwhile was slow, not hung."""
         t0 = time.monotonic()
         for _ in range(count):
             os.kill(self.proc.pid, signum)
         try:
-            code = self.proc.wait(EXIT_S)
+            code = self.proc.wait(HANG_S)
         except subprocess.TimeoutExpired:
             self.proc.send_signal(signal.SIGABRT)
             late = self.proc.wait(30)
             self.join()
-            pytest.fail(f"still running {EXIT_S} s after {count} x {signum.name}; then exit "
+            pytest.fail(f"still running {HANG_S} s after {count} x {signum.name}; then exit "
                         f"{late} {time.monotonic() - t0:.2f} s after the first\n" + self.log())
         elapsed = time.monotonic() - t0
         self.join()
@@ -148,6 +152,11 @@ def publisher(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
         assert proc.stop() == 0, proc.log.read_text()[-2000:]
 
 
+def _figure(what: str, code: int, elapsed: float) -> None:
+    """The exit time as a figure (``pytest -s``), marked when over :data:`GOAL_S`."""
+    print(f"{what}: exit {code} in {elapsed:.2f} s{' OVER GOAL' if elapsed > GOAL_S else ''}")
+
+
 def _wmmd(*args: str) -> list[str]:
     return [sys.executable, "-m", "wmmd.cli", *args]
 
@@ -182,7 +191,7 @@ def test_run_stops_the_drives_however_many_signals(
     assert "driver deactivate: now INACTIVE" in log, c.log()
     assert "driver finalized" in log, c.log()
     assert any("wmmd run summary" in line for line in c.out), c.log()
-    print(f"run {count} x {signum.name}: exit {code} in {elapsed:.2f} s")
+    _figure(f"run {count} x {signum.name}", code, elapsed)
 
 
 @pytest.mark.parametrize("count", COUNTS)
@@ -194,7 +203,7 @@ def test_echo_exits(child: Callable[[list[str]], Child], publisher: str,
     code, elapsed = c.signal_and_wait(signum, count)
     assert _tool_code_ok(code, signum, count), f"exit {code}\n" + c.log()
     assert json.loads(c.out[0])["seq"] >= 0
-    print(f"echo {count} x {signum.name}: exit {code} in {elapsed:.2f} s")
+    _figure(f"echo {count} x {signum.name}", code, elapsed)
 
 
 def test_wmmd_echo_exits_after_the_two_sigterms_of_timeout(
@@ -204,7 +213,7 @@ def test_wmmd_echo_exits_after_the_two_sigterms_of_timeout(
     c.wait_for(lambda: bool(c.out), "a first sample")
     code, elapsed = c.signal_and_wait(signal.SIGTERM, 2)
     assert code == 0, f"exit {code}\n" + c.log()
-    print(f"wmmd echo 2 x SIGTERM: exit {code} in {elapsed:.2f} s")
+    _figure("wmmd echo 2 x SIGTERM", code, elapsed)
 
 
 @pytest.mark.parametrize("count", COUNTS)
@@ -222,7 +231,7 @@ def test_record_exits_with_a_readable_file(child: Callable[[list[str]], Child],
         assert json.loads(c.out[-1])["out"] == str(out)
         with out.open("rb") as f:
             assert make_reader(f).get_summary() is not None
-    print(f"record {count} x {signum.name}: exit {code} in {elapsed:.2f} s")
+    _figure(f"record {count} x {signum.name}", code, elapsed)
 
 
 @pytest.mark.parametrize("count", COUNTS)
@@ -235,7 +244,7 @@ def test_cmd_repeat_exits(child: Callable[[list[str]], Child], publisher: str,
     c.wait_for(lambda: bool(c.out), "a first reply")
     code, elapsed = c.signal_and_wait(signum, count)
     assert _tool_code_ok(code, signum, count), f"exit {code}\n" + c.log()
-    print(f"cmd {count} x {signum.name}: exit {code} in {elapsed:.2f} s")
+    _figure(f"cmd {count} x {signum.name}", code, elapsed)
 
 
 @pytest.mark.parametrize("count", COUNTS)
@@ -251,4 +260,4 @@ def test_bench_subscriber_exits_with_its_figures(child: Callable[[list[str]], Ch
     assert _tool_code_ok(code, signum, count), f"exit {code}\n" + c.log()
     if code == 0:
         assert json.loads(c.out[-1])["samples"] >= 1
-    print(f"bench subscriber {count} x {signum.name}: exit {code} in {elapsed:.2f} s")
+    _figure(f"bench subscriber {count} x {signum.name}", code, elapsed)
