@@ -12,6 +12,7 @@ import os
 import signal
 import time
 from collections.abc import Callable, Iterator
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -25,13 +26,14 @@ from drivers.base import (
     LifecycleState,
     Snapshot,
 )
-from drivers.canopen import SocketCanDriver, make_driver
+from drivers.canopen import SocketCanDriver, SocketCanOptions, make_driver
 from sim.emulator.emulator import default_joints
 from tests.vcan.procs import (
     NODES,
     PERIOD,
     PLANT,
     TPDO_DEADLINE,
+    UML,
     EmulatorProcess,
     bus_options,
     figure,
@@ -54,9 +56,26 @@ are recorded as figures (out/can/figures.txt), not asserted: the SYNC loop of th
 runs in the pytest process, on a loaded machine, and under User-Mode-Linux."""
 
 
+def driver_options(channel: str) -> SocketCanOptions:
+    """The bench's options; under User-Mode-Linux with supervision times >= 10x the guest's
+    stalls on a loaded host. There the host deschedules the whole guest for 100-300 ms at a
+    time, its kernel timers included: the heartbeats (kernel-timed) then really miss on the
+    wire (a false "heartbeat lost (none for 144 ms)" at the bench's 120 ms), and the
+    receiving threads fall seconds behind (measured up to 7 s), beyond the SDO client's
+    2 x 2 s (0x2050 "No SDO response received" with the answer in the record), and this
+    process's loop misses reads (a false "control loop stalled" at 5 cycles). These tests
+    check the protocol there; its times are figures."""
+    opts = bus_options(channel)
+    if not UML:
+        return opts
+    return replace(opts, heartbeat_producer_time=0.1, heartbeat_loss_periods=10.0,
+                   sync_timeout_factor=60, master_heartbeat_timeout=3.0, sdo_timeout=10.0,
+                   boot_timeout=30.0, state_timeout=30.0, stall_cycles=40)
+
+
 @pytest.fixture
 def driver(channel: str) -> Iterator[SocketCanDriver]:
-    d = make_driver(bus_options(channel), default_joints(), BaseGeometry(0.10, 0.50))
+    d = make_driver(driver_options(channel), default_joints(), BaseGeometry(0.10, 0.50))
     yield d
     d.shutdown()
 
@@ -267,8 +286,7 @@ def test_start_in_fault_is_reset_by_sdo_before_sync(
 def test_unsupported_mode_refuses_to_start(
         emulator_factory: Callable[..., EmulatorProcess], channel: str) -> None:
     emulator_factory(plant="ideal")
-    opts = bus_options(channel)
-    from dataclasses import replace
+    opts = driver_options(channel)
     joints = tuple(replace(j, profile="cia402_csv") if j.name == "arm_1" else j
                    for j in opts.joints)
     specs = [replace(s, mode=DriveMode.VELOCITY) if s.name == "arm_1" else s
