@@ -57,7 +57,7 @@ from drivers.canopen.network import (
 )
 from drivers.canopen.node import DriveNode, NodeError
 from drivers.canopen.options import SocketCanOptions
-from drivers.canopen.pdo import TpdoCollector
+from drivers.canopen.pdo import Received, TpdoCollector
 
 logger = logging.getLogger(__name__)
 
@@ -101,6 +101,7 @@ class SocketCanDriver(Driver):
             [n.tpdo1_id for n in self.nodes] + [n.tpdo2_id for n in self.nodes])
         self._sizes = {n.tpdo1_id: n.tpdo1.size for n in self.nodes}
         self._sizes.update({n.tpdo2_id: n.tpdo2.size for n in self.nodes})
+        self._decoded: dict[int, Received] = {}  # per COB-ID: the frame decoded last
         self._by_tpdo = {n.tpdo1_id: n for n in self.nodes} | {n.tpdo2_id: n for n in self.nodes}
         self._hb = HeartbeatConsumer([n.id for n in self.nodes],
                                      options.heartbeat_producer_time
@@ -422,22 +423,28 @@ class SocketCanDriver(Driver):
                                           f"COB-ID 0x{can_id:03X}: {exc})", 0, self._now()))
 
     def _collect(self, cycle: int) -> None:
+        """Decode every TPDO received since the last collection, a late one too (after an
+        earlier cycle's deadline: a loaded machine's receiving thread is behind), so that
+        the state machine walks see the newest statusword; a node is fresh when both of
+        its TPDOs answered this cycle's SYNC, no longer missing once both arrived."""
         fresh = np.zeros(len(self.nodes), dtype=bool)
         for i, node in enumerate(self.nodes):
-            ok = True
+            ok = seen = True
             for codec, cob in ((node.tpdo1, node.tpdo1_id), (node.tpdo2, node.tpdo2_id)):
                 rec = self._collector.get(cob)
-                if rec is None or rec.cycle != cycle:
-                    ok = False
+                if rec is None:
+                    ok = seen = False
                     continue
-                try:
-                    node.decode(codec, rec.data)
-                except ValueError:
-                    self.counters.malformed += 1
-                    ok = False
+                if rec is not self._decoded.get(cob):
+                    self._decoded[cob] = rec
+                    try:
+                        node.decode(codec, rec.data)
+                    except ValueError:
+                        self.counters.malformed += 1
+                        ok = False
+                ok = ok and rec.cycle == cycle
             fresh[i] = ok
-            if ok:
-                self._received_once[i] = True
+            self._received_once[i] |= seen
         self._fresh = fresh
 
     def _supervise_cycle(self) -> None:
