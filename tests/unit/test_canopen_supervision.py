@@ -158,11 +158,14 @@ def test_the_consumer_keeps_what_it_knows_of_each_node() -> None:
     lost = hb.lost(now=made + 1.0)  # never heard of, not yet armed: silent since made
     assert [n for n, _ in lost] == [5, 6] and lost[0][1] == pytest.approx(1.0, abs=0.1)
     hb.on_frame(0x705, bytearray(b"\x00"), 10.0)  # boot-up
+    hb.on_frame(0x705, bytearray(b"\x00"), 10.05)  # booted again
+    for t in (10.06, 10.08):
+        hb.on_frame(0x705, bytearray(b"\x7f"), t)  # pre-operational
     hb.on_frame(0x705, bytearray(b"\x85"), 10.1)  # operational, toggle bit set
     hb.on_frame(0x705, bytearray(b"\x05\x05"), 10.2)  # malformed: ignored, counted
     hb.on_frame(0x705, bytearray(), 10.2)
     hb.on_frame(0x707, bytearray(b"\x05"), 10.2)  # not supervised
-    assert hb.snapshot(5) == NodeHeartbeat(last=10.1, state=0x05, boots=1, count=2)
+    assert hb.snapshot(5) == NodeHeartbeat(last=10.1, state=0x05, boots=2, count=5)
     assert hb.snapshot(6) == NodeHeartbeat()
     assert hb.state(5) == 0x05 and hb.state(6) is None
     assert hb.malformed == 2
