@@ -150,6 +150,10 @@ def test_heartbeat_loss_names_the_silence_and_the_time(bench: Bench) -> None:  #
     refused = re.fullmatch(r"cannot reset: heartbeat still lost from node 6 \(arm_4, (\d+) ms\)",
                            _refusal(d))
     assert refused is not None and int(refused.group(1)) >= int(m.group(1))
+    bench.emulator.inject("heartbeat-stop", NODE + 1)  # a second node falls silent
+    assert _run_until(bench, lambda: "node 7" in _refusal(d))
+    assert re.fullmatch(r"cannot reset: heartbeat still lost from node 6 \(arm_4, \d+ ms\), "
+                        r"node 7 \(arm_5, \d+ ms\)", _refusal(d)), _refusal(d)
 
 
 def test_the_consumer_keeps_what_it_knows_of_each_node() -> None:
