@@ -7,6 +7,7 @@ import pytest
 
 from wmmd.fnn import Fnn, FnnConfig
 from wmmd.fnn.ekf import (
+    bound_variances,
     decoupled_premise_gain,
     downdate_blocks,
     global_premise_step,
@@ -168,3 +169,36 @@ def test_global_step_without_a_positive_definite_innovation_proposes_nan() -> No
                                      rng.normal(size=m), r=1e-3, q=1e-6, p_max=1.0)
     assert new.shape == delta.shape and np.isnan(new).all()
     assert P_new is P
+
+
+def _over_bound() -> np.ndarray:
+    """Two 2×2 covariance blocks: block 0's first variance (4) over the bound 0.5."""
+    return np.array([[[4.0, 1.0], [1.0, 0.25]], [[0.1, 0.05], [0.05, 0.2]]])
+
+
+def _bounded(P: np.ndarray) -> np.ndarray:
+    """What bounding to 0.5 must give: only block 0's first row and column scaled."""
+    out = P.copy()
+    d = np.sqrt(0.5 / 4.0)
+    out[0, 0, 0] = 0.5
+    out[0, 0, 1] = out[0, 1, 0] = 1.0 * d
+    return out
+
+
+def test_variance_bound_scales_only_what_exceeds_it() -> None:
+    P = _over_bound()
+    np.testing.assert_allclose(bound_variances(P, 0.5), _bounded(P), rtol=1e-15)
+    np.testing.assert_allclose(bound_variances(P[0], 0.5), _bounded(P)[0], rtol=1e-15)
+    within = P[1]
+    assert bound_variances(within, 0.5) is within  # within the bound: untouched
+    blocks = P.copy()
+    downdate_blocks(blocks, np.zeros((2, 2)), q=0.0, p_max=0.5)
+    np.testing.assert_allclose(blocks, _bounded(P), rtol=1e-15)
+
+
+def test_weight_step_holds_the_variance_bound() -> None:
+    P = np.diag([1e4, 1.0])
+    _, P_new = weight_step(np.zeros((1, 2)), P, np.array([0.0, 1.0]), np.ones(1), r=1.0,
+                           q=10.0, p_max=1e4)
+    assert P_new[0, 0] == pytest.approx(1e4)  # 1e4 + Q, scaled back to the bound
+    assert P_new[1, 1] == pytest.approx(0.5 + 10.0)  # downdated, + Q, within the bound
