@@ -174,6 +174,7 @@ class SocketCanDriver(Driver):
             for e in failed[1:]:
                 logger.error("start-up: %s", e)
             raise failed[0]
+        uncommutated = [n for n, f in zip(self.nodes, futures, strict=True) if f.result()]
         # 3. master heartbeat, NMT start, SYNC
         net.start_master_heartbeat(o.master_node_id, o.master_heartbeat_time)
         for node in self.nodes:
@@ -186,12 +187,15 @@ class SocketCanDriver(Driver):
                    and bool(self._received_once.all()), o.state_timeout,
                    lambda: "; ".join(self._describe_not_operational()))
         # 4. LWA4 commutation where it is not done
-        self._commutate()
+        self._commutate(uncommutated)
         # 5. every drive shut down (ready to switch on): INACTIVE
         self._walk(State.READY_TO_SWITCH_ON, o.state_timeout)
         self._supervise = True
 
-    def _startup_node(self, node: DriveNode) -> None:
+    def _startup_node(self, node: DriveNode) -> bool:
+        """One node's start-up by SDO (before SYNC); True when it is an LWA4 module whose
+        commutation search is not done (0x2050 bit 0 read here, before SYNC: SDO answers
+        get lost or late among the cycle's frames on a loaded machine)."""
         o = self.options
         node.wait_present(o.boot_timeout)
         node.read_identity()
@@ -204,6 +208,7 @@ class SocketCanDriver(Driver):
         node.state = cia402.decode(sw)
         if node.state in (State.FAULT, State.FAULT_REACTION_ACTIVE):
             self._fault_reset_sdo(node, sw)
+        return node.profile.lwa4 and not node.commutation_done()
 
     def _fault_reset_sdo(self, node: DriveNode, statusword: int) -> None:
         """Fault reset by SDO before SYNC: 0x6040 = 0, then bit 7 rising, then poll 0x6041."""
@@ -223,10 +228,9 @@ class SocketCanDriver(Driver):
                                  f"0x{sw:04X})")
             time.sleep(0.02)
 
-    def _commutate(self) -> None:
-        """LWA4: check 0x2050 bit 0; enable uncommutated modules (mode 7, setpoint held,
-        SYNC running) until the search sets it."""
-        todo = [n for n in self.nodes if n.profile.lwa4 and not n.commutation_done()]
+    def _commutate(self, todo: list[DriveNode]) -> None:
+        """LWA4: enable the uncommutated modules ``todo`` (mode 7, setpoint held, SYNC
+        running) until the search sets 0x2050 bit 0 (polled by SDO)."""
         if not todo:
             return
         logger.info("commutation search on nodes %s", [n.id for n in todo])
