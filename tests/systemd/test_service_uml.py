@@ -131,10 +131,10 @@ def test_runs_the_drives_of_the_emulator_on_vcan0(guest: dict[str, Any]) -> None
     assert "emulating nodes [1, 2, 3, 4, 5, 6, 7, 8] on vcan0" in guest["emulator_journal"]
     assert guest["vcan_unit_stop"]["rc"] == 0
     stopped = guest["vcan_stopped"]
-    assert stopped["ActiveState"] in ("inactive", "failed"), stopped
+    # SIGTERM right after READY: deactivation, disable, NMT stop, exit 0 (the stall
+    # supervision once took the deactivation's cycles for a stalled loop: exit 1)
+    assert (stopped["ActiveState"], stopped["Result"], stopped["ExecMainStatus"]) == \
+        ("inactive", "success", "0"), f"{stopped}\n{journal[-3000:]}"
+    assert "driver deactivate: now INACTIVE" in journal, journal[-3000:]
     assert "driver finalized" in journal, journal[-3000:]  # the drives were shut down
-    # One fresh-clone CI run of three ended this stop with Result=exit-code (the journal was
-    # not kept): reported, not failed, until the cause is found (docs/service.md).
-    if stopped["Result"] != "success" or stopped["ExecMainStatus"] != "0":
-        print(f"!!! wmmd.service on vcan0 stopped with {stopped}; journal tail:\n"
-              f"{journal[-3000:]}")
+    assert "wmmd run summary" in journal, journal[-3000:]

@@ -15,7 +15,7 @@ import shutil
 import signal
 import subprocess
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Collection, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,6 +30,8 @@ CANDUMP = "candump"
 """can-utils' recorder (Debian package ``can-utils``)."""
 
 
+RCVBUF = 8 << 20
+"""bytes: candump's socket receive buffer (seconds of the bench's ~1600 frames/s)."""
 READY_TIMEOUT = 5.0
 """s for candump to bind its socket."""
 RCVLIST = Path("/proc/net/can/rcvlist_all")
@@ -52,8 +54,10 @@ class BusRecorder:
         path.parent.mkdir(parents=True, exist_ok=True)
         self._out = path.open("wb")
         before = _receivers(channel)
-        # -L: log format on stdout; -d: report frames the socket dropped (on stderr)
-        self._proc = subprocess.Popen([CANDUMP, "-L", "-d", channel], stdout=self._out,
+        # -L: log format on stdout; -d: report frames the socket dropped (on stderr); -r: a
+        # receive buffer for seconds of traffic (a loaded host stalls the guest that long)
+        self._proc = subprocess.Popen([CANDUMP, "-L", "-d", "-r", str(RCVBUF), channel],
+                                      stdout=self._out,
                                       stderr=subprocess.PIPE)
         self._stopped = False
         self._errors = ""
@@ -184,16 +188,44 @@ def quick_stop_window(frames: Sequence[can.Message], node_ids: Sequence[int],
     return frames[start].timestamp, t_sync, nodes
 
 
-def assert_shutdown(frames: Sequence[can.Message], node_ids: Sequence[int]) -> None:
-    """Every node disabled (last RPDO controlword 0, last statusword 'switch on disabled')
-    before the last NMT stop of the record."""
+def controlword_path(frames: Sequence[can.Message], node: int) -> list[int]:
+    """The controlwords of ``node``'s RPDOs in order, each run of equal ones once."""
+    path: list[int] = []
+    for m in frames_of(frames, 0x200 + node):
+        cw = rpdo_controlword(m)
+        if not path or path[-1] != cw:
+            path.append(cw)
+    return path
+
+
+def assert_shutdown(frames: Sequence[can.Message], node_ids: Sequence[int], *,
+                    path: Sequence[int] = (), faulted: Collection[int] = ()) -> float:
+    """Every node disabled before the last NMT stop of the record: its last RPDO
+    controlword 0 (disable voltage), reached through ``path`` (the controlwords before it,
+    runs collapsed, e.g. disable operation 0x0007 then shut down 0x0006), its last
+    statusword 'switch on disabled' (or, for a node in ``faulted``, 'fault': its power
+    stage is off, its fault kept for the next start-up); after the NMT stop no SYNC and no
+    RPDO. Returns the NMT stop's receive time (s, the record's clock)."""
     nmt_stop = [i for i, m in enumerate(frames) if m.arbitration_id == NMT_ID and
                 bytes(m.data[:1]) == b"\x02"]
     assert nmt_stop, "no NMT stop in the record"
-    before = frames[:nmt_stop[-1]]
+    before, after = frames[:nmt_stop[-1]], frames[nmt_stop[-1] + 1:]
     for node in node_ids:
-        rpdos = frames_of(before, 0x200 + node)
-        assert rpdo_controlword(rpdos[-1]) == 0x0000, f"node {node} not disabled"
+        cws = controlword_path(before, node)
+        assert cws and cws[-1] == 0x0000, f"node {node} not disabled: controlwords {_hex(cws)}"
+        want = [*path, 0x0000]
+        assert cws[-len(want):] == want, \
+            f"node {node}: controlwords end {_hex(cws[-len(want) - 2:])}, not {_hex(want)}"
         tpdos = frames_of(before, 0x180 + node)
-        assert int.from_bytes(tpdos[-1].data[:2], "little") & 0x4F == 0x40, \
-            f"node {node} does not report switch on disabled"
+        state = int.from_bytes(tpdos[-1].data[:2], "little") & 0x4F
+        ok = (0x40, 0x08) if node in faulted else (0x40,)
+        assert state in ok, f"node {node} reports statusword state bits 0x{state:02X}, not " \
+                            f"switch on disabled{' or fault' if node in faulted else ''}"
+    cyclic = [m for m in after if m.arbitration_id == SYNC_ID or
+              m.arbitration_id - 0x200 in node_ids]
+    assert not cyclic, f"{len(cyclic)} SYNC/RPDO frames after the NMT stop"
+    return float(frames[nmt_stop[-1]].timestamp)
+
+
+def _hex(words: Iterable[int]) -> str:
+    return "[" + ", ".join(f"0x{w:04X}" for w in words) + "]"

@@ -11,14 +11,16 @@ and the figures are measured, recorded in ``out/can/figures.txt`` and held to lo
 from __future__ import annotations
 
 import json
+import signal
 import subprocess
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
 
+from tests.vcan.conftest import CHANNEL
 from tests.vcan.procs import (
     BENCH,
     NODES,
@@ -43,6 +45,10 @@ pytestmark = pytest.mark.vcan
 
 START_TIMEOUT = 180.0
 """s: a cold start of the daemon under User-Mode-Linux (imports, planning, bus start-up)."""
+EXIT_TIMEOUT = 120.0
+"""s: from the end of a run to the process's exit (normally 1-3 s; a walk that fails takes
+state_timeout, 10 s, each)."""
+WMMD = Path(sys.executable).with_name("wmmd")
 
 
 
@@ -103,7 +109,7 @@ def test_daemon_tracks_the_open_door_task_over_the_bus(
         missed = sum(1 for c in counts if c == 0)
         assert missed <= (0 if TARGETS else len(counts) // 100), \
             f"node {node} missed its RPDO in {missed} of {len(counts)} cycles"
-    assert_shutdown(frames, NODES)
+    assert_shutdown(frames, NODES, path=DISABLE_FROM_ENABLED)
 
 
 FAULTS = (  # (injected on node 5 = arm_3, what the daemon's FAULT names)
@@ -114,14 +120,21 @@ FAULTS = (  # (injected on node 5 = arm_3, what the daemon's FAULT names)
 )
 
 
+@pytest.fixture(scope="module")
+def shared_emulator() -> Iterator[EmulatorProcess]:
+    """One emulator for the daemon runs below (each start-up finds the drives as the run
+    before left them: disabled, NMT stopped, faults cleared)."""
+    emu = EmulatorProcess(CHANNEL, RECORD_DIR / "daemon-shared.emulator.log", plant=PLANT)
+    yield emu
+    emu.stop()
+
+
 def test_daemon_faults_quick_stop_every_drive_and_reset_recovers(
-        emulator_factory: Callable[..., EmulatorProcess], recorder: BusRecorder,
-        tmp_path: Path) -> None:
-    emu = emulator_factory(plant=PLANT)
+        shared_emulator: EmulatorProcess, recorder: BusRecorder, tmp_path: Path) -> None:
+    emu = shared_emulator
     cfg = config(tmp_path, "faults", "telemetry:\n  enabled: true\n  listen: "
                  "[tcp/127.0.0.1:7561]\n  commands: {enabled: true}\n")
     daemon = DaemonProcess(cfg, RECORD_DIR / "daemon-faults.log")
-    wmmd = Path(sys.executable).with_name("wmmd")
     injected: list[tuple[str, float, float]] = []
     try:
         daemon.expect("state IDLE -> HOLD", START_TIMEOUT)
@@ -133,7 +146,7 @@ def test_daemon_faults_quick_stop_every_drive_and_reset_recovers(
             emu.inject("clear 5")
             deadline = time.monotonic() + 20
             while True:  # the heartbeat comes back within a producer period or two
-                reply = subprocess.run([str(wmmd), "cmd", "reset", "--config", str(cfg)],
+                reply = subprocess.run([str(WMMD), "cmd", "reset", "--config", str(cfg)],
                                        check=False, capture_output=True, text=True,
                                        timeout=60)
                 if reply.returncode == 0:
@@ -141,10 +154,17 @@ def test_daemon_faults_quick_stop_every_drive_and_reset_recovers(
                 assert time.monotonic() < deadline, reply.stdout + reply.stderr
             daemon.expect("state IDLE -> HOLD", 30)
             injected.append((kind, t_inject, time.time()))
+        # the end: an e-stop command (every drive quick-stopped, ESTOP), then SIGTERM
+        reply = subprocess.run([str(WMMD), "cmd", "estop", "--config", str(cfg)],
+                               check=False, capture_output=True, text=True, timeout=120)
+        assert reply.returncode == 0, reply.stdout + reply.stderr
+        daemon.expect("-> ESTOP", 30)
     finally:
-        rc = daemon.stop(timeout=60)
+        rc = daemon.stop(timeout=EXIT_TIMEOUT)
     assert rc == 0, f"wmmd run exited {rc} on SIGTERM; log {daemon.log}"
+    assert "wmmd run summary" in daemon.log.read_text()
     frames = recorder.stop()
+    assert len(injected) == len(FAULTS)
     for kind, t0, t1 in injected:
         window = [m for m in frames if t0 - 0.001 <= m.timestamp <= t1]
         t_qs, _, nodes = quick_stop_window(window, NODES)
@@ -164,4 +184,75 @@ def test_daemon_faults_quick_stop_every_drive_and_reset_recovers(
                    f"{latency * 1e3:.1f} ms after the EMCY")
             assert latency <= (PERIOD if TARGETS else 2 * PERIOD), \
                 f"{kind}: quick stop {latency * 1e3:.0f} ms after the EMCY"
-    assert_shutdown(frames, NODES)
+    assert_shutdown(frames, NODES, path=DISABLE_FROM_QUICK_STOP)
+
+
+DISABLE_FROM_ENABLED = (0x0007, 0x0006)
+"""The controlwords from Operation Enabled before disable voltage: disable operation, shut
+down (the drives hold the joint while the brakes engage)."""
+DISABLE_FROM_QUICK_STOP = (0x0002,)
+"""A latched quick stop ends in disable voltage (once every joint rests)."""
+
+
+def end_by_duration(daemon: DaemonProcess, emu: EmulatorProcess, cfg: Path) -> None:
+    """Nothing to do: ``--duration`` ends the run (in HOLD: autostart is off)."""
+
+
+def end_by_sigint(daemon: DaemonProcess, emu: EmulatorProcess, cfg: Path) -> None:
+    """SIGINT while a task runs: the daemon ramps to rest (STOPPING), then HOLD."""
+    daemon.expect("state HOLD -> RUNNING", 30)
+    daemon.proc.send_signal(signal.SIGINT)
+    daemon.expect("state RUNNING -> STOPPING", 30)
+    daemon.expect("state STOPPING -> HOLD", 60)
+
+
+def end_by_sigterm(daemon: DaemonProcess, emu: EmulatorProcess, cfg: Path) -> None:
+    """SIGTERM in HOLD."""
+    daemon.proc.send_signal(signal.SIGTERM)
+
+
+def end_after_a_drive_fault(daemon: DaemonProcess, emu: EmulatorProcess, cfg: Path) -> None:
+    """A drive falls into FAULT (its cause kept until cleared): every drive quick-stopped,
+    the daemon in FAULT; then SIGTERM."""
+    emu.inject("fault 5")
+    line = daemon.expect("-> FAULT", 10)
+    assert "node 5" in line, line
+    daemon.proc.send_signal(signal.SIGTERM)
+
+
+ENDINGS = {  # way: (configuration, extra arguments, ending, controlwords before 0, faulted)
+    "duration": ("", ("--duration", "3"), end_by_duration, DISABLE_FROM_ENABLED, ()),
+    "sigint": ("autostart: true\nlaps: 1\n", (), end_by_sigint, DISABLE_FROM_ENABLED, ()),
+    "sigterm": ("", (), end_by_sigterm, DISABLE_FROM_ENABLED, ()),
+    "fault": ("", (), end_after_a_drive_fault, DISABLE_FROM_QUICK_STOP, (5,)),
+}
+
+
+@pytest.mark.parametrize("way", list(ENDINGS))
+def test_every_way_a_run_ends_leaves_the_drives_disabled(
+        way: str, shared_emulator: EmulatorProcess, recorder: BusRecorder,
+        tmp_path: Path) -> None:
+    text, extra, end, path, faulted = ENDINGS[way]
+    cfg = config(tmp_path, way, text)
+    daemon = DaemonProcess(cfg, RECORD_DIR / f"daemon-end-{way}.log", *extra)
+    try:
+        daemon.expect("state IDLE -> HOLD", START_TIMEOUT)
+        t_end = time.time()
+        end(daemon, shared_emulator, cfg)
+        if way == "duration":
+            t_end += 3.0  # --duration counts from the first cycle: about then
+        rc = daemon.wait(EXIT_TIMEOUT)
+        t_exit = time.time()
+    finally:
+        daemon.stop(timeout=60)
+        if faulted:
+            shared_emulator.inject("clear 5")
+    log = daemon.log.read_text()
+    assert rc == 0, f"wmmd run exited {rc} after its {way}; log {daemon.log}"
+    assert "wmmd run summary" in log, log[-3000:]
+    assert "Traceback" not in log and "ERROR drivers.canopen.backend: shutdown" not in log, \
+        log[-3000:]
+    frames = recorder.stop()
+    t_stop = assert_shutdown(frames, NODES, path=path, faulted=faulted)
+    figure(f"run ended by {way}: NMT stop {(t_stop - t_end) * 1e3:.0f} ms after the "
+           f"request, process exit {(t_exit - t_end) * 1e3:.0f} ms")

@@ -14,7 +14,7 @@ controller:
 
 socketcan:
   tpdo_deadline: 0.03      # the emulator's 16 TPDOs take 4-10 ms to arrive here
-  sdo_timeout: 2.0
+  sdo_timeout: 5.0         # a shared host stalls this guest for seconds at times (4 s seen)
   boot_timeout: 10.0
   state_timeout: 10.0
   master_heartbeat_timeout: 1.0
