@@ -174,3 +174,16 @@ def test_the_consumer_keeps_what_it_knows_of_each_node() -> None:
     assert hb.state(5) == 0x05 and hb.state(6) is None
     assert hb.malformed == 2
 
+
+
+def test_an_emcy_fault_is_dated_on_the_driver_clock(bench: Bench) -> None:  # noqa: F811
+    d = bench.driver
+    d.configure()
+    d.activate()
+    bench.cycles(5)
+    t0 = d.read().t
+    bench.emulator.inject("emcy", 3, code=0xFF00, schunk_code=0xDF)
+    assert _run_until(bench, lambda: d.state is LifecycleState.FAULT)
+    fault = d.last_fault
+    assert fault is not None and (fault.joint, fault.code) == ("arm_1", 0xFF00)
+    assert t0 < fault.t <= d.read().t
