@@ -52,6 +52,7 @@ def bus_options(channel: str, uml: bool = UML) -> SocketCanOptions:
         return SocketCanOptions(channel=channel)
     return SocketCanOptions(channel=channel, sync_period=0.05, tpdo_deadline=0.03,
                             sync_timeout_factor=20, master_heartbeat_timeout=1.0,
+                            heartbeat_producer_time=0.1, heartbeat_loss_periods=10.0,
                             state_timeout=10.0, sdo_timeout=5.0, boot_timeout=10.0)
 
 

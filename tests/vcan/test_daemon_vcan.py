@@ -30,6 +30,7 @@ from tests.vcan.procs import (
     TARGETS,
     DaemonProcess,
     EmulatorProcess,
+    bus_options,
     figure,
 )
 from tests.vcan.record import (
@@ -49,6 +50,9 @@ EXIT_TIMEOUT = 120.0
 """s: from the end of a run to the process's exit (normally 1-3 s; a walk that fails takes
 state_timeout, 10 s, each)."""
 WMMD = Path(sys.executable).with_name("wmmd")
+HB = bus_options(CHANNEL)
+HEARTBEAT_LOSS = HB.heartbeat_producer_time * HB.heartbeat_loss_periods
+"""s: the bench's heartbeat silence before a node counts as lost."""
 
 
 
@@ -169,13 +173,15 @@ def test_daemon_faults_quick_stop_every_drive_and_reset_recovers(
         window = [m for m in frames if t0 - 0.001 <= m.timestamp <= t1]
         t_qs, _, nodes = quick_stop_window(window, NODES)
         assert nodes == set(NODES), f"{kind}: no quick stop for nodes {set(NODES) - nodes}"
-        if kind in ("heartbeat-stop", "silence"):  # evidence: the last heartbeat + 120 ms
+        if kind in ("heartbeat-stop", "silence"):  # evidence: the last heartbeat + timeout
             beats = [m.timestamp for m in frames_of(window, 0x705) if m.timestamp < t_qs]
             latency = t_qs - (beats[-1] if beats else t0)
             figure(f"{kind}: quick stop on all 8 nodes (before the next SYNC) "
-                   f"{latency * 1e3:.0f} ms after the last heartbeat (40 ms producer time, "
-                   f"lost after 3 periods)")
-            assert latency <= (0.150 if TARGETS else 0.400), f"{kind}: {latency * 1e3:.0f} ms"
+                   f"{latency * 1e3:.0f} ms after the last heartbeat "
+                   f"({HB.heartbeat_producer_time * 1e3:.0f} ms producer time, lost after "
+                   f"{HB.heartbeat_loss_periods:g} periods)")
+            assert latency <= (0.150 if TARGETS else 10 * HEARTBEAT_LOSS), \
+                f"{kind}: {latency * 1e3:.0f} ms"
         else:  # evidence: the node's EMCY
             emcys = [m.timestamp for m in frames_of(window, 0x85)]
             assert emcys, f"{kind}: no EMCY from node 5 in the record"

@@ -18,6 +18,9 @@ socketcan:
   boot_timeout: 10.0
   state_timeout: 10.0
   master_heartbeat_timeout: 1.0
+  heartbeat_producer_time: 0.1   # lost after 1 s, like the SYNC and master timeouts: this
+  heartbeat_loss_periods: 10.0   # guest stalls on a loaded host (1.2 s seen, a 358 ms
+                                 # heartbeat gap on the bus faulted a run)
   sync_timeout_factor: 20  # 1 s without SYNC quick-stops an LWA4 module
 
 telemetry:
