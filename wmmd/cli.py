@@ -88,7 +88,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     daemon = _built_or_exit(cfg, lockstep=args.lockstep)
     memory = MemoryProbe(daemon)
 
-    stop = stop_signals()  # every signal only counted: the controlled stop always runs
+    # Every signal only counted, to the process's end (the controlled stop always runs,
+    # a late signal cannot change the exit status): wmmd/signals.py.
+    stop = stop_signals()
 
     def stop_on_signal() -> None:  # cycle hook: the loop notices the handler's flag
         if stop.is_set():
@@ -137,7 +139,6 @@ def cmd_run(args: argparse.Namespace) -> int:
             telemetry.close()
         if viewer is not None:
             viewer.close()
-        stop.restore()
     summary = summarize(daemon, memory)
     if args.summary_json:
         Path(args.summary_json).write_text(json.dumps(summary, indent=2) + "\n")

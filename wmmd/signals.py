@@ -24,6 +24,7 @@ a tool, never used by ``wmmd run``).
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import logging
 import os
@@ -119,10 +120,11 @@ class SignalFlags:
     Installs on construction (main thread only: ``signal.signal`` raises ValueError
     elsewhere); :meth:`restore` puts the previous handlers back. ``wakeup`` may be shared
     with other wake-up sources (then :meth:`restore` leaves it open); by default the
-    flags own one. ``force_exit_after``: see the module docstring."""
+    flags own one. ``force_exit_after``: see the module docstring. ``ignore_at_exit``: from
+    interpreter exit on (``atexit``), these signals are ignored unless restored before."""
 
     def __init__(self, signums: Iterable[int], *, wakeup: Wakeup | None = None,
-                 force_exit_after: int | None = None) -> None:
+                 force_exit_after: int | None = None, ignore_at_exit: bool = False) -> None:
         self.counts: dict[int, int] = {int(s): 0 for s in signums}
         """Signals received per number since installation (only the handler writes)."""
         self.last: int | None = None
@@ -136,6 +138,15 @@ class SignalFlags:
         self._previous: dict[int, Handler] = {}
         for s in self.counts:
             self._previous[s] = signal.signal(s, self._handle)
+        if ignore_at_exit:
+            atexit.register(self._ignore)
+
+    def _ignore(self) -> None:
+        """At interpreter exit: ignore the signals still handled here. The interpreter
+        would reset them to SIG_DFL, so that a late one (the second SIGTERM of ``timeout``)
+        killed a process whose work is done and changed its exit status."""
+        for s in self._previous:
+            signal.signal(s, signal.SIG_IGN)
 
     def _handle(self, signum: int, _frame: FrameType | None) -> None:
         # No lock, no logging, no I/O but the wake-up byte (see the module docstring).
@@ -192,5 +203,7 @@ class SignalFlags:
 
 
 def stop_signals(*, force_exit_after: int | None = None) -> SignalFlags:
-    """:class:`SignalFlags` for SIGINT and SIGTERM, the two that ask a process to stop."""
-    return SignalFlags((signal.SIGINT, signal.SIGTERM), force_exit_after=force_exit_after)
+    """:class:`SignalFlags` for SIGINT and SIGTERM, the two that ask a process to stop; for
+    a command's whole life (ignored from interpreter exit on)."""
+    return SignalFlags((signal.SIGINT, signal.SIGTERM), force_exit_after=force_exit_after,
+                       ignore_at_exit=True)

@@ -124,7 +124,7 @@ def run(args: argparse.Namespace) -> int:
     # thread injects what SIGUSR1/SIGUSR2 asked for and stops on the others or "quit".
     wakeup = Wakeup()
     stop = SignalFlags((signal.SIGINT, signal.SIGTERM), wakeup=wakeup,
-                       force_exit_after=TOOL_FORCE_EXIT_AFTER)
+                       force_exit_after=TOOL_FORCE_EXIT_AFTER, ignore_at_exit=True)
     faults = SignalFlags((signal.SIGUSR1, signal.SIGUSR2), wakeup=wakeup)
     done = threading.Event()
     threading.Thread(target=_commands, args=(emulator, done, wakeup), name="emulator-stdin",

@@ -159,3 +159,35 @@ def test_a_flood_of_signals_never_deadlocks_a_handler() -> None:
     finally:
         proc.kill()
     assert proc.returncode == 0 and out.endswith("clean exit\n")
+
+
+
+LATE = textwrap.dedent("""
+    import atexit, signal, sys
+    from wmmd.signals import SignalFlags
+
+    def late() -> None:  # registered first: runs after the flags' own exit hook
+        ignored = signal.getsignal(signal.SIGTERM) == signal.SIG_IGN
+        print("ignored" if ignored else "handled", flush=True)
+        sys.stdin.readline()  # the parent signals now, then closes stdin
+
+    atexit.register(late)
+    SignalFlags((signal.SIGTERM,), ignore_at_exit=sys.argv[1] == "ignore")
+""")
+
+
+@pytest.mark.parametrize("mode", ["ignore", "keep"])
+def test_stop_signals_are_ignored_from_interpreter_exit_on(mode: str) -> None:
+    """Later in the exit the interpreter resets handled signals to SIG_DFL: a late SIGTERM
+    would kill a process whose work is done (exit -15 instead of its status)."""
+    proc = subprocess.Popen([sys.executable, "-c", LATE, mode], cwd=ROOT, text=True,
+                            stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+    try:
+        assert proc.stdout is not None
+        assert proc.stdout.readline() == ("ignored\n" if mode == "ignore" else "handled\n")
+        proc.send_signal(signal.SIGTERM)
+        proc.communicate(timeout=DEADLINE_S)  # closes stdin: the exit goes on
+    finally:
+        proc.kill()
+        proc.communicate()
+    assert proc.returncode == 0
