@@ -19,7 +19,9 @@ What repeated signals do is the owner's choice: by default they are only counted
 controlled stop in progress (the daemon disabling its drives) runs to its end;
 ``force_exit_after=N`` makes the N-th signal end the process at once with
 ``os._exit(128 + signum)`` (no clean-up: what a user pressing Ctrl-C three times wants of
-a tool, never used by ``wmmd run``).
+a tool, never used by ``wmmd run``). :func:`stop_signals` keeps SIGINT/SIGTERM handled to
+the process's end and ignored during the interpreter's exit, which would otherwise reset
+them to SIG_DFL: a late signal cannot kill a process whose work is done.
 """
 
 from __future__ import annotations
