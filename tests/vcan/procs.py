@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 import threading
+import time
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -82,10 +83,12 @@ class LineProcess:
             self.lines.put(line.rstrip("\n"))
 
     def expect(self, prefix: str, timeout: float) -> str:
-        """Wait for a stdout line starting with ``prefix``; AssertionError on timeout."""
+        """Wait up to ``timeout`` s in all for a stdout line starting with ``prefix``;
+        AssertionError on timeout (other lines arriving meanwhile do not extend it)."""
+        deadline = time.monotonic() + timeout
         try:
             while True:
-                line = self.lines.get(timeout=timeout)
+                line = self.lines.get(timeout=max(0.0, deadline - time.monotonic()))
                 if line.startswith(prefix) or (self._tee and prefix in line):
                     return line
                 if line.startswith("error"):
