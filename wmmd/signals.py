@@ -78,15 +78,16 @@ class Wakeup:
     flags and its :meth:`wait` is not lost."""
 
     def __init__(self) -> None:
-        self._r, self._w = os.pipe()
+        self._r, self.write_fd = os.pipe()
+        """The pipe's write end (-1 once closed): what a signal handler writes to."""
         os.set_blocking(self._r, False)
-        os.set_blocking(self._w, False)
+        os.set_blocking(self.write_fd, False)
         self._poll = select.poll()
         self._poll.register(self._r, select.POLLIN)
 
     def set(self) -> None:
         """Wake the waiter (or the next :meth:`wait`); never blocks, never raises."""
-        w = self._w
+        w = self.write_fd
         if w < 0:
             return
         with contextlib.suppress(OSError):  # full (a wake-up is pending) or just closed
@@ -109,8 +110,8 @@ class Wakeup:
 
     def close(self) -> None:
         """Close the pipe; idempotent. Later :meth:`set` calls do nothing."""
-        r, w = self._r, self._w
-        self._w = self._r = -1  # first, so that a handler running now writes nowhere
+        r, w = self._r, self.write_fd
+        self.write_fd = self._r = -1  # first, so that a handler running now writes nowhere
         for fd in (w, r):
             if fd >= 0:
                 os.close(fd)
@@ -151,13 +152,20 @@ class SignalFlags:
             signal.signal(s, signal.SIG_IGN)
 
     def _handle(self, signum: int, _frame: FrameType | None) -> None:
-        # No lock, no logging, no I/O but the wake-up byte (see the module docstring).
+        # No lock, no logging, no I/O but the wake-up byte (see the module docstring), and
+        # no Python-level call: each is a point where the next signal nests a handler run
+        # (a flood of them would exhaust the recursion limit).
         self.counts[signum] += 1
         self.total += 1
         self.last = signum
         if self._force_after is not None and self.total >= self._force_after:
             os._exit(128 + signum)
-        self.wakeup.set()
+        w = self.wakeup.write_fd
+        if w >= 0:
+            try:  # noqa: SIM105 (contextlib.suppress: three Python-level calls)
+                os.write(w, b"\0")
+            except OSError:  # full (a wake-up is pending) or just closed
+                pass
 
     def is_set(self) -> bool:
         """True once any of the signals arrived."""
