@@ -306,6 +306,7 @@ class SocketCanDriver(Driver):
             if self._stop_latch.is_set():
                 self._finish_quick_stop()
             self._walk(State.SWITCH_ON_DISABLED, o.state_timeout, disable=True)
+            self._wait_cycles(1)  # disable voltage on the bus before NMT stop, drives there or not
         except DriverError as exc:
             logger.error("shutdown: %s", exc)
 
