@@ -33,8 +33,11 @@ def show(unit: str, *props: str) -> dict[str, str]:
 
 
 def journal(unit: str) -> str:
-    """The unit's journal (messages only)."""
-    return str(sh("journalctl", "--no-pager", "-o", "cat", "-u", unit)["out"])
+    """The unit's whole journal (messages only; :func:`sh` keeps only an output's end, which
+    cut the start-up lines the tests look for once the driver logged more)."""
+    out = subprocess.run(["journalctl", "--no-pager", "-o", "cat", "-u", unit],
+                         capture_output=True, text=True, timeout=120.0, check=False)
+    return out.stdout
 
 
 def wait_for(unit: str, pred: Any, timeout: float, *props: str) -> tuple[bool, dict[str, str],
