@@ -15,6 +15,7 @@ if not os.environ.get("DISPLAY"):
     os.environ.setdefault("MUJOCO_GL", "egl")  # headless: render offscreen (MuJoCo reads it once)
 
 import argparse  # noqa: E402
+import contextlib  # noqa: E402
 import json  # noqa: E402
 import logging  # noqa: E402
 import logging.handlers  # noqa: E402
@@ -132,13 +133,14 @@ def cmd_run(args: argparse.Namespace) -> int:
                     "lockstep" if args.lockstep else "real-time", os.getpid())
         daemon.run(duration=args.duration)
     finally:
-        service.notifier.stopping()
-        daemon.close()
-        service.close()
-        if telemetry is not None:
-            telemetry.close()
-        if viewer is not None:
-            viewer.close()
+        with contextlib.ExitStack() as closing:  # each step runs even when one before raises
+            if viewer is not None:
+                closing.callback(viewer.close)
+            if telemetry is not None:
+                closing.callback(telemetry.close)
+            closing.callback(service.close)
+            closing.callback(daemon.close)  # second: the drives disabled, the driver shut down
+            closing.callback(service.notifier.stopping)  # first (the stack unwinds backwards)
     summary = summarize(daemon, memory)
     if args.summary_json:
         Path(args.summary_json).write_text(json.dumps(summary, indent=2) + "\n")
