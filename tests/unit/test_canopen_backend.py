@@ -327,3 +327,37 @@ def test_profile_must_match_the_joint_mode() -> None:
         make_driver(SocketCanOptions(channel="x", interface="virtual"),
                     [replace(s, mode=DriveMode.VELOCITY) if s.name == "arm_1" else s
                      for s in default_joints()], GEOMETRY)
+
+
+def test_a_deactivation_is_no_stalled_loop() -> None:
+    # stall_cycles 1: the deactivation's walk (>= 4 background cycles: the TPDO of a SYNC
+    # reports the state before that SYNC's RPDO) would fault if its cycles were a stall
+    b = Bench(commutated=True)
+    try:
+        b.driver = d = make_driver(replace(b.options, stall_cycles=1), default_joints(),
+                                   GEOMETRY)
+        d.configure()
+        d.activate()
+        b.cycles(3)
+        d.deactivate()
+        assert d.state is LifecycleState.INACTIVE, d.last_fault
+        assert all(dr.state is State.READY_TO_SWITCH_ON for dr in b.emulator.drives)
+    finally:
+        b.close()
+
+
+def test_shutdown_after_a_drive_fault_disables_every_drive_and_keeps_the_fault() -> None:
+    b = Bench(commutated=True)
+    try:
+        d = b.driver
+        d.configure()
+        d.activate()
+        b.emulator.inject("fault", 8, code=0x2310, schunk_code=0)
+        assert b.cycles_until(lambda _: d.state is LifecycleState.FAULT)
+        d.shutdown()
+        states = {dr.id: dr.state for dr in b.emulator.drives}
+        assert states.pop(8) is State.FAULT
+        assert set(states.values()) == {State.SWITCH_ON_DISABLED}
+        assert all(dr.controlword == 0 for dr in b.emulator.drives)
+    finally:
+        b.close()
