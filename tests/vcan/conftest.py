@@ -55,6 +55,7 @@ def vcan_unavailable() -> str | None:
     return None
 
 
+@pytest.hookimpl(trylast=True)  # after `-m` deselection: the unit job names no skipped vcan test
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     """Skip the vcan tests where no vcan is usable."""
     vcan_items = [i for i in items if i.get_closest_marker("vcan") is not None]
