@@ -17,7 +17,7 @@ from typing import ClassVar, Protocol
 
 import pytest
 
-from drivers.base import BaseGeometry, DriveMode, Driver, JointSpec, LifecycleState
+from drivers.base import BaseGeometry, DriveMode, Driver, JointSpec, JointStatus, LifecycleState
 from drivers.mujoco import MujocoDriver, MujocoOptions
 from tests.vcan.procs import RECORD_DIR, EmulatorProcess, bus_options
 
@@ -81,8 +81,9 @@ class SocketCanBackend:
     the fault is a persistent drive FAULT (EMCY + statusword) of the joint's node."""
 
     emulator: ClassVar[EmulatorProcess | None] = None
-    FAULT_TIMEOUT = 2.0
-    """s: from the injection to the driver's FAULT (read() cycles run meanwhile)."""
+    FAULT_TIMEOUT = 10.0
+    """s: from the injection to the driver's FAULT and the joint's FAULT flag (read() cycles
+    run meanwhile; ~0.1 s normally, seconds in a guest of a loaded host)."""
 
     def __init__(self) -> None:
         self.options = bus_options(os.environ.get("WMMD_VCAN", "vcan0"))
@@ -107,9 +108,13 @@ class SocketCanBackend:
 
     def inject_fault(self, driver: Driver, joint: str) -> None:
         self._emulator().inject(f"fault {self._node(joint)}")
+        index = [j.name for j in driver.joints].index(joint)
         deadline = time.monotonic() + self.FAULT_TIMEOUT
-        while driver.state is not LifecycleState.FAULT and time.monotonic() < deadline:
-            driver.read()
+        while time.monotonic() < deadline:  # the EMCY faults the driver, the drive's
+            # statusword (the joint's FAULT flag) comes with a TPDO after it: wait for both
+            if (driver.read().status[index] & JointStatus.FAULT
+                    and driver.state is LifecycleState.FAULT):
+                return
 
     def clear_fault(self, driver: Driver, joint: str) -> None:
         self._emulator().inject(f"clear {self._node(joint)}")
