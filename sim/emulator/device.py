@@ -194,13 +194,15 @@ class EmulatedDrive:
 
     def fall_into_fault(self, code: int = EMCY_GENERIC, schunk_code: int = 0,
                         persistent: bool = False) -> None:
-        """FAULT with an EMCY (``persistent``: a reset fails until :meth:`clear`)."""
+        """FAULT with an EMCY (``persistent``: a reset fails until :meth:`clear`). The EMCY
+        goes first, as a drive's error handler sends it on the event: a SYNC answered in
+        between shows the old statusword, never a FAULT without its EMCY before it."""
+        manufacturer = bytes((SCHUNK_ERROR, schunk_code)) if schunk_code else b""
         with self._lock:
+            self.send_emcy(code, 0x81, manufacturer)
             self.state = State.FAULT
             self.error_code = code
             self.injected.fault_cause = persistent
-        manufacturer = bytes((SCHUNK_ERROR, schunk_code)) if schunk_code else b""
-        self.send_emcy(code, 0x81, manufacturer)
 
     def send_emcy(self, code: int, register: int, manufacturer: bytes = b"") -> None:
         """Send an EMCY (not while silent)."""

@@ -209,6 +209,23 @@ def test_emcy_faults_with_schunk_code(bench: Bench) -> None:
     assert d.state is LifecycleState.INACTIVE
 
 
+def test_a_drive_fault_sends_its_emcy_before_its_statusword_shows_fault(bench: Bench) -> None:
+    """A drive's error handler sends the EMCY on the event; a SYNC answered at that moment
+    must not show FAULT without the EMCY before it (the daemon then names the cause)."""
+    drive = bench.emulator.drive(5)
+    seen: list[int] = []
+    send = drive.send_emcy
+
+    def send_and_note(code: int, register: int, manufacturer: bytes = b"") -> None:
+        seen.append(drive.statusword)  # what a TPDO built now would carry
+        send(code, register, manufacturer)
+
+    drive.send_emcy = send_and_note  # type: ignore[method-assign]
+    drive.fall_into_fault(0xFF00, 0xDD)
+    assert len(seen) == 1 and not seen[0] & 0x0008, [hex(s) for s in seen]
+    assert drive.statusword & 0x0008
+
+
 def test_persistent_drive_fault_blocks_reset_until_cleared(bench: Bench) -> None:
     d = bench.driver
     d.configure()
