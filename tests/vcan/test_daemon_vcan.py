@@ -78,12 +78,6 @@ def mujoco_lap_rms(tmp_path: Path) -> float:
     return float(laps[0]["arm_rms_rad"])
 
 
-@pytest.mark.xfail(
-    strict=False,
-    reason="known defect, cause not found (issue #11 closing note, docs/can.md): on the "
-           "2026-12-16 machines and packages (mujoco 4.1, pin 4.1) arm_1 leaves its reference "
-           "within a second of the task's start over the bus (following error 0.24-0.27 rad or "
-           "velocity 1.8 rad/s), in 4 of 4 runs, with the code of this session's start too")
 def test_daemon_tracks_the_open_door_task_over_the_bus(
         emulator_factory: Callable[..., EmulatorProcess], recorder: BusRecorder,
         tmp_path: Path) -> None:
@@ -130,12 +124,21 @@ FAULTS = (  # (injected on node 5 = arm_3, what the daemon's FAULT names)
 
 
 @pytest.fixture(scope="module")
-def shared_emulator() -> Iterator[EmulatorProcess]:
-    """One emulator for the daemon runs below (each start-up finds the drives as the run
-    before left them: disabled, NMT stopped, faults cleared)."""
+def emulator_process() -> Iterator[EmulatorProcess]:
+    """One emulator process for the daemon runs below (its start-up costs seconds)."""
     emu = EmulatorProcess(CHANNEL, RECORD_DIR / "daemon-shared.emulator.log", plant=PLANT)
     yield emu
     emu.stop()
+
+
+@pytest.fixture
+def shared_emulator(emulator_process: EmulatorProcess) -> EmulatorProcess:
+    """The shared emulator with every injected fault cleared: each test starts as after a
+    power cycle of the faults' causes, whatever the test before it left (a drive left in
+    FAULT is reset by the daemon's start-up, as on the robot)."""
+    for node in NODES:
+        emulator_process.inject(f"clear {node}")
+    return emulator_process
 
 
 def test_daemon_faults_quick_stop_every_drive_and_reset_recovers(
@@ -256,8 +259,6 @@ def test_every_way_a_run_ends_leaves_the_drives_disabled(
         t_exit = time.time()
     finally:
         daemon.stop(timeout=60)
-        if faulted:
-            shared_emulator.inject("clear 5")
     log = daemon.log.read_text()
     assert rc == 0, f"wmmd run exited {rc} after its {way}; log {daemon.log}"
     assert "wmmd run summary" in log, log[-3000:]
