@@ -196,6 +196,7 @@ class Daemon:
         self._n = len(driver.joints)
         self._traj: Trajectory = Hold(np.zeros(self._n))
         self._traj_t0 = 0.0
+        self._paused = 0.0
         self._snap: Snapshot | None = None
         self._ref = Sample(np.zeros(self._n), np.zeros(self._n), np.zeros(self._n))
         self._out: ControlOutput | None = None
@@ -216,8 +217,9 @@ class Daemon:
 
     @property
     def trajectory_time(self) -> float:
-        """Driver time since the current reference started (s)."""
-        return (self._snap.t if self._snap else 0.0) - self._traj_t0
+        """Reference time since the current reference started (s): driver time less the
+        periods late cycles skipped (see :meth:`_note_gap`)."""
+        return self._reference_now() - self._traj_t0
 
     @property
     def last_snapshot(self) -> Snapshot | None:
@@ -301,7 +303,7 @@ class Daemon:
         traj, t0 = self._traj, self._traj_t0
         progress = 0.0
         if self.state is S.RUNNING and traj.duration > 0 and self._snap is not None:
-            progress = min(1.0, (self._snap.t - t0) / traj.duration)
+            progress = min(1.0, (self._reference_now() - t0) / traj.duration)
         return {
             "state": self.state.value,
             "reason": self.sm.reason,
@@ -331,6 +333,7 @@ class Daemon:
     def read(self) -> None:
         """Phase 1: take the snapshot, apply pending requests."""
         snap = self.driver.read()
+        self._note_gap(snap)
         self._snap = snap
         if self._t_start is None:
             self._t_start = snap.t
@@ -357,7 +360,7 @@ class Daemon:
                 return
         self._ref = self._reference(snap.t)
         if self.state is S.RUNNING:
-            proper = snap.t - self._traj_t0 >= getattr(self._traj, "task_start", 0.0)
+            proper = self.trajectory_time >= getattr(self._traj, "task_start", 0.0)
             self.tracking.add(self._ref.q - snap.position, lap=proper)
         if (v := self.supervisor.check_following(snap.position, self._ref.q)) is not None:
             self._violated(v, snap)
@@ -390,14 +393,32 @@ class Daemon:
             hook()
 
     # -- internals -------------------------------------------------------------------
+    def _note_gap(self, snap: Snapshot) -> None:
+        """Pause the reference over the periods a late cycle skipped. The bus's own clock
+        repeated the last setpoint meanwhile, so the drives stood; sampling the reference
+        at driver time would then send two or more periods' step in one (a velocity spike
+        and a following error a drive would take as a jolt). Gaps up to 1.5 periods are
+        jitter and count in full."""
+        if self._snap is None:
+            return
+        gap = snap.t - self._snap.t
+        if gap > 1.5 * self.period:
+            self._paused += gap - self.period
+
+    def _reference_now(self) -> float:
+        """Reference time (s): driver time less the paused periods."""
+        return (self._snap.t if self._snap else 0.0) - self._paused
+
     def _reference(self, t: float) -> Sample:
+        """The reference at this cycle; ``t`` (driver time, s) times the teleop dead-man."""
         if self._teleop_until is not None and t > self._teleop_until:
             self._teleop_until = None
             if self.state is S.RUNNING:
                 self._set_traj(RuckigMove(self._ref, self.limits))
                 self._enter(S.STOPPING, "base_velocity not refreshed (dead-man time-out)")
-        sample = self._traj.sample(t - self._traj_t0)
-        ended = t - self._traj_t0 >= self._traj.duration
+        t_traj = self.trajectory_time
+        sample = self._traj.sample(t_traj)
+        ended = t_traj >= self._traj.duration
         if self.state in (S.RUNNING, S.STOPPING) and self._teleop_until is None and ended:
             if self.state is S.STOPPING:
                 self.laps_left = 0
@@ -458,7 +479,7 @@ class Daemon:
     def _set_traj(self, traj: Trajectory) -> None:
         self._teleop_until = None
         self._traj = traj
-        self._traj_t0 = self._snap.t if self._snap else 0.0
+        self._traj_t0 = self._reference_now()
 
     def _enter(self, target: DaemonState, reason: str, kind: str = "state", *,
                joint: str = "", code: int = 0) -> None:

@@ -247,3 +247,20 @@ def test_repeated_estop_stays_latched_and_never_stops_the_loop(daemon_parts) -> 
     daemon.submit(Reset())
     cycles(daemon, 1)
     assert daemon.state is S.HOLD
+
+
+def test_a_late_cycle_pauses_the_reference_instead_of_jumping_it(daemon_parts) -> None:
+    """Periods a late loop skipped (the drives kept the last setpoint meanwhile: here three
+    extra driver periods between two cycles) do not advance the reference: the next
+    setpoint is one period's step from the last, not four."""
+    daemon, _, _ = daemon_parts
+    daemon.submit(StartTask("reach"))
+    cycles(daemon, 40)  # well inside the move: the reference moves every period
+    assert daemon.state is S.RUNNING
+    before_t, before_q = daemon.trajectory_time, daemon._ref.q.copy()
+    for _ in range(3):  # the drives' own cycles while the loop is late
+        daemon.driver.read()
+    cycles(daemon, 1)
+    assert daemon.trajectory_time - before_t == pytest.approx(daemon.period, abs=1e-9)
+    expected = daemon.trajectory.sample(before_t + daemon.period).q
+    assert np.allclose(daemon._ref.q, expected, atol=1e-12), (daemon._ref.q, before_q)
