@@ -22,6 +22,19 @@ socketcan:
   heartbeat_loss_periods: 10.0   # guest stalls on a loaded host (1.2 s seen, a 358 ms
                                  # heartbeat gap on the bus faulted a run)
   sync_timeout_factor: 20  # 1 s without SYNC quick-stops an LWA4 module
+  stall_cycles: 20         # 1 s without the loop's read() faults it as stalled (a loaded
+                           # host stalled this guest's loop for 300 ms: 6 cycles)
+
+safety:
+  # Between a setpoint and the position that answers it lie two to three SYNCs here (the
+  # RPDO applied at the next SYNC, the ideal plant's 40 ms lag, the TPDO at the one after):
+  # 0.15 s x 1.26 rad/s = 0.19 rad during the approach move at top speed, against 0.2 rad
+  # on the 20 ms bench (0.06 s: 0.08 rad). A cycle this guest's loop overruns skips its
+  # period, and the next setpoint takes two periods' step in one SYNC: the measured rate
+  # doubles for a cycle. Twice the margins: a hang still trips them.
+  following_error_arm: 0.4
+  velocity_factor: 2.5
+  stale_cycles: 20         # TPDOs missing 1 s (a stalled guest), as stall_cycles
 
 telemetry:
   enabled: false
