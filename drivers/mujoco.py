@@ -17,8 +17,6 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import mujoco
@@ -39,11 +37,9 @@ from drivers.base import (
     Pose2D,
     Snapshot,
 )
+from drivers.mujoco_options import DriveGains, MujocoOptions
 
 logger = logging.getLogger(__name__)
-
-DEFAULT_MODEL = str(Path(__file__).resolve().parent.parent / "sim" / "models" / "wmm.xml")
-"""The packaged robot description."""
 
 BRAKE_SOLREF = (0.002, 1.0)
 """Brake constraint: time constant 2 ms (twice the 1 ms step), critically damped."""
@@ -52,74 +48,6 @@ BRAKE_SOLIMP = (0.99, 0.999, 0.001, 0.5, 2.0)
 
 _BAD_STATE_WARNINGS = (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQVEL,
                        mujoco.mjtWarning.mjWARN_BADQPOS)
-
-
-@dataclass(frozen=True, slots=True)
-class DriveGains:
-    """Servo gains of one simulated drive (the ones its mode does not use are ignored)."""
-
-    kp: float = field(default=0.0, metadata={
-        "doc": "position servo: stiffness", "unit": "N·m/rad", "min": 0.0})
-    kd: float = field(default=0.0, metadata={
-        "doc": "position servo: damping", "unit": "N·m·s/rad", "min": 0.0})
-    kv: float = field(default=0.0, metadata={
-        "doc": "velocity servo: proportional gain", "unit": "N·m·s/rad", "min": 0.0})
-    ki: float = field(default=0.0, metadata={
-        "doc": "velocity servo: integral gain", "unit": "N·m/rad", "min": 0.0})
-
-
-DEFAULT_GAINS: dict[str, DriveGains] = {
-    "wheel_l": DriveGains(kv=6.0, ki=30.0),
-    "wheel_r": DriveGains(kv=6.0, ki=30.0),
-    "arm_1": DriveGains(kp=2000.0, kd=60.0),
-    "arm_2": DriveGains(kp=2000.0, kd=60.0),
-    "arm_3": DriveGains(kp=1000.0, kd=30.0),
-    "arm_4": DriveGains(kp=500.0, kd=15.0),
-    "arm_5": DriveGains(kp=100.0, kd=3.5),
-    "arm_6": DriveGains(kp=80.0, kd=3.0),
-}
-"""Gains for wmm.xml at its 1 ms step: damping ratio 0.5–1.2 over the arm's inertia range,
-h·kd/I ≤ 0.2 (the explicit servo's stability needs < 2)."""
-
-
-@dataclass(frozen=True, slots=True)
-class Disturbance:
-    """A disturbance torque ``amplitude · sin(omega · t)`` on one joint, t the sim time."""
-
-    amplitude: float = field(default=0.0, metadata={"doc": "amplitude", "unit": "N·m"})
-    omega: float = field(default=0.0, metadata={"doc": "angular frequency", "unit": "rad/s"})
-
-
-@dataclass(frozen=True, slots=True)
-class Perturbations:
-    """How the simulated truth differs from the file (and so from the nominal model)."""
-
-    friction_loss: dict[str, float] = field(default_factory=dict, metadata={
-        "doc": "dry friction per joint", "unit": "N·m", "min": 0.0})
-    damping: dict[str, float] = field(default_factory=dict, metadata={
-        "doc": "viscous damping added per joint", "unit": "N·m·s/rad", "min": 0.0})
-    armature: dict[str, float] = field(default_factory=dict, metadata={
-        "doc": "rotor inertia added per joint", "unit": "kg·m²", "min": 0.0})
-    payload_mass: float = field(default=0.0, metadata={
-        "doc": "point mass at the flange", "unit": "kg", "min": 0.0})
-    disturbance: dict[str, Disturbance] = field(default_factory=dict, metadata={
-        "doc": "disturbance torque per joint"})
-
-
-@dataclass(frozen=True, slots=True)
-class MujocoOptions:
-    """Options of the MuJoCo backend."""
-
-    model: str = field(default=DEFAULT_MODEL, metadata={"doc": "MJCF robot description"})
-    period: float = field(default=0.02, metadata={
-        "doc": "control period: simulated time advanced per read (a multiple of the "
-               "model's timestep)", "unit": "s", "min": 1e-4})
-    gains: dict[str, DriveGains] = field(default_factory=lambda: dict(DEFAULT_GAINS),
-                                         metadata={"doc": "servo gains per joint"})
-    initial_positions: dict[str, float] = field(default_factory=dict, metadata={
-        "doc": "joint positions at configure (others at the file's zero)", "unit": "rad"})
-    perturbations: Perturbations = field(default_factory=Perturbations, metadata={
-        "doc": "perturbations of the simulated truth"})
 
 
 class MujocoDriver(Driver):

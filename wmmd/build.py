@@ -14,7 +14,8 @@ from xml.etree import ElementTree
 import numpy as np
 
 from drivers.base import DriveMode, Driver, FloatArray, JointSpec, Pose2D
-from drivers.mujoco import DriveGains, MujocoDriver
+from drivers.mujoco import MujocoDriver
+from drivers.mujoco_options import DriveGains
 from wmmd.config import ConfigError
 from wmmd.control.tracking import ModelTerms, TrackingController, drive_gains
 from wmmd.daemon import Daemon, TaskPlan, waypoint_task

@@ -10,6 +10,11 @@ This module maps a YAML document onto such a tree and refuses, with the file, th
 the value and what was expected: unknown keys, wrong types, missing required keys and
 out-of-range values. Nothing is half-built: a configuration either loads whole or raises
 :class:`ConfigError`.
+
+It knows no section of ``wmmd.yaml``: the daemon's tree is ``wmmd/options.py``, which the
+``*/options.py`` modules of the parts fill. The names stay as they are (no rename): this
+module is the configuration-file machinery (load, layer, map, refuse, document) any layer
+may use, ``wmmd.options`` the daemon's options; each says so here.
 """
 
 from __future__ import annotations

@@ -4,6 +4,12 @@ Each field documents itself (``metadata``); ``wmmd/config.py`` maps the YAML fil
 this tree and refuses anything that does not fit. Cross-field rules (joint names used by
 tasks, the autostart task existing, the backend's own section) are checked here, with
 the key path of the offending value.
+
+A leaf of the import graph: each part's options live beside the part in a module that
+imports nothing heavy (``wmmd/control/options.py``, ``drivers/mujoco_options.py``,
+``drivers/canopen/options.py``, ``wmmd/telemetry/options.py``, …), so loading a file
+loads neither the planner, the simulator, the bus, Zenoh nor the network
+(tests/unit/test_config.py checks it).
 """
 
 from __future__ import annotations
@@ -17,9 +23,9 @@ from typing import Literal
 
 from drivers.base import BaseGeometry, DriveMode, JointSpec
 from drivers.canopen.options import SocketCanOptions
-from drivers.mujoco import MujocoOptions
+from drivers.mujoco_options import MujocoOptions
 from wmmd.config import ConfigError, build, digest, load_layered
-from wmmd.control.tracking import TrackingOptions
+from wmmd.control.options import TrackingOptions
 from wmmd.realtime import RealtimeOptions
 from wmmd.safety import SafetyOptions
 from wmmd.statestore import StateOptions

@@ -29,15 +29,17 @@ import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, Protocol
+from typing import TYPE_CHECKING, Any, Literal, Protocol
 
 import numpy as np
 
 from wmmd.fnn import persist
-from wmmd.fnn.model import Fnn
-from wmmd.fnn.network import Array
 from wmmd.fnn.persist import FnnStateError
 from wmmd.realtime import demote_current_thread
+
+if TYPE_CHECKING:
+    from wmmd.fnn.model import Fnn
+    from wmmd.fnn.network import Array
 
 logger = logging.getLogger(__name__)
 

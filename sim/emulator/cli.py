@@ -89,7 +89,7 @@ def _load(path: Path | None) -> tuple[SocketCanOptions, list[JointSpec] | None,
                                 float(robot.get("track", 0.5)))
     mujoco = None
     if "mujoco" in data:
-        from drivers.mujoco import MujocoOptions
+        from drivers.mujoco_options import MujocoOptions
 
         mujoco = build(MujocoOptions, data["mujoco"] or {}, file, "mujoco")
     return bus, joints, geometry, mujoco

@@ -52,7 +52,8 @@ class MujocoPlant:
 
     def __init__(self, joints: Sequence[JointSpec], geometry: BaseGeometry,
                  options: object | None = None) -> None:
-        from drivers.mujoco import MujocoDriver, MujocoOptions
+        from drivers.mujoco import MujocoDriver
+        from drivers.mujoco_options import MujocoOptions
 
         opts = options if isinstance(options, MujocoOptions) else MujocoOptions()
         self.joints = tuple(joints)

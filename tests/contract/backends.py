@@ -18,7 +18,8 @@ from typing import ClassVar, Protocol
 import pytest
 
 from drivers.base import BaseGeometry, DriveMode, Driver, JointSpec, JointStatus, LifecycleState
-from drivers.mujoco import MujocoDriver, MujocoOptions
+from drivers.mujoco import MujocoDriver
+from drivers.mujoco_options import MujocoOptions
 from tests.vcan.procs import RECORD_DIR, EmulatorProcess, bus_options
 
 WHEEL_RADIUS = 0.10  # m, as in sim/models/wmm.xml

@@ -35,6 +35,22 @@ def test_default_config_loads() -> None:
     assert len(cfg.digest) == 16
 
 
+HEAVY = ("ruckig", "pinocchio", "mujoco", "zenoh", "can", "wmmd.fnn.model",
+         "wmmd.fnn.network", "wmmd.control.tracking", "drivers.mujoco",
+         "drivers.canopen.backend")
+"""What loading a configuration must not import: the planner, the models, the simulator,
+the bus, the network and the controllers."""
+
+
+def test_loading_the_configuration_imports_nothing_heavy() -> None:
+    probe = ("import sys, wmmd.options\n"
+             "wmmd.options.load_config(wmmd.options.DEFAULT_CONFIG)\n"
+             f"print(sorted(m for m in {HEAVY!r} if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
+                         check=True, timeout=60)
+    assert out.stdout.strip() == "[]"
+
+
 def _set(path: str, value: Any) -> Callable[[dict[str, Any]], None]:
     def mutate(data: dict[str, Any]) -> None:
         node: Any = data

@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 
 from drivers.base import DriveMode, JointSpec, Pose2D, Snapshot
-from wmmd.control.tracking import JointGains, ModelTerms, TrackingController, TrackingOptions
+from wmmd.control.options import JointGains, TrackingOptions
+from wmmd.control.tracking import ModelTerms, TrackingController
 from wmmd.fnn import Fnn, FnnConfig
 from wmmd.plan.moves import Sample
 

@@ -12,7 +12,8 @@ import pinocchio as pin
 import pytest
 
 from drivers.base import Pose2D
-from drivers.mujoco import MujocoDriver, MujocoOptions, Perturbations
+from drivers.mujoco import MujocoDriver
+from drivers.mujoco_options import MujocoOptions, Perturbations
 from tests.contract.backends import GEOMETRY, wmm_joints
 from wmmd.model import ACTUATED_JOINTS, RobotModel
 

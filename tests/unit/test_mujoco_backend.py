@@ -20,11 +20,11 @@ from drivers.base import (
     JointSpec,
     LifecycleState,
 )
-from drivers.mujoco import (
+from drivers.mujoco import MujocoDriver
+from drivers.mujoco_options import (
     DEFAULT_GAINS,
     DEFAULT_MODEL,
     Disturbance,
-    MujocoDriver,
     MujocoOptions,
     Perturbations,
 )
@@ -198,7 +198,8 @@ def test_missing_model_file_is_a_driver_error(tmp_path):
 RENDER_SCRIPT = """
 import sys
 import numpy as np
-from drivers.mujoco import MujocoDriver, MujocoOptions
+from drivers.mujoco import MujocoDriver
+from drivers.mujoco_options import MujocoOptions
 from tests.contract.backends import GEOMETRY, wmm_joints
 d = MujocoDriver(wmm_joints(), GEOMETRY, MujocoOptions())
 d.configure()

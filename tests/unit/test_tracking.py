@@ -8,13 +8,8 @@ import numpy as np
 import pytest
 
 from drivers.base import DriveMode, JointSpec, Pose2D, Snapshot
-from wmmd.control.tracking import (
-    JointGains,
-    ModelTerms,
-    TrackingController,
-    TrackingOptions,
-    drive_gains,
-)
+from wmmd.control.options import JointGains, TrackingOptions
+from wmmd.control.tracking import ModelTerms, TrackingController, drive_gains
 from wmmd.fnn import FnnConfig
 from wmmd.plan.moves import BaseRef, Sample
 

@@ -22,11 +22,12 @@ import os
 import struct
 import tempfile
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from wmmd.fnn.network import Array
+if TYPE_CHECKING:
+    from wmmd.fnn.network import Array
 
 logger = logging.getLogger(__name__)
 
