@@ -250,7 +250,7 @@ def test_missing_task_file_is_refused(tmp_path):
 
 
 def test_figures_are_written_and_small(tmp_path):
-    from wmmd.plan.open_door_plots import main
+    from wmmd.open_door_plots import main
 
     assert main(["--out", str(tmp_path)]) == 0
     pngs = sorted(p.name for p in tmp_path.glob("*.png"))

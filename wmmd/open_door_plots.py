@@ -1,7 +1,10 @@
 """Figures of the planned open-door task: the platform path and the arm joint references.
 
-``python -m wmmd.plan.open_door_plots [--task FILE] [--out DIR]`` writes
+``python -m wmmd.open_door_plots [--task FILE] [--out DIR]`` writes
 ``open_door_platform.png``, ``open_door_arm.png`` and ``open_door_tool.png`` (matplotlib Agg).
+An application module, not part of ``wmmd.plan``: it takes the limits and the start pose
+from the configuration as the daemon builds them (``wmmd.build``), which the plan layer
+must not import.
 """
 
 from __future__ import annotations
