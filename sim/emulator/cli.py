@@ -18,9 +18,11 @@ import threading
 from pathlib import Path
 from typing import Any
 
-from drivers.base import BaseGeometry, DriveMode, JointSpec
+from drivers.base import BaseGeometry, JointSpec
 from drivers.canopen.options import SocketCanOptions
+from drivers.mujoco_options import MujocoOptions
 from sim.emulator.emulator import FAULT_KINDS, Emulator, EmulatorOptions
+from wmmd.options import load_config
 from wmmd.signals import TOOL_FORCE_EXIT_AFTER, SignalFlags, Wakeup
 
 logger = logging.getLogger(__name__)
@@ -63,36 +65,17 @@ def _arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _load(path: Path | None) -> tuple[SocketCanOptions, list[JointSpec] | None,
-                                      BaseGeometry | None, object | None]:
-    """Bus options, joints, geometry and MuJoCo options from a daemon configuration."""
+                                      BaseGeometry | None, MujocoOptions | None]:
+    """Bus options, joints, geometry and MuJoCo options from a daemon configuration, loaded
+    and validated as the daemon loads it (raises ConfigError)."""
     if path is None:
         if not DEFAULT_CONFIG.exists():
             return SocketCanOptions(channel="vcan0"), None, None, None
         path = DEFAULT_CONFIG
-    # the daemon's generic mapper (imported here only: the emulator is a wmmd subcommand)
-    from wmmd.config import build, load_layered
-
-    data = load_layered(path) or {}
-    file = str(path)
-    bus = build(SocketCanOptions, data.get("socketcan", {}), file, "socketcan")
-    period = (data.get("loop") or {}).get("period_s")
-    if period is not None:  # the daemon's SYNC period is its loop period
-        bus = dataclasses.replace(bus, sync_period=float(period))
-    joints = None
-    geometry = None
-    robot = data.get("robot") or {}
-    if robot.get("joints"):
-        joints = [JointSpec(j["name"], DriveMode(j["mode"]), float(j.get("position_min",
-                  "-inf")), float(j.get("position_max", "inf")), float(j["velocity_max"]),
-                  float(j["effort_max"])) for j in robot["joints"]]
-        geometry = BaseGeometry(float(robot.get("wheel_radius", 0.1)),
-                                float(robot.get("track", 0.5)))
-    mujoco = None
-    if "mujoco" in data:
-        from drivers.mujoco_options import MujocoOptions
-
-        mujoco = build(MujocoOptions, data["mujoco"] or {}, file, "mujoco")
-    return bus, joints, geometry, mujoco
+    cfg = load_config(path)
+    bus = dataclasses.replace(cfg.socketcan, sync_period=cfg.loop.period_s)  # as the daemon
+    mujoco = dataclasses.replace(cfg.mujoco, model=str(cfg.robot.model_path()))
+    return bus, [j.spec() for j in cfg.robot.joints], cfg.robot.geometry(), mujoco
 
 
 def run(args: argparse.Namespace) -> int:
@@ -109,8 +92,7 @@ def run(args: argparse.Namespace) -> int:
     if args.channel:
         bus = dataclasses.replace(bus, channel=args.channel)
     if args.plant == "mujoco" and mujoco is not None:
-        period = bus.sync_period
-        mujoco = dataclasses.replace(mujoco, period=period)  # type: ignore[type-var]
+        mujoco = dataclasses.replace(mujoco, period=bus.sync_period)
     options = EmulatorOptions(bus=bus, plant=args.plant,
                               start_in_fault=tuple(args.start_in_fault),
                               commutated=args.commutated, offset_shift=args.offset_shift)

@@ -252,3 +252,26 @@ def test_the_vcan_tests_drivers_use_the_benchs_bus_options() -> None:
         cfg = load_config(ROOT / file)
         daemon = dataclasses.replace(cfg.socketcan, sync_period=cfg.loop.period_s)
         assert bus_options("vcan0", uml=uml) == daemon, file
+
+
+def test_the_emulator_mirrors_the_daemons_validated_configuration() -> None:
+    from sim.emulator.cli import _load
+    from wmmd.build import make_driver
+
+    path = DEFAULT_CONFIG.parent / "wmmd-vcan.yaml"
+    cfg = load_config(path)
+    bus, joints, geometry, mujoco = _load(path)
+    assert bus.sync_period == cfg.loop.period_s  # the SYNC period is the loop's
+    assert bus == make_driver(cfg).options  # type: ignore[attr-defined]
+    assert joints == [j.spec() for j in cfg.robot.joints]
+    assert geometry == cfg.robot.geometry()
+    assert mujoco is not None and mujoco.model == str(cfg.robot.model_path())
+
+
+def test_the_emulator_refuses_a_broken_file_as_the_daemon_does(tmp_path: Path) -> None:
+    from sim.emulator.cli import _load
+
+    bad = write(tmp_path, _set("robot.joints.0.velocity_max", -1.0))
+    with pytest.raises(ConfigError, match=r"broken\.yaml: robot\.joints\[0\]\.velocity_max: "
+                                          r"got -1\.0, expected >= "):
+        _load(bad)
