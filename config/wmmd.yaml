@@ -20,23 +20,23 @@ robot:
   joints:
     # Wheels: velocity drives (CiA 402 cyclic synchronous velocity + torque offset).
     # 10 rad/s at r = 0.10 m is 1.0 m/s of base speed.
-    - {name: wheel_l, mode: velocity, velocity_max: 10.0, effort_max: 20.0,
-       acceleration_max: 5.0, jerk_max: 20.0}
-    - {name: wheel_r, mode: velocity, velocity_max: 10.0, effort_max: 20.0,
-       acceleration_max: 5.0, jerk_max: 20.0}
+    - {name: wheel_l, role: wheel_left, mode: velocity, velocity_max: 10.0,
+       effort_max: 20.0, acceleration_max: 5.0, jerk_max: 20.0}
+    - {name: wheel_r, role: wheel_right, mode: velocity, velocity_max: 10.0,
+       effort_max: 20.0, acceleration_max: 5.0, jerk_max: 20.0}
     # LWA4P modules: position drives (interpolated position mode + torque offset 0x60B2).
     # Public limits: ±(2.967 − 0.02) rad (±2.714 − 0.02 for joint 3), 1.26 rad/s.
-    - {name: arm_1, mode: position, position_min: -2.947, position_max: 2.947,
+    - {name: arm_1, role: arm, mode: position, position_min: -2.947, position_max: 2.947,
        velocity_max: 1.26, effort_max: 370.0, acceleration_max: 2.0, jerk_max: 10.0}
-    - {name: arm_2, mode: position, position_min: -2.947, position_max: 2.947,
+    - {name: arm_2, role: arm, mode: position, position_min: -2.947, position_max: 2.947,
        velocity_max: 1.26, effort_max: 370.0, acceleration_max: 2.0, jerk_max: 10.0}
-    - {name: arm_3, mode: position, position_min: -2.694, position_max: 2.694,
+    - {name: arm_3, role: arm, mode: position, position_min: -2.694, position_max: 2.694,
        velocity_max: 1.26, effort_max: 176.0, acceleration_max: 2.0, jerk_max: 10.0}
-    - {name: arm_4, mode: position, position_min: -2.947, position_max: 2.947,
+    - {name: arm_4, role: arm, mode: position, position_min: -2.947, position_max: 2.947,
        velocity_max: 1.26, effort_max: 176.0, acceleration_max: 2.0, jerk_max: 10.0}
-    - {name: arm_5, mode: position, position_min: -2.947, position_max: 2.947,
+    - {name: arm_5, role: arm, mode: position, position_min: -2.947, position_max: 2.947,
        velocity_max: 1.26, effort_max: 41.6, acceleration_max: 2.0, jerk_max: 10.0}
-    - {name: arm_6, mode: position, position_min: -2.947, position_max: 2.947,
+    - {name: arm_6, role: arm, mode: position, position_min: -2.947, position_max: 2.947,
        velocity_max: 1.26, effort_max: 20.1, acceleration_max: 2.0, jerk_max: 10.0}
 
 safety:

@@ -75,6 +75,14 @@ PRIMARY_INTERFACE: Mapping[DriveMode, Interface] = {
 """The interface a command for a joint of each mode must always carry."""
 
 
+class JointRole(enum.StrEnum):
+    """What a joint is to the robot: one of the base's two drive wheels, or an arm joint."""
+
+    WHEEL_LEFT = "wheel_left"
+    WHEEL_RIGHT = "wheel_right"
+    ARM = "arm"
+
+
 class JointStatus(enum.IntFlag):
     """Per-joint status bits of a snapshot; ``OK`` (0) means the sample is good."""
 
@@ -87,7 +95,7 @@ class JointStatus(enum.IntFlag):
 
 @dataclass(frozen=True, slots=True)
 class JointSpec:
-    """One joint as a driver sees it: its name, drive mode and hard limits."""
+    """One joint as a driver sees it: its name, drive mode, hard limits and role."""
 
     name: str
     mode: DriveMode
@@ -95,6 +103,7 @@ class JointSpec:
     position_max: float  # rad; +inf for a continuous joint
     velocity_max: float  # rad/s, > 0
     effort_max: float  # N·m, > 0
+    role: JointRole
 
     @property
     def interfaces(self) -> frozenset[Interface]:
@@ -102,14 +111,25 @@ class JointSpec:
         return INTERFACE_SETS[self.mode]
 
 
+def wheel_indices(joints: Sequence[JointSpec]) -> tuple[int, int]:
+    """The indices of the left and the right drive wheel in ``joints`` (by role); raises
+    ValueError unless there is exactly one of each."""
+    found = []
+    for role in (JointRole.WHEEL_LEFT, JointRole.WHEEL_RIGHT):
+        at = [i for i, j in enumerate(joints) if j.role is role]
+        if len(at) != 1:
+            raise ValueError(f"expected one joint of role {role.value}, found {len(at)}")
+        found.append(at[0])
+    return found[0], found[1]
+
+
 @dataclass(frozen=True, slots=True)
 class BaseGeometry:
-    """Differential-drive geometry used for odometry: wheel radius and track in m."""
+    """Differential-drive geometry used for odometry: wheel radius and track in m (the
+    wheels are the joints of roles wheel_left and wheel_right)."""
 
     wheel_radius: float
     track: float
-    left_wheel: str = "wheel_l"
-    right_wheel: str = "wheel_r"
 
 
 @dataclass(frozen=True, slots=True)
@@ -246,6 +266,8 @@ class Driver(ABC):
             raise ValueError("joint names must be unique")
         self.joints: tuple[JointSpec, ...] = tuple(joints)
         self.geometry = geometry
+        self.wheels = wheel_indices(self.joints)
+        """The indices of the left and right drive wheel (odometry)."""
         self._state = LifecycleState.UNCONFIGURED
         self._lock = threading.RLock()
         self._fault: FaultEvent | None = None

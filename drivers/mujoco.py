@@ -65,7 +65,7 @@ class MujocoDriver(Driver):
                  options: MujocoOptions | None = None) -> None:
         super().__init__(joints, geometry)
         self.options = options or MujocoOptions()
-        _check_options(self.joints, geometry, self.options)
+        _check_options(self.joints, self.options)
         self._model: mujoco.MjModel | None = None
         self._data: mujoco.MjData | None = None
         self._injected: dict[str, FaultEvent] = {}
@@ -107,7 +107,7 @@ class MujocoDriver(Driver):
         self._bad_warnings = self._warning_count()
         q = data.qpos[self._qadr]
         self._odometry = DiffDriveOdometry(self.geometry)
-        self._odometry.reset(float(q[self._wheel_l]), float(q[self._wheel_r]))
+        self._odometry.reset(float(q[self.wheels[0]]), float(q[self.wheels[1]]))
         logger.info("MuJoCo model %s: %d joints, %d substeps of %g s per read",
                     self.options.model, len(self.joints), self.substeps, model.opt.timestep)
 
@@ -120,8 +120,6 @@ class MujocoDriver(Driver):
         self._brake = np.array([model.equality(f"brake_{n}").id for n in names])
         self._qpos0 = model.qpos0[self._qadr].copy()
         self._inv_gear = 1.0 / model.actuator_gear[self._act, 0]
-        self._wheel_l = names.index(self.geometry.left_wheel)
-        self._wheel_r = names.index(self.geometry.right_wheel)
         self._base_qadr = int(model.joint(model.body("base").jntadr[0]).qposadr[0])
         modes = [j.mode for j in self.joints]
         gains = [self.options.gains.get(n, DriveGains()) for n in names]
@@ -272,14 +270,14 @@ class MujocoDriver(Driver):
         self._bad_warnings = count
         data.time = t_end
         q = data.qpos[self._qadr]
-        self._odometry.reset(float(q[self._wheel_l]), float(q[self._wheel_r]),
+        self._odometry.reset(float(q[self.wheels[0]]), float(q[self.wheels[1]]),
                              self._odometry.pose)
         self.fault(FaultEvent("", "simulation state not finite (diverged)", 0, t_end))
 
     def _snapshot(self) -> Snapshot:
         data = self.data
         q = data.qpos[self._qadr]
-        odometry = self._odometry.update(float(q[self._wheel_l]), float(q[self._wheel_r]))
+        odometry = self._odometry.update(float(q[self.wheels[0]]), float(q[self.wheels[1]]))
         return Snapshot(
             t=float(data.time),
             position=q,
@@ -358,13 +356,9 @@ def _actuator_of(model: mujoco.MjModel, joint: str) -> int:
     return found[0]
 
 
-def _check_options(joints: Sequence[JointSpec], geometry: BaseGeometry,
-                   options: MujocoOptions) -> None:
+def _check_options(joints: Sequence[JointSpec], options: MujocoOptions) -> None:
     """Raise ValueError on options that do not fit the joints."""
     names = {j.name for j in joints}
-    for wheel in (geometry.left_wheel, geometry.right_wheel):
-        if wheel not in names:
-            raise ValueError(f"no joint named {wheel!r} for odometry")
     p = options.perturbations
     keyed: dict[str, Mapping[str, object]] = {
         "initial_positions": options.initial_positions, "friction_loss": p.friction_loss,

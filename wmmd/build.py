@@ -13,7 +13,7 @@ from xml.etree import ElementTree
 
 import numpy as np
 
-from drivers.base import DriveMode, Driver, FloatArray, JointSpec, Pose2D
+from drivers.base import DriveMode, Driver, FloatArray, JointRole, JointSpec, Pose2D
 from drivers.mujoco import MujocoDriver
 from drivers.mujoco_options import DriveGains
 from wmmd.config import ConfigError
@@ -101,7 +101,7 @@ def task_plan(name: str, task: TaskOptions, joints: Sequence[JointSpec], model: 
             raise ConfigError(source, f"tasks.{name}", str(exc)) from exc
         return TaskPlan(name, door)
     names = tuple(j.name for j in joints)
-    wheels = frozenset(j.name for j in joints if j.name.startswith("wheel"))
+    wheels = frozenset(j.name for j in joints if j.role is not JointRole.ARM)
     return waypoint_task(name, list(task.waypoints), names, limits, task.dwell_s, wheels)
 
 
@@ -114,7 +114,7 @@ def check_against_model(cfg: WmmdConfig, model: RobotModel) -> None:
             raise ConfigError(cfg.source, key, f"got {mine} m, but {model.path.name} has "
                               f"{theirs:.6g} m")
     lim = model.arm_limits
-    arm = [(k, j) for k, j in enumerate(cfg.robot.joints) if j.name.startswith("arm_")]
+    arm = [(k, j) for k, j in enumerate(cfg.robot.joints) if j.role is JointRole.ARM]
     for i, (k, j) in enumerate(arm):
         lo, hi = float(lim.position_min[i]), float(lim.position_max[i])
         if j.position_min < lo - 1e-9 or j.position_max > hi + 1e-9:

@@ -178,8 +178,7 @@ class Daemon:
         self.on_violation = on_violation
         self.layout = JointLayout(driver.joints)
         self.teleop_timeout = teleop_timeout_s
-        self._wheels = (self.layout.names.index(driver.geometry.left_wheel),
-                        self.layout.names.index(driver.geometry.right_wheel))
+        self._wheels = driver.wheels
         self._teleop_until: float | None = None
         self.sm = StateMachine()
         self.loop = Loop(period_s, self, clock=clock, stats_window=stats_window)

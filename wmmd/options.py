@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
-from drivers.base import BaseGeometry, DriveMode, JointSpec
+from drivers.base import BaseGeometry, DriveMode, JointRole, JointSpec
 from drivers.canopen.options import SocketCanOptions
 from drivers.mujoco_options import MujocoOptions
 from wmmd.config import ConfigError, build, digest, load_layered
@@ -54,9 +54,13 @@ class LoopOptions:
 
 @dataclass(frozen=True)
 class JointOptions:
-    """One joint: name, how its drive is commanded, and its limits."""
+    """One joint: name, role, how its drive is commanded, and its limits."""
 
-    name: str = field(metadata={"doc": "joint name (wheel_l, wheel_r, arm_1 … arm_6)"})
+    name: str = field(metadata={"doc": "joint name, as in the robot model (wheel_l, wheel_r, "
+                                       "arm_1 … arm_6)"})
+    role: JointRole = field(metadata={
+        "doc": "what the joint is to the robot: wheel_left, wheel_right (the base's drive "
+               "wheels: odometry, base paths) or arm; never inferred from the name"})
     mode: DriveMode = field(metadata={
         "doc": "drive mode: effort (torque drive), position (+ effort_offset), "
                "velocity (+ effort_offset)"})
@@ -80,7 +84,7 @@ class JointOptions:
     def spec(self) -> JointSpec:
         """The driver's view of this joint."""
         return JointSpec(self.name, self.mode, self.position_min, self.position_max,
-                         self.velocity_max, self.effort_max)
+                         self.velocity_max, self.effort_max, self.role)
 
 
 @dataclass(frozen=True)
@@ -205,15 +209,24 @@ def load_config(path: Path) -> WmmdConfig:
     return cfg
 
 
+def _check_roles(joints: tuple[JointOptions, ...], file: str) -> None:
+    """Exactly one joint of each wheel role (ConfigError naming the key otherwise)."""
+    for role in (JointRole.WHEEL_LEFT, JointRole.WHEEL_RIGHT):
+        at = [i for i, j in enumerate(joints) if j.role is role]
+        if not at:
+            raise ConfigError(file, "robot.joints", f"no joint of role {role.value} (the "
+                              "base's drive wheels are wheel_left and wheel_right)")
+        if len(at) > 1:
+            raise ConfigError(file, f"robot.joints[{at[1]}].role", f"a second {role.value} "
+                              f"(joint {joints[at[0]].name} is the first)")
+
+
 def _cross_check(cfg: WmmdConfig, file: str) -> None:
     names = [j.name for j in cfg.robot.joints]
     for i, name in enumerate(names):
         if names.index(name) != i:
             raise ConfigError(file, f"robot.joints[{i}].name", f"duplicate joint {name!r}")
-    for wheel in ("wheel_l", "wheel_r"):
-        if wheel not in names:
-            raise ConfigError(file, "robot.joints", f"no joint named {wheel!r} (the base's "
-                              "drive wheels are wheel_l and wheel_r)")
+    _check_roles(cfg.robot.joints, file)
     if not cfg.robot.model_path().is_file():
         raise ConfigError(file, "robot.model", f"no such file: {cfg.robot.model_path()}")
     for task_name, task in cfg.tasks.items():

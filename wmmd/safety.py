@@ -16,7 +16,7 @@ from typing import Literal
 
 import numpy as np
 
-from drivers.base import FloatArray, JointSpec, JointStatus, Snapshot
+from drivers.base import FloatArray, JointRole, JointSpec, JointStatus, Snapshot
 
 logger = logging.getLogger(__name__)
 
@@ -69,8 +69,8 @@ class Supervisor:
         self.vel_max = np.array([j.velocity_max for j in joints]) * options.velocity_factor
         self.effort_max = np.array([j.effort_max for j in joints])
         self.follow_max = np.array([
-            options.following_error_wheel if j.name.startswith("wheel")
-            else options.following_error_arm for j in joints])
+            options.following_error_arm if j.role is JointRole.ARM
+            else options.following_error_wheel for j in joints])
         self._stale = np.zeros(len(joints), dtype=np.int64)
 
     def check_state(self, snap: Snapshot) -> Violation | None:

@@ -733,8 +733,7 @@ class SocketCanDriver(Driver):
             if node.state is not State.OPERATION_ENABLED or stopping:
                 s |= JointStatus.NOT_ENABLED  # quick-stopped: commands no longer apply
             status[i] = s
-        left = self.joint_names.index(self.geometry.left_wheel)
-        right = self.joint_names.index(self.geometry.right_wheel)
+        left, right = self.wheels
         odometry = self._odometry.update(float(pos[left]), float(pos[right]))
         return Snapshot(t=self._now(), position=pos, velocity=vel, effort=eff, status=status,
                         odometry=odometry)

@@ -18,18 +18,19 @@ import select
 import threading
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import can
 import canopen
 from can.interfaces.socketcan.socketcan import SocketcanBus
 
-from drivers.base import BaseGeometry, DriveMode, JointSpec
+from drivers.base import BaseGeometry, JointSpec
 from drivers.canopen.network import FrameSender, frame_sender
 from drivers.canopen.options import SocketCanOptions
 from drivers.canopen.profiles import PROFILES
 from sim.emulator.device import EmulatedDrive
 from sim.emulator.plant import IdealPlant, MujocoPlant, Plant
+from wmmd.options import DEFAULT_CONFIG, RobotOptions, load_config
 
 logger = logging.getLogger(__name__)
 
@@ -70,15 +71,14 @@ class Receipts(can.Listener):
         """Nothing to release."""
 
 
+def default_robot() -> RobotOptions:
+    """The WMM as the default configuration (config/wmmd.yaml) declares it."""
+    return load_config(DEFAULT_CONFIG).robot
+
+
 def default_joints() -> tuple[JointSpec, ...]:
-    """The WMM's joints as config/wmmd.yaml declares them (modes from the drive profiles)."""
-    arm_effort = (370.0, 370.0, 176.0, 176.0, 41.6, 20.1)
-    out = [JointSpec("wheel_l", DriveMode.VELOCITY, float("-inf"), float("inf"), 10.0, 20.0),
-           JointSpec("wheel_r", DriveMode.VELOCITY, float("-inf"), float("inf"), 10.0, 20.0)]
-    for i, e in enumerate(arm_effort, start=1):
-        lim = 2.694 if i == 3 else 2.947
-        out.append(JointSpec(f"arm_{i}", DriveMode.POSITION, -lim, lim, 1.26, e))
-    return tuple(out)
+    """The default robot's joints, in driver order."""
+    return tuple(j.spec() for j in default_robot().joints)
 
 
 class Emulator:
@@ -96,14 +96,13 @@ class Emulator:
             spec = specs[jb.name]
             mode = PROFILES[jb.profile].drive_mode
             if spec.mode is not mode:
-                spec = JointSpec(spec.name, mode, spec.position_min, spec.position_max,
-                                 spec.velocity_max, spec.effort_max)
+                spec = replace(spec, mode=mode)
             self.joints.append(spec)
         self.drives = [EmulatedDrive(jb, i, start_in_fault=jb.node_id in options.start_in_fault,
                                      commutated=options.commutated)
                        for i, jb in enumerate(bus.joints)]
         self._by_id = {d.id: d for d in self.drives}
-        geometry = geometry or BaseGeometry(0.10, 0.50)
+        geometry = geometry or default_robot().geometry()
         if plant is None:
             plant = (IdealPlant(self.joints, self.period, offset_shift=options.offset_shift)
                      if options.plant == "ideal"

@@ -9,7 +9,6 @@ inside User-Mode-Linux where the kernel has no CAN).
 from __future__ import annotations
 
 import atexit
-import math
 import os
 import time
 from collections.abc import Callable
@@ -17,28 +16,21 @@ from typing import ClassVar, Protocol
 
 import pytest
 
-from drivers.base import BaseGeometry, DriveMode, Driver, JointSpec, JointStatus, LifecycleState
+from drivers.base import Driver, JointSpec, JointStatus, LifecycleState
 from drivers.mujoco import MujocoDriver
 from drivers.mujoco_options import MujocoOptions
 from tests.vcan.procs import RECORD_DIR, EmulatorProcess, bus_options
+from wmmd.options import DEFAULT_CONFIG, load_config
 
-WHEEL_RADIUS = 0.10  # m, as in sim/models/wmm.xml
-TRACK = 0.50  # m
-GEOMETRY = BaseGeometry(WHEEL_RADIUS, TRACK)
-WHEEL_VELOCITY_MAX = 10.0  # rad/s: 1.0 m/s of base speed
-ARM_POSITION_MAX = (2.967 - 0.02,) * 2 + (2.714 - 0.02,) + (2.967 - 0.02,) * 3  # rad
-ARM_EFFORT_MAX = (370.0, 370.0, 176.0, 176.0, 41.6, 20.1)  # N·m
-ARM_VELOCITY_MAX = 1.26  # rad/s
+DEFAULT_ROBOT = load_config(DEFAULT_CONFIG).robot
+"""The default robot (config/wmmd.yaml): wheels on velocity drives, the arm on position
+drives."""
+GEOMETRY = DEFAULT_ROBOT.geometry()
 
 
 def wmm_joints() -> tuple[JointSpec, ...]:
-    """The default joints: wheels on velocity drives, the arm on position drives."""
-    wheels = tuple(JointSpec(name, DriveMode.VELOCITY, -math.inf, math.inf,
-                             WHEEL_VELOCITY_MAX, 20.0) for name in ("wheel_l", "wheel_r"))
-    arm = tuple(JointSpec(f"arm_{i + 1}", DriveMode.POSITION, -ARM_POSITION_MAX[i],
-                          ARM_POSITION_MAX[i], ARM_VELOCITY_MAX, ARM_EFFORT_MAX[i])
-                for i in range(6))
-    return wheels + arm
+    """The default robot's joints, in driver order."""
+    return tuple(j.spec() for j in DEFAULT_ROBOT.joints)
 
 
 class BackendFactory(Protocol):

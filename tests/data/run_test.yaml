@@ -5,14 +5,14 @@ task: reach
 robot:
   model: sim/models/wmm.xml
   joints:
-    - {name: wheel_l, mode: velocity, velocity_max: 10.0, effort_max: 20.0, acceleration_max: 5.0, jerk_max: 20.0}
-    - {name: wheel_r, mode: velocity, velocity_max: 10.0, effort_max: 20.0, acceleration_max: 5.0, jerk_max: 20.0}
-    - {name: arm_1, mode: position, position_min: -2.947, position_max: 2.947, velocity_max: 1.26, effort_max: 370.0, acceleration_max: 2.0, jerk_max: 10.0}
-    - {name: arm_2, mode: position, position_min: -2.947, position_max: 2.947, velocity_max: 1.26, effort_max: 370.0, acceleration_max: 2.0, jerk_max: 10.0}
-    - {name: arm_3, mode: position, position_min: -2.694, position_max: 2.694, velocity_max: 1.26, effort_max: 176.0, acceleration_max: 2.0, jerk_max: 10.0}
-    - {name: arm_4, mode: position, position_min: -2.947, position_max: 2.947, velocity_max: 1.26, effort_max: 176.0, acceleration_max: 2.0, jerk_max: 10.0}
-    - {name: arm_5, mode: position, position_min: -2.947, position_max: 2.947, velocity_max: 1.26, effort_max: 41.6, acceleration_max: 2.0, jerk_max: 10.0}
-    - {name: arm_6, mode: position, position_min: -2.947, position_max: 2.947, velocity_max: 1.26, effort_max: 20.1, acceleration_max: 2.0, jerk_max: 10.0}
+    - {name: wheel_l, role: wheel_left, mode: velocity, velocity_max: 10.0, effort_max: 20.0, acceleration_max: 5.0, jerk_max: 20.0}
+    - {name: wheel_r, role: wheel_right, mode: velocity, velocity_max: 10.0, effort_max: 20.0, acceleration_max: 5.0, jerk_max: 20.0}
+    - {name: arm_1, role: arm, mode: position, position_min: -2.947, position_max: 2.947, velocity_max: 1.26, effort_max: 370.0, acceleration_max: 2.0, jerk_max: 10.0}
+    - {name: arm_2, role: arm, mode: position, position_min: -2.947, position_max: 2.947, velocity_max: 1.26, effort_max: 370.0, acceleration_max: 2.0, jerk_max: 10.0}
+    - {name: arm_3, role: arm, mode: position, position_min: -2.694, position_max: 2.694, velocity_max: 1.26, effort_max: 176.0, acceleration_max: 2.0, jerk_max: 10.0}
+    - {name: arm_4, role: arm, mode: position, position_min: -2.947, position_max: 2.947, velocity_max: 1.26, effort_max: 176.0, acceleration_max: 2.0, jerk_max: 10.0}
+    - {name: arm_5, role: arm, mode: position, position_min: -2.947, position_max: 2.947, velocity_max: 1.26, effort_max: 41.6, acceleration_max: 2.0, jerk_max: 10.0}
+    - {name: arm_6, role: arm, mode: position, position_min: -2.947, position_max: 2.947, velocity_max: 1.26, effort_max: 20.1, acceleration_max: 2.0, jerk_max: 10.0}
 controller:
   kind: pd_gravity
   gains:

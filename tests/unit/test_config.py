@@ -31,6 +31,8 @@ def test_default_config_loads() -> None:
     cfg = load_config(DEFAULT_CONFIG)
     assert isinstance(cfg, WmmdConfig)
     assert [j.name for j in cfg.robot.joints][:2] == ["wheel_l", "wheel_r"]
+    assert [j.role.value for j in cfg.robot.joints] == ["wheel_left", "wheel_right",
+                                                        *["arm"] * 6]
     assert cfg.loop.period_s == 0.02
     assert len(cfg.digest) == 16
 
@@ -99,8 +101,14 @@ CASES = [
      "robot.joints[2]: joint arm_1: position_min 3.0 must be below position_max"),
     ("duplicate joint", _set("robot.joints.3.name", "arm_1"),
      "robot.joints[3].name: duplicate joint 'arm_1'"),
-    ("missing wheel", _set("robot.joints.0.name", "caster"),
-     "robot.joints: no joint named 'wheel_l'"),
+    ("missing wheel", _set("robot.joints.0.role", "arm"),
+     "robot.joints: no joint of role wheel_left"),
+    ("missing role", _del("robot.joints.2.role"),
+     "robot.joints[2].role: missing required key"),
+    ("bad role", _set("robot.joints.1.role", "wheel"),
+     "robot.joints[1].role: got 'wheel', expected one of 'wheel_left', 'wheel_right', 'arm'"),
+    ("second wheel of a side", _set("robot.joints.1.role", "wheel_left"),
+     "robot.joints[1].role: a second wheel_left (joint wheel_l is the first)"),
     ("unknown joint in a task", _set("tasks.demo.waypoints.0.arm_9", 1.0),
      "tasks.demo.waypoints[0].arm_9: unknown joint"),
     ("autostart task missing", _set("task", "dance"),

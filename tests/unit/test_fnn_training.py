@@ -14,15 +14,17 @@ import math
 import numpy as np
 import pytest
 
-from drivers.base import DriveMode, JointSpec, Pose2D, Snapshot
+from drivers.base import DriveMode, JointRole, JointSpec, Pose2D, Snapshot
 from wmmd.control.options import JointGains, TrackingOptions
 from wmmd.control.tracking import ModelTerms, TrackingController
 from wmmd.fnn import Fnn, FnnConfig
 from wmmd.plan.moves import Sample
 
 NAMES = ["wheel_l", "wheel_r"] + [f"arm_{i}" for i in range(1, 7)]
-JOINTS = [JointSpec(n, DriveMode.VELOCITY, -math.inf, math.inf, 10.0, 20.0) for n in NAMES[:2]]
-JOINTS += [JointSpec(n, DriveMode.POSITION, -2.9, 2.9, 1.26, 100.0) for n in NAMES[2:]]
+JOINTS = [JointSpec(n, DriveMode.VELOCITY, -math.inf, math.inf, 10.0, 20.0, role)
+          for n, role in zip(NAMES[:2], (JointRole.WHEEL_LEFT, JointRole.WHEEL_RIGHT), strict=True)]
+JOINTS += [JointSpec(n, DriveMode.POSITION, -2.9, 2.9, 1.26, 100.0, JointRole.ARM)
+           for n in NAMES[2:]]
 GAINS = {n: JointGains(kp=6.0, lam=2.0, d=0.4, delta=0.5, fnn_limit=5.0) for n in NAMES[:2]}
 GAINS |= {n: JointGains(kp=50.0, lam=20.0, kd=2.0, d=1.0, delta=0.2, fnn_limit=5.0)
           for n in NAMES[2:]}

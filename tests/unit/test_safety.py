@@ -7,13 +7,14 @@ import math
 import numpy as np
 import pytest
 
-from drivers.base import DriveMode, JointSpec, JointStatus, Pose2D, Snapshot
+from drivers.base import DriveMode, JointRole, JointSpec, JointStatus, Pose2D, Snapshot
 from wmmd.safety import SafetyOptions, Supervisor
 
 JOINTS = [
-    JointSpec("wheel_l", DriveMode.VELOCITY, -math.inf, math.inf, 10.0, 20.0),
-    JointSpec("arm_1", DriveMode.POSITION, -2.0, 2.0, 1.0, 100.0),
-    JointSpec("arm_2", DriveMode.POSITION, -1.0, 1.0, 1.0, 50.0),
+    JointSpec("wheel_l", DriveMode.VELOCITY, -math.inf, math.inf, 10.0, 20.0,
+              JointRole.WHEEL_LEFT),
+    JointSpec("arm_1", DriveMode.POSITION, -2.0, 2.0, 1.0, 100.0, JointRole.ARM),
+    JointSpec("arm_2", DriveMode.POSITION, -1.0, 1.0, 1.0, 50.0, JointRole.ARM),
 ]
 OPTS = SafetyOptions(position_margin=0.01, velocity_factor=1.25, following_error_arm=0.2,
                      following_error_wheel=5.0, stale_cycles=2)

@@ -9,7 +9,7 @@ from typing import Protocol
 import numpy as np
 import numpy.typing as npt
 
-from drivers.base import DriveMode, FloatArray, JointSpec, Snapshot
+from drivers.base import DriveMode, FloatArray, JointRole, JointSpec, Snapshot
 from wmmd.plan.moves import Sample
 
 
@@ -51,7 +51,7 @@ class JointLayout:
         self.velocity: npt.NDArray[np.bool_] = np.array([m is DriveMode.VELOCITY for m in modes])
         self.effort: npt.NDArray[np.bool_] = np.array([m is DriveMode.EFFORT for m in modes])
         self.arm: npt.NDArray[np.int64] = np.array(
-            [i for i, n in enumerate(self.names) if n.startswith("arm_")], dtype=np.int64)
+            [i for i, j in enumerate(joints) if j.role is JointRole.ARM], dtype=np.int64)
         self.effort_max = np.array([j.effort_max for j in joints])
 
     def commanded_effort(self, out: ControlOutput) -> FloatArray:

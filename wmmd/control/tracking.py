@@ -38,7 +38,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from drivers.base import DriveMode, FloatArray, JointSpec, Pose2D, Snapshot
+from drivers.base import DriveMode, FloatArray, JointSpec, Pose2D, Snapshot, wheel_indices
 from wmmd.control.base import ControlOutput, JointLayout
 from wmmd.control.options import FNN_KINDS, JointGains, TrackingOptions
 from wmmd.fnn import Fnn
@@ -99,9 +99,8 @@ class TrackingController:
         self.inertia = np.asarray(inertia, dtype=np.float64)
         self.period = period_s
         self.wheel_radius, self.track = geometry
-        names = self.layout.names
         self._set_gains(options)
-        self.wheels = (names.index("wheel_l"), names.index("wheel_r"))
+        self.wheels = wheel_indices(joints)
         self.fallbacks = 0
         self.fnn: Fnn | None = None
         if kind in FNN_KINDS:
