@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from drivers.base import FloatArray, Pose2D
+from drivers.base import FloatArray, JointRole, Pose2D
 from wmmd.build import build_daemon
 from wmmd.daemon import Daemon, StartTask
 from wmmd.model import RobotModel
@@ -147,9 +147,9 @@ def bench_controller(cfg: WmmdConfig, kind: str, laps: int, task: str,
     return result
 
 
-def plot_last_lap(lap: Lap, kind: str, out: Path, joint_names: list[str]) -> list[Path]:
+def plot_last_lap(lap: Lap, kind: str, out: Path, arm: list[tuple[int, str]]) -> list[Path]:
     """Fig. 15-16 of the paper: the platform in the plane and each arm joint, reference
-    against real, with the error; one PNG each."""
+    against real, with the error; one PNG each. ``arm``: (index, name) of each arm joint."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -172,9 +172,7 @@ def plot_last_lap(lap: Lap, kind: str, out: Path, joint_names: list[str]) -> lis
     plt.close(fig)
     written.append(path)
     q_ref, q = np.array(lap.q_ref), np.array(lap.q)
-    for i, name in enumerate(joint_names):
-        if not name.startswith("arm_"):
-            continue
+    for i, name in arm:
         fig, (ax, ax_err) = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
         ax.plot(t, np.degrees(q_ref[:, i]), "--", label="reference")
         ax.plot(t, np.degrees(q[:, i]), label="real")
@@ -220,10 +218,10 @@ def run(args: argparse.Namespace) -> int:
             _progress(done, total, kind, t0)
 
         results[kind] = bench_controller(cfg, kind, laps, task, on_lap=tick)
-    names = [j.name for j in cfg.robot.joints]
+    arm = [(i, j.name) for i, j in enumerate(cfg.robot.joints) if j.role is JointRole.ARM]
     if args.plots:
         for kind, r in results.items():
-            plot_last_lap(r["_last_lap"], kind, Path(args.plots), names)
+            plot_last_lap(r["_last_lap"], kind, Path(args.plots), arm)
     for r in results.values():
         del r["_last_lap"]
     report = {"task": task, "laps": laps, "period_s": cfg.loop.period_s,
