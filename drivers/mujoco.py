@@ -62,9 +62,9 @@ class MujocoDriver(Driver):
     )
 
     def __init__(self, joints: Sequence[JointSpec], geometry: BaseGeometry,
-                 options: MujocoOptions | None = None) -> None:
+                 options: MujocoOptions) -> None:
         super().__init__(joints, geometry)
-        self.options = options or MujocoOptions()
+        self.options = options
         _check_options(self.joints, self.options)
         self._model: mujoco.MjModel | None = None
         self._data: mujoco.MjData | None = None
@@ -358,6 +358,8 @@ def _actuator_of(model: mujoco.MjModel, joint: str) -> int:
 
 def _check_options(joints: Sequence[JointSpec], options: MujocoOptions) -> None:
     """Raise ValueError on options that do not fit the joints."""
+    if not options.model:
+        raise ValueError("no robot description (MujocoOptions.model) given")
     names = {j.name for j in joints}
     p = options.perturbations
     keyed: dict[str, Mapping[str, object]] = {

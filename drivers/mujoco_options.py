@@ -7,10 +7,6 @@ Imports only the standard library, so that loading a configuration does not load
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from pathlib import Path
-
-DEFAULT_MODEL = str(Path(__file__).resolve().parent.parent / "sim" / "models" / "wmm.xml")
-"""The packaged robot description."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -69,7 +65,8 @@ class Perturbations:
 class MujocoOptions:
     """Options of the MuJoCo backend."""
 
-    model: str = field(default=DEFAULT_MODEL, metadata={"doc": "MJCF robot description"})
+    model: str = field(default="", metadata={
+        "doc": "MJCF robot description (the daemon sets it from robot.model)"})
     period: float = field(default=0.02, metadata={
         "doc": "control period: simulated time advanced per read (a multiple of the "
                "model's timestep)", "unit": "s", "min": 1e-4})

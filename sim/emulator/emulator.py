@@ -12,6 +12,7 @@ Faults are injected with :meth:`Emulator.inject`.
 from __future__ import annotations
 
 import contextlib
+import functools
 import logging
 import queue
 import select
@@ -28,6 +29,7 @@ from drivers.base import BaseGeometry, JointSpec
 from drivers.canopen.network import FrameSender, frame_sender
 from drivers.canopen.options import SocketCanOptions
 from drivers.canopen.profiles import PROFILES
+from drivers.mujoco_options import MujocoOptions
 from sim.emulator.device import EmulatedDrive
 from sim.emulator.plant import IdealPlant, MujocoPlant, Plant
 from wmmd.options import DEFAULT_CONFIG, RobotOptions, load_config
@@ -71,8 +73,9 @@ class Receipts(can.Listener):
         """Nothing to release."""
 
 
+@functools.cache
 def default_robot() -> RobotOptions:
-    """The WMM as the default configuration (config/wmmd.yaml) declares it."""
+    """The WMM as the default configuration (config/wmmd.yaml) declares it (read once)."""
     return load_config(DEFAULT_CONFIG).robot
 
 
@@ -86,7 +89,7 @@ class Emulator:
 
     def __init__(self, options: EmulatorOptions, joints: Sequence[JointSpec] | None = None,
                  geometry: BaseGeometry | None = None, plant: Plant | None = None,
-                 mujoco_options: object | None = None) -> None:
+                 mujoco_options: MujocoOptions | None = None) -> None:
         self.options = options
         bus = options.bus
         self.period = options.period or bus.sync_period
@@ -106,7 +109,8 @@ class Emulator:
         if plant is None:
             plant = (IdealPlant(self.joints, self.period, offset_shift=options.offset_shift)
                      if options.plant == "ideal"
-                     else MujocoPlant(self.joints, geometry, mujoco_options))
+                     else MujocoPlant(self.joints, geometry, mujoco_options or MujocoOptions(
+                         model=str(default_robot().model_path()))))
         self.plant = plant
         for d, q in zip(self.drives, self.plant.position, strict=True):
             d.update_actuals(float(q), 0.0, 0.0)

@@ -15,6 +15,7 @@ from typing import Protocol
 import numpy as np
 
 from drivers.base import BaseGeometry, DriveMode, FloatArray, JointCommand, JointSpec
+from drivers.mujoco_options import MujocoOptions
 
 
 class Plant(Protocol):
@@ -51,13 +52,11 @@ class MujocoPlant:
     """The WMM in MuJoCo (``drivers.mujoco.MujocoDriver``), one period per step."""
 
     def __init__(self, joints: Sequence[JointSpec], geometry: BaseGeometry,
-                 options: object | None = None) -> None:
+                 options: MujocoOptions) -> None:
         from drivers.mujoco import MujocoDriver
-        from drivers.mujoco_options import MujocoOptions
 
-        opts = options if isinstance(options, MujocoOptions) else MujocoOptions()
         self.joints = tuple(joints)
-        self.driver = MujocoDriver(joints, geometry, opts)
+        self.driver = MujocoDriver(joints, geometry, options)
         self.driver.configure()
         self.driver.activate()
         snap = self.driver.read()

@@ -26,6 +26,8 @@ DEFAULT_ROBOT = load_config(DEFAULT_CONFIG).robot
 """The default robot (config/wmmd.yaml): wheels on velocity drives, the arm on position
 drives."""
 GEOMETRY = DEFAULT_ROBOT.geometry()
+MODEL = str(DEFAULT_ROBOT.model_path())
+"""The default robot's description file (MJCF)."""
 
 
 def wmm_joints() -> tuple[JointSpec, ...]:
@@ -53,7 +55,7 @@ class MujocoBackend:
     """The MuJoCo backend with its default options (no perturbation)."""
 
     def make(self) -> Driver:
-        return MujocoDriver(wmm_joints(), GEOMETRY, MujocoOptions())
+        return MujocoDriver(wmm_joints(), GEOMETRY, MujocoOptions(model=MODEL))
 
     def inject_fault(self, driver: Driver, joint: str) -> None:
         assert isinstance(driver, MujocoDriver)

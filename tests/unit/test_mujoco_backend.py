@@ -23,12 +23,11 @@ from drivers.base import (
 from drivers.mujoco import MujocoDriver
 from drivers.mujoco_options import (
     DEFAULT_GAINS,
-    DEFAULT_MODEL,
     Disturbance,
     MujocoOptions,
     Perturbations,
 )
-from tests.contract.backends import GEOMETRY, wmm_joints
+from tests.contract.backends import GEOMETRY, MODEL, wmm_joints
 from wmmd.model import ARM_JOINTS, RobotModel
 
 G = 9.81
@@ -42,7 +41,7 @@ def torque_joints() -> tuple[JointSpec, ...]:
 
 
 def make(joints: tuple[JointSpec, ...] | None = None, **options: object) -> MujocoDriver:
-    d = MujocoDriver(joints or wmm_joints(), GEOMETRY, MujocoOptions(**options))  # type: ignore[arg-type]
+    d = MujocoDriver(joints or wmm_joints(), GEOMETRY, MujocoOptions(model=MODEL, **options))  # type: ignore[arg-type]
     d.configure()
     return d
 
@@ -83,7 +82,7 @@ def test_each_read_advances_exactly_one_period(period, substeps):
 
 
 def test_period_not_a_multiple_of_the_step_is_refused():
-    d = MujocoDriver(wmm_joints(), GEOMETRY, MujocoOptions(period=0.0125))
+    d = MujocoDriver(wmm_joints(), GEOMETRY, MujocoOptions(model=MODEL, period=0.0125))
     with pytest.raises(DriverError, match="multiple"):
         d.configure()
     assert d.state is LifecycleState.UNCONFIGURED
@@ -92,20 +91,21 @@ def test_period_not_a_multiple_of_the_step_is_refused():
 def test_unknown_joint_in_options_is_refused():
     with pytest.raises(ValueError, match="friction_loss"):
         MujocoDriver(wmm_joints(), GEOMETRY,
-                     MujocoOptions(perturbations=Perturbations(friction_loss={"arm_9": 1.0})))
+                     MujocoOptions(model=MODEL, perturbations=Perturbations(
+                         friction_loss={"arm_9": 1.0})))
 
 
 def test_position_drive_without_gain_is_refused():
     wheels_only = {n: g for n, g in DEFAULT_GAINS.items() if n.startswith("wheel")}
     with pytest.raises(ValueError, match=r"arm_1.*kp"):
-        MujocoDriver(wmm_joints(), GEOMETRY, MujocoOptions(gains=wheels_only))
+        MujocoDriver(wmm_joints(), GEOMETRY, MujocoOptions(model=MODEL, gains=wheels_only))
     with pytest.raises(ValueError, match=r"wheel_l.*kv"):
-        MujocoDriver(wmm_joints(), GEOMETRY, MujocoOptions(gains={}))
+        MujocoDriver(wmm_joints(), GEOMETRY, MujocoOptions(model=MODEL, gains={}))
 
 
 def test_unperturbed_truth_has_the_nominal_gravity():
     d = make()
-    nominal = RobotModel.from_mjcf(DEFAULT_MODEL)
+    nominal = RobotModel.from_mjcf(MODEL)
     rng = np.random.default_rng(3)
     for q_arm in rng.uniform(-2.5, 2.5, (5, 6)):
         np.testing.assert_allclose(bias_at(d, q_arm), nominal.gravity(q_arm), atol=1e-6)
@@ -182,8 +182,13 @@ def test_model_loads_in_mujoco_and_pinocchio():
     d = make()
     assert d.model.nu == 8 and d.model.opt.timestep == 0.001
     assert d.model.opt.integrator == mujoco.mjtIntegrator.mjINT_IMPLICITFAST
-    nominal = RobotModel.from_mjcf(DEFAULT_MODEL)
+    nominal = RobotModel.from_mjcf(MODEL)
     assert nominal.model.nv == d.model.nv == 14
+
+
+def test_no_model_is_refused():
+    with pytest.raises(ValueError, match="no robot description"):
+        MujocoDriver(wmm_joints(), GEOMETRY, MujocoOptions())
 
 
 def test_missing_model_file_is_a_driver_error(tmp_path):
@@ -200,8 +205,8 @@ import sys
 import numpy as np
 from drivers.mujoco import MujocoDriver
 from drivers.mujoco_options import MujocoOptions
-from tests.contract.backends import GEOMETRY, wmm_joints
-d = MujocoDriver(wmm_joints(), GEOMETRY, MujocoOptions())
+from tests.contract.backends import GEOMETRY, MODEL, wmm_joints
+d = MujocoDriver(wmm_joints(), GEOMETRY, MujocoOptions(model=MODEL))
 d.configure()
 d.read()
 try:
