@@ -18,6 +18,8 @@ robot:
   wheel_radius: 0.10     # m (as in the model)
   track: 0.50            # m (as in the model)
   joints:
+    # role (required): wheel_left / wheel_right (the base's drive wheels: odometry and base
+    # paths) or arm; never inferred from the name.
     # Wheels: velocity drives (CiA 402 cyclic synchronous velocity + torque offset).
     # 10 rad/s at r = 0.10 m is 1.0 m/s of base speed.
     - {name: wheel_l, role: wheel_left, mode: velocity, velocity_max: 10.0,

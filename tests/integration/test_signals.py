@@ -26,15 +26,14 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
-from wmmd.telemetry.harness import (
+from tests.integration.harness import (
     ROOT,
     DaemonProcess,
     close_all,
     derive_config,
-    free_port,
-    wait_until,
 )
-from wmmd.telemetry.harness import client as open_client
+from wmmd.telemetry.tools import client as open_client
+from wmmd.telemetry.tools import free_port, wait_until
 
 ROBOT = "sigtest"
 GOAL_S = 5.0

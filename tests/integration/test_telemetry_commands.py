@@ -12,20 +12,19 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from wmmd.telemetry import keys
-from wmmd.telemetry.harness import (
+from tests.integration.harness import (
     ACL_CONFIG,
     Collector,
     DaemonProcess,
     close_all,
     derive_config,
-    free_port,
     make_test_certs,
     query,
-    wait_until,
 )
-from wmmd.telemetry.harness import client as open_client
+from wmmd.telemetry import keys
 from wmmd.telemetry.options import TlsOptions
+from wmmd.telemetry.tools import client as open_client
+from wmmd.telemetry.tools import free_port, wait_until
 
 ROBOT = "cmdtest"
 TIMEOUT = 15.0

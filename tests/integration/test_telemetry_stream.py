@@ -13,18 +13,18 @@ from pathlib import Path
 import pytest
 from mcap.reader import make_reader
 
-from wmmd.telemetry import keys
-from wmmd.telemetry.harness import (
+from tests.integration.harness import (
     ROOT,
     Collector,
     DaemonProcess,
     close_all,
     derive_config,
-    free_port,
     query,
 )
-from wmmd.telemetry.harness import client as open_client
+from wmmd.telemetry import keys
 from wmmd.telemetry.schema import SCHEMA_VERSION, SCHEMAS
+from wmmd.telemetry.tools import client as open_client
+from wmmd.telemetry.tools import free_port
 
 ROBOT = "streamtest"
 WAIT = 60.0

@@ -41,8 +41,8 @@ def run_subscriber(args: argparse.Namespace) -> int:
     import numpy as np
 
     from wmmd.telemetry import keys
-    from wmmd.telemetry.harness import client
     from wmmd.telemetry.session import close, undeclare
+    from wmmd.telemetry.tools import client
 
     stop = stop_signals(force_exit_after=TOOL_FORCE_EXIT_AFTER)
     seqs: list[int] = []
@@ -86,7 +86,7 @@ class _Subscriber:
             stdout=subprocess.PIPE, text=True)
 
     def wait_receiving(self, timeout: float = 20.0) -> None:
-        from wmmd.telemetry.harness import wait_until
+        from wmmd.telemetry.tools import wait_until
 
         if not wait_until(self.ready.exists, timeout, poll=0.05):
             raise TimeoutError("subscriber received nothing")
@@ -116,8 +116,8 @@ def bench_telemetry(config: Path, *, phase_s: float, normal_s: float,
     from wmmd.loop import LoopStats
     from wmmd.options import load_config
     from wmmd.states import DaemonState
-    from wmmd.telemetry.harness import free_port
     from wmmd.telemetry.service import Service
+    from wmmd.telemetry.tools import free_port
 
     cfg = load_config(config)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -198,7 +198,7 @@ def run_bench(args: argparse.Namespace) -> int:
     """``wmmd bench telemetry``."""
     import tempfile
 
-    from wmmd.telemetry.harness import COMMANDS_CONFIG
+    from wmmd.telemetry.tools import COMMANDS_CONFIG
 
     with tempfile.TemporaryDirectory() as tmp:
         result = bench_telemetry(Path(args.config) if args.config else COMMANDS_CONFIG,

@@ -1,21 +1,15 @@
-"""Helpers the telemetry tests and the telemetry bench share: free loopback ports, derived
-configurations, a daemon in a subprocess, a collecting client session, test certificates.
-
-Nothing here runs in a daemon; it is for tests and benchmarks only.
-"""
+"""Helpers of the telemetry tests: derived configurations, a daemon in a subprocess, a
+collecting client session, test certificates (what the bench shares with them is in
+``wmmd.telemetry.tools``)."""
 
 from __future__ import annotations
 
-import fcntl
 import json
 import logging
 import os
-import random
 import signal
-import socket
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 from collections.abc import Callable, Mapping
@@ -27,62 +21,13 @@ import yaml
 import zenoh
 
 from wmmd.telemetry import keys
-from wmmd.telemetry.options import TelemetryOptions, TlsOptions
-from wmmd.telemetry.session import close, open_session, undeclare
+from wmmd.telemetry.session import close, undeclare
+from wmmd.telemetry.tools import COMMANDS_CONFIG
 
 logger = logging.getLogger(__name__)
 
 ROOT = Path(__file__).resolve().parents[2]
-COMMANDS_CONFIG = ROOT / "config" / "wmmd-commands.yaml"
 ACL_CONFIG = ROOT / "config" / "wmmd-acl.yaml"
-
-
-PORT_LOCKS = Path(tempfile.gettempdir()) / "wmmd-test-ports"
-"""One lock file per port handed out by :func:`free_port` (shared by every test process)."""
-_reserved: list[int] = []
-"""Descriptors of this process's port locks (held until it exits)."""
-
-
-def _port_candidates() -> range:
-    """Ports outside the kernel's ephemeral range (``ip_local_port_range``, from which every
-    ``connect`` and every bind to port 0 on the machine takes its port)."""
-    try:
-        low, high = (int(v) for v in Path("/proc/sys/net/ipv4/ip_local_port_range")
-                     .read_text().split())
-    except (OSError, ValueError):
-        low, high = 32768, 60999
-    return range(10000, low) if low - 10000 >= 2000 else range(high + 1, 65536)
-
-
-def _bindable(port: int) -> bool:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        try:
-            s.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-    return True
-
-
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that nobody listens on now and nobody else will be given
-    while this process runs: outside the ephemeral range, so that no connection or
-    port-0 listener elsewhere takes it before the daemon binds it (seconds later on a
-    loaded machine), and locked (``flock`` on ``PORT_LOCKS/<port>``) against every other
-    test process using this function."""
-    PORT_LOCKS.mkdir(exist_ok=True)
-    candidates = _port_candidates()
-    for port in random.sample(candidates, min(len(candidates), 500)):
-        fd = os.open(PORT_LOCKS / str(port), os.O_CREAT | os.O_RDWR, 0o666)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            os.close(fd)
-            continue
-        if _bindable(port):
-            _reserved.append(fd)
-            return port
-        os.close(fd)
-    raise RuntimeError(f"no free loopback port in {candidates}")
 
 
 def _merge(base: dict[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
@@ -102,14 +47,6 @@ def derive_config(out: Path, *, listen: list[str], robot: str = "rcamc1",
         data = _merge(data, extra)
     out.write_text(yaml.safe_dump(data, sort_keys=False))
     return out
-
-
-def client(connect: list[str], *, tls: TlsOptions | None = None,
-           mode: str = "peer", listen: tuple[str, ...] = ()) -> zenoh.Session:
-    """A session of a tool: connects to ``connect``, scouting off."""
-    opts = TelemetryOptions(mode=mode, listen=listen,  # type: ignore[arg-type]
-                            connect=tuple(connect), tls=tls or TlsOptions())
-    return open_session(opts)
 
 
 def query(session: zenoh.Session, selector: str, payload: bytes | str | None = None,
@@ -234,16 +171,6 @@ def make_test_certs(directory: Path, names: tuple[str, ...] = (
         run("x509", "-req", "-in", f"{cn}.csr", "-CA", "ca.pem", "-CAkey", "ca.key",
             "-CAcreateserial", "-out", f"{cn}.pem", "-days", "2", "-extfile", f"{cn}.ext")
     return directory
-
-
-def wait_until(predicate: Callable[[], bool], timeout: float, poll: float = 0.05) -> bool:
-    """Poll ``predicate`` until true or ``timeout`` s (for process-level conditions)."""
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if predicate():
-            return True
-        time.sleep(poll)
-    return predicate()
 
 
 def close_all(*things: Collector | zenoh.Session | None) -> None:
