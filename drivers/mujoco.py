@@ -17,8 +17,6 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import mujoco
@@ -39,11 +37,9 @@ from drivers.base import (
     Pose2D,
     Snapshot,
 )
+from drivers.mujoco_options import DriveGains, MujocoOptions
 
 logger = logging.getLogger(__name__)
-
-DEFAULT_MODEL = str(Path(__file__).resolve().parent.parent / "sim" / "models" / "wmm.xml")
-"""The packaged robot description."""
 
 BRAKE_SOLREF = (0.002, 1.0)
 """Brake constraint: time constant 2 ms (twice the 1 ms step), critically damped."""
@@ -52,74 +48,6 @@ BRAKE_SOLIMP = (0.99, 0.999, 0.001, 0.5, 2.0)
 
 _BAD_STATE_WARNINGS = (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQVEL,
                        mujoco.mjtWarning.mjWARN_BADQPOS)
-
-
-@dataclass(frozen=True, slots=True)
-class DriveGains:
-    """Servo gains of one simulated drive (the ones its mode does not use are ignored)."""
-
-    kp: float = field(default=0.0, metadata={
-        "doc": "position servo: stiffness", "unit": "N·m/rad", "min": 0.0})
-    kd: float = field(default=0.0, metadata={
-        "doc": "position servo: damping", "unit": "N·m·s/rad", "min": 0.0})
-    kv: float = field(default=0.0, metadata={
-        "doc": "velocity servo: proportional gain", "unit": "N·m·s/rad", "min": 0.0})
-    ki: float = field(default=0.0, metadata={
-        "doc": "velocity servo: integral gain", "unit": "N·m/rad", "min": 0.0})
-
-
-DEFAULT_GAINS: dict[str, DriveGains] = {
-    "wheel_l": DriveGains(kv=6.0, ki=30.0),
-    "wheel_r": DriveGains(kv=6.0, ki=30.0),
-    "arm_1": DriveGains(kp=2000.0, kd=60.0),
-    "arm_2": DriveGains(kp=2000.0, kd=60.0),
-    "arm_3": DriveGains(kp=1000.0, kd=30.0),
-    "arm_4": DriveGains(kp=500.0, kd=15.0),
-    "arm_5": DriveGains(kp=100.0, kd=3.5),
-    "arm_6": DriveGains(kp=80.0, kd=3.0),
-}
-"""Gains for wmm.xml at its 1 ms step: damping ratio 0.5–1.2 over the arm's inertia range,
-h·kd/I ≤ 0.2 (the explicit servo's stability needs < 2)."""
-
-
-@dataclass(frozen=True, slots=True)
-class Disturbance:
-    """A disturbance torque ``amplitude · sin(omega · t)`` on one joint, t the sim time."""
-
-    amplitude: float = field(default=0.0, metadata={"doc": "amplitude", "unit": "N·m"})
-    omega: float = field(default=0.0, metadata={"doc": "angular frequency", "unit": "rad/s"})
-
-
-@dataclass(frozen=True, slots=True)
-class Perturbations:
-    """How the simulated truth differs from the file (and so from the nominal model)."""
-
-    friction_loss: dict[str, float] = field(default_factory=dict, metadata={
-        "doc": "dry friction per joint", "unit": "N·m", "min": 0.0})
-    damping: dict[str, float] = field(default_factory=dict, metadata={
-        "doc": "viscous damping added per joint", "unit": "N·m·s/rad", "min": 0.0})
-    armature: dict[str, float] = field(default_factory=dict, metadata={
-        "doc": "rotor inertia added per joint", "unit": "kg·m²", "min": 0.0})
-    payload_mass: float = field(default=0.0, metadata={
-        "doc": "point mass at the flange", "unit": "kg", "min": 0.0})
-    disturbance: dict[str, Disturbance] = field(default_factory=dict, metadata={
-        "doc": "disturbance torque per joint"})
-
-
-@dataclass(frozen=True, slots=True)
-class MujocoOptions:
-    """Options of the MuJoCo backend."""
-
-    model: str = field(default=DEFAULT_MODEL, metadata={"doc": "MJCF robot description"})
-    period: float = field(default=0.02, metadata={
-        "doc": "control period: simulated time advanced per read (a multiple of the "
-               "model's timestep)", "unit": "s", "min": 1e-4})
-    gains: dict[str, DriveGains] = field(default_factory=lambda: dict(DEFAULT_GAINS),
-                                         metadata={"doc": "servo gains per joint"})
-    initial_positions: dict[str, float] = field(default_factory=dict, metadata={
-        "doc": "joint positions at configure (others at the file's zero)", "unit": "rad"})
-    perturbations: Perturbations = field(default_factory=Perturbations, metadata={
-        "doc": "perturbations of the simulated truth"})
 
 
 class MujocoDriver(Driver):
@@ -134,10 +62,10 @@ class MujocoDriver(Driver):
     )
 
     def __init__(self, joints: Sequence[JointSpec], geometry: BaseGeometry,
-                 options: MujocoOptions | None = None) -> None:
+                 options: MujocoOptions) -> None:
         super().__init__(joints, geometry)
-        self.options = options or MujocoOptions()
-        _check_options(self.joints, geometry, self.options)
+        self.options = options
+        _check_options(self.joints, self.options)
         self._model: mujoco.MjModel | None = None
         self._data: mujoco.MjData | None = None
         self._injected: dict[str, FaultEvent] = {}
@@ -179,7 +107,7 @@ class MujocoDriver(Driver):
         self._bad_warnings = self._warning_count()
         q = data.qpos[self._qadr]
         self._odometry = DiffDriveOdometry(self.geometry)
-        self._odometry.reset(float(q[self._wheel_l]), float(q[self._wheel_r]))
+        self._odometry.reset(float(q[self.wheels[0]]), float(q[self.wheels[1]]))
         logger.info("MuJoCo model %s: %d joints, %d substeps of %g s per read",
                     self.options.model, len(self.joints), self.substeps, model.opt.timestep)
 
@@ -192,8 +120,6 @@ class MujocoDriver(Driver):
         self._brake = np.array([model.equality(f"brake_{n}").id for n in names])
         self._qpos0 = model.qpos0[self._qadr].copy()
         self._inv_gear = 1.0 / model.actuator_gear[self._act, 0]
-        self._wheel_l = names.index(self.geometry.left_wheel)
-        self._wheel_r = names.index(self.geometry.right_wheel)
         self._base_qadr = int(model.joint(model.body("base").jntadr[0]).qposadr[0])
         modes = [j.mode for j in self.joints]
         gains = [self.options.gains.get(n, DriveGains()) for n in names]
@@ -344,14 +270,14 @@ class MujocoDriver(Driver):
         self._bad_warnings = count
         data.time = t_end
         q = data.qpos[self._qadr]
-        self._odometry.reset(float(q[self._wheel_l]), float(q[self._wheel_r]),
+        self._odometry.reset(float(q[self.wheels[0]]), float(q[self.wheels[1]]),
                              self._odometry.pose)
         self.fault(FaultEvent("", "simulation state not finite (diverged)", 0, t_end))
 
     def _snapshot(self) -> Snapshot:
         data = self.data
         q = data.qpos[self._qadr]
-        odometry = self._odometry.update(float(q[self._wheel_l]), float(q[self._wheel_r]))
+        odometry = self._odometry.update(float(q[self.wheels[0]]), float(q[self.wheels[1]]))
         return Snapshot(
             t=float(data.time),
             position=q,
@@ -430,13 +356,11 @@ def _actuator_of(model: mujoco.MjModel, joint: str) -> int:
     return found[0]
 
 
-def _check_options(joints: Sequence[JointSpec], geometry: BaseGeometry,
-                   options: MujocoOptions) -> None:
+def _check_options(joints: Sequence[JointSpec], options: MujocoOptions) -> None:
     """Raise ValueError on options that do not fit the joints."""
+    if not options.model:
+        raise ValueError("no robot description (MujocoOptions.model) given")
     names = {j.name for j in joints}
-    for wheel in (geometry.left_wheel, geometry.right_wheel):
-        if wheel not in names:
-            raise ValueError(f"no joint named {wheel!r} for odometry")
     p = options.perturbations
     keyed: dict[str, Mapping[str, object]] = {
         "initial_positions": options.initial_positions, "friction_loss": p.friction_loss,

@@ -31,8 +31,26 @@ def test_default_config_loads() -> None:
     cfg = load_config(DEFAULT_CONFIG)
     assert isinstance(cfg, WmmdConfig)
     assert [j.name for j in cfg.robot.joints][:2] == ["wheel_l", "wheel_r"]
+    assert [j.role.value for j in cfg.robot.joints] == ["wheel_left", "wheel_right",
+                                                        *["arm"] * 6]
     assert cfg.loop.period_s == 0.02
     assert len(cfg.digest) == 16
+
+
+HEAVY = ("ruckig", "pinocchio", "mujoco", "zenoh", "can", "wmmd.fnn.model",
+         "wmmd.fnn.network", "wmmd.control.tracking", "drivers.mujoco",
+         "drivers.canopen.backend")
+"""What loading a configuration must not import: the planner, the models, the simulator,
+the bus, the network and the controllers."""
+
+
+def test_loading_the_configuration_imports_nothing_heavy() -> None:
+    probe = ("import sys, wmmd.options\n"
+             "wmmd.options.load_config(wmmd.options.DEFAULT_CONFIG)\n"
+             f"print(sorted(m for m in {HEAVY!r} if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
+                         check=True, timeout=60)
+    assert out.stdout.strip() == "[]"
 
 
 def _set(path: str, value: Any) -> Callable[[dict[str, Any]], None]:
@@ -83,8 +101,14 @@ CASES = [
      "robot.joints[2]: joint arm_1: position_min 3.0 must be below position_max"),
     ("duplicate joint", _set("robot.joints.3.name", "arm_1"),
      "robot.joints[3].name: duplicate joint 'arm_1'"),
-    ("missing wheel", _set("robot.joints.0.name", "caster"),
-     "robot.joints: no joint named 'wheel_l'"),
+    ("missing wheel", _set("robot.joints.0.role", "arm"),
+     "robot.joints: no joint of role wheel_left"),
+    ("missing role", _del("robot.joints.2.role"),
+     "robot.joints[2].role: missing required key"),
+    ("bad role", _set("robot.joints.1.role", "wheel"),
+     "robot.joints[1].role: got 'wheel', expected one of 'wheel_left', 'wheel_right', 'arm'"),
+    ("second wheel of a side", _set("robot.joints.1.role", "wheel_left"),
+     "robot.joints[1].role: a second wheel_left (joint wheel_l is the first)"),
     ("unknown joint in a task", _set("tasks.demo.waypoints.0.arm_9", 1.0),
      "tasks.demo.waypoints[0].arm_9: unknown joint"),
     ("autostart task missing", _set("task", "dance"),
@@ -236,3 +260,26 @@ def test_the_vcan_tests_drivers_use_the_benchs_bus_options() -> None:
         cfg = load_config(ROOT / file)
         daemon = dataclasses.replace(cfg.socketcan, sync_period=cfg.loop.period_s)
         assert bus_options("vcan0", uml=uml) == daemon, file
+
+
+def test_the_emulator_mirrors_the_daemons_validated_configuration() -> None:
+    from sim.emulator.cli import _load
+    from wmmd.build import make_driver
+
+    path = DEFAULT_CONFIG.parent / "wmmd-vcan.yaml"
+    cfg = load_config(path)
+    bus, joints, geometry, mujoco = _load(path)
+    assert bus.sync_period == cfg.loop.period_s  # the SYNC period is the loop's
+    assert bus == make_driver(cfg).options  # type: ignore[attr-defined]
+    assert joints == [j.spec() for j in cfg.robot.joints]
+    assert geometry == cfg.robot.geometry()
+    assert mujoco is not None and mujoco.model == str(cfg.robot.model_path())
+
+
+def test_the_emulator_refuses_a_broken_file_as_the_daemon_does(tmp_path: Path) -> None:
+    from sim.emulator.cli import _load
+
+    bad = write(tmp_path, _set("robot.joints.0.velocity_max", -1.0))
+    with pytest.raises(ConfigError, match=r"broken\.yaml: robot\.joints\[0\]\.velocity_max: "
+                                          r"got -1\.0, expected >= "):
+        _load(bad)
