@@ -170,7 +170,7 @@ def snapshot(cfg: WmmdConfig, *, at: float, out: Path, width: int, height: int) 
     try:
         daemon.start()
         if cfg.autostart and at > 0:
-            from wmmd.daemon import StartTask
+            from wmmd.requests import StartTask
 
             daemon.submit(StartTask(cfg.task))
         if at > 0:

@@ -116,7 +116,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         realtime.lock_memory(cfg.realtime)  # before the drives are enabled: it takes a while
         daemon.start()
         if cfg.autostart:
-            from wmmd.daemon import StartTask
+            from wmmd.requests import StartTask
 
             daemon.submit(StartTask(cfg.task))
             daemon.laps_left = (args.laps or cfg.laps) - 1

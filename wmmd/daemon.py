@@ -13,7 +13,6 @@ that only enqueue.
 from __future__ import annotations
 
 import logging
-import math
 import queue
 import sys
 import time
@@ -28,7 +27,6 @@ from drivers.base import (
     DriveMode,
     Driver,
     DriverError,
-    FaultEvent,
     FloatArray,
     JointCommand,
     LifecycleState,
@@ -48,6 +46,7 @@ from wmmd.plan.moves import (
 )
 from wmmd.records import CycleRecord, Event
 from wmmd.reload import ConfigDiff
+from wmmd.requests import Request, RequestError, StartTask, Stop
 from wmmd.safety import Supervisor, Violation
 from wmmd.signals import Flag
 from wmmd.states import DaemonState, StateMachine, TransitionError
@@ -58,54 +57,6 @@ if TYPE_CHECKING:
 logger = logging.getLogger(__name__)
 
 S = DaemonState
-
-
-# -- requests from other threads ------------------------------------------------------
-@dataclass(frozen=True, slots=True)
-class StartTask:
-    """Run the named task from the current position."""
-
-    task: str
-
-
-@dataclass(frozen=True, slots=True)
-class MoveJoints:
-    """A jerk-limited move to absolute joint positions (rad), by joint name."""
-
-    goal: dict[str, float]
-
-
-@dataclass(frozen=True, slots=True)
-class Stop:
-    """A controlled stop: jerk-limited ramp to rest, then HOLD."""
-
-
-@dataclass(frozen=True, slots=True)
-class EStop:
-    """An immediate quick stop of every drive, latched until Reset."""
-
-    reason: str = "e-stop requested"
-
-
-@dataclass(frozen=True, slots=True)
-class Reset:
-    """Clear a FAULT or ESTOP and return to HOLD."""
-
-
-@dataclass(frozen=True, slots=True)
-class BaseVelocity:
-    """Teleoperate the platform: forward speed ``v`` (m/s), turn rate ``omega`` (rad/s,
-    counter-clockwise). Must be refreshed within the dead-man time-out or the base stops."""
-
-    v: float
-    omega: float
-
-
-Request = StartTask | MoveJoints | Stop | EStop | Reset | BaseVelocity
-
-
-class RequestError(ValueError):
-    """A request the daemon refuses in its current state or with its limits."""
 
 
 @dataclass(frozen=True)
@@ -178,8 +129,8 @@ class Daemon:
         self.on_violation = on_violation
         self.layout = JointLayout(driver.joints)
         self.teleop_timeout = teleop_timeout_s
-        self._wheels = (self.layout.names.index(driver.geometry.left_wheel),
-                        self.layout.names.index(driver.geometry.right_wheel))
+        self.wheels = (self.layout.names.index(driver.geometry.left_wheel),
+                       self.layout.names.index(driver.geometry.right_wheel))
         self._teleop_until: float | None = None
         self.sm = StateMachine()
         self.loop = Loop(period_s, self, clock=clock, stats_window=stats_window)
@@ -292,7 +243,7 @@ class Daemon:
         """Queue a request for the next cycle boundary after checking it can apply now.
 
         Raises RequestError naming why it cannot (unknown task, state, limits)."""
-        self._precheck(request)
+        request.check(self)
         self._requests.put(request)
 
     def status(self) -> dict[str, object]:
@@ -380,7 +331,7 @@ class Daemon:
             try:
                 self.driver.write(self._command(out))
             except DriverError as exc:
-                self._enter(S.FAULT, f"write refused: {exc}", "fault")
+                self.enter(S.FAULT, f"write refused: {exc}", "fault")
         if snap is not None and self.record_sinks:
             self._seq += 1
             rec = self._record(snap, out)
@@ -394,8 +345,8 @@ class Daemon:
         if self._teleop_until is not None and t > self._teleop_until:
             self._teleop_until = None
             if self.state is S.RUNNING:
-                self._set_traj(RuckigMove(self._ref, self.limits))
-                self._enter(S.STOPPING, "base_velocity not refreshed (dead-man time-out)")
+                self.set_trajectory(RuckigMove(self._ref, self.limits))
+                self.enter(S.STOPPING, "base_velocity not refreshed (dead-man time-out)")
         sample = self._traj.sample(t - self._traj_t0)
         ended = t - self._traj_t0 >= self._traj.duration
         if self.state in (S.RUNNING, S.STOPPING) and self._teleop_until is None and ended:
@@ -442,7 +393,7 @@ class Daemon:
             self.last_violation.check, self.last_violation.joint)
         self.last_violation = v
         if self.on_violation == "fault":
-            self._enter(S.FAULT, f"safety: {v}", "violation", joint=v.joint)
+            self.enter(S.FAULT, f"safety: {v}", "violation", joint=v.joint)
             self._deactivate()
         elif self.state is not S.HOLD:
             self._hold(snap.position, f"safety: {v}", kind="violation", joint=v.joint)
@@ -451,17 +402,37 @@ class Daemon:
             logger.warning("safety (holding): %s", v)
 
     def _hold(self, q: FloatArray, reason: str, kind: str = "state", joint: str = "") -> None:
-        self._set_traj(Hold(q))
+        self.set_trajectory(Hold(q))
         if self.state is not S.HOLD:
-            self._enter(S.HOLD, reason, kind, joint=joint)
+            self.enter(S.HOLD, reason, kind, joint=joint)
 
-    def _set_traj(self, traj: Trajectory) -> None:
-        self._teleop_until = None
+    def set_trajectory(self, traj: Trajectory, teleop_s: float | None = None) -> None:
+        """Follow ``traj`` from now on (control thread); ``teleop_s``: a teleoperation
+        move, which the dead-man time-out ends unless refreshed within that many s."""
         self._traj = traj
         self._traj_t0 = self._snap.t if self._snap else 0.0
+        self._teleop_until = None if teleop_s is None else self._traj_t0 + teleop_s
 
-    def _enter(self, target: DaemonState, reason: str, kind: str = "state", *,
-               joint: str = "", code: int = 0) -> None:
+    def start_motion(self, traj: Trajectory, task: str, reason: str,
+                     teleop_s: float | None = None) -> None:
+        """RUNNING along ``traj``, reported as ``task`` (control thread, a request)."""
+        self.task_name = task
+        self.set_trajectory(traj, teleop_s)
+        self.enter(S.RUNNING, reason, "command")
+
+    @property
+    def reference(self) -> Sample:
+        """The latest reference sample (control thread)."""
+        return self._ref
+
+    @property
+    def teleoperating(self) -> bool:
+        """True while a base_velocity move follows its dead-man time-out."""
+        return self._teleop_until is not None
+
+    def enter(self, target: DaemonState, reason: str, kind: str = "state", *,
+              joint: str = "", code: int = 0) -> None:
+        """Move to ``target`` for ``reason`` and hand out the event (control thread)."""
         previous = self.sm.to(target, reason)
         if target in (S.STOPPING, S.FAULT, S.ESTOP):
             self.laps_left = 0  # a stop is never followed by a resumption of its own
@@ -474,7 +445,7 @@ class Daemon:
         for sink in self.event_sinks:
             sink(event)
 
-    def _here(self) -> Sample:
+    def here(self) -> Sample:
         """Where the reference is now, or the measured state before any reference."""
         if self.state in (S.RUNNING, S.STOPPING):
             return self._ref
@@ -488,9 +459,9 @@ class Daemon:
         snap = self.driver.read()
         self._snap = snap
         self.supervisor.reset()
-        self._set_traj(Hold(snap.position))
+        self.set_trajectory(Hold(snap.position))
         self._ref = self._traj.sample(0.0)
-        self._enter(S.HOLD, reason)
+        self.enter(S.HOLD, reason)
 
     def _deactivate(self) -> None:
         if self.driver.state is LifecycleState.ACTIVE:
@@ -500,117 +471,30 @@ class Daemon:
         """FAULT when the driver has faulted (and the daemon is not stopped already)."""
         if self.driver.state is LifecycleState.FAULT and self.state not in (S.FAULT, S.ESTOP):
             f = self.driver.last_fault
-            self._enter(S.FAULT, f"driver fault: {f.cause if f else 'unknown'}", "fault",
+            self.enter(S.FAULT, f"driver fault: {f.cause if f else 'unknown'}", "fault",
                         joint=f.joint if f else "", code=f.code if f else 0)
-
-    def _precheck(self, request: Request) -> None:
-        state = self.state
-        if isinstance(request, StartTask):
-            if request.task not in self.tasks:
-                raise RequestError(f"unknown task {request.task!r}; known: "
-                                   f"{', '.join(sorted(self.tasks)) or 'none'}")
-            if state is not S.HOLD:
-                raise RequestError(f"cannot start a task in state {state.name} (needs HOLD)")
-        elif isinstance(request, MoveJoints):
-            if state is not S.HOLD:
-                raise RequestError(f"cannot move in state {state.name} (needs HOLD)")
-            self._goal(request.goal)
-        elif isinstance(request, Stop):
-            if state not in (S.RUNNING, S.STOPPING, S.HOLD):
-                raise RequestError(f"nothing to stop in state {state.name}")
-        elif isinstance(request, Reset) and state not in (S.FAULT, S.ESTOP):
-            raise RequestError(f"nothing to reset in state {state.name}")
-        elif isinstance(request, BaseVelocity):
-            teleop = state is S.RUNNING and self._teleop_until is not None
-            if state is not S.HOLD and not teleop:
-                raise RequestError(f"cannot teleoperate in state {state.name} "
-                                   "(needs HOLD or teleoperation)")
-            self._wheel_rates(request)
-
-    def _wheel_rates(self, request: BaseVelocity) -> FloatArray:
-        """Reference rates of every joint for a base velocity (rad/s); checks limits."""
-        if not (math.isfinite(request.v) and math.isfinite(request.omega)):
-            raise RequestError("base_velocity: v and omega must be finite")
-        g = self.driver.geometry
-        rates = np.zeros(self._n)
-        left, right = self._wheels
-        rates[left] = (request.v - 0.5 * request.omega * g.track) / g.wheel_radius
-        rates[right] = (request.v + 0.5 * request.omega * g.track) / g.wheel_radius
-        for i in (left, right):
-            vmax = self.driver.joints[i].velocity_max
-            if abs(rates[i]) > vmax:
-                raise RequestError(
-                    f"base_velocity: v={request.v} m/s, omega={request.omega} rad/s needs "
-                    f"{self.layout.names[i]} at {rates[i]:.3g} rad/s, limit {vmax} rad/s")
-        return rates
-
-    def _goal(self, goal: dict[str, float]) -> FloatArray:
-        """Absolute goal over all joints (others stay where they are); checks limits."""
-        here = self._here().q.copy()
-        names = self.layout.names
-        for name, value in goal.items():
-            if name not in names:
-                raise RequestError(f"unknown joint {name!r}")
-            spec = self.driver.joints[names.index(name)]
-            if not (math.isfinite(value) and spec.position_min <= value <= spec.position_max):
-                raise RequestError(f"{name}: goal {value!r} outside [{spec.position_min}, "
-                                   f"{spec.position_max}] rad")
-            here[names.index(name)] = value
-        return here
 
     def _apply(self, request: Request) -> None:
         try:
-            self._precheck(request)
-            self._carry_out(request)
+            request.check(self)
+            request.apply(self)
         except (RequestError, PlanningError, TransitionError) as exc:
             logger.warning("request %s dropped: %s", type(request).__name__, exc)
             t = self._snap.t if self._snap else 0.0
             self._emit(Event(t, "command", self.state.value,
                              f"{type(request).__name__} refused: {exc}"))
 
-    def _carry_out(self, request: Request) -> None:
-        if isinstance(request, StartTask):
-            assert self._snap is not None
-            traj = self.tasks[request.task].build(self._here().q, self._snap.odometry)
-            self.task_name = request.task
-            self.tracking.start_lap()
-            self._set_traj(traj)
-            self._enter(S.RUNNING, f"task {request.task}", "command")
-        elif isinstance(request, MoveJoints):
-            traj = RuckigMove(self._here(), self.limits, goal=self._goal(request.goal))
-            self.task_name = "move_joints"
-            self._set_traj(traj)
-            self._enter(S.RUNNING, "move_joints", "command")
-        elif isinstance(request, Stop):
-            if self.state is S.RUNNING:
-                self._set_traj(RuckigMove(self._ref, self.limits))
-                self._enter(S.STOPPING, "stop requested", "command")
-        elif isinstance(request, BaseVelocity):
-            assert self._snap is not None
-            start = self._ref if self.state is S.RUNNING else self._here()
-            self._set_traj(RuckigMove(start, self.limits,
-                                      target_velocity=self._wheel_rates(request)))
-            self._teleop_until = self._snap.t + self.teleop_timeout
-            if self.state is not S.RUNNING:
-                self.task_name = "base_velocity"
-                self._enter(S.RUNNING, "base_velocity", "command")
-        elif isinstance(request, EStop):
-            self.driver.fault(FaultEvent("", request.reason))
-            if self.state is not S.ESTOP:  # a repeated e-stop: already latched
-                self._enter(S.ESTOP, request.reason, "command")
-        else:
-            self._reset()
-
-    def _reset(self) -> None:
+    def reset(self) -> None:
+        """Clear the driver's fault and re-activate into HOLD (a Reset request)."""
         try:
             if self.driver.state is LifecycleState.FAULT:
                 self.driver.reset_fault()
-            self._enter(S.IDLE, "reset", "command")
+            self.enter(S.IDLE, "reset", "command")
             self._activate_into_hold("reset")
         except DriverError as exc:
             logger.error("reset failed: %s", exc)
             if self.state is S.IDLE:
-                self._enter(S.FAULT, f"reset failed: {exc}", "fault")
+                self.enter(S.FAULT, f"reset failed: {exc}", "fault")
 
 
 def waypoint_task(name: str, goals: list[dict[str, float]], names: tuple[str, ...],

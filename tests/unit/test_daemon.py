@@ -13,9 +13,11 @@ import pytest
 from drivers.base import LifecycleState
 from drivers.mujoco import MujocoDriver
 from wmmd.build import build_daemon
-from wmmd.daemon import (
+from wmmd.daemon import Daemon
+from wmmd.options import WmmdConfig, load_config
+from wmmd.records import CycleRecord, Event
+from wmmd.requests import (
     BaseVelocity,
-    Daemon,
     EStop,
     MoveJoints,
     RequestError,
@@ -23,8 +25,6 @@ from wmmd.daemon import (
     StartTask,
     Stop,
 )
-from wmmd.options import WmmdConfig, load_config
-from wmmd.records import CycleRecord, Event
 from wmmd.states import DaemonState as S
 
 CONFIG = Path(__file__).resolve().parents[1] / "data" / "run_test.yaml"

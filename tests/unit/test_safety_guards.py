@@ -14,8 +14,8 @@ from drivers.base import FloatArray, LifecycleState, Snapshot
 from drivers.mujoco import MujocoDriver
 from tests.unit.test_daemon import cycles, make
 from wmmd.control.base import Controller, ControlOutput
-from wmmd.daemon import StartTask
 from wmmd.plan.moves import Sample
+from wmmd.requests import StartTask
 from wmmd.states import DaemonState as S
 
 PUSH = 40.0

@@ -16,8 +16,9 @@ import pytest
 
 from drivers.base import DriverError, LifecycleState
 from wmmd.build import build_daemon
-from wmmd.daemon import Daemon, StartTask
+from wmmd.daemon import Daemon
 from wmmd.options import DEFAULT_CONFIG, WmmdConfig, load_config
+from wmmd.requests import StartTask
 from wmmd.systemd import (
     Notifier,
     attach,

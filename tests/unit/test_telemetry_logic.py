@@ -14,9 +14,9 @@ import pytest
 
 from drivers.base import Pose2D
 from wmmd.config import ConfigError, build
-from wmmd.daemon import BaseVelocity, EStop, MoveJoints, Reset, StartTask, Stop
 from wmmd.plan.moves import BaseRef
 from wmmd.records import CycleRecord, Event
+from wmmd.requests import BaseVelocity, EStop, MoveJoints, Reset, StartTask, Stop
 from wmmd.telemetry import keys, schema
 from wmmd.telemetry.cli import UsageError, command_payload
 from wmmd.telemetry.options import TelemetryOptions

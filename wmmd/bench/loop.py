@@ -14,8 +14,8 @@ import threading
 from typing import Any
 
 from wmmd.build import build_daemon
-from wmmd.daemon import StartTask
 from wmmd.options import WmmdConfig, replace_config
+from wmmd.requests import StartTask
 from wmmd.states import DaemonState
 
 

@@ -25,10 +25,10 @@ from typing import Any
 import numpy as np
 
 from wmmd.build import build_daemon
-from wmmd.daemon import StartTask
 from wmmd.fnn.network import Array
 from wmmd.options import WmmdConfig
 from wmmd.realtime import RealtimeOptions, apply
+from wmmd.requests import StartTask
 from wmmd.states import DaemonState
 from wmmd.statestore import Checkpointer, StateStore
 

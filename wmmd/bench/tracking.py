@@ -22,10 +22,11 @@ import numpy as np
 
 from drivers.base import FloatArray, Pose2D
 from wmmd.build import build_daemon
-from wmmd.daemon import Daemon, StartTask
+from wmmd.daemon import Daemon
 from wmmd.model import RobotModel
 from wmmd.options import DEFAULT_CONFIG, WmmdConfig, load_config, replace_config
 from wmmd.records import CycleRecord
+from wmmd.requests import StartTask
 from wmmd.states import DaemonState
 
 logger = logging.getLogger(__name__)

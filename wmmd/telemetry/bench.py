@@ -112,9 +112,9 @@ def bench_telemetry(config: Path, *, phase_s: float, normal_s: float,
     import zenoh
 
     from wmmd.build import build_daemon
-    from wmmd.daemon import StartTask
     from wmmd.loop import LoopStats
     from wmmd.options import load_config
+    from wmmd.requests import StartTask
     from wmmd.states import DaemonState
     from wmmd.telemetry.harness import free_port
     from wmmd.telemetry.service import Service

@@ -17,9 +17,9 @@ from typing import Any
 
 import zenoh
 
-from wmmd.daemon import (
+from wmmd.daemon import Daemon
+from wmmd.requests import (
     BaseVelocity,
-    Daemon,
     EStop,
     MoveJoints,
     Request,
