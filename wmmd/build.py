@@ -5,7 +5,6 @@ from __future__ import annotations
 import dataclasses
 import logging
 import os
-import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -133,8 +132,8 @@ def mujoco_timestep(path: Path) -> float:
 
 
 def build_daemon(cfg: WmmdConfig, *, lockstep: bool = False) -> Daemon:
-    """A daemon ready to ``start()``: interpreter settings applied, parts wired."""
-    sys.setswitchinterval(cfg.loop.switch_interval_s)
+    """A daemon ready to ``start()``, its parts wired (the process-wide interpreter
+    settings are the application's: :func:`wmmd.app.apply_interpreter_settings`)."""
     driver = make_driver(cfg)
     joints = driver.joints
     model = RobotModel.from_mjcf(cfg.robot.model_path())

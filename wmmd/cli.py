@@ -76,6 +76,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     """Run the daemon until SIGINT / SIGTERM or ``--duration`` (the service's command too:
     notify, SIGHUP reload and learned state are attached; see wmmd/service.py)."""
     from wmmd import realtime
+    from wmmd.app import apply_interpreter_settings
     from wmmd.options import replace_config
     from wmmd.service import attach_service
     from wmmd.summary import MemoryProbe, format_summary, summarize
@@ -87,6 +88,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     cfg, path = _config_or_exit(args.config)
     cfg = with_overrides(cfg)
     daemon = _built_or_exit(cfg, lockstep=args.lockstep)
+    apply_interpreter_settings(cfg.loop)
     memory = MemoryProbe(daemon)
 
     # Every signal only counted, to the process's end (the controlled stop always runs,

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import logging
 import queue
-import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -237,7 +236,6 @@ class Daemon:
         self.on_violation = cfg.safety.on_violation
         self.teleop_timeout = cfg.telemetry.commands.teleop_timeout_s
         self.loop.collect_every = cfg.loop.gc_collect_every
-        sys.setswitchinterval(cfg.loop.switch_interval_s)
 
     def submit(self, request: Request) -> None:
         """Queue a request for the next cycle boundary after checking it can apply now.

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from wmmd import realtime, systemd
+from wmmd.app import apply_interpreter_settings
 from wmmd.daemon import Daemon
 from wmmd.fnn.model import Fnn
 from wmmd.options import WmmdConfig, load_config
@@ -125,6 +126,7 @@ class Reloader:
             self.daemon.reconfigure(new, outcome.diff)
         except (ValueError, TypeError) as exc:
             return f"reload failed, configuration unchanged: {exc}"
+        apply_interpreter_settings(new.loop)
         if self.checkpointer is not None and outcome.diff.touches("state.period_s"):
             self.checkpointer.period_ns = round(new.state.period_s * 1e9)
         self.running = new

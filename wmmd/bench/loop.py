@@ -13,6 +13,7 @@ import sys
 import threading
 from typing import Any
 
+from wmmd.app import apply_interpreter_settings
 from wmmd.build import build_daemon
 from wmmd.options import WmmdConfig, replace_config
 from wmmd.requests import StartTask
@@ -42,6 +43,7 @@ def bench_loop(cfg: WmmdConfig, *, period: float | None, cycles: int,
         loop_opts = dataclasses.replace(loop_opts, switch_interval_s=switch_interval)
     cfg = replace_config(cfg, loop=loop_opts)
     daemon = build_daemon(cfg, lockstep=False)
+    apply_interpreter_settings(cfg.loop)
     daemon.loop.manage_gc = manage_gc
     stop = threading.Event()
     spinner = threading.Thread(target=_spin, args=(stop,), daemon=True) if busy_thread else None

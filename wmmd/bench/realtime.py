@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from wmmd.app import apply_interpreter_settings
 from wmmd.build import build_daemon
 from wmmd.fnn.network import Array
 from wmmd.options import WmmdConfig
@@ -60,6 +61,7 @@ def run_variant(cfg: WmmdConfig, variant: str, cycles: int, rt: RealtimeOptions,
                 checkpoint_period: float, state_mb: float) -> dict[str, Any]:
     """One variant: ``cycles`` real-time cycles; the loop's timing summary."""
     daemon = build_daemon(cfg, lockstep=False)
+    apply_interpreter_settings(cfg.loop)
 
     def keep_moving() -> None:
         if daemon.state is DaemonState.HOLD and not daemon.loop.stopping:

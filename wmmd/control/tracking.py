@@ -39,9 +39,10 @@ from typing import Literal
 
 import numpy as np
 
-from drivers.base import DriveMode, FloatArray, JointSpec, Pose2D, Snapshot
+from drivers.base import BaseGeometry, DriveMode, FloatArray, JointSpec, Pose2D, Snapshot
 from wmmd.control.base import ControlOutput, JointLayout
 from wmmd.fnn import Fnn, FnnConfig
+from wmmd.plan.base_path import wheel_rates
 from wmmd.plan.moves import BaseRef, Sample
 
 logger = logging.getLogger(__name__)
@@ -150,7 +151,7 @@ class TrackingController:
         self.model = model
         self.inertia = np.asarray(inertia, dtype=np.float64)
         self.period = period_s
-        self.wheel_radius, self.track = geometry
+        self.geometry = BaseGeometry(*geometry)
         names = self.layout.names
         self._set_gains(options)
         self.wheels = (names.index("wheel_l"), names.index("wheel_r"))
@@ -255,8 +256,7 @@ class TrackingController:
         e_th = math.atan2(math.sin(th_r - pose.theta), math.cos(th_r - pose.theta))
         v = v_r * math.cos(e_th) + o.k_x * e_x
         w = w_r + v_r * (o.k_y * e_y + o.k_theta * math.sin(e_th))
-        half = 0.5 * w * self.track
-        return np.array([(v - half) / self.wheel_radius, (v + half) / self.wheel_radius])
+        return np.array(wheel_rates(v, w, self.geometry))
 
     def update(self, snap: Snapshot, ref: Sample, dt: float) -> ControlOutput:
         lay = self.layout

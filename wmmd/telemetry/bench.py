@@ -111,6 +111,7 @@ def bench_telemetry(config: Path, *, phase_s: float, normal_s: float,
     """Run the five phases; return their figures as plain data."""
     import zenoh
 
+    from wmmd.app import apply_interpreter_settings
     from wmmd.build import build_daemon
     from wmmd.loop import LoopStats
     from wmmd.options import load_config
@@ -125,6 +126,7 @@ def bench_telemetry(config: Path, *, phase_s: float, normal_s: float,
                                robot="bench")
     cfg = dataclasses.replace(cfg, telemetry=tele)
     daemon = build_daemon(cfg, lockstep=False)
+    apply_interpreter_settings(cfg.loop)
 
     def keep_moving() -> None:
         if daemon.state is DaemonState.HOLD and not daemon.loop.stopping:
