@@ -1,10 +1,26 @@
-"""What the application around a daemon does once per process (``wmmd run``, the benchmarks)."""
+"""The application around a daemon: the loop that runs it, the sinks of its cycle, and
+what a control process sets once (``wmmd run``, the benchmarks, the tests build one with
+:func:`wmmd.build.build_app`).
+
+Threads: the loop, the daemon's phases, the sinks and the cycle hooks all run on the
+control thread; other threads only ``submit`` requests to the daemon, ask for a shutdown
+or read ``status``.
+"""
 
 from __future__ import annotations
 
 import sys
+from collections.abc import Callable
 
-from wmmd.options import LoopOptions
+from wmmd.daemon import Daemon
+from wmmd.loop import Clock, Loop, LoopStats
+from wmmd.options import LoopOptions, WmmdConfig
+from wmmd.records import CycleRecord
+from wmmd.reload import ConfigDiff
+from wmmd.sinks import EventSinks, RecordAssembler, TrackingStats
+from wmmd.states import DaemonState
+
+S = DaemonState
 
 
 def apply_interpreter_settings(loop: LoopOptions) -> None:
@@ -12,3 +28,66 @@ def apply_interpreter_settings(loop: LoopOptions) -> None:
     ``loop.switch_interval_s`` (s), the longest a helper thread keeps the interpreter lock
     from the control thread. At start-up and after each accepted reload."""
     sys.setswitchinterval(loop.switch_interval_s)
+
+
+class Application:
+    """A daemon, the loop that runs it and the sinks of its cycle.
+
+    The loop calls this object's ``read`` / ``update`` / ``write``: the daemon's three
+    phases, then the cycle's sinks (records to ``record_sinks``, the tracking statistics)
+    and the ``cycle_hooks`` (notify, reload, checkpoints, the viewer), each in the order
+    it attached. ``event_sinks`` is the list the daemon hands its events to."""
+
+    def __init__(self, daemon: Daemon, events: EventSinks, options: LoopOptions, *,
+                 clock: Clock | None = None) -> None:
+        n = len(daemon.driver.joints)
+        self.daemon = daemon
+        self.event_sinks = events
+        self.records = RecordAssembler(n)
+        self.record_sinks: list[Callable[[CycleRecord], None]] = self.records.consumers
+        self.tracking = TrackingStats(n)
+        self.cycle_hooks: list[Callable[[], None]] = []
+        self.loop = Loop(daemon.period, self, clock=clock, stats_window=options.stats_window,
+                         collect_every=options.gc_collect_every)
+
+    # -- the loop's body -------------------------------------------------------------
+    def read(self) -> None:
+        """Phase 1: the daemon's ``read``."""
+        self.daemon.read()
+
+    def update(self) -> None:
+        """Phase 2: the daemon's ``update``."""
+        self.daemon.update()
+
+    def write(self) -> None:
+        """Phase 3: the daemon's ``write``, then the sinks and the cycle hooks."""
+        cycle = self.daemon.write()
+        self.records(cycle)
+        self.tracking(cycle)
+        for hook in self.cycle_hooks:
+            hook()
+
+    # -- life ------------------------------------------------------------------------
+    def run(self, duration: float | None = None, max_cycles: int | None = None) -> LoopStats:
+        """Run cycles until shut down (or ``duration`` s of driver time), stopping
+        motion in a controlled way before returning."""
+        daemon = self.daemon
+
+        def done() -> bool:
+            if duration is not None and daemon.elapsed >= duration:
+                daemon.request_shutdown()
+            return daemon.shutdown_requested and daemon.state not in (S.RUNNING, S.STOPPING)
+
+        return self.loop.run(max_cycles=max_cycles, until=done)
+
+    def reconfigure(self, cfg: WmmdConfig, diff: ConfigDiff) -> None:
+        """Apply a reloaded configuration's live changes (control thread, at a cycle
+        boundary): the daemon's (all or nothing, ValueError changing nothing), then the
+        loop's and the interpreter's."""
+        self.daemon.reconfigure(cfg, diff)
+        self.loop.collect_every = cfg.loop.gc_collect_every
+        apply_interpreter_settings(cfg.loop)
+
+    def status(self) -> dict[str, object]:
+        """The daemon's status with the loop's timing summary; any thread."""
+        return self.daemon.status(loop=self.loop.summary())

@@ -14,6 +14,7 @@ import numpy as np
 
 from drivers.base import DriveMode, Driver, FloatArray, JointSpec, Pose2D
 from drivers.mujoco import DriveGains, MujocoDriver
+from wmmd.app import Application
 from wmmd.config import ConfigError
 from wmmd.control.tracking import ModelTerms, TrackingController, drive_gains
 from wmmd.daemon import Daemon, TaskPlan, waypoint_task
@@ -23,6 +24,7 @@ from wmmd.options import TaskOptions, WmmdConfig
 from wmmd.plan.moves import KinematicLimits, PlanningError
 from wmmd.plan.open_door import OpenDoorTask, load_task
 from wmmd.safety import Supervisor
+from wmmd.sinks import EventSinks
 
 logger = logging.getLogger(__name__)
 
@@ -131,9 +133,9 @@ def mujoco_timestep(path: Path) -> float:
     return float(option.get("timestep", 0.002)) if option is not None else 0.002
 
 
-def build_daemon(cfg: WmmdConfig, *, lockstep: bool = False) -> Daemon:
-    """A daemon ready to ``start()``, its parts wired (the process-wide interpreter
-    settings are the application's: :func:`wmmd.app.apply_interpreter_settings`)."""
+def build_app(cfg: WmmdConfig, *, lockstep: bool = False) -> Application:
+    """A daemon ready to ``start()``, its parts wired, in its application (loop and
+    sinks; the process-wide interpreter settings: :func:`wmmd.app.apply_interpreter_settings`)."""
     driver = make_driver(cfg)
     joints = driver.joints
     model = RobotModel.from_mjcf(cfg.robot.model_path())
@@ -149,13 +151,12 @@ def build_daemon(cfg: WmmdConfig, *, lockstep: bool = False) -> Daemon:
     limits = kinematic_limits(cfg)
     tasks = {name: task_plan(name, t, joints, model, limits, cfg.source)
              for name, t in cfg.tasks.items()}
+    events = EventSinks()
     daemon = Daemon(driver, controller, Supervisor(joints, cfg.safety), limits, tasks,
-                    period_s=cfg.loop.period_s, on_violation=cfg.safety.on_violation,
-                    clock=LockstepClock() if lockstep else None,
-                    stats_window=cfg.loop.stats_window,
+                    period_s=cfg.loop.period_s, events=events,
+                    on_violation=cfg.safety.on_violation,
                     teleop_timeout_s=cfg.telemetry.commands.teleop_timeout_s)
-    daemon.loop.collect_every = cfg.loop.gc_collect_every
-    return daemon
+    return Application(daemon, events, cfg.loop, clock=LockstepClock() if lockstep else None)
 
 
 def snapshot(cfg: WmmdConfig, *, at: float, out: Path, width: int, height: int) -> None:
@@ -165,7 +166,8 @@ def snapshot(cfg: WmmdConfig, *, at: float, out: Path, width: int, height: int) 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    daemon = build_daemon(cfg, lockstep=True)
+    app = build_app(cfg, lockstep=True)
+    daemon = app.daemon
     try:
         daemon.start()
         if cfg.autostart and at > 0:
@@ -173,7 +175,7 @@ def snapshot(cfg: WmmdConfig, *, at: float, out: Path, width: int, height: int) 
 
             daemon.submit(StartTask(cfg.task))
         if at > 0:
-            daemon.run(max_cycles=round(at / cfg.loop.period_s))
+            app.run(max_cycles=round(at / cfg.loop.period_s))
         assert isinstance(daemon.driver, MujocoDriver)
         image = daemon.driver.render(width, height)
     finally:
@@ -183,13 +185,13 @@ def snapshot(cfg: WmmdConfig, *, at: float, out: Path, width: int, height: int) 
     plt.imsave(out, image)
 
 
-def open_viewer(daemon: Daemon) -> Any:
+def open_viewer(app: Application) -> Any:
     """MuJoCo's passive viewer on the simulated robot, synced after every cycle."""
-    driver = daemon.driver
+    driver = app.daemon.driver
     if not isinstance(driver, MujocoDriver):
         raise RuntimeError("--view needs the MuJoCo backend")
     if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
         raise RuntimeError("no display (DISPLAY is not set)")  # GLFW would end the process
     viewer = driver.open_viewer()
-    daemon.cycle_hooks.append(viewer.sync)
+    app.cycle_hooks.append(viewer.sync)
     return viewer

@@ -24,7 +24,7 @@ import sys  # noqa: E402
 from collections.abc import Callable, Sequence  # noqa: E402
 from pathlib import Path  # noqa: E402
 
-from wmmd.daemon import Daemon  # noqa: E402
+from wmmd.app import Application, apply_interpreter_settings  # noqa: E402
 from wmmd.options import DEFAULT_CONFIG, WmmdConfig, load_config  # noqa: E402
 from wmmd.signals import stop_signals  # noqa: E402
 
@@ -53,20 +53,20 @@ def cmd_check_config(args: argparse.Namespace) -> int:
         print(reference_markdown(WmmdConfig, NOT_IN_FILE), end="")
         return 0
     cfg, path = _config_or_exit(args.path)
-    _built_or_exit(cfg, lockstep=True).close()  # the model, the controller, every task
+    _built_or_exit(cfg, lockstep=True).daemon.close()  # the model, the controller, every task
     print(f"{path}: ok (backend {cfg.backend}, {len(cfg.robot.joints)} joints, "
           f"period {cfg.loop.period_s * 1e3:g} ms, tasks: {', '.join(sorted(cfg.tasks))})")
     return 0
 
 
-def _built_or_exit(cfg: WmmdConfig, lockstep: bool) -> Daemon:
-    """The daemon built from ``cfg``, or exit 2 with what does not fit: checks that need
+def _built_or_exit(cfg: WmmdConfig, lockstep: bool) -> Application:
+    """The application built from ``cfg``, or exit 2 with what does not fit: checks that need
     the robot model (geometry, limits, the robust term) and the planning of every task."""
-    from wmmd.build import build_daemon
+    from wmmd.build import build_app
     from wmmd.config import ConfigError
 
     try:
-        return build_daemon(cfg, lockstep=lockstep)
+        return build_app(cfg, lockstep=lockstep)
     except ConfigError as exc:
         print(f"wmmd: configuration error: {exc}", file=sys.stderr)
         raise SystemExit(EXIT_CONFIG) from exc
@@ -76,7 +76,6 @@ def cmd_run(args: argparse.Namespace) -> int:
     """Run the daemon until SIGINT / SIGTERM or ``--duration`` (the service's command too:
     notify, SIGHUP reload and learned state are attached; see wmmd/service.py)."""
     from wmmd import realtime
-    from wmmd.app import apply_interpreter_settings
     from wmmd.options import replace_config
     from wmmd.service import attach_service
     from wmmd.summary import MemoryProbe, format_summary, summarize
@@ -87,9 +86,10 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     cfg, path = _config_or_exit(args.config)
     cfg = with_overrides(cfg)
-    daemon = _built_or_exit(cfg, lockstep=args.lockstep)
+    app = _built_or_exit(cfg, lockstep=args.lockstep)
+    daemon = app.daemon
     apply_interpreter_settings(cfg.loop)
-    memory = MemoryProbe(daemon)
+    memory = MemoryProbe(app)
 
     # Every signal only counted, to the process's end (the controlled stop always runs,
     # a late signal cannot change the exit status): wmmd/signals.py.
@@ -99,17 +99,17 @@ def cmd_run(args: argparse.Namespace) -> int:
         if stop.is_set():
             daemon.request_shutdown()
 
-    daemon.cycle_hooks.append(stop_on_signal)
+    app.cycle_hooks.append(stop_on_signal)
     viewer = None
     telemetry = None
-    service = attach_service(daemon, cfg, path, adjust=with_overrides)
+    service = attach_service(app, cfg, path, adjust=with_overrides)
     try:
         if cfg.telemetry.enabled:
             from wmmd.telemetry.service import TelemetryError
             from wmmd.telemetry.service import start as start_telemetry
 
             try:
-                telemetry = start_telemetry(daemon, cfg)
+                telemetry = start_telemetry(app, cfg)
             except TelemetryError as exc:
                 print(f"wmmd: {exc}\nwmmd: if another wmmd or a Zenoh router holds the port, "
                       "join it as a client (telemetry.mode: client, listen: [], connect: "
@@ -120,20 +120,19 @@ def cmd_run(args: argparse.Namespace) -> int:
         if cfg.autostart:
             from wmmd.requests import StartTask
 
-            daemon.submit(StartTask(cfg.task))
-            daemon.laps_left = (args.laps or cfg.laps) - 1
+            daemon.submit(StartTask(cfg.task, laps=args.laps or cfg.laps))
         if args.view:
             from wmmd.build import open_viewer
 
             try:
-                viewer = open_viewer(daemon)
+                viewer = open_viewer(app)
             except Exception as exc:  # GLFW without a display raises one of several kinds
                 logger.warning("--view: cannot open MuJoCo's viewer (%s); running without it",
                                exc)
         realtime.apply(cfg.realtime, memory_locked=True)  # last: only this thread (logged)
         logger.info("running %s (%s, %s clock), pid %d", path, cfg.backend,
                     "lockstep" if args.lockstep else "real-time", os.getpid())
-        daemon.run(duration=args.duration)
+        app.run(duration=args.duration)
     finally:
         with contextlib.ExitStack() as closing:  # each step runs even when one before raises
             if viewer is not None:
@@ -143,7 +142,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             closing.callback(service.close)
             closing.callback(daemon.close)  # second: the drives disabled, the driver shut down
             closing.callback(service.notifier.stopping)  # first (the stack unwinds backwards)
-    summary = summarize(daemon, memory)
+    summary = summarize(app, memory)
     if args.summary_json:
         Path(args.summary_json).write_text(json.dumps(summary, indent=2) + "\n")
     print(format_summary(summary))

@@ -1,22 +1,22 @@
-"""The daemon: builds the parts from the configuration and runs one cycle at a time.
+"""The daemon: its states and one cycle at a time (the application runs the cycles and
+owns their sinks: wmmd/app.py).
 
 One cycle, in this order and no other::
 
     driver.read → safety supervisor → reference (trajectory) → controller
-                → supervisor (command) → driver.write → records to the sinks
+                → supervisor (command) → driver.write → the cycle to the sinks
 
-The control thread does nothing else: requests from other threads (commands, signals)
-arrive through a queue drained at the start of a cycle; records leave through sinks
-that only enqueue.
+The control thread does nothing else: requests from other threads (commands, signals;
+wmmd/requests.py) arrive through a queue drained at the start of a cycle; records leave
+through sinks that only enqueue.
 """
 
 from __future__ import annotations
 
 import logging
 import queue
-import time
-from collections.abc import Callable
-from dataclasses import dataclass, field
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -33,7 +33,6 @@ from drivers.base import (
     Snapshot,
 )
 from wmmd.control.base import Controller, ControlOutput, JointLayout
-from wmmd.loop import Clock, Loop, LoopStats
 from wmmd.plan.moves import (
     Chain,
     Hold,
@@ -43,11 +42,12 @@ from wmmd.plan.moves import (
     Sample,
     Trajectory,
 )
-from wmmd.records import CycleRecord, Event
+from wmmd.records import Event
 from wmmd.reload import ConfigDiff
 from wmmd.requests import Request, RequestError, StartTask, Stop
 from wmmd.safety import Supervisor, Violation
 from wmmd.signals import Flag
+from wmmd.sinks import Cycle
 from wmmd.states import DaemonState, StateMachine, TransitionError
 
 if TYPE_CHECKING:
@@ -67,58 +67,15 @@ class TaskPlan:
     build: Callable[[FloatArray, Pose2D], Trajectory]
 
 
-@dataclass
-class TrackingStats:
-    """Sum of squared reference − measured position per joint while RUNNING, over the
-    whole run and per lap (one run of a task to its end, without its approach move)."""
-
-    n_joints: int
-    sq: FloatArray = field(init=False)
-    peak: FloatArray = field(init=False)
-    samples: int = 0
-    lap_sq: FloatArray = field(init=False)
-    lap_samples: int = 0
-    laps: list[tuple[str, FloatArray]] = field(default_factory=list)
-
-    def __post_init__(self) -> None:
-        self.sq = np.zeros(self.n_joints)
-        self.peak = np.zeros(self.n_joints)
-        self.lap_sq = np.zeros(self.n_joints)
-
-    def add(self, err: FloatArray, lap: bool = True) -> None:
-        """Add one cycle's position error (rad); ``lap``: it counts for the lap too (the
-        task proper, not the arm's approach move to the task's start)."""
-        sq = err * err
-        self.sq += sq
-        np.maximum(self.peak, np.abs(err), out=self.peak)
-        self.samples += 1
-        if lap:
-            self.lap_sq += sq
-            self.lap_samples += 1
-
-    def rms(self) -> FloatArray:
-        """RMS error per joint (rad); zeros when nothing was tracked."""
-        return np.sqrt(self.sq / self.samples) if self.samples else np.zeros(self.n_joints)
-
-    def start_lap(self) -> None:
-        """Forget the running lap's sums (a task starts)."""
-        self.lap_sq = np.zeros(self.n_joints)
-        self.lap_samples = 0
-
-    def end_lap(self, task: str) -> None:
-        """Keep the finished lap's RMS per joint (rad)."""
-        if self.lap_samples:
-            self.laps.append((task, np.sqrt(self.lap_sq / self.lap_samples)))
-
-
 class Daemon:
     """Owns the driver, supervisor, controller and the daemon state; one cycle per call
-    of ``read`` / ``update`` / ``write`` (the loop's body)."""
+    of ``read`` / ``update`` / ``write`` (the application's loop runs them: wmmd/app.py).
+    ``events`` takes every event (state changes, faults, refused requests)."""
 
     def __init__(self, driver: Driver, controller: Controller, supervisor: Supervisor,
                  limits: KinematicLimits, tasks: dict[str, TaskPlan], *, period_s: float,
-                 on_violation: str = "hold", clock: Clock | None = None,
-                 stats_window: int = 8192, teleop_timeout_s: float = 0.5) -> None:
+                 events: Callable[[Event], None], on_violation: str = "hold",
+                 teleop_timeout_s: float = 0.5) -> None:
         self.driver = driver
         self.controller = controller
         self.supervisor = supervisor
@@ -132,13 +89,9 @@ class Daemon:
                        self.layout.names.index(driver.geometry.right_wheel))
         self._teleop_until: float | None = None
         self.sm = StateMachine()
-        self.loop = Loop(period_s, self, clock=clock, stats_window=stats_window)
-        self.tracking = TrackingStats(len(driver.joints))
         self.laps_left = 0
         """Further runs of the task after the current one (autostart's repetitions)."""
-        self.record_sinks: list[Callable[[CycleRecord], None]] = []
-        self.event_sinks: list[Callable[[Event], None]] = []
-        self.cycle_hooks: list[Callable[[], None]] = []
+        self._events = events
         self.last_violation: Violation | None = None
         self.task_name = ""
         self._requests: queue.SimpleQueue[Request] = queue.SimpleQueue()
@@ -150,8 +103,9 @@ class Daemon:
         self._ref = Sample(np.zeros(self._n), np.zeros(self._n), np.zeros(self._n))
         self._out: ControlOutput | None = None
         self._t_start: float | None = None
-        self._seq = 0
-        self._loop_summary: tuple[float, dict[str, object]] | None = None
+        self._tracked: FloatArray | None = None  # this cycle's error (rad), when tracked
+        self._in_lap = False
+        self._lap_started = self._lap_ended = False
 
     # -- life ------------------------------------------------------------------------
     @property
@@ -186,17 +140,6 @@ class Daemon:
         if self.driver.state is LifecycleState.UNCONFIGURED:
             self.driver.configure()
         self._activate_into_hold("start-up")
-
-    def run(self, duration: float | None = None, max_cycles: int | None = None) -> LoopStats:
-        """Run cycles until shut down (or ``duration`` s of driver time), stopping
-        motion in a controlled way before returning."""
-
-        def done() -> bool:
-            if duration is not None and self.elapsed >= duration:
-                self.request_shutdown()
-            return self._shutdown.is_set() and self.state not in (S.RUNNING, S.STOPPING)
-
-        return self.loop.run(max_cycles=max_cycles, until=done)
 
     def request_shutdown(self) -> None:
         """Ask for a controlled stop and exit; any thread, safe in a signal handler: it
@@ -235,7 +178,6 @@ class Daemon:
         self.supervisor = supervisor
         self.on_violation = cfg.safety.on_violation
         self.teleop_timeout = cfg.telemetry.commands.teleop_timeout_s
-        self.loop.collect_every = cfg.loop.gc_collect_every
 
     def submit(self, request: Request) -> None:
         """Queue a request for the next cycle boundary after checking it can apply now.
@@ -244,8 +186,9 @@ class Daemon:
         request.check(self)
         self._requests.put(request)
 
-    def status(self) -> dict[str, object]:
-        """Plain data about the daemon now; safe to call from any thread (it only reads)."""
+    def status(self, loop: Mapping[str, object]) -> dict[str, object]:
+        """Plain data about the daemon now, with the loop's timing summary ``loop``; safe
+        to call from any thread (it only reads)."""
         fault = self.driver.last_fault
         traj, t0 = self._traj, self._traj_t0
         progress = 0.0
@@ -261,26 +204,16 @@ class Daemon:
             "fault": None if fault is None else {
                 "joint": fault.joint, "cause": fault.cause, "code": fault.code},
             "last_violation": str(self.last_violation) if self.last_violation else None,
-            "loop": self.loop_summary(),
+            "loop": loop,
             "tasks": sorted(self.tasks),
         }
-
-    def loop_summary(self, max_age_s: float = 1.0) -> dict[str, object]:
-        """The loop's timing summary, recomputed at most every ``max_age_s`` (wall clock):
-        its percentiles hold the interpreter lock ≈ 0.3 ms, which a client polling
-        ``status`` must not be able to multiply; any thread."""
-        now = time.monotonic()
-        cached = self._loop_summary
-        if cached is None or now - cached[0] >= max_age_s:
-            cached = (now, self.loop.stats.summary())
-            self._loop_summary = cached
-        return cached[1]
 
     # -- the cycle -------------------------------------------------------------------
     def read(self) -> None:
         """Phase 1: take the snapshot, apply pending requests."""
         snap = self.driver.read()
         self._snap = snap
+        self._tracked, self._lap_started, self._lap_ended = None, False, False
         if self._t_start is None:
             self._t_start = snap.t
         self._follow_driver_fault()
@@ -306,8 +239,8 @@ class Daemon:
                 return
         self._ref = self._reference(snap.t)
         if self.state is S.RUNNING:
-            proper = snap.t - self._traj_t0 >= getattr(self._traj, "task_start", 0.0)
-            self.tracking.add(self._ref.q - snap.position, lap=proper)
+            self._in_lap = snap.t - self._traj_t0 >= getattr(self._traj, "task_start", 0.0)
+            self._tracked = self._ref.q - snap.position
         if (v := self.supervisor.check_following(snap.position, self._ref.q)) is not None:
             self._violated(v, snap)
             if self.state not in (S.HOLD, S.RUNNING, S.STOPPING):
@@ -322,21 +255,17 @@ class Daemon:
             return
         self._out = out
 
-    def write(self) -> None:
-        """Phase 3: write the command, hand out the cycle's record, run cycle hooks."""
+    def write(self) -> Cycle:
+        """Phase 3: write the command; return what the cycle did, for the sinks."""
         out, snap = self._out, self._snap
+        assert snap is not None
         if out is not None and self.driver.state is LifecycleState.ACTIVE:
             try:
                 self.driver.write(self._command(out))
             except DriverError as exc:
                 self.enter(S.FAULT, f"write refused: {exc}", "fault")
-        if snap is not None and self.record_sinks:
-            self._seq += 1
-            rec = self._record(snap, out)
-            for sink in self.record_sinks:
-                sink(rec)
-        for hook in self.cycle_hooks:
-            hook()
+        return Cycle(snap, self.state, self._ref, out, self.task_name, self._tracked,
+                     self._in_lap, self._lap_started, self._lap_ended)
 
     # -- internals -------------------------------------------------------------------
     def _reference(self, t: float) -> Sample:
@@ -356,7 +285,7 @@ class Daemon:
         return sample
 
     def _task_done(self, end: Sample) -> None:
-        self.tracking.end_lap(self.task_name)
+        self._lap_ended = True
         self._hold(end.q, f"task {self.task_name} done")
         if self.laps_left > 0 and self.task_name in self.tasks:
             self.laps_left -= 1
@@ -374,17 +303,6 @@ class Daemon:
                 cmd[joint.name] = JointCommand(effort=sp)
         return cmd
 
-    def _record(self, snap: Snapshot, out: ControlOutput | None) -> CycleRecord:
-        zeros = np.zeros(self._n)
-        return CycleRecord(
-            t=snap.t, seq=self._seq, state=self.state.value,
-            q=snap.position, v=snap.velocity, effort=snap.effort,
-            q_ref=self._ref.q, v_ref=self._ref.v,
-            setpoint=out.setpoint if out else zeros,
-            effort_offset=out.effort_offset if out else zeros,
-            terms=out.terms if out else {},
-            odometry=snap.odometry, true_pose=snap.true_pose, base_ref=self._ref.base)
-
     def _violated(self, v: Violation, snap: Snapshot) -> None:
         self.laps_left = 0
         first = self.last_violation is None or (v.check, v.joint) != (
@@ -396,7 +314,7 @@ class Daemon:
         elif self.state is not S.HOLD:
             self._hold(snap.position, f"safety: {v}", kind="violation", joint=v.joint)
         elif first:
-            self._emit(Event(snap.t, "violation", self.state.value, f"safety: {v}", v.joint))
+            self._events(Event(snap.t, "violation", self.state.value, f"safety: {v}", v.joint))
             logger.warning("safety (holding): %s", v)
 
     def _hold(self, q: FloatArray, reason: str, kind: str = "state", joint: str = "") -> None:
@@ -412,8 +330,11 @@ class Daemon:
         self._teleop_until = None if teleop_s is None else self._traj_t0 + teleop_s
 
     def start_motion(self, traj: Trajectory, task: str, reason: str,
-                     teleop_s: float | None = None) -> None:
-        """RUNNING along ``traj``, reported as ``task`` (control thread, a request)."""
+                     teleop_s: float | None = None, *, lap: bool = False) -> None:
+        """RUNNING along ``traj``, reported as ``task`` (control thread, a request);
+        ``lap``: a run of a task starts (the tracking statistics start a lap)."""
+        if lap:
+            self._lap_started = True
         self.task_name = task
         self.set_trajectory(traj, teleop_s)
         self.enter(S.RUNNING, reason, "command")
@@ -437,11 +358,7 @@ class Daemon:
         log = logger.error if target in (S.FAULT, S.ESTOP) else logger.info
         log("state %s -> %s: %s", previous.name, target.name, reason)
         t = self._snap.t if self._snap else 0.0
-        self._emit(Event(t, kind, target.value, reason, joint, code))
-
-    def _emit(self, event: Event) -> None:
-        for sink in self.event_sinks:
-            sink(event)
+        self._events(Event(t, kind, target.value, reason, joint, code))
 
     def here(self) -> Sample:
         """Where the reference is now, or the measured state before any reference."""
@@ -479,7 +396,7 @@ class Daemon:
         except (RequestError, PlanningError, TransitionError) as exc:
             logger.warning("request %s dropped: %s", type(request).__name__, exc)
             t = self._snap.t if self._snap else 0.0
-            self._emit(Event(t, "command", self.state.value,
+            self._events(Event(t, "command", self.state.value,
                              f"{type(request).__name__} refused: {exc}"))
 
     def reset(self) -> None:

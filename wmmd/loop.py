@@ -155,6 +155,7 @@ class Loop:
         self.manage_gc = manage_gc
         self._stop = threading.Event()
         self._last_warning: int | None = None
+        self._summary: tuple[float, dict[str, object]] | None = None
 
     def stop(self) -> None:
         """Ask the loop to end after the current cycle (thread- and signal-safe)."""
@@ -164,6 +165,17 @@ class Loop:
     def stopping(self) -> bool:
         """True once ``stop`` has been called."""
         return self._stop.is_set()
+
+    def summary(self, max_age_s: float = 1.0) -> dict[str, object]:
+        """The timing summary, recomputed at most every ``max_age_s`` (wall clock): its
+        percentiles hold the interpreter lock ≈ 0.3 ms, which a client polling the daemon's
+        status must not be able to multiply; any thread."""
+        now = time.monotonic()
+        cached = self._summary
+        if cached is None or now - cached[0] >= max_age_s:
+            cached = (now, self.stats.summary())
+            self._summary = cached
+        return cached[1]
 
     def run(self, max_cycles: int | None = None,
             until: Callable[[], bool] | None = None) -> LoopStats:

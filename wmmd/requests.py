@@ -44,9 +44,11 @@ class Request:
 
 @dataclass(frozen=True, slots=True)
 class StartTask(Request):
-    """Run the named task from the current position."""
+    """Run the named task from the current position; ``laps``: this many runs of it
+    in a row (autostart's repetitions; None: as many as the daemon has left)."""
 
     task: str
+    laps: int | None = None
 
     def check(self, daemon: Daemon) -> None:
         if self.task not in daemon.tasks:
@@ -58,9 +60,10 @@ class StartTask(Request):
     def apply(self, daemon: Daemon) -> None:
         snap = daemon.last_snapshot
         assert snap is not None
+        if self.laps is not None:
+            daemon.laps_left = self.laps - 1
         traj = daemon.tasks[self.task].build(daemon.here().q, snap.odometry)
-        daemon.tracking.start_lap()
-        daemon.start_motion(traj, self.task, f"task {self.task}")
+        daemon.start_motion(traj, self.task, f"task {self.task}", lap=True)
 
 
 @dataclass(frozen=True, slots=True)

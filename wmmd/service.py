@@ -1,15 +1,16 @@
 """The daemon as a service: notify, reload on SIGHUP, learned state.
 
-:func:`attach_service` adds all of it to a built daemon, before ``start()``; ``wmmd run``
-(the command ``systemd/wmmd.service`` starts) calls it. Order matters:
+:func:`attach_service` adds all of it to a built application (:mod:`wmmd.app`), before
+``start()``; ``wmmd run`` (the command ``systemd/wmmd.service`` starts) calls it. Order
+matters:
 
-1. build the daemon; attach notify (cycle hook + event sink), the reloader (SIGHUP), the
+1. build the application; attach notify (cycle hook + event sink), the reloader (SIGHUP), the
    learned-state checkpointer (loads the saved state first): their threads start here;
 2. :func:`wmmd.realtime.lock_memory` (``mlockall``, process-wide and slow), then
    ``daemon.start()`` (drives ACTIVE, HOLD); autostart only if configured (off for the service);
 3. :func:`wmmd.realtime.apply` on the control (main) thread, *after* every helper thread
    started, so that only the control thread is real-time;
-4. ``daemon.run()``: READY=1 from the first cycle, watchdog pings, STATUS per state change;
+4. ``app.run()``: READY=1 from the first cycle, watchdog pings, STATUS per state change;
 5. on SIGTERM/SIGINT: a controlled stop, STOPPING=1, the final checkpoint, exit 0.
 """
 
@@ -26,7 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from wmmd import realtime, systemd
-from wmmd.app import apply_interpreter_settings
+from wmmd.app import Application
 from wmmd.daemon import Daemon
 from wmmd.fnn.model import Fnn
 from wmmd.options import WmmdConfig, load_config
@@ -45,15 +46,15 @@ class Reloader:
     (:class:`wmmd.signals.SignalFlags`); a helper thread, woken by it, loads and compares
     (requests that arrive while it reads are served by one reload: it reads the file as it
     is after them); :meth:`cycle_hook` (control thread, end of a cycle) takes the outcome,
-    applies an accepted one through ``daemon.reconfigure(cfg, diff)`` and publishes an
+    applies an accepted one through ``app.reconfigure(cfg, diff)`` and publishes an
     ``Event(kind="config")`` saying what happened and why."""
 
-    def __init__(self, daemon: Daemon, path: Path, running: WmmdConfig,
+    def __init__(self, app: Application, path: Path, running: WmmdConfig,
                  checkpointer: Checkpointer | None = None,
                  adjust: Callable[[WmmdConfig], WmmdConfig] | None = None) -> None:
         """``adjust`` applies to every re-read file what the command line overrode at
         start (``wmmd run --listen …``), so that those keys compare equal."""
-        self.daemon = daemon
+        self.app = app
         self.path = path
         self.running = running
         self._adjust = adjust or (lambda cfg: cfg)
@@ -66,7 +67,7 @@ class Reloader:
         self._results: queue.SimpleQueue[ReloadOutcome] = queue.SimpleQueue()
         self._thread = threading.Thread(target=self._run, name="wmmd-reload", daemon=True)
         self._thread.start()
-        daemon.cycle_hooks.append(self.cycle_hook)
+        app.cycle_hooks.append(self.cycle_hook)
 
     def install_signal(self, signum: int = signal.SIGHUP) -> None:
         """Reload on ``signum`` (main thread only; the handler stays after :meth:`close`,
@@ -113,20 +114,18 @@ class Reloader:
         applied = outcome.verdict in ("apply", "unchanged") and message == outcome.message
         (logger.info if applied else logger.warning)("%s", message)
         self.outcomes.append(dataclasses.replace(outcome, message=message))
-        snap = self.daemon.last_snapshot
-        event = Event(snap.t if snap is not None else 0.0, "config", self.daemon.state.value,
-                      message)
-        for sink in self.daemon.event_sinks:
-            sink(event)
+        daemon = self.app.daemon
+        snap = daemon.last_snapshot
+        self.app.event_sinks(Event(snap.t if snap is not None else 0.0, "config",
+                                   daemon.state.value, message))
 
     def _apply(self, outcome: ReloadOutcome) -> str:
         new: WmmdConfig = outcome.config
         assert outcome.diff is not None
         try:
-            self.daemon.reconfigure(new, outcome.diff)
+            self.app.reconfigure(new, outcome.diff)
         except (ValueError, TypeError) as exc:
             return f"reload failed, configuration unchanged: {exc}"
-        apply_interpreter_settings(new.loop)
         if self.checkpointer is not None and outcome.diff.touches("state.period_s"):
             self.checkpointer.period_ns = round(new.state.period_s * 1e9)
         self.running = new
@@ -135,7 +134,7 @@ class Reloader:
 
 @dataclass
 class Service:
-    """What :func:`attach_service` added; :meth:`close` after ``daemon.run`` returns."""
+    """What :func:`attach_service` added; :meth:`close` after ``app.run`` returns."""
 
     notifier: systemd.DaemonNotifier
     reloader: Reloader
@@ -162,20 +161,21 @@ def learned_state_source(daemon: Daemon) -> Persistable | None:
     return None
 
 
-def attach_service(daemon: Daemon, cfg: WmmdConfig, path: Path,
+def attach_service(app: Application, cfg: WmmdConfig, path: Path,
                    env: dict[str, str] | None = None,
                    adjust: Callable[[WmmdConfig], WmmdConfig] | None = None) -> Service:
-    """Attach notify, reload and learned state to ``daemon`` (main thread, before start)."""
+    """Attach notify, reload and learned state to ``app`` (main thread, before start)."""
     environ = dict(os.environ) if env is None else env
-    notifier = systemd.attach(daemon, environ)
+    daemon = app.daemon
+    notifier = systemd.attach(app, environ)
     checkpointer = state_load = None
     source = learned_state_source(daemon)
     if cfg.state.enabled and source is not None:
-        checkpointer, state_load = attach_state(daemon, source, cfg.state, environ)
+        checkpointer, state_load = attach_state(app, source, cfg.state, environ)
     elif cfg.state.enabled:
         logger.info("learned state: controller %s has none to save",
                     getattr(daemon.controller, "name", type(daemon.controller).__name__))
-    reloader = Reloader(daemon, path, cfg, checkpointer, adjust)
+    reloader = Reloader(app, path, cfg, checkpointer, adjust)
     if threading.current_thread() is threading.main_thread():
         reloader.install_signal()
     return Service(notifier, reloader, checkpointer, state_load)

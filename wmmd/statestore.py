@@ -309,12 +309,13 @@ class Checkpointer:
                     self._idle.set()
 
 
-def attach(daemon: Any, source: Persistable, options: StateOptions,
+def attach(app: Any, source: Persistable, options: StateOptions,
            env: Mapping[str, str] | None = None) -> tuple[Checkpointer, LoadResult]:
-    """Load the saved state into ``source`` and add a checkpointing cycle hook to
-    ``daemon`` (call before ``daemon.run``; call ``close()`` on the result after it)."""
+    """Load the saved state into ``source`` and add a checkpointing cycle hook to ``app``
+    (the application, :mod:`wmmd.app`; call before ``app.run``, ``close()`` on the
+    result after it)."""
     store = StateStore(state_directory(options, env))
     result = store.load_into(source)
     checkpointer = Checkpointer(store, source, options.period_s)
-    daemon.cycle_hooks.append(checkpointer.cycle_hook)
+    app.cycle_hooks.append(checkpointer.cycle_hook)
     return checkpointer, result

@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from wmmd.daemon import Daemon
+from wmmd.app import Application
 
 
 def rss_mb() -> float:
@@ -22,22 +22,23 @@ class MemoryProbe:
     """A cycle hook that notes resident memory once, after the first minute of driver
     time (start-up allocations done), so a soak can tell growth from warm-up."""
 
-    def __init__(self, daemon: Daemon, after_s: float = 60.0) -> None:
-        self.daemon = daemon
+    def __init__(self, app: Application, after_s: float = 60.0) -> None:
+        self.daemon = app.daemon
         self.after_s = after_s
         self.rss_mb: float | None = None
-        daemon.cycle_hooks.append(self)
+        app.cycle_hooks.append(self)
 
     def __call__(self) -> None:
         if self.rss_mb is None and self.daemon.elapsed >= self.after_s:
             self.rss_mb = rss_mb()
 
 
-def summarize(daemon: Daemon, memory: MemoryProbe | None = None) -> dict[str, Any]:
+def summarize(app: Application, memory: MemoryProbe | None = None) -> dict[str, Any]:
     """Plain data describing a finished run (SI units; timing in µs)."""
-    loop = daemon.loop.stats.summary()
-    rms = daemon.tracking.rms()
-    peak = daemon.tracking.peak
+    daemon, tracking = app.daemon, app.tracking
+    loop = app.loop.stats.summary()
+    rms = tracking.rms()
+    peak = tracking.peak
     snap = daemon.last_snapshot
     arm = daemon.layout.arm
     names = daemon.layout.names
@@ -48,10 +49,10 @@ def summarize(daemon: Daemon, memory: MemoryProbe | None = None) -> dict[str, An
         **loop,
         "tracking_rms_rad": dict(zip(names, rms.tolist(), strict=True)),
         "tracking_max_rad": dict(zip(names, peak.tolist(), strict=True)),
-        "tracked_cycles": daemon.tracking.samples,
+        "tracked_cycles": tracking.samples,
         "laps": [{"task": task, "arm_rms_rad": float(np.sqrt(np.mean(rms[arm] ** 2))),
                   "rms_rad": dict(zip(names, rms.tolist(), strict=True))}
-                 for task, rms in daemon.tracking.laps],
+                 for task, rms in tracking.laps],
         "last_violation": str(daemon.last_violation) if daemon.last_violation else None,
         "rss_mb": {"after_first_minute": memory.rss_mb if memory else None, "end": rss_mb()},
         "learning": getattr(daemon.controller, "stats", dict)(),

@@ -36,6 +36,7 @@ from wmmd.records import Event
 from wmmd.signals import SignalFlags
 
 if TYPE_CHECKING:
+    from wmmd.app import Application
     from wmmd.daemon import Daemon
 
 logger = logging.getLogger(__name__)
@@ -211,21 +212,22 @@ class DaemonNotifier(Notifier):
             self.status(status_text(event.state, event.reason))
 
 
-def attach(daemon: Daemon, env: Mapping[str, str] | None = None) -> DaemonNotifier:
-    """Wire notify into ``daemon`` (cycle hook + event sink) from the environment.
+def attach(app: Application, env: Mapping[str, str] | None = None) -> DaemonNotifier:
+    """Wire notify into ``app`` (cycle hook + event sink) from the environment.
 
     Call from the main thread before ``daemon.start()`` (the stall hook installs a signal
-    handler). Returns the notifier; call its ``close()`` after ``daemon.run()`` returns."""
+    handler). Returns the notifier; call its ``close()`` after ``app.run()`` returns."""
     env = os.environ if env is None else env
     address = socket_address(env.get("NOTIFY_SOCKET", ""))
-    notifier = DaemonNotifier(daemon, address, watchdog_interval_ns(env) if address else None)
-    daemon.cycle_hooks.append(notifier.cycle_hook)
-    daemon.event_sinks.append(notifier.event_sink)
+    notifier = DaemonNotifier(app.daemon, address,
+                              watchdog_interval_ns(env) if address else None)
+    app.cycle_hooks.append(notifier.cycle_hook)
+    app.event_sinks.append(notifier.event_sink)
     if notifier.enabled:
         logger.info("systemd notify on %s, watchdog ping every %s", env.get("NOTIFY_SOCKET"),
                     f"{notifier.watchdog_ns / 1e9:g} s" if notifier.watchdog_ns else "(off)")
     if env.get(STALL_VARIABLE) == "1":
-        install_stall_hook(daemon)
+        install_stall_hook(app)
     return notifier
 
 
@@ -251,7 +253,7 @@ class Stall:
             self.trigger.clear()
 
 
-def install_stall_hook(daemon: Daemon, signum: int | None = signal.SIGUSR1) -> Stall:
+def install_stall_hook(app: Application, signum: int | None = signal.SIGUSR1) -> Stall:
     """Test hook: after ``signum`` (installed only from the main thread; None: none) the
     next cycle blocks until the returned :class:`Stall` is released."""
     signals = None
@@ -259,5 +261,5 @@ def install_stall_hook(daemon: Daemon, signum: int | None = signal.SIGUSR1) -> S
         signals = SignalFlags((signum,))  # the handler only counts; the hook acts
         logger.warning("%s=1: signal %d stalls the control loop", STALL_VARIABLE, signum)
     stall = Stall(signals)
-    daemon.cycle_hooks.append(stall.hook)
+    app.cycle_hooks.append(stall.hook)
     return stall

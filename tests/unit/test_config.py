@@ -154,11 +154,11 @@ def test_check_config_cli_exit_status(tmp_path: Path) -> None:
 
 def test_robust_term_the_loop_cannot_realise_is_refused(tmp_path: Path) -> None:
     """d·T/(δ·λ) ≥ 2 on the wrist (λ ≈ 0.03 kg·m²) is refused when the daemon is built."""
-    from wmmd.build import build_daemon
+    from wmmd.build import build_app
 
     path = write(tmp_path, _set("controller.gains.arm_6.delta", 0.01))
     with pytest.raises(ConfigError, match=r"controller.gains.arm_6.delta: d·T/\(δ·λ\) = 1[23]"):
-        build_daemon(load_config(path), lockstep=True)
+        build_app(load_config(path), lockstep=True)
 
 
 def test_reference_in_the_docs_is_current() -> None:
@@ -205,10 +205,10 @@ SHIPPED = sorted(DEFAULT_CONFIG.parent.glob("*.yaml"))
 
 @pytest.mark.parametrize("path", SHIPPED, ids=[p.name for p in SHIPPED])
 def test_every_shipped_configuration_builds(path: Path) -> None:
-    from wmmd.build import build_daemon
+    from wmmd.build import build_app
 
     cfg = load_config(path)
-    daemon = build_daemon(cfg, lockstep=True)
+    daemon = build_app(cfg, lockstep=True).daemon
     try:
         assert daemon.driver.joint_names == tuple(j.name for j in cfg.robot.joints)
         assert set(daemon.tasks) == set(cfg.tasks)
@@ -218,10 +218,10 @@ def test_every_shipped_configuration_builds(path: Path) -> None:
 
 def test_vcan_configuration_drives_the_socketcan_backend() -> None:
     from drivers.canopen import SocketCanDriver
-    from wmmd.build import build_daemon
+    from wmmd.build import build_app
 
     cfg = load_config(DEFAULT_CONFIG.parent / "wmmd-vcan.yaml")
-    daemon = build_daemon(cfg, lockstep=True)
+    daemon = build_app(cfg, lockstep=True).daemon
     try:
         assert isinstance(daemon.driver, SocketCanDriver)
         assert cfg.socketcan.channel == "vcan0" and cfg.autostart is False

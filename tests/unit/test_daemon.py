@@ -12,7 +12,8 @@ import pytest
 
 from drivers.base import LifecycleState
 from drivers.mujoco import MujocoDriver
-from wmmd.build import build_daemon
+from wmmd.app import Application
+from wmmd.build import build_app
 from wmmd.daemon import Daemon
 from wmmd.options import WmmdConfig, load_config
 from wmmd.records import CycleRecord, Event
@@ -30,28 +31,28 @@ from wmmd.states import DaemonState as S
 CONFIG = Path(__file__).resolve().parents[1] / "data" / "run_test.yaml"
 
 
-def make(**safety: Any) -> tuple[Daemon, list[Event], list[CycleRecord]]:
+def make(**safety: Any) -> tuple[Application, list[Event], list[CycleRecord]]:
     cfg: WmmdConfig = load_config(CONFIG)
     if safety:
         cfg = dataclasses.replace(cfg, safety=dataclasses.replace(cfg.safety, **safety))
-    daemon = build_daemon(cfg, lockstep=True)
+    app = build_app(cfg, lockstep=True)
     events: list[Event] = []
     records: list[CycleRecord] = []
-    daemon.event_sinks.append(events.append)
-    daemon.record_sinks.append(records.append)
-    daemon.start()
-    return daemon, events, records
+    app.event_sinks.append(events.append)
+    app.record_sinks.append(records.append)
+    app.daemon.start()
+    return app, events, records
 
 
 @pytest.fixture
-def daemon_parts() -> Iterator[tuple[Daemon, list[Event], list[CycleRecord]]]:
+def daemon_parts() -> Iterator[tuple[Application, list[Event], list[CycleRecord]]]:
     parts = make()
     yield parts
-    parts[0].close()
+    parts[0].daemon.close()
 
 
-def cycles(daemon: Daemon, n: int) -> None:
-    daemon.loop.run(max_cycles=daemon.loop.stats.cycles + n)
+def cycles(app: Application, n: int) -> None:
+    app.loop.run(max_cycles=app.loop.stats.cycles + n)
 
 
 def arm(daemon: Daemon) -> np.ndarray:
@@ -61,15 +62,16 @@ def arm(daemon: Daemon) -> np.ndarray:
 
 
 def test_start_holds_then_task_runs_to_hold(daemon_parts) -> None:
-    daemon, events, records = daemon_parts
+    app, events, records = daemon_parts
+    daemon = app.daemon
     assert daemon.state is S.HOLD
     q0 = arm(daemon).copy()
-    cycles(daemon, 10)
+    cycles(app, 10)
     assert np.allclose(arm(daemon), q0, atol=1e-3)  # HOLD holds
     daemon.submit(StartTask("reach"))
-    cycles(daemon, 1)
+    cycles(app, 1)
     assert daemon.state is S.RUNNING
-    cycles(daemon, 250)
+    cycles(app, 250)
     assert daemon.state is S.HOLD
     assert daemon.sm.reason == "task reach done"
     assert arm(daemon)[0] == pytest.approx(0.5, abs=0.02)
@@ -79,7 +81,8 @@ def test_start_holds_then_task_runs_to_hold(daemon_parts) -> None:
 
 
 def test_requests_refused_with_reasons(daemon_parts) -> None:
-    daemon, events, _ = daemon_parts
+    app, events, _ = daemon_parts
+    daemon = app.daemon
     with pytest.raises(RequestError, match="unknown task 'dance'; known: reach"):
         daemon.submit(StartTask("dance"))
     with pytest.raises(RequestError, match=r"arm_2: goal 3.5 outside \[-2.947, 2.947\]"):
@@ -92,31 +95,33 @@ def test_requests_refused_with_reasons(daemon_parts) -> None:
         daemon.submit(BaseVelocity(1.0, 2.0))
     with pytest.raises(RequestError, match="finite"):
         daemon.submit(BaseVelocity(float("nan"), 0.0))
-    cycles(daemon, 5)
+    cycles(app, 5)
     assert daemon.state is S.HOLD
     assert [e.state for e in events] == ["hold"]  # nothing happened
     daemon.submit(StartTask("reach"))
-    cycles(daemon, 1)
+    cycles(app, 1)
     with pytest.raises(RequestError, match="cannot start a task in state RUNNING"):
         daemon.submit(StartTask("reach"))
 
 
 def test_move_joints_reaches_the_goal(daemon_parts) -> None:
-    daemon, _, _ = daemon_parts
+    app, _, _ = daemon_parts
+    daemon = app.daemon
     daemon.submit(MoveJoints({"arm_1": -0.4, "arm_4": 0.6}))
-    cycles(daemon, 200)
+    cycles(app, 200)
     assert daemon.state is S.HOLD
     assert arm(daemon)[0] == pytest.approx(-0.4, abs=0.02)
     assert arm(daemon)[3] == pytest.approx(0.6, abs=0.02)
 
 
 def test_stop_ramps_to_rest_within_the_jerk_limits(daemon_parts) -> None:
-    daemon, events, records = daemon_parts
+    app, events, records = daemon_parts
+    daemon = app.daemon
     daemon.submit(StartTask("reach"))
-    cycles(daemon, 40)
+    cycles(app, 40)
     daemon.submit(Stop())
     start = len(records)
-    cycles(daemon, 150)
+    cycles(app, 150)
     assert [e.state for e in events][-2:] == ["stopping", "hold"]
     ramp = [r for r in records[start:] if r.state == "stopping"]
     assert ramp, "no stopping cycles recorded"
@@ -128,67 +133,71 @@ def test_stop_ramps_to_rest_within_the_jerk_limits(daemon_parts) -> None:
 
 
 def test_estop_latches_and_reset_recovers(daemon_parts) -> None:
-    daemon, events, _ = daemon_parts
+    app, events, _ = daemon_parts
+    daemon = app.daemon
     daemon.submit(StartTask("reach"))
-    cycles(daemon, 30)
+    cycles(app, 30)
     daemon.submit(EStop("test"))
-    cycles(daemon, 1)
+    cycles(app, 1)
     assert daemon.state is S.ESTOP
     assert daemon.driver.state is LifecycleState.FAULT
     with pytest.raises(RequestError):
         daemon.submit(StartTask("reach"))
     frozen = arm(daemon).copy()
-    cycles(daemon, 20)
+    cycles(app, 20)
     assert np.allclose(arm(daemon), frozen, atol=2e-3)  # braked
     daemon.submit(Reset())
-    cycles(daemon, 1)
+    cycles(app, 1)
     assert daemon.state is S.HOLD
     assert daemon.driver.state is LifecycleState.ACTIVE
     assert [e.state for e in events][-3:] == ["estop", "idle", "hold"]
 
 
 def test_driver_fault_and_reset_while_it_persists(daemon_parts) -> None:
-    daemon, _, _ = daemon_parts
+    app, _, _ = daemon_parts
+    daemon = app.daemon
     driver = daemon.driver
     assert isinstance(driver, MujocoDriver)
     driver.inject_fault("arm_3", "over-temperature", 0x4310)
-    cycles(daemon, 1)
+    cycles(app, 1)
     assert daemon.state is S.FAULT
-    assert daemon.status()["fault"] == {"joint": "arm_3", "cause": "over-temperature",
+    assert app.status()["fault"] == {"joint": "arm_3", "cause": "over-temperature",
                                         "code": 0x4310}
     daemon.submit(Reset())
-    cycles(daemon, 1)
+    cycles(app, 1)
     assert daemon.state is S.FAULT  # the cause is still there
     driver.clear_injected_fault()
     daemon.submit(Reset())
-    cycles(daemon, 1)
+    cycles(app, 1)
     assert daemon.state is S.HOLD
 
 
 def test_base_velocity_dead_man(daemon_parts) -> None:
-    daemon, events, _ = daemon_parts
+    app, events, _ = daemon_parts
+    daemon = app.daemon
     daemon.submit(BaseVelocity(0.3, 0.0))
     for _ in range(10):  # refreshed every 0.2 s for 2 s
-        cycles(daemon, 10)
+        cycles(app, 10)
         daemon.submit(BaseVelocity(0.3, 0.0))
     snap = daemon.last_snapshot
     assert snap is not None and snap.odometry.x > 0.3
     assert daemon.state is S.RUNNING
-    cycles(daemon, 100)  # no refresh: the dead-man time-out (0.5 s) stops the base
+    cycles(app, 100)  # no refresh: the dead-man time-out (0.5 s) stops the base
     assert [e.reason for e in events if e.state == "stopping"] == [
         "base_velocity not refreshed (dead-man time-out)"]
     assert daemon.state is S.HOLD
-    cycles(daemon, 50)  # the wheels' position loop settles
+    cycles(app, 50)  # the wheels' position loop settles
     x = daemon.last_snapshot.odometry.x
-    cycles(daemon, 20)
+    cycles(app, 20)
     assert daemon.last_snapshot.odometry.x == pytest.approx(x, abs=1e-3)
 
 
 def test_following_error_violation_holds() -> None:
-    daemon, events, _ = make(following_error_arm=0.002)
+    app, events, _ = make(following_error_arm=0.002)
+    daemon = app.daemon
     try:
         daemon.submit(StartTask("reach"))
-        cycles(daemon, 100)
+        cycles(app, 100)
         assert daemon.state is S.HOLD
         assert daemon.last_violation is not None
         assert daemon.last_violation.check == "following error"
@@ -199,14 +208,15 @@ def test_following_error_violation_holds() -> None:
 
 
 def test_violation_configured_as_fault_latches() -> None:
-    daemon, _, _ = make(following_error_arm=0.002, on_violation="fault")
+    app, _, _ = make(following_error_arm=0.002, on_violation="fault")
+    daemon = app.daemon
     try:
         daemon.submit(StartTask("reach"))
-        cycles(daemon, 100)
+        cycles(app, 100)
         assert daemon.state is S.FAULT
         assert daemon.driver.state is LifecycleState.INACTIVE  # brakes on
         daemon.submit(Reset())
-        cycles(daemon, 1)
+        cycles(app, 1)
         assert daemon.state is S.HOLD
     finally:
         daemon.close()
@@ -215,15 +225,16 @@ def test_violation_configured_as_fault_latches() -> None:
 def test_stop_keeps_the_platform_on_its_path(daemon_parts) -> None:
     """Driving a curve (wheel rates 2 and 4 rad/s), a stop ramps both wheels down in the
     same proportion (phase-synchronised): the platform stops on the arc it was on."""
-    daemon, _, records = daemon_parts
+    app, _, records = daemon_parts
+    daemon = app.daemon
     daemon.submit(BaseVelocity(0.3, 0.4))
     for _ in range(10):  # 2 s: the wheels reach their rates (5 rad/s², 20 rad/s³)
-        cycles(daemon, 10)
+        cycles(app, 10)
         daemon.submit(BaseVelocity(0.3, 0.4))
-    cycles(daemon, 1)
+    cycles(app, 1)
     daemon.submit(Stop())
     start = len(records)
-    cycles(daemon, 100)
+    cycles(app, 100)
     ramp = [r.v_ref[:2] for r in records[start:] if r.state == "stopping"]
     assert len(ramp) > 5
     moving = [v for v in ramp if abs(v[1]) > 1e-3]
@@ -233,17 +244,52 @@ def test_stop_keeps_the_platform_on_its_path(daemon_parts) -> None:
 
 
 def test_repeated_estop_stays_latched_and_never_stops_the_loop(daemon_parts) -> None:
-    daemon, events, _ = daemon_parts
+    app, events, _ = daemon_parts
+    daemon = app.daemon
     daemon.submit(StartTask("reach"))
-    cycles(daemon, 5)
+    cycles(app, 5)
     daemon.submit(EStop("first"))
     daemon.submit(EStop("second, same cycle"))
-    cycles(daemon, 1)
+    cycles(app, 1)
     daemon.submit(EStop("third, a cycle later"))
-    cycles(daemon, 3)
+    cycles(app, 3)
     assert daemon.state is S.ESTOP
-    assert daemon.loop.stats.cycles >= 9  # the loop went on
+    assert app.loop.stats.cycles >= 9  # the loop went on
     assert [e.state for e in events].count("estop") == 1
     daemon.submit(Reset())
-    cycles(daemon, 1)
+    cycles(app, 1)
     assert daemon.state is S.HOLD
+
+
+def test_autostart_laps_ride_on_the_start_request(daemon_parts) -> None:
+    """StartTask(laps=2): the task runs twice in a row, then the daemon holds."""
+    app, _, _ = daemon_parts
+    daemon = app.daemon
+    cycles(app, 1)
+    daemon.submit(StartTask("reach", laps=2))
+    cycles(app, 1)
+    assert daemon.laps_left == 1
+    for _ in range(2000):
+        cycles(app, 1)
+        if len(app.tracking.laps) == 2:
+            break
+    cycles(app, 2)
+    assert [task for task, _ in app.tracking.laps] == ["reach", "reach"]
+    assert daemon.state is S.HOLD and daemon.laps_left == 0
+
+
+def test_a_reload_sets_the_interpreter_switch_interval(daemon_parts) -> None:
+    """The application, not the daemon, applies the process-wide setting."""
+    import sys
+
+    from wmmd.reload import diff
+
+    app, _, _ = daemon_parts
+    cfg = load_config(CONFIG)
+    new = dataclasses.replace(cfg, loop=dataclasses.replace(cfg.loop, switch_interval_s=1e-3))
+    before = sys.getswitchinterval()
+    try:
+        app.reconfigure(new, diff(cfg, new))
+        assert sys.getswitchinterval() == 1e-3
+    finally:
+        sys.setswitchinterval(before)

@@ -11,7 +11,7 @@ from typing import Any
 
 import pytest
 
-from wmmd.build import build_daemon
+from wmmd.build import build_app
 from wmmd.options import load_config
 from wmmd.records import Event
 from wmmd.reload import ConfigDiff, diff, is_live
@@ -75,10 +75,11 @@ class Harness:
     def __init__(self, path: Path, adjust: Any = None) -> None:
         self.path = path
         self.cfg = load_config(path) if adjust is None else adjust(load_config(path))
-        self.daemon = build_daemon(self.cfg, lockstep=True)
+        self.app = build_app(self.cfg, lockstep=True)
+        self.daemon = self.app.daemon
         self.events: list[Event] = []
         self.reconfigured: list[tuple[Any, ConfigDiff, str, int]] = []
-        self.daemon.event_sinks.append(self.events.append)
+        self.app.event_sinks.append(self.events.append)
         self.cycle = 0
         real = self.daemon.reconfigure
 
@@ -87,7 +88,7 @@ class Harness:
             self.reconfigured.append((cfg, d, threading.current_thread().name, self.cycle))
 
         self.daemon.reconfigure = reconfigure  # type: ignore[method-assign,assignment]
-        self.reloader = Reloader(self.daemon, path, self.cfg, adjust=adjust)
+        self.reloader = Reloader(self.app, path, self.cfg, adjust=adjust)
         self.reloader.install_signal()
 
     def reload_with(self, overrides: str) -> Event:
@@ -100,11 +101,11 @@ class Harness:
                 os.kill(os.getpid(), signal.SIGHUP)
                 sent.append(self.cycle)
             if any(e.kind == "config" for e in self.events):
-                self.daemon.loop.stop()
+                self.app.loop.stop()
 
-        self.daemon.cycle_hooks.insert(0, hook)
+        self.app.cycle_hooks.insert(0, hook)
         self.daemon.start()
-        self.daemon.run(max_cycles=100_000)
+        self.app.run(max_cycles=100_000)
         self.daemon.close()
         self.reloader.close()
         assert sent, "SIGHUP not sent"

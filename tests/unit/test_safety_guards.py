@@ -26,16 +26,17 @@ PUSH = 40.0
 def test_a_wheel_pushed_past_its_velocity_limit_faults_the_daemon() -> None:
     """An outside torque spins a wheel up: the state check trips on its speed (the
     wheel's following-error limit of 10 rad would trip only ≈ 10 cycles later)."""
-    daemon, events, _ = make(on_violation="fault")
+    app, events, _ = make(on_violation="fault")
+    daemon = app.daemon
     try:
         driver = daemon.driver
         assert isinstance(driver, MujocoDriver)
-        cycles(daemon, 5)
+        cycles(app, 5)
         assert daemon.state is S.HOLD
         dof = driver.model.joint("wheel_l").dofadr[0]
         driver.data.qfrc_applied[dof] = PUSH
         for _ in range(50):  # ≥ 10× the cycles it takes
-            cycles(daemon, 1)
+            cycles(app, 1)
             if daemon.state is not S.HOLD:
                 break
         driver.data.qfrc_applied[dof] = 0.0
@@ -69,14 +70,15 @@ def test_a_term_beyond_its_declared_bound_is_never_written() -> None:
     """pd_gravity's feed-forward holds the arm against gravity, which grows past 1 N·m as
     the arm leaves its upright zero pose; with a declared bound of 1 N·m on that term the
     first command that breaks it is refused, not written."""
-    daemon, events, records = make(on_violation="fault")
+    app, events, records = make(on_violation="fault")
+    daemon = app.daemon
     try:
         daemon.controller = DeclaredBound(daemon.controller, "feedforward", 1.0)
-        cycles(daemon, 3)
+        cycles(app, 3)
         assert daemon.state is S.HOLD  # upright and still: the term is within its bound
         daemon.submit(StartTask("reach"))
         for _ in range(250):  # the whole task: ≥ 10× the cycles it takes
-            cycles(daemon, 1)
+            cycles(app, 1)
             if daemon.state is not S.RUNNING:
                 break
         assert daemon.state is S.FAULT

@@ -15,8 +15,8 @@ from pathlib import Path
 import pytest
 
 from drivers.base import DriverError, LifecycleState
-from wmmd.build import build_daemon
-from wmmd.daemon import Daemon
+from wmmd.app import Application
+from wmmd.build import build_app
 from wmmd.options import DEFAULT_CONFIG, WmmdConfig, load_config
 from wmmd.requests import StartTask
 from wmmd.systemd import (
@@ -86,8 +86,8 @@ def _env(address: str, watchdog_usec: int | None = None) -> dict[str, str]:
     return env
 
 
-def _lockstep(cfg: WmmdConfig) -> Daemon:
-    return build_daemon(cfg, lockstep=True)
+def _lockstep(cfg: WmmdConfig) -> Application:
+    return build_app(cfg, lockstep=True)
 
 
 def test_address_forms() -> None:
@@ -102,12 +102,13 @@ def test_address_forms() -> None:
 
 
 def test_nothing_sent_without_notify_socket(cfg: WmmdConfig) -> None:
-    daemon = _lockstep(cfg)
-    notifier = attach(daemon, env={})
+    app = _lockstep(cfg)
+    daemon = app.daemon
+    notifier = attach(app, env={})
     assert not notifier.enabled
     try:
         daemon.start()
-        daemon.run(max_cycles=5)
+        app.run(max_cycles=5)
     finally:
         notifier.close()
         daemon.close()
@@ -118,24 +119,25 @@ def test_nothing_sent_without_notify_socket(cfg: WmmdConfig) -> None:
 def test_ready_status_watchdog_stopping_sequence(
         cfg: WmmdConfig, systemd_socket: tuple[FakeSystemd, str]) -> None:
     fake, address = systemd_socket
-    daemon = _lockstep(cfg)
-    notifier = attach(daemon, env=_env(address, watchdog_usec=1_000_000))
-    notifier.clock = daemon.loop.clock.now  # watchdog cadence in the loop's (virtual) time
-    clock = daemon.loop.clock
+    app = _lockstep(cfg)
+    daemon = app.daemon
+    notifier = attach(app, env=_env(address, watchdog_usec=1_000_000))
+    notifier.clock = app.loop.clock.now  # watchdog cadence in the loop's (virtual) time
+    clock = app.loop.clock
 
     def drain() -> None:
         fake.drain(clock.now())
 
-    daemon.cycle_hooks.append(drain)
+    app.cycle_hooks.append(drain)
     try:
         daemon.start()
         # start() took the drives to ACTIVE and HOLD, but the loop has not run: no READY yet.
         before = fake.drain(clock.now())
         assert before == ["STATUS=HOLD: start-up"]
         daemon.submit(StartTask(cfg.task))
-        daemon.run(max_cycles=200)
+        app.run(max_cycles=200)
         daemon.request_shutdown()
-        daemon.run(max_cycles=400)
+        app.run(max_cycles=400)
     finally:
         notifier.close()
         daemon.close()
@@ -161,11 +163,12 @@ def test_abstract_socket(cfg: WmmdConfig) -> None:
     name = f"wmmd-test-{uuid.uuid4().hex}"
     fake = FakeSystemd("\0" + name)
     try:
-        daemon = _lockstep(cfg)
-        notifier = attach(daemon, env=_env("@" + name))
+        app = _lockstep(cfg)
+        daemon = app.daemon
+        notifier = attach(app, env=_env("@" + name))
         try:
             daemon.start()
-            daemon.run(max_cycles=3)
+            app.run(max_cycles=3)
         finally:
             notifier.close()
             daemon.close()
@@ -181,13 +184,14 @@ def test_abstract_socket(cfg: WmmdConfig) -> None:
 def test_no_ready_when_activation_fails(
         cfg: WmmdConfig, systemd_socket: tuple[FakeSystemd, str]) -> None:
     fake, address = systemd_socket
-    daemon = _lockstep(cfg)
+    app = _lockstep(cfg)
+    daemon = app.daemon
 
     def refuse() -> None:
         raise DriverError("drive arm_3 refused to enable (test)")
 
     daemon.driver.activate = refuse  # type: ignore[method-assign]
-    notifier = attach(daemon, env=_env(address, watchdog_usec=1_000_000))
+    notifier = attach(app, env=_env(address, watchdog_usec=1_000_000))
     with pytest.raises(DriverError):
         daemon.start()
     notifier.close()
@@ -200,12 +204,13 @@ def test_no_ready_when_activation_fails(
 def test_no_ready_while_drives_inactive(
         cfg: WmmdConfig, systemd_socket: tuple[FakeSystemd, str]) -> None:
     fake, address = systemd_socket
-    daemon = _lockstep(cfg)
-    notifier = attach(daemon, env=_env(address, watchdog_usec=1_000_000))
+    app = _lockstep(cfg)
+    daemon = app.daemon
+    notifier = attach(app, env=_env(address, watchdog_usec=1_000_000))
     try:
         daemon.driver.configure()
         assert daemon.driver.state is LifecycleState.INACTIVE
-        daemon.run(max_cycles=60)  # the loop runs but nothing was activated
+        app.run(max_cycles=60)  # the loop runs but nothing was activated
         assert not notifier.is_ready
     finally:
         notifier.close()
@@ -218,11 +223,12 @@ def test_stalled_loop_stops_the_pings(
         cfg: WmmdConfig, systemd_socket: tuple[FakeSystemd, str]) -> None:
     """Real time: pings every 100 ms; a stall of the control thread stops them."""
     fake, address = systemd_socket
-    daemon = build_daemon(cfg, lockstep=False)
-    notifier = attach(daemon, env=_env(address, watchdog_usec=200_000))
-    stall = install_stall_hook(daemon, signum=None)
+    app = build_app(cfg, lockstep=False)
+    daemon = app.daemon
+    notifier = attach(app, env=_env(address, watchdog_usec=200_000))
+    stall = install_stall_hook(app, signum=None)
     daemon.start()
-    runner = threading.Thread(target=daemon.run, daemon=True)
+    runner = threading.Thread(target=app.run, daemon=True)
     runner.start()
     try:
         assert fake.wait(2.0) == "STATUS=HOLD: start-up"

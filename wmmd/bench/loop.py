@@ -14,7 +14,7 @@ import threading
 from typing import Any
 
 from wmmd.app import apply_interpreter_settings
-from wmmd.build import build_daemon
+from wmmd.build import build_app
 from wmmd.options import WmmdConfig, replace_config
 from wmmd.requests import StartTask
 from wmmd.states import DaemonState
@@ -42,22 +42,23 @@ def bench_loop(cfg: WmmdConfig, *, period: float | None, cycles: int,
     if switch_interval is not None:
         loop_opts = dataclasses.replace(loop_opts, switch_interval_s=switch_interval)
     cfg = replace_config(cfg, loop=loop_opts)
-    daemon = build_daemon(cfg, lockstep=False)
+    app = build_app(cfg, lockstep=False)
+    daemon = app.daemon
     apply_interpreter_settings(cfg.loop)
-    daemon.loop.manage_gc = manage_gc
+    app.loop.manage_gc = manage_gc
     stop = threading.Event()
     spinner = threading.Thread(target=_spin, args=(stop,), daemon=True) if busy_thread else None
 
     def keep_moving() -> None:
-        if daemon.state is DaemonState.HOLD and not daemon.loop.stopping:
+        if daemon.state is DaemonState.HOLD and not app.loop.stopping:
             daemon.submit(StartTask(cfg.task))
 
-    daemon.cycle_hooks.append(keep_moving)
+    app.cycle_hooks.append(keep_moving)
     try:
         daemon.start()
         if spinner is not None:
             spinner.start()
-        stats = daemon.run(max_cycles=cycles)
+        stats = app.run(max_cycles=cycles)
     finally:
         stop.set()
         daemon.close()

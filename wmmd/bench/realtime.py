@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from wmmd.app import apply_interpreter_settings
-from wmmd.build import build_daemon
+from wmmd.build import build_app
 from wmmd.fnn.network import Array
 from wmmd.options import WmmdConfig
 from wmmd.realtime import RealtimeOptions, apply
@@ -60,27 +60,28 @@ def _undo() -> None:
 def run_variant(cfg: WmmdConfig, variant: str, cycles: int, rt: RealtimeOptions,
                 checkpoint_period: float, state_mb: float) -> dict[str, Any]:
     """One variant: ``cycles`` real-time cycles; the loop's timing summary."""
-    daemon = build_daemon(cfg, lockstep=False)
+    app = build_app(cfg, lockstep=False)
+    daemon = app.daemon
     apply_interpreter_settings(cfg.loop)
 
     def keep_moving() -> None:
-        if daemon.state is DaemonState.HOLD and not daemon.loop.stopping:
+        if daemon.state is DaemonState.HOLD and not app.loop.stopping:
             daemon.submit(StartTask(cfg.task))
 
-    daemon.cycle_hooks.append(keep_moving)
+    app.cycle_hooks.append(keep_moving)
     checkpointer = None
     with tempfile.TemporaryDirectory(prefix="wmmd-bench-state-") as tmp:
         if "checkpoint" in variant:
             store = StateStore(Path(tmp))
             store.open()
             checkpointer = Checkpointer(store, _Blob(state_mb), checkpoint_period)
-            daemon.cycle_hooks.append(checkpointer.cycle_hook)
+            app.cycle_hooks.append(checkpointer.cycle_hook)
         lines: list[str] = []
         try:
             daemon.start()
             if variant.startswith("realtime"):
                 lines = apply(rt)
-            stats = daemon.run(max_cycles=cycles)
+            stats = app.run(max_cycles=cycles)
         finally:
             _undo()
             daemon.close()

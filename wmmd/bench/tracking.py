@@ -21,7 +21,8 @@ from typing import Any
 import numpy as np
 
 from drivers.base import FloatArray, Pose2D
-from wmmd.build import build_daemon
+from wmmd.app import Application
+from wmmd.build import build_app
 from wmmd.daemon import Daemon
 from wmmd.model import RobotModel
 from wmmd.options import DEFAULT_CONFIG, WmmdConfig, load_config, replace_config
@@ -101,17 +102,18 @@ def _progress(done: int, total: int, label: str, t0: float) -> None:
           file=sys.stderr, flush=True)
 
 
-def run_laps(daemon: Daemon, task: str, laps: int, recorder: LapRecorder, arm: slice,
+def run_laps(app: Application, task: str, laps: int, recorder: LapRecorder, arm: slice,
              max_lap_s: float, on_lap: Any = None) -> list[dict[str, Any]]:
     """Run ``task`` ``laps`` times from HOLD; return the metrics of each lap."""
     out = []
+    daemon = app.daemon
     period = daemon.period
     for _ in range(laps):
         recorder.lap = Lap()
         daemon.submit(StartTask(task))
-        daemon.loop.run(max_cycles=daemon.loop.stats.cycles + 1)
-        limit = daemon.loop.stats.cycles + round(max_lap_s / period)
-        daemon.loop.run(max_cycles=limit,
+        app.loop.run(max_cycles=app.loop.stats.cycles + 1)
+        limit = app.loop.stats.cycles + round(max_lap_s / period)
+        app.loop.run(max_cycles=limit,
                         until=lambda: daemon.state is not DaemonState.RUNNING)
         if daemon.state is not DaemonState.HOLD:
             raise RuntimeError(f"lap did not end in HOLD: {daemon.state.name} "
@@ -127,14 +129,15 @@ def bench_controller(cfg: WmmdConfig, kind: str, laps: int, task: str,
     """All laps of one controller: per-lap metrics, final rule count, update timing."""
     controller = dataclasses.replace(cfg.controller, kind=kind)  # type: ignore[arg-type]
     cfg = replace_config(cfg, controller=controller)
-    daemon = build_daemon(cfg, lockstep=True)
+    app = build_app(cfg, lockstep=True)
+    daemon = app.daemon
     model = RobotModel.from_mjcf(cfg.robot.model_path())
     arm = slice(2, 8)
     recorder = LapRecorder(daemon, model, arm)
-    daemon.record_sinks.append(recorder)
+    app.record_sinks.append(recorder)
     try:
         daemon.start()
-        per_lap = run_laps(daemon, task, laps, recorder, arm, max_lap_s=600.0, on_lap=on_lap)
+        per_lap = run_laps(app, task, laps, recorder, arm, max_lap_s=600.0, on_lap=on_lap)
     finally:
         daemon.close()
     stats: dict[str, float | int] = getattr(daemon.controller, "stats", dict)()
@@ -142,7 +145,7 @@ def bench_controller(cfg: WmmdConfig, kind: str, laps: int, task: str,
         "arm_joint_rms_rad", "arm_joint_max_rad", "base_pos_rms_m", "flange_pos_rms_m")}
     result["rules"] = int(stats.get("rules", 0))
     result["fallbacks"] = int(stats.get("fallbacks", 0))
-    result["update_us"] = daemon.loop.stats.update.percentiles_us()
+    result["update_us"] = app.loop.stats.update.percentiles_us()
     result["lap_s"] = per_lap[-1]["duration_s"]
     result["_last_lap"] = per_lap[-1]["last"]
     return result

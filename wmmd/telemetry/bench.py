@@ -112,38 +112,39 @@ def bench_telemetry(config: Path, *, phase_s: float, normal_s: float,
     import zenoh
 
     from wmmd.app import apply_interpreter_settings
-    from wmmd.build import build_daemon
+    from wmmd.build import build_app
     from wmmd.loop import LoopStats
     from wmmd.options import load_config
     from wmmd.requests import StartTask
     from wmmd.states import DaemonState
     from wmmd.telemetry.harness import free_port
-    from wmmd.telemetry.service import Service
+    from wmmd.telemetry.service import TelemetryService
 
     cfg = load_config(config)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     tele = dataclasses.replace(cfg.telemetry, enabled=True, listen=(endpoint,), connect=(),
                                robot="bench")
     cfg = dataclasses.replace(cfg, telemetry=tele)
-    daemon = build_daemon(cfg, lockstep=False)
+    app = build_app(cfg, lockstep=False)
+    daemon = app.daemon
     apply_interpreter_settings(cfg.loop)
 
     def keep_moving() -> None:
-        if daemon.state is DaemonState.HOLD and not daemon.loop.stopping:
+        if daemon.state is DaemonState.HOLD and not app.loop.stopping:
             daemon.submit(StartTask(cfg.task))
 
-    daemon.cycle_hooks.append(keep_moving)
-    service = Service(daemon, tele, config_source=str(config), config_digest=cfg.digest)
+    app.cycle_hooks.append(keep_moving)
+    service = TelemetryService(app, tele, config_source=str(config), config_digest=cfg.digest)
     daemon.start()
-    runner = threading.Thread(target=daemon.run, name="wmmd-loop")
+    runner = threading.Thread(target=app.run, name="wmmd-loop")
     runner.start()
     phases: dict[str, Any] = {}
 
     def measure(name: str, seconds: float) -> dict[str, Any]:
-        daemon.loop.stats = LoopStats(cfg.loop.stats_window)
+        app.loop.stats = LoopStats(cfg.loop.stats_window)
         time.sleep(seconds)  # the phase itself: the loop runs meanwhile
         phases[name] = {"seconds": seconds,
-                        "loop": _phase_stats(daemon.loop.stats.summary())}
+                        "loop": _phase_stats(app.loop.stats.summary())}
         return dict(phases[name])
 
     blackhole = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
@@ -171,7 +172,7 @@ def bench_telemetry(config: Path, *, phase_s: float, normal_s: float,
         service.close()
         tele2 = dataclasses.replace(tele, connect=(dead,))
         t0 = time.monotonic()
-        service = Service(daemon, tele2, config_source=str(config), config_digest=cfg.digest)
+        service = TelemetryService(app, tele2, config_source=str(config), config_digest=cfg.digest)
         reopen_s = time.monotonic() - t0
         sub = _Subscriber(endpoint, "bench", workdir, "dead_connect")
         sub.wait_receiving()

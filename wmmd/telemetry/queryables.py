@@ -150,11 +150,12 @@ class Queryables:
     """Declares ``wmm/<robot>/status`` and, when enabled, ``wmm/<robot>/cmd/*``."""
 
     def __init__(self, session: zenoh.Session, daemon: Daemon, robot: str, *,
-                 commands: bool, extra_status: Callable[[], Mapping[str, Any]]) -> None:
+                 commands: bool, status: Callable[[], Mapping[str, Any]]) -> None:
+        """``status``: the body of a status reply (any thread)."""
         self.daemon = daemon
         self.robot = robot
         self.ctx = CommandContext.of(daemon)
-        self._extra = extra_status
+        self._status_body = status
         self.accepted = 0
         self.refused = 0
         self._status = session.declare_queryable(keys.key(robot, keys.STATUS), self._on_status)
@@ -171,7 +172,7 @@ class Queryables:
     def _on_status(self, query: zenoh.Query) -> None:
         try:
             body = {"schema": schema.SCHEMA_VERSION, "robot": self.robot,
-                    **self.daemon.status(), **self._extra()}
+                    **self._status_body()}
             query.reply(keys.key(self.robot, keys.STATUS), schema.encode(body),
                         encoding=zenoh.Encoding.APPLICATION_JSON)
         except Exception as exc:  # a reply is owed even when status fails

@@ -1,5 +1,5 @@
 """The telemetry service of a running daemon: session, publisher thread, queryables,
-liveliness token. ``start(daemon, cfg)`` before ``daemon.start()``; ``close()`` at exit."""
+liveliness token. ``start(app, cfg)`` before ``daemon.start()``; ``close()`` at exit."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from typing import Any
 
 import zenoh
 
-from wmmd.daemon import Daemon
+from wmmd.app import Application
 from wmmd.options import WmmdConfig
 from wmmd.telemetry import keys
 from wmmd.telemetry.options import TelemetryOptions
@@ -26,12 +26,13 @@ class TelemetryError(RuntimeError):
     missing); the message names the endpoints."""
 
 
-class Service:
+class TelemetryService:
     """Everything the daemon exposes over one Zenoh session."""
 
-    def __init__(self, daemon: Daemon, options: TelemetryOptions, *,
+    def __init__(self, app: Application, options: TelemetryOptions, *,
                  config_source: str = "", config_digest: str = "") -> None:
-        self.daemon = daemon
+        self.app = app
+        daemon = app.daemon
         self.options = options
         self._closed = False
         try:
@@ -46,26 +47,24 @@ class Service:
             self.publisher = Publisher(
                 self.session, options.robot, daemon.layout.names,
                 queue_size=options.queue_size, stats_period_s=options.stats_period_s,
-                # a lambda, not the bound method: it follows a replaced LoopStats
-                loop_stats=daemon.loop_summary,
+                loop_stats=app.loop.summary,  # cached; follows a replaced LoopStats
                 fnn_stats=fnn,
                 clock_t=lambda: daemon.elapsed)
             digest = {"config": config_source, "config_digest": config_digest,
                       "commands_enabled": options.commands.enabled}
 
-            def extra() -> dict[str, Any]:
-                return {**digest, "telemetry": self.publisher.counters()}
+            def status() -> dict[str, Any]:
+                return {**app.status(), **digest, "telemetry": self.publisher.counters()}
 
             self.queryables = Queryables(self.session, daemon, options.robot,
-                                         commands=options.commands.enabled,
-                                         extra_status=extra)
+                                         commands=options.commands.enabled, status=status)
             self.token = self.session.liveliness().declare_token(
                 keys.key(options.robot, keys.ALIVE))
         except BaseException:
             close_session(self.session)
             raise
-        daemon.record_sinks.append(self.publisher.on_record)
-        daemon.event_sinks.append(self.publisher.on_event)
+        app.record_sinks.append(self.publisher.on_record)
+        app.event_sinks.append(self.publisher.on_event)
         self.publisher.start()
         logger.info("telemetry on wmm/%s/** (commands %s)", options.robot,
                     "enabled" if options.commands.enabled else "off")
@@ -75,10 +74,10 @@ class Service:
         if self._closed:
             return
         self._closed = True
-        if self.publisher.on_record in self.daemon.record_sinks:
-            self.daemon.record_sinks.remove(self.publisher.on_record)
-        if self.publisher.on_event in self.daemon.event_sinks:
-            self.daemon.event_sinks.remove(self.publisher.on_event)
+        if self.publisher.on_record in self.app.record_sinks:
+            self.app.record_sinks.remove(self.publisher.on_record)
+        if self.publisher.on_event in self.app.event_sinks:
+            self.app.event_sinks.remove(self.publisher.on_event)
         self.queryables.close()
         self.publisher.close()
         undeclare(self.token)
@@ -86,6 +85,6 @@ class Service:
         logger.info("telemetry closed: %s", self.publisher.counters())
 
 
-def start(daemon: Daemon, cfg: WmmdConfig) -> Service:
-    """Open the session, attach the sinks to ``daemon`` and start the publisher thread."""
-    return Service(daemon, cfg.telemetry, config_source=cfg.source, config_digest=cfg.digest)
+def start(app: Application, cfg: WmmdConfig) -> TelemetryService:
+    """Open the session, attach the sinks to ``app`` and start the publisher thread."""
+    return TelemetryService(app, cfg.telemetry, config_source=cfg.source, config_digest=cfg.digest)
