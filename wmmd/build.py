@@ -16,7 +16,7 @@ from drivers.base import DriveMode, Driver, FloatArray, JointSpec, Pose2D
 from drivers.mujoco import DriveGains, MujocoDriver
 from wmmd.app import Application
 from wmmd.config import ConfigError
-from wmmd.control.tracking import ModelTerms, TrackingController, drive_gains
+from wmmd.control.tracking import ModelTerms, drive_gains, make_controller
 from wmmd.daemon import Daemon, TaskPlan, waypoint_task
 from wmmd.loop import LockstepClock
 from wmmd.model import RobotModel
@@ -29,7 +29,7 @@ from wmmd.sinks import EventSinks
 logger = logging.getLogger(__name__)
 
 
-def make_driver(cfg: WmmdConfig) -> Driver:
+def configured_driver(cfg: WmmdConfig) -> Driver:
     """The configured backend's driver (not yet configured); the simulated drives' own loops
     set to realise the controller's K_P ξ."""
     joints = [j.spec() for j in cfg.robot.joints]
@@ -136,14 +136,14 @@ def mujoco_timestep(path: Path) -> float:
 def build_app(cfg: WmmdConfig, *, lockstep: bool = False) -> Application:
     """A daemon ready to ``start()``, its parts wired, in its application (loop and
     sinks; the process-wide interpreter settings: :func:`wmmd.app.apply_interpreter_settings`)."""
-    driver = make_driver(cfg)
+    driver = configured_driver(cfg)
     joints = driver.joints
     model = RobotModel.from_mjcf(cfg.robot.model_path())
     check_against_model(cfg, model)
     terms = controller_model(cfg, model)
     geometry = cfg.robot.geometry()
     try:
-        controller = TrackingController(
+        controller = make_controller(
             joints, cfg.controller, terms, (geometry.wheel_radius, geometry.track),
             model.digest, inertia=joint_inertia(cfg, model), period_s=cfg.loop.period_s)
     except ValueError as exc:

@@ -22,17 +22,14 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from drivers.base import (
-    Command,
-    DriveMode,
     Driver,
     DriverError,
     FloatArray,
-    JointCommand,
     LifecycleState,
     Pose2D,
     Snapshot,
 )
-from wmmd.control.base import Controller, ControlOutput, JointLayout
+from wmmd.control.base import Controller, ControlOutput, JointLayout, Retunable
 from wmmd.plan.moves import (
     Chain,
     Hold,
@@ -70,7 +67,11 @@ class TaskPlan:
 class Daemon:
     """Owns the driver, supervisor, controller and the daemon state; one cycle per call
     of ``read`` / ``update`` / ``write`` (the application's loop runs them: wmmd/app.py).
-    ``events`` takes every event (state changes, faults, refused requests)."""
+    ``events`` takes every event (state changes, faults, refused requests).
+
+    About 330 lines, over the ~300 of the rest: the state machine's actions (hold, stop,
+    fault, reset) and the requests' motions all change the cycle's own state (snapshot,
+    trajectory, reference), so they stay with the cycle; half the lines are docstrings."""
 
     def __init__(self, driver: Driver, controller: Controller, supervisor: Supervisor,
                  limits: KinematicLimits, tasks: dict[str, TaskPlan], *, period_s: float,
@@ -171,10 +172,9 @@ class Daemon:
         if diff.touches("safety"):
             supervisor = Supervisor(self.driver.joints, cfg.safety)
         if diff.touches("controller"):
-            retune = getattr(self.controller, "retune", None)
-            if retune is None:
+            if not isinstance(self.controller, Retunable):
                 raise ValueError(f"controller {self.controller.name} takes no new gains")
-            retune(cfg.controller)  # checks before it changes anything
+            self.controller.retune(cfg.controller)  # checks before it changes anything
         self.supervisor = supervisor
         self.on_violation = cfg.safety.on_violation
         self.teleop_timeout = cfg.telemetry.commands.teleop_timeout_s
@@ -261,7 +261,7 @@ class Daemon:
         assert snap is not None
         if out is not None and self.driver.state is LifecycleState.ACTIVE:
             try:
-                self.driver.write(self._command(out))
+                self.driver.write(out.command(self.driver.joints))
             except DriverError as exc:
                 self.enter(S.FAULT, f"write refused: {exc}", "fault")
         return Cycle(snap, self.state, self._ref, out, self.task_name, self._tracked,
@@ -290,18 +290,6 @@ class Daemon:
         if self.laps_left > 0 and self.task_name in self.tasks:
             self.laps_left -= 1
             self._requests.put(StartTask(self.task_name))
-
-    def _command(self, out: ControlOutput) -> Command:
-        cmd: dict[str, JointCommand] = {}
-        for i, joint in enumerate(self.driver.joints):
-            sp, off = float(out.setpoint[i]), float(out.effort_offset[i])
-            if joint.mode is DriveMode.POSITION:
-                cmd[joint.name] = JointCommand(position=sp, effort_offset=off)
-            elif joint.mode is DriveMode.VELOCITY:
-                cmd[joint.name] = JointCommand(velocity=sp, effort_offset=off)
-            else:
-                cmd[joint.name] = JointCommand(effort=sp)
-        return cmd
 
     def _violated(self, v: Violation, snap: Snapshot) -> None:
         self.laps_left = 0

@@ -34,7 +34,7 @@ RULES: tuple[tuple[str, bool], ...] = (
     ("loop.switch_interval_s", True),  # sys.setswitchinterval at a cycle boundary
     ("loop.gc_collect_every", True),
     ("controller", True),  # gains and thresholds (K_P, Λ and the network's shape: restart,
-    # refused by TrackingController.retune)
+    # refused by LawController.retune)
     ("controller.kind", False),  # another controller is another object
     ("safety", True),  # supervisor thresholds and the violation policy
     ("telemetry", False),  # the session: endpoints, mode, robot id, queue

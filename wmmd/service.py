@@ -28,8 +28,8 @@ from pathlib import Path
 
 from wmmd import realtime, systemd
 from wmmd.app import Application
+from wmmd.control.base import Learning
 from wmmd.daemon import Daemon
-from wmmd.fnn.model import Fnn
 from wmmd.options import WmmdConfig, load_config
 from wmmd.records import Event
 from wmmd.reload import ReloadOutcome, diff, plan_reload
@@ -151,14 +151,9 @@ class Service:
 
 
 def learned_state_source(daemon: Daemon) -> Persistable | None:
-    """The daemon part that owns learned state (the controller, when it persists)."""
+    """The learned state to persist: a learning controller's network (None otherwise)."""
     ctrl = daemon.controller
-    if hasattr(ctrl, "export_state") and hasattr(ctrl, "import_state"):
-        return ctrl  # type: ignore[return-value]
-    fnn = getattr(ctrl, "fnn", None)  # the FNN-EKF tracking controller's network
-    if isinstance(fnn, Fnn):
-        return FnnState(fnn)
-    return None
+    return FnnState(ctrl.fnn) if isinstance(ctrl, Learning) else None
 
 
 def attach_service(app: Application, cfg: WmmdConfig, path: Path,
@@ -173,8 +168,7 @@ def attach_service(app: Application, cfg: WmmdConfig, path: Path,
     if cfg.state.enabled and source is not None:
         checkpointer, state_load = attach_state(app, source, cfg.state, environ)
     elif cfg.state.enabled:
-        logger.info("learned state: controller %s has none to save",
-                    getattr(daemon.controller, "name", type(daemon.controller).__name__))
+        logger.info("learned state: controller %s has none to save", daemon.controller.name)
     reloader = Reloader(app, path, cfg, checkpointer, adjust)
     if threading.current_thread() is threading.main_thread():
         reloader.install_signal()

@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 
 from wmmd.app import Application
+from wmmd.control.base import learning_stats
 
 
 def rss_mb() -> float:
@@ -55,7 +56,7 @@ def summarize(app: Application, memory: MemoryProbe | None = None) -> dict[str, 
                  for task, rms in tracking.laps],
         "last_violation": str(daemon.last_violation) if daemon.last_violation else None,
         "rss_mb": {"after_first_minute": memory.rss_mb if memory else None, "end": rss_mb()},
-        "learning": getattr(daemon.controller, "stats", dict)(),
+        "learning": learning_stats(daemon.controller),
     }
     if snap is not None:
         out["final_position_rad"] = dict(zip(names, snap.position.tolist(), strict=True))

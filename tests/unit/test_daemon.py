@@ -293,3 +293,25 @@ def test_a_reload_sets_the_interpreter_switch_interval(daemon_parts) -> None:
         assert sys.getswitchinterval() == 1e-3
     finally:
         sys.setswitchinterval(before)
+
+
+def test_new_gains_need_a_retunable_controller_and_state_a_learning_one(daemon_parts) -> None:
+    """The controller's optional capabilities are protocols, checked with isinstance."""
+    from wmmd.reload import diff
+    from wmmd.service import learned_state_source
+
+    app, _, _ = daemon_parts
+    daemon = app.daemon
+    assert learned_state_source(daemon) is None  # pd_gravity learns nothing
+
+    class Fixed:  # a controller that is neither Retunable nor Learning
+        name = "fixed"
+        update = daemon.controller.update
+
+    daemon.controller = Fixed()
+    cfg = load_config(CONFIG)
+    gains = {**cfg.controller.gains,
+             "arm_1": dataclasses.replace(cfg.controller.gains["arm_1"], d=0.5)}
+    new = dataclasses.replace(cfg, controller=dataclasses.replace(cfg.controller, gains=gains))
+    with pytest.raises(ValueError, match="controller fixed takes no new gains"):
+        app.reconfigure(new, diff(cfg, new))

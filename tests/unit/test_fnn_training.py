@@ -15,7 +15,13 @@ import numpy as np
 import pytest
 
 from drivers.base import DriveMode, JointSpec, Pose2D, Snapshot
-from wmmd.control.tracking import JointGains, ModelTerms, TrackingController, TrackingOptions
+from wmmd.control.tracking import (
+    FnnEkf,
+    JointGains,
+    ModelTerms,
+    TrackingOptions,
+    make_controller,
+)
 from wmmd.fnn import Fnn, FnnConfig
 from wmmd.plan.moves import Sample
 
@@ -39,11 +45,13 @@ def _still(t: float, effort: np.ndarray) -> Snapshot:
     return Snapshot(t, Q.copy(), np.zeros(8), effort, np.zeros(8, dtype=np.int32), Pose2D())
 
 
-def _controller() -> TrackingController:
+def _controller() -> FnnEkf:
     terms = ModelTerms(gravity=lambda q: NOMINAL[2:],
                        inverse_dynamics=lambda pose, q, v, dv: NOMINAL.copy())
-    return TrackingController(JOINTS, TrackingOptions(gains=GAINS, kind="fnn_ekf_ff"), terms,
-                              (0.1, 0.5), "digest", inertia=INERTIA, period_s=PERIOD)
+    c = make_controller(JOINTS, TrackingOptions(gains=GAINS, kind="fnn_ekf_ff"), terms,
+                        (0.1, 0.5), "digest", inertia=INERTIA, period_s=PERIOD)
+    assert isinstance(c, FnnEkf)
+    return c
 
 
 def test_the_network_learns_the_model_error_not_the_whole_load() -> None:

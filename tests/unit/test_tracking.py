@@ -9,11 +9,13 @@ import pytest
 
 from drivers.base import DriveMode, JointSpec, Pose2D, Snapshot
 from wmmd.control.tracking import (
+    FnnEkf,
     JointGains,
+    LawController,
     ModelTerms,
-    TrackingController,
     TrackingOptions,
     drive_gains,
+    make_controller,
 )
 from wmmd.fnn import FnnConfig
 from wmmd.plan.moves import BaseRef, Sample
@@ -29,11 +31,17 @@ GRAVITY = np.array([10.0, -20.0, 5.0, 0.0, 1.0, 0.0])
 INERTIA = np.array([0.4, 0.4, 0.7, 1.9, 0.45, 0.15, 0.1, 0.1])  # kg·m²
 
 
-def controller(kind: str, **opts: object) -> TrackingController:
+def controller(kind: str, **opts: object) -> LawController:
     options = TrackingOptions(gains=GAINS, kind=kind, **opts)  # type: ignore[arg-type]
     terms = ModelTerms(gravity=lambda q: GRAVITY, inverse_dynamics=None)
-    return TrackingController(JOINTS, options, terms, (0.1, 0.5), "digest",
-                              inertia=INERTIA, period_s=0.02)
+    return make_controller(JOINTS, options, terms, (0.1, 0.5), "digest",
+                           inertia=INERTIA, period_s=0.02)
+
+
+def learner(kind: str, **opts: object) -> FnnEkf:
+    c = controller(kind, **opts)
+    assert isinstance(c, FnnEkf)
+    return c
 
 
 def state(effort: float = 0.0) -> Snapshot:
@@ -108,7 +116,7 @@ def test_torques_clipped_to_the_effort_limits() -> None:
 
 
 def test_fnn_output_bounded_and_learning_counted() -> None:
-    c = controller("fnn_ekf", fnn=FnnConfig(e_max=0.1, e_min=0.01))
+    c = learner("fnn_ekf", fnn=FnnConfig(e_max=0.1, e_min=0.01))
     for _ in range(30):  # a large, constant torque to learn: the FNN saturates at its bound
         out = c.update(state(effort=50.0), REF, 0.02)
     assert c.fnn is not None and c.fnn.rules >= 1
@@ -118,7 +126,7 @@ def test_fnn_output_bounded_and_learning_counted() -> None:
 
 
 def test_rejected_update_falls_back_to_feedback() -> None:
-    c = controller("fnn_ekf")
+    c = learner("fnn_ekf")
     c.update(state(), REF, 0.02)
     nan = state(effort=float("nan"))
     out = c.update(nan, REF, 0.02)
@@ -128,8 +136,8 @@ def test_rejected_update_falls_back_to_feedback() -> None:
 
 
 def test_paper_inputs_hold_no_joint_position() -> None:
-    paper = controller("fnn_ekf_paper")
-    ours = controller("fnn_ekf")
+    paper = learner("fnn_ekf_paper")
+    ours = learner("fnn_ekf")
     assert paper.fnn is not None and ours.fnn is not None
     assert paper.fnn.n_inputs == 24
     assert ours.fnn.n_inputs == 30
@@ -143,12 +151,12 @@ def test_robust_term_that_would_chatter_is_refused() -> None:
     options = TrackingOptions(gains=gains, kind="pd")
     terms = ModelTerms(gravity=lambda q: GRAVITY, inverse_dynamics=None)
     with pytest.raises(ValueError, match=r"controller.gains.arm_6.delta: d·T/\(δ·λ\) = 4.00 ≥ 2"):
-        TrackingController(JOINTS, options, terms, (0.1, 0.5), "d", inertia=INERTIA,
-                           period_s=0.02)
+        make_controller(JOINTS, options, terms, (0.1, 0.5), "d", inertia=INERTIA,
+                        period_s=0.02)
 
 
 def test_retune_keeps_the_network_and_refuses_what_it_cannot_take() -> None:
-    c = controller("fnn_ekf")
+    c = learner("fnn_ekf")
     c.update(state(effort=5.0), REF, 0.02)
     c.update(state(effort=5.0), REF, 0.02)
     network = c.fnn
@@ -168,9 +176,9 @@ def test_retune_keeps_the_network_and_refuses_what_it_cannot_take() -> None:
 def test_fnn_kinds_need_a_bound() -> None:
     gains = GAINS | {"arm_2": JointGains(kp=50.0, lam=20.0)}
     with pytest.raises(ValueError, match=r"controller\.gains\.arm_2\.fnn_limit"):
-        TrackingController(JOINTS, TrackingOptions(gains=gains, kind="fnn_ekf"),
-                           ModelTerms(gravity=lambda q: GRAVITY, inverse_dynamics=None),
-                           (0.1, 0.5), "d", inertia=INERTIA, period_s=0.02)
+        make_controller(JOINTS, TrackingOptions(gains=gains, kind="fnn_ekf"),
+                        ModelTerms(gravity=lambda q: GRAVITY, inverse_dynamics=None),
+                        (0.1, 0.5), "d", inertia=INERTIA, period_s=0.02)
 
 
 def test_fnn_bound_is_declared_for_the_supervisor() -> None:
@@ -181,7 +189,7 @@ def test_fnn_bound_is_declared_for_the_supervisor() -> None:
 
 def test_learning_pairs_never_span_a_gap() -> None:
     """After a gap (a hold, a fault) the first cycle only predicts: no stale pair learnt."""
-    c = controller("fnn_ekf")
+    c = learner("fnn_ekf")
     c.update(state(effort=5.0), REF, 0.02)
     assert c.fnn is not None
     samples = c.fnn.stats()["samples"]
@@ -190,3 +198,26 @@ def test_learning_pairs_never_span_a_gap() -> None:
                    later.odometry)
     c.update(gap, REF, 0.02)
     assert c.fnn.stats()["samples"] == samples
+
+
+def test_one_class_per_kind_and_its_capabilities_declared() -> None:
+    """Each controller.kind builds its own class; every kind is Retunable, the FNN kinds
+    are Learning (a network and its statistics), the others are not."""
+    from typing import get_args
+
+    from wmmd.control.base import Learning, Retunable, learning_stats
+    from wmmd.control.tracking import CONTROLLERS, Kind
+
+    assert set(CONTROLLERS) == set(get_args(Kind))
+    for kind in ("pd", "pd_gravity", "fnn_ekf", "fnn_ekf_paper"):
+        c = controller(kind)
+        assert type(c) is CONTROLLERS[kind] and c.name == kind
+        assert isinstance(c, Retunable)
+        assert isinstance(c, Learning) is kind.startswith("fnn")
+        assert (learning_stats(c) != {}) is kind.startswith("fnn")
+
+
+def test_the_model_kinds_need_inverse_dynamics() -> None:
+    for kind in ("fnn_ekf_ff", "computed_torque"):
+        with pytest.raises(ValueError, match=f"controller.kind {kind} needs the model's inverse"):
+            controller(kind)

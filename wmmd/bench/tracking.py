@@ -23,6 +23,7 @@ import numpy as np
 from drivers.base import FloatArray, Pose2D
 from wmmd.app import Application
 from wmmd.build import build_app
+from wmmd.control.base import learning_stats
 from wmmd.daemon import Daemon
 from wmmd.model import RobotModel
 from wmmd.options import DEFAULT_CONFIG, WmmdConfig, load_config, replace_config
@@ -140,7 +141,7 @@ def bench_controller(cfg: WmmdConfig, kind: str, laps: int, task: str,
         per_lap = run_laps(app, task, laps, recorder, arm, max_lap_s=600.0, on_lap=on_lap)
     finally:
         daemon.close()
-    stats: dict[str, float | int] = getattr(daemon.controller, "stats", dict)()
+    stats = learning_stats(daemon.controller)
     result: dict[str, Any] = {k: [lap[k] for lap in per_lap] for k in (
         "arm_joint_rms_rad", "arm_joint_max_rad", "base_pos_rms_m", "flange_pos_rms_m")}
     result["rules"] = int(stats.get("rules", 0))

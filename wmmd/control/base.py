@@ -4,13 +4,17 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import numpy as np
 import numpy.typing as npt
 
-from drivers.base import DriveMode, FloatArray, JointSpec, Snapshot
+from drivers.base import Command, DriveMode, FloatArray, JointCommand, JointSpec, Snapshot
 from wmmd.plan.moves import Sample
+
+if TYPE_CHECKING:
+    from wmmd.control.tracking import TrackingOptions
+    from wmmd.fnn import Fnn
 
 
 @dataclass(frozen=True, slots=True)
@@ -30,15 +34,55 @@ class ControlOutput:
     """The bound (N·m, per joint) a term must stay within, by term name; the supervisor
     checks every term that has one."""
 
+    def command(self, joints: Sequence[JointSpec]) -> Command:
+        """The driver command: for each joint the interfaces of its drive mode."""
+        cmd: dict[str, JointCommand] = {}
+        for i, joint in enumerate(joints):
+            sp, off = float(self.setpoint[i]), float(self.effort_offset[i])
+            if joint.mode is DriveMode.POSITION:
+                cmd[joint.name] = JointCommand(position=sp, effort_offset=off)
+            elif joint.mode is DriveMode.VELOCITY:
+                cmd[joint.name] = JointCommand(velocity=sp, effort_offset=off)
+            else:
+                cmd[joint.name] = JointCommand(effort=sp)
+        return cmd
+
 
 class Controller(Protocol):
-    """A control law evaluated once per cycle."""
+    """A control law evaluated once per cycle. What else a controller can do is one of
+    the optional protocols below, checked with ``isinstance``."""
 
     name: str
 
     def update(self, snap: Snapshot, ref: Sample, dt: float) -> ControlOutput:
         """Compute the command for this cycle; ``dt`` is the period in s."""
         ...
+
+
+@runtime_checkable
+class Learning(Protocol):
+    """A controller that learns online: its network (the learned state the service
+    persists, :class:`wmmd.statestore.FnnState`) and its learning statistics."""
+
+    fnn: Fnn
+
+    def stats(self) -> dict[str, float | int]:
+        """Learning statistics for telemetry and the exit summary."""
+        ...
+
+
+@runtime_checkable
+class Retunable(Protocol):
+    """A controller that takes new gains while it runs (a reload, at a cycle boundary)."""
+
+    def retune(self, options: TrackingOptions) -> None:
+        """Take ``options`` or raise ValueError, changing nothing, naming what it cannot."""
+        ...
+
+
+def learning_stats(controller: Controller) -> dict[str, float | int]:
+    """The learning statistics of ``controller``; empty for one that does not learn."""
+    return controller.stats() if isinstance(controller, Learning) else {}
 
 
 class JointLayout:

@@ -22,11 +22,13 @@ measured efforts at its two ends) less the robust term and any model feed-forwar
 of that cycle. If it produces anything non-finite or rejects an update the cycle falls back
 to feedback + robust term, and the event is counted.
 
-Controllers of this module (``controller.kind``): ``pd`` (same feedback, nothing else),
-``pd_gravity`` (+ nominal gravity), ``fnn_ekf`` (θ = [v_d, v̇_d, v, q_arm]),
+Controllers of this module, one class per ``controller.kind`` (:data:`CONTROLLERS`, built by
+:func:`make_controller`), each a :class:`LawController`: ``pd`` (same feedback, nothing
+else), ``pd_gravity`` (+ nominal gravity), ``fnn_ekf`` (θ = [v_d, v̇_d, v, q_arm]),
 ``fnn_ekf_paper`` (the paper's θ = [v_d, v̇_d, v]), ``fnn_ekf_ff`` (+ nominal M̃v̇_d + C̃v_d +
 G̃, the FNN learns the residual), ``computed_torque`` (the oracle model of the simulator's
-truth but not its disturbance).
+truth but not its disturbance). All are retunable; the three FNN kinds are learning
+(:class:`wmmd.control.base.Learning`).
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ import logging
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import ClassVar, Literal
 
 import numpy as np
 
@@ -48,7 +50,6 @@ from wmmd.plan.moves import BaseRef, Sample
 logger = logging.getLogger(__name__)
 
 Kind = Literal["pd", "pd_gravity", "fnn_ekf", "fnn_ekf_paper", "fnn_ekf_ff", "computed_torque"]
-FNN_KINDS = ("fnn_ekf", "fnn_ekf_paper", "fnn_ekf_ff")
 
 
 @dataclass(frozen=True)
@@ -131,22 +132,28 @@ def sat(x: FloatArray) -> FloatArray:
     return np.clip(x, -1.0, 1.0)
 
 
-class TrackingController:
-    """Law (73) with the feed-forward of ``kind``; see the module docstring."""
+class LawController:
+    """Law (73): the kinematic layer, feedback and robust term every kind shares; a kind
+    adds its model feed-forward (:meth:`_model_feedforward`) and, learning, its network
+    (:class:`FnnEkf`). Built from ``controller.kind`` by :func:`make_controller`."""
+
+    kind: ClassVar[Kind]
+    needs_inverse_dynamics: ClassVar[bool] = False
+    learns: ClassVar[bool] = False  # its FNN needs a bound (gains.*.fnn_limit > 0)
 
     def __init__(self, joints: Sequence[JointSpec], options: TrackingOptions,
-                 model: ModelTerms, geometry: tuple[float, float], model_digest: str, *,
+                 model: ModelTerms, geometry: tuple[float, float], *,
                  inertia: FloatArray, period_s: float) -> None:
         """``inertia``: each joint's own inertia λ (kg·m², M̃'s diagonal), against which the
-        robust term's boundary layer is checked at the loop period ``period_s`` (s)."""
-        kind = options.kind
+        robust term's boundary layer is checked at the loop period ``period_s`` (s), before
+        any cycle runs; each ``update`` is then handed that same period as ``dt``."""
+        kind = self.kind
         missing = sorted({j.name for j in joints} - set(options.gains))
         if missing:
             raise ValueError(f"controller.gains: no gains for joint(s) {', '.join(missing)}")
-        if kind in ("fnn_ekf_ff", "computed_torque") and model.inverse_dynamics is None:
+        if self.needs_inverse_dynamics and model.inverse_dynamics is None:
             raise ValueError(f"controller.kind {kind} needs the model's inverse dynamics")
         self.name: str = kind
-        self.kind = kind
         self.layout = JointLayout(joints)
         self.model = model
         self.inertia = np.asarray(inertia, dtype=np.float64)
@@ -155,12 +162,6 @@ class TrackingController:
         names = self.layout.names
         self._set_gains(options)
         self.wheels = (names.index("wheel_l"), names.index("wheel_r"))
-        self.fallbacks = 0
-        self.fnn: Fnn | None = None
-        if kind in FNN_KINDS:
-            self.fnn = self._make_fnn(joints, model_digest, with_q=kind != "fnn_ekf_paper")
-        self._last: tuple[FloatArray, FloatArray, FloatArray] | None = None  # θ, ff, effort
-        self._last_t = -math.inf
 
     def _check_gains(self, options: TrackingOptions) -> None:
         """Raise ValueError naming the key unless every joint's robust term can be realised
@@ -173,7 +174,7 @@ class TrackingController:
                     f"controller.gains.{name}.delta: d·T/(δ·λ) = {ratio:.2f} ≥ 2 with d = "
                     f"{g.d} N·m, T = {self.period} s, λ = {lam:.4f} kg·m²: the robust term "
                     f"chatters; widen δ above {g.d * self.period / (2 * lam):.3g} rad/s")
-            if options.kind in FNN_KINDS and not g.fnn_limit > 0.0:
+            if self.learns and not g.fnn_limit > 0.0:
                 raise ValueError(f"controller.gains.{name}.fnn_limit: {g.fnn_limit} N·m; "
                                  f"{options.kind} needs a bound > 0 on the FNN torque")
 
@@ -202,38 +203,11 @@ class TrackingController:
                 raise ValueError(f"controller.gains.{name}: kp, lam and ki set the drive's "
                                  "own loop; changing them needs a restart")
         self._check_gains(options)
-        if self.fnn is not None:
-            shape = ("max_rules", "gf_window", "premise_mode")
-            for key in shape:
-                if getattr(self.fnn.config, key) != getattr(options.fnn, key):
-                    raise ValueError(f"controller.fnn.{key} shapes the network; changing it "
-                                     "needs a restart")
-            self.fnn.config = options.fnn
+        self._retune_network(options)
         self._set_gains(options)
 
-    # -- the network -----------------------------------------------------------------
-    def _make_fnn(self, joints: Sequence[JointSpec], digest: str, with_q: bool) -> Fnn:
-        names = self.layout.names
-        vmax = np.array([j.velocity_max for j in joints]) * 1.5
-        amax = np.array([j.velocity_max for j in joints]) * 4.0
-        low = [-vmax, -amax, -vmax]
-        high = [vmax, amax, vmax]
-        in_names = ([f"v_d.{n}" for n in names] + [f"dv_d.{n}" for n in names]
-                    + [f"v.{n}" for n in names])
-        if with_q:
-            arm = [joints[i] for i in self.layout.arm]
-            low.append(np.array([j.position_min for j in arm]))
-            high.append(np.array([j.position_max for j in arm]))
-            in_names += [f"q.{j.name}" for j in arm]
-        lo, hi = np.concatenate(low), np.concatenate(high)
-        return Fnn(self.options.fnn, lo.size, len(names), lo, hi, in_names,
-                   [f"tau.{n}" for n in names], digest)
-
-    def stats(self) -> dict[str, float | int]:
-        """Learning statistics for telemetry (empty without a network)."""
-        if self.fnn is None:
-            return {}
-        return {**self.fnn.stats(), "fallbacks": self.fallbacks}
+    def _retune_network(self, options: TrackingOptions) -> None:
+        """A learning kind's part of :meth:`retune` (none here)."""
 
     # -- the law ---------------------------------------------------------------------
     def desired_velocity(self, snap: Snapshot, ref: Sample) -> tuple[FloatArray, FloatArray]:
@@ -259,12 +233,13 @@ class TrackingController:
         return np.array(wheel_rates(v, w, self.geometry))
 
     def update(self, snap: Snapshot, ref: Sample, dt: float) -> ControlOutput:
+        """This cycle's command; ``dt`` is the loop period (s)."""
         lay = self.layout
         v_d, dv_d = self.desired_velocity(snap, ref)
         xi = v_d - snap.velocity
         robust = self.d * sat(xi / self.delta)
         ff = self._model_feedforward(snap, v_d, dv_d) + self.kd * dv_d
-        fnn = self._fnn_term(snap, v_d, dv_d, robust + ff)
+        fnn = self._fnn_term(snap, v_d, dv_d, robust + ff, dt)
         servo_ff = np.where(lay.position, self.kp * ref.v, 0.0)
         torque = np.clip(servo_ff + ff + robust + fnn, -lay.effort_max, lay.effort_max)
         setpoint = np.where(lay.position, ref.q, 0.0)
@@ -274,33 +249,121 @@ class TrackingController:
                                                 lay.effort_max), setpoint)
         offset = np.where(lay.effort, 0.0, torque)
         terms = {"feedforward": ff, "robust": robust, "fnn": fnn, "feedback": feedback}
-        bounds = {"fnn": self.fnn_limit} if self.fnn is not None else {}
-        return ControlOutput(setpoint, offset, terms, bounds)
+        return ControlOutput(setpoint, offset, terms, self._bounds())
+
+    def _model_feedforward(self, snap: Snapshot, v_d: FloatArray,
+                           dv_d: FloatArray) -> FloatArray:
+        """The kind's model torque (N·m, driver order): none here."""
+        return np.zeros_like(v_d)
+
+    def _fnn_term(self, snap: Snapshot, v_d: FloatArray, dv_d: FloatArray,
+                  other: FloatArray, dt: float) -> FloatArray:
+        """The network's torque (N·m): none here."""
+        return np.zeros_like(v_d)
+
+    def _bounds(self) -> dict[str, FloatArray]:
+        """The bounds the supervisor checks, by term name: none here."""
+        return {}
+
+
+class Pd(LawController):
+    """``pd``: the feedback and robust term alone."""
+
+    kind = "pd"
+
+
+class PdGravity(LawController):
+    """``pd_gravity``: + the nominal model's gravity on the arm."""
+
+    kind = "pd_gravity"
 
     def _model_feedforward(self, snap: Snapshot, v_d: FloatArray,
                            dv_d: FloatArray) -> FloatArray:
         out = np.zeros_like(v_d)
-        if self.kind == "pd_gravity":
-            out[self.layout.arm] = self.model.gravity(snap.position[self.layout.arm])
-        elif self.kind in ("fnn_ekf_ff", "computed_torque"):
-            assert self.model.inverse_dynamics is not None
-            out = self.model.inverse_dynamics(snap.odometry, snap.position, v_d, dv_d)
-            if self.kind == "computed_torque" and self.model.friction is not None:
-                out = out + self.model.friction(v_d)
+        out[self.layout.arm] = self.model.gravity(snap.position[self.layout.arm])
         return out
+
+
+def _inverse_dynamics(model: ModelTerms, snap: Snapshot, v_d: FloatArray,
+                      dv_d: FloatArray) -> FloatArray:
+    """M̃v̇_d + C̃v_d + G̃ of ``model`` at the measured pose (N·m, driver order)."""
+    assert model.inverse_dynamics is not None  # checked when the controller was built
+    return model.inverse_dynamics(snap.odometry, snap.position, v_d, dv_d)
+
+
+class ComputedTorque(LawController):
+    """``computed_torque``: + the oracle model's inverse dynamics and friction (the
+    simulator's truth, not its disturbance)."""
+
+    kind = "computed_torque"
+    needs_inverse_dynamics = True
+
+    def _model_feedforward(self, snap: Snapshot, v_d: FloatArray,
+                           dv_d: FloatArray) -> FloatArray:
+        out = _inverse_dynamics(self.model, snap, v_d, dv_d)
+        if self.model.friction is not None:
+            out = out + self.model.friction(v_d)
+        return out
+
+
+class FnnEkf(LawController):
+    """``fnn_ekf``: + the FNN, learning online, θ = [v_d, v̇_d, v, q_arm]."""
+
+    kind: ClassVar[Kind] = "fnn_ekf"  # the base of the two kinds below
+    learns = True
+    with_q: ClassVar[bool] = True  # θ holds the arm's positions
+
+    def __init__(self, joints: Sequence[JointSpec], options: TrackingOptions,
+                 model: ModelTerms, geometry: tuple[float, float], *, model_digest: str,
+                 inertia: FloatArray, period_s: float) -> None:
+        """``model_digest`` names the model the network learns against (its state file
+        keeps it); the rest as :class:`LawController`."""
+        super().__init__(joints, options, model, geometry, inertia=inertia,
+                         period_s=period_s)
+        self.fallbacks = 0
+        self.fnn = self._make_fnn(joints, model_digest)
+        self._last: tuple[FloatArray, FloatArray, FloatArray] | None = None  # θ, ff, effort
+        self._last_t = -math.inf
+
+    def _make_fnn(self, joints: Sequence[JointSpec], digest: str) -> Fnn:
+        names = self.layout.names
+        vmax = np.array([j.velocity_max for j in joints]) * 1.5
+        amax = np.array([j.velocity_max for j in joints]) * 4.0
+        low = [-vmax, -amax, -vmax]
+        high = [vmax, amax, vmax]
+        in_names = ([f"v_d.{n}" for n in names] + [f"dv_d.{n}" for n in names]
+                    + [f"v.{n}" for n in names])
+        if self.with_q:
+            arm = [joints[i] for i in self.layout.arm]
+            low.append(np.array([j.position_min for j in arm]))
+            high.append(np.array([j.position_max for j in arm]))
+            in_names += [f"q.{j.name}" for j in arm]
+        lo, hi = np.concatenate(low), np.concatenate(high)
+        return Fnn(self.options.fnn, lo.size, len(names), lo, hi, in_names,
+                   [f"tau.{n}" for n in names], digest)
+
+    def _retune_network(self, options: TrackingOptions) -> None:
+        shape = ("max_rules", "gf_window", "premise_mode")
+        for key in shape:
+            if getattr(self.fnn.config, key) != getattr(options.fnn, key):
+                raise ValueError(f"controller.fnn.{key} shapes the network; changing it "
+                                 "needs a restart")
+        self.fnn.config = options.fnn
+
+    def stats(self) -> dict[str, float | int]:
+        """Learning statistics for telemetry and the exit summary."""
+        return {**self.fnn.stats(), "fallbacks": self.fallbacks}
 
     def _theta(self, snap: Snapshot, v_d: FloatArray, dv_d: FloatArray) -> FloatArray:
         parts = [v_d, dv_d, snap.velocity]
-        if self.kind != "fnn_ekf_paper":
+        if self.with_q:
             parts.append(snap.position[self.layout.arm])
         return np.concatenate(parts)
 
     def _fnn_term(self, snap: Snapshot, v_d: FloatArray, dv_d: FloatArray,
-                  other: FloatArray) -> FloatArray:
+                  other: FloatArray, dt: float) -> FloatArray:
         fnn = self.fnn
-        if fnn is None:
-            return np.zeros_like(v_d)
-        if self._last is not None and snap.t - self._last_t > 1.5 * self.period:
+        if self._last is not None and snap.t - self._last_t > 1.5 * dt:
             self._last = None  # a gap (hold, fault, reset): the pair would span it
         self._last_t = snap.t
         if self._last is not None and self.options.learn:
@@ -318,3 +381,41 @@ class TrackingController:
         y = np.clip(y, -self.fnn_limit, self.fnn_limit)
         self._last = (theta, other, snap.effort.copy())
         return y
+
+    def _bounds(self) -> dict[str, FloatArray]:
+        return {"fnn": self.fnn_limit}
+
+
+class FnnEkfPaper(FnnEkf):
+    """``fnn_ekf_paper``: the paper's θ = [v_d, v̇_d, v]."""
+
+    kind = "fnn_ekf_paper"
+    with_q = False
+
+
+class FnnEkfFf(FnnEkf):
+    """``fnn_ekf_ff``: + the nominal M̃v̇_d + C̃v_d + G̃; the FNN learns the residual."""
+
+    kind = "fnn_ekf_ff"
+    needs_inverse_dynamics = True
+
+    def _model_feedforward(self, snap: Snapshot, v_d: FloatArray,
+                           dv_d: FloatArray) -> FloatArray:
+        return _inverse_dynamics(self.model, snap, v_d, dv_d)
+
+
+CONTROLLERS: dict[str, type[LawController]] = {
+    c.kind: c for c in (Pd, PdGravity, FnnEkf, FnnEkfPaper, FnnEkfFf, ComputedTorque)}
+"""The controller class of each ``controller.kind``."""
+
+
+def make_controller(joints: Sequence[JointSpec], options: TrackingOptions,
+                    model: ModelTerms, geometry: tuple[float, float], model_digest: str, *,
+                    inertia: FloatArray, period_s: float) -> LawController:
+    """The controller of ``options.kind`` (ValueError naming the key when the options or
+    the model do not fit it); arguments as :class:`LawController` and :class:`FnnEkf`."""
+    cls = CONTROLLERS[options.kind]
+    if issubclass(cls, FnnEkf):
+        return cls(joints, options, model, geometry, model_digest=model_digest,
+                   inertia=inertia, period_s=period_s)
+    return cls(joints, options, model, geometry, inertia=inertia, period_s=period_s)

@@ -4,12 +4,12 @@ liveliness token. ``start(app, cfg)`` before ``daemon.start()``; ``close()`` at 
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable, Mapping
 from typing import Any
 
 import zenoh
 
 from wmmd.app import Application
+from wmmd.control.base import learning_stats
 from wmmd.options import WmmdConfig
 from wmmd.telemetry import keys
 from wmmd.telemetry.options import TelemetryOptions
@@ -42,13 +42,12 @@ class TelemetryService:
                 f"cannot open the Zenoh session ({options.mode}, listen "
                 f"{list(options.listen)}, connect {list(options.connect)}): {exc}") from exc
         try:
-            stats = getattr(daemon.controller, "stats", None)
-            fnn: Callable[[], Mapping[str, Any]] | None = stats if callable(stats) else None
+            controller = daemon.controller
             self.publisher = Publisher(
                 self.session, options.robot, daemon.layout.names,
                 queue_size=options.queue_size, stats_period_s=options.stats_period_s,
                 loop_stats=app.loop.summary,  # cached; follows a replaced LoopStats
-                fnn_stats=fnn,
+                fnn_stats=lambda: learning_stats(controller),
                 clock_t=lambda: daemon.elapsed)
             digest = {"config": config_source, "config_digest": config_digest,
                       "commands_enabled": options.commands.enabled}
