@@ -1,42 +1,35 @@
-"""The daemon: builds the parts from the configuration and runs one cycle at a time.
+"""The daemon: its states and one cycle at a time (the application runs the cycles and
+owns their sinks: wmmd/app.py).
 
 One cycle, in this order and no other::
 
     driver.read → safety supervisor → reference (trajectory) → controller
-                → supervisor (command) → driver.write → records to the sinks
+                → supervisor (command) → driver.write → the cycle to the sinks
 
-The control thread does nothing else: requests from other threads (commands, signals)
-arrive through a queue drained at the start of a cycle; records leave through sinks
-that only enqueue.
+The control thread does nothing else: requests from other threads (commands, signals;
+wmmd/requests.py) arrive through a queue drained at the start of a cycle; records leave
+through sinks that only enqueue.
 """
 
 from __future__ import annotations
 
 import logging
-import math
 import queue
-import sys
-import time
-from collections.abc import Callable
-from dataclasses import dataclass, field
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from drivers.base import (
-    Command,
-    DriveMode,
     Driver,
     DriverError,
-    FaultEvent,
     FloatArray,
-    JointCommand,
     LifecycleState,
     Pose2D,
     Snapshot,
 )
-from wmmd.control.base import Controller, ControlOutput, JointLayout
-from wmmd.loop import Clock, Loop, LoopStats
+from wmmd.control.base import Controller, ControlOutput, JointLayout, Retunable
 from wmmd.plan.moves import (
     Chain,
     Hold,
@@ -46,10 +39,12 @@ from wmmd.plan.moves import (
     Sample,
     Trajectory,
 )
-from wmmd.records import CycleRecord, Event
+from wmmd.records import Event
 from wmmd.reload import ConfigDiff
+from wmmd.requests import Request, RequestError, StartTask, Stop
 from wmmd.safety import Supervisor, Violation
 from wmmd.signals import Flag
+from wmmd.sinks import Cycle
 from wmmd.states import DaemonState, StateMachine, TransitionError
 
 if TYPE_CHECKING:
@@ -58,54 +53,6 @@ if TYPE_CHECKING:
 logger = logging.getLogger(__name__)
 
 S = DaemonState
-
-
-# -- requests from other threads ------------------------------------------------------
-@dataclass(frozen=True, slots=True)
-class StartTask:
-    """Run the named task from the current position."""
-
-    task: str
-
-
-@dataclass(frozen=True, slots=True)
-class MoveJoints:
-    """A jerk-limited move to absolute joint positions (rad), by joint name."""
-
-    goal: dict[str, float]
-
-
-@dataclass(frozen=True, slots=True)
-class Stop:
-    """A controlled stop: jerk-limited ramp to rest, then HOLD."""
-
-
-@dataclass(frozen=True, slots=True)
-class EStop:
-    """An immediate quick stop of every drive, latched until Reset."""
-
-    reason: str = "e-stop requested"
-
-
-@dataclass(frozen=True, slots=True)
-class Reset:
-    """Clear a FAULT or ESTOP and return to HOLD."""
-
-
-@dataclass(frozen=True, slots=True)
-class BaseVelocity:
-    """Teleoperate the platform: forward speed ``v`` (m/s), turn rate ``omega`` (rad/s,
-    counter-clockwise). Must be refreshed within the dead-man time-out or the base stops."""
-
-    v: float
-    omega: float
-
-
-Request = StartTask | MoveJoints | Stop | EStop | Reset | BaseVelocity
-
-
-class RequestError(ValueError):
-    """A request the daemon refuses in its current state or with its limits."""
 
 
 @dataclass(frozen=True)
@@ -117,58 +64,19 @@ class TaskPlan:
     build: Callable[[FloatArray, Pose2D], Trajectory]
 
 
-@dataclass
-class TrackingStats:
-    """Sum of squared reference − measured position per joint while RUNNING, over the
-    whole run and per lap (one run of a task to its end, without its approach move)."""
-
-    n_joints: int
-    sq: FloatArray = field(init=False)
-    peak: FloatArray = field(init=False)
-    samples: int = 0
-    lap_sq: FloatArray = field(init=False)
-    lap_samples: int = 0
-    laps: list[tuple[str, FloatArray]] = field(default_factory=list)
-
-    def __post_init__(self) -> None:
-        self.sq = np.zeros(self.n_joints)
-        self.peak = np.zeros(self.n_joints)
-        self.lap_sq = np.zeros(self.n_joints)
-
-    def add(self, err: FloatArray, lap: bool = True) -> None:
-        """Add one cycle's position error (rad); ``lap``: it counts for the lap too (the
-        task proper, not the arm's approach move to the task's start)."""
-        sq = err * err
-        self.sq += sq
-        np.maximum(self.peak, np.abs(err), out=self.peak)
-        self.samples += 1
-        if lap:
-            self.lap_sq += sq
-            self.lap_samples += 1
-
-    def rms(self) -> FloatArray:
-        """RMS error per joint (rad); zeros when nothing was tracked."""
-        return np.sqrt(self.sq / self.samples) if self.samples else np.zeros(self.n_joints)
-
-    def start_lap(self) -> None:
-        """Forget the running lap's sums (a task starts)."""
-        self.lap_sq = np.zeros(self.n_joints)
-        self.lap_samples = 0
-
-    def end_lap(self, task: str) -> None:
-        """Keep the finished lap's RMS per joint (rad)."""
-        if self.lap_samples:
-            self.laps.append((task, np.sqrt(self.lap_sq / self.lap_samples)))
-
-
 class Daemon:
     """Owns the driver, supervisor, controller and the daemon state; one cycle per call
-    of ``read`` / ``update`` / ``write`` (the loop's body)."""
+    of ``read`` / ``update`` / ``write`` (the application's loop runs them: wmmd/app.py).
+    ``events`` takes every event (state changes, faults, refused requests).
+
+    About 330 lines, over the ~300 of the rest: the state machine's actions (hold, stop,
+    fault, reset) and the requests' motions all change the cycle's own state (snapshot,
+    trajectory, reference), so they stay with the cycle; half the lines are docstrings."""
 
     def __init__(self, driver: Driver, controller: Controller, supervisor: Supervisor,
                  limits: KinematicLimits, tasks: dict[str, TaskPlan], *, period_s: float,
-                 on_violation: str = "hold", clock: Clock | None = None,
-                 stats_window: int = 8192, teleop_timeout_s: float = 0.5) -> None:
+                 events: Callable[[Event], None], on_violation: str = "hold",
+                 teleop_timeout_s: float = 0.5) -> None:
         self.driver = driver
         self.controller = controller
         self.supervisor = supervisor
@@ -178,16 +86,12 @@ class Daemon:
         self.on_violation = on_violation
         self.layout = JointLayout(driver.joints)
         self.teleop_timeout = teleop_timeout_s
-        self._wheels = driver.wheels
+        self.wheels = driver.wheels
         self._teleop_until: float | None = None
         self.sm = StateMachine()
-        self.loop = Loop(period_s, self, clock=clock, stats_window=stats_window)
-        self.tracking = TrackingStats(len(driver.joints))
         self.laps_left = 0
         """Further runs of the task after the current one (autostart's repetitions)."""
-        self.record_sinks: list[Callable[[CycleRecord], None]] = []
-        self.event_sinks: list[Callable[[Event], None]] = []
-        self.cycle_hooks: list[Callable[[], None]] = []
+        self._events = events
         self.last_violation: Violation | None = None
         self.task_name = ""
         self._requests: queue.SimpleQueue[Request] = queue.SimpleQueue()
@@ -200,8 +104,9 @@ class Daemon:
         self._ref = Sample(np.zeros(self._n), np.zeros(self._n), np.zeros(self._n))
         self._out: ControlOutput | None = None
         self._t_start: float | None = None
-        self._seq = 0
-        self._loop_summary: tuple[float, dict[str, object]] | None = None
+        self._tracked: FloatArray | None = None  # this cycle's error (rad), when tracked
+        self._in_lap = False
+        self._lap_started = self._lap_ended = False
 
     # -- life ------------------------------------------------------------------------
     @property
@@ -238,17 +143,6 @@ class Daemon:
             self.driver.configure()
         self._activate_into_hold("start-up")
 
-    def run(self, duration: float | None = None, max_cycles: int | None = None) -> LoopStats:
-        """Run cycles until shut down (or ``duration`` s of driver time), stopping
-        motion in a controlled way before returning."""
-
-        def done() -> bool:
-            if duration is not None and self.elapsed >= duration:
-                self.request_shutdown()
-            return self._shutdown.is_set() and self.state not in (S.RUNNING, S.STOPPING)
-
-        return self.loop.run(max_cycles=max_cycles, until=done)
-
     def request_shutdown(self) -> None:
         """Ask for a controlled stop and exit; any thread, safe in a signal handler: it
         only sets a flag, which each cycle's :meth:`read` turns into a Stop while a task
@@ -279,25 +173,23 @@ class Daemon:
         if diff.touches("safety"):
             supervisor = Supervisor(self.driver.joints, cfg.safety)
         if diff.touches("controller"):
-            retune = getattr(self.controller, "retune", None)
-            if retune is None:
+            if not isinstance(self.controller, Retunable):
                 raise ValueError(f"controller {self.controller.name} takes no new gains")
-            retune(cfg.controller)  # checks before it changes anything
+            self.controller.retune(cfg.controller)  # checks before it changes anything
         self.supervisor = supervisor
         self.on_violation = cfg.safety.on_violation
         self.teleop_timeout = cfg.telemetry.commands.teleop_timeout_s
-        self.loop.collect_every = cfg.loop.gc_collect_every
-        sys.setswitchinterval(cfg.loop.switch_interval_s)
 
     def submit(self, request: Request) -> None:
         """Queue a request for the next cycle boundary after checking it can apply now.
 
         Raises RequestError naming why it cannot (unknown task, state, limits)."""
-        self._precheck(request)
+        request.check(self)
         self._requests.put(request)
 
-    def status(self) -> dict[str, object]:
-        """Plain data about the daemon now; safe to call from any thread (it only reads)."""
+    def status(self, loop: Mapping[str, object]) -> dict[str, object]:
+        """Plain data about the daemon now, with the loop's timing summary ``loop``; safe
+        to call from any thread (it only reads)."""
         fault = self.driver.last_fault
         traj, t0 = self._traj, self._traj_t0
         progress = 0.0
@@ -313,20 +205,9 @@ class Daemon:
             "fault": None if fault is None else {
                 "joint": fault.joint, "cause": fault.cause, "code": fault.code},
             "last_violation": str(self.last_violation) if self.last_violation else None,
-            "loop": self.loop_summary(),
+            "loop": loop,
             "tasks": sorted(self.tasks),
         }
-
-    def loop_summary(self, max_age_s: float = 1.0) -> dict[str, object]:
-        """The loop's timing summary, recomputed at most every ``max_age_s`` (wall clock):
-        its percentiles hold the interpreter lock ≈ 0.3 ms, which a client polling
-        ``status`` must not be able to multiply; any thread."""
-        now = time.monotonic()
-        cached = self._loop_summary
-        if cached is None or now - cached[0] >= max_age_s:
-            cached = (now, self.loop.stats.summary())
-            self._loop_summary = cached
-        return cached[1]
 
     # -- the cycle -------------------------------------------------------------------
     def read(self) -> None:
@@ -334,6 +215,7 @@ class Daemon:
         snap = self.driver.read()
         self._note_gap(snap)
         self._snap = snap
+        self._tracked, self._lap_started, self._lap_ended = None, False, False
         if self._t_start is None:
             self._t_start = snap.t
         self._follow_driver_fault()
@@ -359,8 +241,8 @@ class Daemon:
                 return
         self._ref = self._reference(snap.t)
         if self.state is S.RUNNING:
-            proper = self.trajectory_time >= getattr(self._traj, "task_start", 0.0)
-            self.tracking.add(self._ref.q - snap.position, lap=proper)
+            self._in_lap = self.trajectory_time >= getattr(self._traj, "task_start", 0.0)
+            self._tracked = self._ref.q - snap.position
         if (v := self.supervisor.check_following(snap.position, self._ref.q)) is not None:
             self._violated(v, snap)
             if self.state not in (S.HOLD, S.RUNNING, S.STOPPING):
@@ -375,21 +257,17 @@ class Daemon:
             return
         self._out = out
 
-    def write(self) -> None:
-        """Phase 3: write the command, hand out the cycle's record, run cycle hooks."""
+    def write(self) -> Cycle:
+        """Phase 3: write the command; return what the cycle did, for the sinks."""
         out, snap = self._out, self._snap
+        assert snap is not None
         if out is not None and self.driver.state is LifecycleState.ACTIVE:
             try:
-                self.driver.write(self._command(out))
+                self.driver.write(out.command(self.driver.joints))
             except DriverError as exc:
-                self._enter(S.FAULT, f"write refused: {exc}", "fault")
-        if snap is not None and self.record_sinks:
-            self._seq += 1
-            rec = self._record(snap, out)
-            for sink in self.record_sinks:
-                sink(rec)
-        for hook in self.cycle_hooks:
-            hook()
+                self.enter(S.FAULT, f"write refused: {exc}", "fault")
+        return Cycle(snap, self.state, self._ref, out, self.task_name, self._tracked,
+                     self._in_lap, self._lap_started, self._lap_ended)
 
     # -- internals -------------------------------------------------------------------
     def _note_gap(self, snap: Snapshot) -> None:
@@ -413,8 +291,8 @@ class Daemon:
         if self._teleop_until is not None and t > self._teleop_until:
             self._teleop_until = None
             if self.state is S.RUNNING:
-                self._set_traj(RuckigMove(self._ref, self.limits))
-                self._enter(S.STOPPING, "base_velocity not refreshed (dead-man time-out)")
+                self.set_trajectory(RuckigMove(self._ref, self.limits))
+                self.enter(S.STOPPING, "base_velocity not refreshed (dead-man time-out)")
         t_traj = self.trajectory_time
         sample = self._traj.sample(t_traj)
         ended = t_traj >= self._traj.duration
@@ -427,34 +305,11 @@ class Daemon:
         return sample
 
     def _task_done(self, end: Sample) -> None:
-        self.tracking.end_lap(self.task_name)
+        self._lap_ended = True
         self._hold(end.q, f"task {self.task_name} done")
         if self.laps_left > 0 and self.task_name in self.tasks:
             self.laps_left -= 1
             self._requests.put(StartTask(self.task_name))
-
-    def _command(self, out: ControlOutput) -> Command:
-        cmd: dict[str, JointCommand] = {}
-        for i, joint in enumerate(self.driver.joints):
-            sp, off = float(out.setpoint[i]), float(out.effort_offset[i])
-            if joint.mode is DriveMode.POSITION:
-                cmd[joint.name] = JointCommand(position=sp, effort_offset=off)
-            elif joint.mode is DriveMode.VELOCITY:
-                cmd[joint.name] = JointCommand(velocity=sp, effort_offset=off)
-            else:
-                cmd[joint.name] = JointCommand(effort=sp)
-        return cmd
-
-    def _record(self, snap: Snapshot, out: ControlOutput | None) -> CycleRecord:
-        zeros = np.zeros(self._n)
-        return CycleRecord(
-            t=snap.t, seq=self._seq, state=self.state.value,
-            q=snap.position, v=snap.velocity, effort=snap.effort,
-            q_ref=self._ref.q, v_ref=self._ref.v,
-            setpoint=out.setpoint if out else zeros,
-            effort_offset=out.effort_offset if out else zeros,
-            terms=out.terms if out else {},
-            odometry=snap.odometry, true_pose=snap.true_pose, base_ref=self._ref.base)
 
     def _violated(self, v: Violation, snap: Snapshot) -> None:
         self.laps_left = 0
@@ -462,39 +317,59 @@ class Daemon:
             self.last_violation.check, self.last_violation.joint)
         self.last_violation = v
         if self.on_violation == "fault":
-            self._enter(S.FAULT, f"safety: {v}", "violation", joint=v.joint)
+            self.enter(S.FAULT, f"safety: {v}", "violation", joint=v.joint)
             self._deactivate()
         elif self.state is not S.HOLD:
             self._hold(snap.position, f"safety: {v}", kind="violation", joint=v.joint)
         elif first:
-            self._emit(Event(snap.t, "violation", self.state.value, f"safety: {v}", v.joint))
+            self._events(Event(snap.t, "violation", self.state.value, f"safety: {v}", v.joint))
             logger.warning("safety (holding): %s", v)
 
     def _hold(self, q: FloatArray, reason: str, kind: str = "state", joint: str = "") -> None:
-        self._set_traj(Hold(q))
+        self.set_trajectory(Hold(q))
         if self.state is not S.HOLD:
-            self._enter(S.HOLD, reason, kind, joint=joint)
+            self.enter(S.HOLD, reason, kind, joint=joint)
 
-    def _set_traj(self, traj: Trajectory) -> None:
-        self._teleop_until = None
+    def set_trajectory(self, traj: Trajectory, teleop_s: float | None = None) -> None:
+        """Follow ``traj`` from now on (control thread); ``teleop_s``: a teleoperation
+        move, which the dead-man time-out ends unless refreshed within that many s."""
         self._traj = traj
         self._traj_t0 = self._reference_now()
+        self._teleop_until = None if teleop_s is None else \
+            (self._snap.t if self._snap else 0.0) + teleop_s
 
-    def _enter(self, target: DaemonState, reason: str, kind: str = "state", *,
-               joint: str = "", code: int = 0) -> None:
+    def start_motion(self, traj: Trajectory, task: str, reason: str,
+                     teleop_s: float | None = None, *, lap: bool = False) -> None:
+        """RUNNING along ``traj``, reported as ``task`` (control thread, a request);
+        ``lap``: a run of a task starts (the tracking statistics start a lap)."""
+        if lap:
+            self._lap_started = True
+        self.task_name = task
+        self.set_trajectory(traj, teleop_s)
+        self.enter(S.RUNNING, reason, "command")
+
+    @property
+    def reference(self) -> Sample:
+        """The latest reference sample (control thread)."""
+        return self._ref
+
+    @property
+    def teleoperating(self) -> bool:
+        """True while a base_velocity move follows its dead-man time-out."""
+        return self._teleop_until is not None
+
+    def enter(self, target: DaemonState, reason: str, kind: str = "state", *,
+              joint: str = "", code: int = 0) -> None:
+        """Move to ``target`` for ``reason`` and hand out the event (control thread)."""
         previous = self.sm.to(target, reason)
         if target in (S.STOPPING, S.FAULT, S.ESTOP):
             self.laps_left = 0  # a stop is never followed by a resumption of its own
         log = logger.error if target in (S.FAULT, S.ESTOP) else logger.info
         log("state %s -> %s: %s", previous.name, target.name, reason)
         t = self._snap.t if self._snap else 0.0
-        self._emit(Event(t, kind, target.value, reason, joint, code))
+        self._events(Event(t, kind, target.value, reason, joint, code))
 
-    def _emit(self, event: Event) -> None:
-        for sink in self.event_sinks:
-            sink(event)
-
-    def _here(self) -> Sample:
+    def here(self) -> Sample:
         """Where the reference is now, or the measured state before any reference."""
         if self.state in (S.RUNNING, S.STOPPING):
             return self._ref
@@ -508,9 +383,9 @@ class Daemon:
         snap = self.driver.read()
         self._snap = snap
         self.supervisor.reset()
-        self._set_traj(Hold(snap.position))
+        self.set_trajectory(Hold(snap.position))
         self._ref = self._traj.sample(0.0)
-        self._enter(S.HOLD, reason)
+        self.enter(S.HOLD, reason)
 
     def _deactivate(self) -> None:
         if self.driver.state is LifecycleState.ACTIVE:
@@ -520,117 +395,30 @@ class Daemon:
         """FAULT when the driver has faulted (and the daemon is not stopped already)."""
         if self.driver.state is LifecycleState.FAULT and self.state not in (S.FAULT, S.ESTOP):
             f = self.driver.last_fault
-            self._enter(S.FAULT, f"driver fault: {f.cause if f else 'unknown'}", "fault",
+            self.enter(S.FAULT, f"driver fault: {f.cause if f else 'unknown'}", "fault",
                         joint=f.joint if f else "", code=f.code if f else 0)
-
-    def _precheck(self, request: Request) -> None:
-        state = self.state
-        if isinstance(request, StartTask):
-            if request.task not in self.tasks:
-                raise RequestError(f"unknown task {request.task!r}; known: "
-                                   f"{', '.join(sorted(self.tasks)) or 'none'}")
-            if state is not S.HOLD:
-                raise RequestError(f"cannot start a task in state {state.name} (needs HOLD)")
-        elif isinstance(request, MoveJoints):
-            if state is not S.HOLD:
-                raise RequestError(f"cannot move in state {state.name} (needs HOLD)")
-            self._goal(request.goal)
-        elif isinstance(request, Stop):
-            if state not in (S.RUNNING, S.STOPPING, S.HOLD):
-                raise RequestError(f"nothing to stop in state {state.name}")
-        elif isinstance(request, Reset) and state not in (S.FAULT, S.ESTOP):
-            raise RequestError(f"nothing to reset in state {state.name}")
-        elif isinstance(request, BaseVelocity):
-            teleop = state is S.RUNNING and self._teleop_until is not None
-            if state is not S.HOLD and not teleop:
-                raise RequestError(f"cannot teleoperate in state {state.name} "
-                                   "(needs HOLD or teleoperation)")
-            self._wheel_rates(request)
-
-    def _wheel_rates(self, request: BaseVelocity) -> FloatArray:
-        """Reference rates of every joint for a base velocity (rad/s); checks limits."""
-        if not (math.isfinite(request.v) and math.isfinite(request.omega)):
-            raise RequestError("base_velocity: v and omega must be finite")
-        g = self.driver.geometry
-        rates = np.zeros(self._n)
-        left, right = self._wheels
-        rates[left] = (request.v - 0.5 * request.omega * g.track) / g.wheel_radius
-        rates[right] = (request.v + 0.5 * request.omega * g.track) / g.wheel_radius
-        for i in (left, right):
-            vmax = self.driver.joints[i].velocity_max
-            if abs(rates[i]) > vmax:
-                raise RequestError(
-                    f"base_velocity: v={request.v} m/s, omega={request.omega} rad/s needs "
-                    f"{self.layout.names[i]} at {rates[i]:.3g} rad/s, limit {vmax} rad/s")
-        return rates
-
-    def _goal(self, goal: dict[str, float]) -> FloatArray:
-        """Absolute goal over all joints (others stay where they are); checks limits."""
-        here = self._here().q.copy()
-        names = self.layout.names
-        for name, value in goal.items():
-            if name not in names:
-                raise RequestError(f"unknown joint {name!r}")
-            spec = self.driver.joints[names.index(name)]
-            if not (math.isfinite(value) and spec.position_min <= value <= spec.position_max):
-                raise RequestError(f"{name}: goal {value!r} outside [{spec.position_min}, "
-                                   f"{spec.position_max}] rad")
-            here[names.index(name)] = value
-        return here
 
     def _apply(self, request: Request) -> None:
         try:
-            self._precheck(request)
-            self._carry_out(request)
+            request.check(self)
+            request.apply(self)
         except (RequestError, PlanningError, TransitionError) as exc:
             logger.warning("request %s dropped: %s", type(request).__name__, exc)
             t = self._snap.t if self._snap else 0.0
-            self._emit(Event(t, "command", self.state.value,
+            self._events(Event(t, "command", self.state.value,
                              f"{type(request).__name__} refused: {exc}"))
 
-    def _carry_out(self, request: Request) -> None:
-        if isinstance(request, StartTask):
-            assert self._snap is not None
-            traj = self.tasks[request.task].build(self._here().q, self._snap.odometry)
-            self.task_name = request.task
-            self.tracking.start_lap()
-            self._set_traj(traj)
-            self._enter(S.RUNNING, f"task {request.task}", "command")
-        elif isinstance(request, MoveJoints):
-            traj = RuckigMove(self._here(), self.limits, goal=self._goal(request.goal))
-            self.task_name = "move_joints"
-            self._set_traj(traj)
-            self._enter(S.RUNNING, "move_joints", "command")
-        elif isinstance(request, Stop):
-            if self.state is S.RUNNING:
-                self._set_traj(RuckigMove(self._ref, self.limits))
-                self._enter(S.STOPPING, "stop requested", "command")
-        elif isinstance(request, BaseVelocity):
-            assert self._snap is not None
-            start = self._ref if self.state is S.RUNNING else self._here()
-            self._set_traj(RuckigMove(start, self.limits,
-                                      target_velocity=self._wheel_rates(request)))
-            self._teleop_until = self._snap.t + self.teleop_timeout
-            if self.state is not S.RUNNING:
-                self.task_name = "base_velocity"
-                self._enter(S.RUNNING, "base_velocity", "command")
-        elif isinstance(request, EStop):
-            self.driver.fault(FaultEvent("", request.reason))
-            if self.state is not S.ESTOP:  # a repeated e-stop: already latched
-                self._enter(S.ESTOP, request.reason, "command")
-        else:
-            self._reset()
-
-    def _reset(self) -> None:
+    def reset(self) -> None:
+        """Clear the driver's fault and re-activate into HOLD (a Reset request)."""
         try:
             if self.driver.state is LifecycleState.FAULT:
                 self.driver.reset_fault()
-            self._enter(S.IDLE, "reset", "command")
+            self.enter(S.IDLE, "reset", "command")
             self._activate_into_hold("reset")
         except DriverError as exc:
             logger.error("reset failed: %s", exc)
             if self.state is S.IDLE:
-                self._enter(S.FAULT, f"reset failed: {exc}", "fault")
+                self.enter(S.FAULT, f"reset failed: {exc}", "fault")
 
 
 def waypoint_task(name: str, goals: list[dict[str, float]], names: tuple[str, ...],

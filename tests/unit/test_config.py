@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import copy
-import dataclasses
 import subprocess
 import sys
 from collections.abc import Callable
@@ -178,11 +177,11 @@ def test_check_config_cli_exit_status(tmp_path: Path) -> None:
 
 def test_robust_term_the_loop_cannot_realise_is_refused(tmp_path: Path) -> None:
     """d·T/(δ·λ) ≥ 2 on the wrist (λ ≈ 0.03 kg·m²) is refused when the daemon is built."""
-    from wmmd.build import build_daemon
+    from wmmd.build import build_app
 
     path = write(tmp_path, _set("controller.gains.arm_6.delta", 0.01))
     with pytest.raises(ConfigError, match=r"controller.gains.arm_6.delta: d·T/\(δ·λ\) = 1[23]"):
-        build_daemon(load_config(path), lockstep=True)
+        build_app(load_config(path), lockstep=True)
 
 
 def test_reference_in_the_docs_is_current() -> None:
@@ -229,10 +228,10 @@ SHIPPED = sorted(DEFAULT_CONFIG.parent.glob("*.yaml"))
 
 @pytest.mark.parametrize("path", SHIPPED, ids=[p.name for p in SHIPPED])
 def test_every_shipped_configuration_builds(path: Path) -> None:
-    from wmmd.build import build_daemon
+    from wmmd.build import build_app
 
     cfg = load_config(path)
-    daemon = build_daemon(cfg, lockstep=True)
+    daemon = build_app(cfg, lockstep=True).daemon
     try:
         assert daemon.driver.joint_names == tuple(j.name for j in cfg.robot.joints)
         assert set(daemon.tasks) == set(cfg.tasks)
@@ -242,10 +241,10 @@ def test_every_shipped_configuration_builds(path: Path) -> None:
 
 def test_vcan_configuration_drives_the_socketcan_backend() -> None:
     from drivers.canopen import SocketCanDriver
-    from wmmd.build import build_daemon
+    from wmmd.build import build_app
 
     cfg = load_config(DEFAULT_CONFIG.parent / "wmmd-vcan.yaml")
-    daemon = build_daemon(cfg, lockstep=True)
+    daemon = build_app(cfg, lockstep=True).daemon
     try:
         assert isinstance(daemon.driver, SocketCanDriver)
         assert cfg.socketcan.channel == "vcan0" and cfg.autostart is False
@@ -254,23 +253,26 @@ def test_vcan_configuration_drives_the_socketcan_backend() -> None:
 
 
 def test_the_vcan_tests_drivers_use_the_benchs_bus_options() -> None:
-    from tests.vcan.procs import ROOT, bus_options
+    from tests.vcan.procs import PERIOD, ROOT, UML, bus_options
+    from wmmd.build import configured_driver
 
     for uml, file in ((False, "config/wmmd-vcan.yaml"), (True, "tests/vcan/wmmd-vcan-uml.yaml")):
         cfg = load_config(ROOT / file)
-        daemon = dataclasses.replace(cfg.socketcan, sync_period=cfg.loop.period_s)
+        daemon = configured_driver(cfg).options  # type: ignore[attr-defined]
         assert bus_options("vcan0", uml=uml) == daemon, file
+        if uml == UML:
+            assert cfg.loop.period_s == PERIOD, file
 
 
 def test_the_emulator_mirrors_the_daemons_validated_configuration() -> None:
     from sim.emulator.cli import _load
-    from wmmd.build import make_driver
+    from wmmd.build import configured_driver
 
     path = DEFAULT_CONFIG.parent / "wmmd-vcan.yaml"
     cfg = load_config(path)
     bus, joints, geometry, mujoco = _load(path)
     assert bus.sync_period == cfg.loop.period_s  # the SYNC period is the loop's
-    assert bus == make_driver(cfg).options  # type: ignore[attr-defined]
+    assert bus == configured_driver(cfg).options  # type: ignore[attr-defined]
     assert joints == [j.spec() for j in cfg.robot.joints]
     assert geometry == cfg.robot.geometry()
     assert mujoco is not None and mujoco.model == str(cfg.robot.model_path())

@@ -3,6 +3,7 @@ protocol on stdin/stdout and a log file each."""
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import queue
 import signal
@@ -14,12 +15,13 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from drivers.canopen import SocketCanOptions
+from wmmd.options import load_config
 
 ROOT = Path(__file__).resolve().parents[2]
 UML = bool(os.environ.get("WMMD_UML"))
 """Inside User-Mode-Linux (tests.uml sets it): one CPU, ~50 us per system call."""
 BENCH = ROOT / ("tests/vcan/wmmd-vcan-uml.yaml" if UML else "config/wmmd-vcan.yaml")
-"""The bench's daemon configuration; the emulator mirrors it."""
+"""The bench's daemon configuration; the emulator mirrors it (:func:`bench_config`)."""
 PERIOD = 0.05 if UML else 0.02
 """s: the SYNC period of the bench (loop.period_s of BENCH)."""
 TARGETS = not UML
@@ -45,16 +47,16 @@ def figure(line: str) -> None:
         f.write(("[UML] " if UML else "[host] ") + line + "\n")
 
 
+def bench_config(uml: bool = UML) -> Path:
+    """The bench's daemon configuration file (:data:`BENCH` for this process)."""
+    return ROOT / ("tests/vcan/wmmd-vcan-uml.yaml" if uml else "config/wmmd-vcan.yaml")
+
+
 def bus_options(channel: str, uml: bool = UML) -> SocketCanOptions:
     """The bench's options for a driver in the test process (tests/vcan, tests/contract):
-    those the daemon takes from BENCH (kept in step by hand: tests/unit/test_config.py
-    checks it)."""
-    if not uml:
-        return SocketCanOptions(channel=channel)
-    return SocketCanOptions(channel=channel, sync_period=0.05, tpdo_deadline=0.03,
-                            sync_timeout_factor=20, master_heartbeat_timeout=1.0,
-                            heartbeat_producer_time=0.1, heartbeat_loss_periods=10.0,
-                            state_timeout=10.0, sdo_timeout=5.0, boot_timeout=10.0)
+    the daemon's, read from the bench's file (the SYNC period is its loop period)."""
+    cfg = load_config(bench_config(uml))
+    return dataclasses.replace(cfg.socketcan, channel=channel, sync_period=cfg.loop.period_s)
 
 
 class LineProcess:
