@@ -22,6 +22,7 @@ run: setup
 lint: setup
 	$(BIN)/ruff check .
 	$(BIN)/mypy
+	$(BIN)/lint-imports  # the layer order: [tool.importlinter] in pyproject.toml
 
 # pytest exits 5 when it collected nothing: for us that is a failure, said as such.
 PYTEST = run() { $(BIN)/pytest "$$@"; rc=$$?; if [ $$rc -eq 5 ]; then \
