@@ -23,10 +23,13 @@ import queue  # noqa: E402
 import sys  # noqa: E402
 from collections.abc import Callable, Sequence  # noqa: E402
 from pathlib import Path  # noqa: E402
+from typing import TYPE_CHECKING  # noqa: E402
 
-from wmmd.app import Application, apply_interpreter_settings  # noqa: E402
 from wmmd.options import DEFAULT_CONFIG, WmmdConfig, load_config  # noqa: E402
 from wmmd.signals import stop_signals  # noqa: E402
+
+if TYPE_CHECKING:  # the run-time core loads with the subcommand that runs it
+    from wmmd.app import Application
 
 logger = logging.getLogger("wmmd")
 
@@ -76,6 +79,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     """Run the daemon until SIGINT / SIGTERM or ``--duration`` (the service's command too:
     notify, SIGHUP reload and learned state are attached; see wmmd/service.py)."""
     from wmmd import realtime
+    from wmmd.app import apply_interpreter_settings
     from wmmd.options import replace_config
     from wmmd.service import attach_service
     from wmmd.summary import MemoryProbe, format_summary, summarize
@@ -194,7 +198,8 @@ def _positive(kind: type[int] | type[float]) -> Callable[[str], int | float]:
     return parse
 
 
-def _parser() -> argparse.ArgumentParser:
+def _parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The ``wmmd`` parser; ``command``: the subcommand named (see :data:`OPTIONAL`)."""
     p = argparse.ArgumentParser(prog="wmmd", description=__doc__.splitlines()[0])
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -245,34 +250,50 @@ def _parser() -> argparse.ArgumentParser:
                       help="leave garbage collection to the interpreter (the baseline)")
     loop.add_argument("--json", action="store_true")
     loop.set_defaults(func=cmd_bench_loop)
-    _add_optional(sub, bsub)
+    _add_optional(sub, bsub, command)
     return p
 
 
-def _add_optional(sub: argparse._SubParsersAction[argparse.ArgumentParser],
-                  bsub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    """Subcommands owned by other modules, each registering itself."""
-    from sim.emulator.cli import add_parser as add_emulate
-    from wmmd import paper, statecli
-    from wmmd.bench import fnn as bench_fnn
-    from wmmd.bench import realtime as bench_realtime
-    from wmmd.bench import tracking as bench_tracking
-    from wmmd.telemetry import bench as bench_telemetry
-    from wmmd.telemetry import cli as telemetry_cli
+OPTIONAL: dict[str, tuple[str, ...]] = {
+    "paper": ("wmmd.paper",),
+    "state": ("wmmd.statecli",),
+    "emulate": ("sim.emulator.cli",),
+    "echo": ("wmmd.telemetry.cli",), "status": ("wmmd.telemetry.cli",),
+    "cmd": ("wmmd.telemetry.cli",), "record": ("wmmd.telemetry.cli",),
+}
+"""Subcommands registered by other modules, by name: a command line naming one imports only
+its module (``wmmd cmd`` starts in a fraction of a second instead of importing the
+planner, the solvers and the benchmarks); any other imports them all (``--help``)."""
+BENCHES = ("wmmd.telemetry.bench", "wmmd.bench.fnn", "wmmd.bench.realtime",
+           "wmmd.bench.tracking")
+"""Modules adding ``wmmd bench`` subcommands (besides ``loop``)."""
 
-    paper.add_parser(sub)
-    statecli.add_parser(sub)
-    add_emulate(sub)
-    telemetry_cli.add_parser(sub)
-    bench_telemetry.add_parser(bsub)
-    bench_fnn.add_parser(bsub)
-    bench_realtime.add_parser(bsub)
-    bench_tracking.add_parser(bsub)
+
+def _add_optional(sub: argparse._SubParsersAction[argparse.ArgumentParser],
+                  bsub: argparse._SubParsersAction[argparse.ArgumentParser],
+                  command: str | None) -> None:
+    """Subcommands owned by other modules, each registering itself (see OPTIONAL)."""
+    import importlib
+
+    top: tuple[str, ...]
+    benches: tuple[str, ...]
+    if command in OPTIONAL:
+        top, benches = OPTIONAL[command], ()
+    elif command == "bench":
+        top, benches = (), BENCHES
+    else:
+        top, benches = tuple(dict.fromkeys(m for ms in OPTIONAL.values() for m in ms)), BENCHES
+    for name in top:
+        importlib.import_module(name).add_parser(sub)
+    for name in benches:
+        importlib.import_module(name).add_parser(bsub)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``wmmd`` console script."""
-    args = _parser().parse_args(argv)
+    words = sys.argv[1:] if argv is None else list(argv)
+    named = next((w for w in words if not w.startswith("-")), None)
+    args = _parser(named).parse_args(words)
     listener = _log_through_a_queue(logging.DEBUG if args.verbose else logging.INFO)
     try:
         return int(args.func(args))

@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 
+from drivers.base import JointRole
 from wmmd.app import Application
 from wmmd.control.base import learning_stats
 
@@ -51,6 +52,7 @@ def summarize(app: Application, memory: MemoryProbe | None = None) -> dict[str, 
         "tracking_rms_rad": dict(zip(names, rms.tolist(), strict=True)),
         "tracking_max_rad": dict(zip(names, peak.tolist(), strict=True)),
         "tracked_cycles": tracking.samples,
+        "roles": {j.name: j.role.value for j in daemon.driver.joints},
         "laps": [{"task": task, "arm_rms_rad": float(np.sqrt(np.mean(rms[arm] ** 2))),
                   "rms_rad": dict(zip(names, rms.tolist(), strict=True))}
                  for task, rms in tracking.laps],
@@ -87,10 +89,12 @@ def format_summary(s: dict[str, Any]) -> str:
     if len(laps) > 8:  # a soak: the first and the last laps tell the story
         lines.append(f"  laps        {len(laps)}; the first three and the last three:")
         laps = laps[:3] + laps[-3:]
+    roles = s["roles"]
     for i, lap in laps:
-        arm = {n: v for n, v in lap["rms_rad"].items() if n.startswith("arm_")}
+        arm = {n: v for n, v in lap["rms_rad"].items() if roles[n] == JointRole.ARM}
         worst = max(arm, key=arm.__getitem__)
-        wheels = " / ".join(f"{v:.4f}" for n, v in lap["rms_rad"].items() if n.startswith("wheel"))
+        wheels = " / ".join(f"{v:.4f}" for n, v in lap["rms_rad"].items()
+                            if roles[n] != JointRole.ARM)
         lines.append(f"  lap {i:<3}    {lap['task']}: arm RMS "
                      f"{math.degrees(lap['arm_rms_rad']):.3f}° (worst {worst} "
                      f"{math.degrees(arm[worst]):.3f}°), wheels {wheels} rad")

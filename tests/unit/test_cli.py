@@ -1,0 +1,44 @@
+"""The ``wmmd`` command line: subcommands registered lazily by name."""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+
+import pytest
+
+HEAVY = ("wmmd.plan.splines", "wmmd.daemon", "wmmd.build", "scipy", "pinocchio", "ruckig")
+
+
+def loaded_after_parsing(words: list[str]) -> set[str]:
+    """Which of HEAVY a fresh interpreter has imported after parsing ``wmmd WORDS``."""
+    code = ("import sys\nfrom wmmd.cli import _parser\n"
+            f"_parser({words[0]!r}).parse_args({words!r})\n"
+            f"print(' '.join(m for m in {HEAVY!r} if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True,
+                         text=True, timeout=120).stdout
+    return set(out.split())
+
+
+@pytest.mark.parametrize("words", [["cmd", "reset"], ["status"], ["echo", "state"]])
+def test_a_telemetry_tool_starts_without_the_run_time_core(words: list[str]) -> None:
+    assert loaded_after_parsing(words) == set()
+
+
+def subcommands(parser: argparse.ArgumentParser) -> dict[str, argparse.ArgumentParser]:
+    """A parser's subcommands by name."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            return dict(action.choices)
+    return {}
+
+
+def test_every_subcommand_is_still_registered() -> None:
+    from wmmd.cli import OPTIONAL, _parser
+
+    top = subcommands(_parser())
+    assert set(OPTIONAL) | {"run", "check-config", "snapshot", "bench"} <= set(top)
+    assert {"loop", "telemetry", "fnn", "realtime", "tracking"} <= set(subcommands(top["bench"]))
+    assert set(subcommands(subcommands(_parser("bench"))["bench"])) == \
+        set(subcommands(top["bench"]))
