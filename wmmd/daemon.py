@@ -265,7 +265,9 @@ class Daemon:
             try:
                 self.driver.write(out.command(self.driver.joints))
             except DriverError as exc:
-                self.enter(S.FAULT, f"write refused: {exc}", "fault")
+                self._follow_driver_fault()  # the bus's thread faulted it since the check:
+                if self.state is not S.FAULT:  # its cause names the FAULT, not the refusal
+                    self.enter(S.FAULT, f"write refused: {exc}", "fault")
         return Cycle(snap, self.state, self._ref, out, self.task_name, self._tracked,
                      self._in_lap, self._lap_started, self._lap_ended)
 

@@ -21,6 +21,7 @@ from drivers.base import (
     DriverError,
     JointCommand,
     JointStatus,
+    LifecycleError,
     LifecycleState,
     Snapshot,
 )
@@ -123,8 +124,11 @@ class Bench:
     def _cycle(self) -> Snapshot:
         d = self.driver
         if d.state is LifecycleState.ACTIVE:
-            d.write({j.name: JointCommand(position=0.1) if j.mode is DriveMode.POSITION
-                     else JointCommand(velocity=0.2) for j in d.joints})
+            try:
+                d.write({j.name: JointCommand(position=0.1) if j.mode is DriveMode.POSITION
+                         else JointCommand(velocity=0.2) for j in d.joints})
+            except LifecycleError:  # the bus's thread faulted it since the check (a loss)
+                assert d.state is LifecycleState.FAULT
         return d.read()
 
     def close(self) -> None:

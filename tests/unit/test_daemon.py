@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from drivers.base import LifecycleState
+from drivers.base import FaultEvent, LifecycleState
 from drivers.mujoco import MujocoDriver
 from wmmd.app import Application
 from wmmd.build import build_app
@@ -333,3 +333,23 @@ def test_a_late_cycle_pauses_the_reference_instead_of_jumping_it(daemon_parts) -
     assert daemon.trajectory_time - before_t == pytest.approx(daemon.period, abs=1e-9)
     expected = daemon.trajectory.sample(before_t + daemon.period).q
     assert np.allclose(daemon._ref.q, expected, atol=1e-12), (daemon._ref.q, before_q)
+
+
+def test_a_fault_between_the_state_check_and_the_write_names_its_cause(daemon_parts) -> None:
+    """The bus's thread may fault the driver after the daemon saw it ACTIVE and before its
+    write: the write is refused, and the daemon's FAULT names the driver's cause, not the
+    refusal."""
+    app, events, _ = daemon_parts
+    daemon = app.daemon
+    driver = daemon.driver
+    write = driver.write
+
+    def fault_then_write(command):  # what the bus's thread can do in between
+        driver.fault(FaultEvent("arm_4", "node 6: heartbeat lost (none for 1001 ms)", 0x8130))
+        write(command)
+
+    driver.write = fault_then_write
+    cycles(app, 1)
+    assert daemon.state is S.FAULT
+    assert daemon.sm.reason == "driver fault: node 6: heartbeat lost (none for 1001 ms)"
+    assert events[-1].joint == "arm_4" and events[-1].code == 0x8130

@@ -13,7 +13,7 @@ import sys
 import threading
 from typing import Any
 
-from wmmd.app import apply_interpreter_settings
+from wmmd.app import Application, apply_interpreter_settings
 from wmmd.build import build_app
 from wmmd.options import WmmdConfig, replace_config
 from wmmd.requests import StartTask
@@ -29,6 +29,22 @@ def _spin(stop: threading.Event) -> None:
     del x
 
 
+def moving_app(cfg: WmmdConfig) -> Application:
+    """A real-time application of ``cfg`` whose daemon starts the configured task again
+    whenever it holds (the robot keeps moving for the whole benchmark), with the
+    interpreter settings applied; the daemon not yet started."""
+    app = build_app(cfg, lockstep=False)
+    daemon = app.daemon
+    apply_interpreter_settings(cfg.loop)
+
+    def keep_moving() -> None:
+        if daemon.state is DaemonState.HOLD and not app.loop.stopping:
+            daemon.submit(StartTask(cfg.task))
+
+    app.cycle_hooks.append(keep_moving)
+    return app
+
+
 def bench_loop(cfg: WmmdConfig, *, period: float | None, cycles: int,
                switch_interval: float | None, busy_thread: bool,
                manage_gc: bool = True, controller: str | None = None) -> dict[str, Any]:
@@ -42,18 +58,11 @@ def bench_loop(cfg: WmmdConfig, *, period: float | None, cycles: int,
     if switch_interval is not None:
         loop_opts = dataclasses.replace(loop_opts, switch_interval_s=switch_interval)
     cfg = replace_config(cfg, loop=loop_opts)
-    app = build_app(cfg, lockstep=False)
+    app = moving_app(cfg)
     daemon = app.daemon
-    apply_interpreter_settings(cfg.loop)
     app.loop.manage_gc = manage_gc
     stop = threading.Event()
     spinner = threading.Thread(target=_spin, args=(stop,), daemon=True) if busy_thread else None
-
-    def keep_moving() -> None:
-        if daemon.state is DaemonState.HOLD and not app.loop.stopping:
-            daemon.submit(StartTask(cfg.task))
-
-    app.cycle_hooks.append(keep_moving)
     try:
         daemon.start()
         if spinner is not None:

@@ -24,13 +24,10 @@ from typing import Any
 
 import numpy as np
 
-from wmmd.app import apply_interpreter_settings
-from wmmd.build import build_app
+from wmmd.bench.loop import moving_app
 from wmmd.fnn.network import Array
 from wmmd.options import WmmdConfig
 from wmmd.realtime import RealtimeOptions, apply
-from wmmd.requests import StartTask
-from wmmd.states import DaemonState
 from wmmd.statestore import Checkpointer, StateStore
 
 VARIANTS = ("plain", "realtime", "plain+checkpoint", "realtime+checkpoint")
@@ -60,15 +57,8 @@ def _undo() -> None:
 def run_variant(cfg: WmmdConfig, variant: str, cycles: int, rt: RealtimeOptions,
                 checkpoint_period: float, state_mb: float) -> dict[str, Any]:
     """One variant: ``cycles`` real-time cycles; the loop's timing summary."""
-    app = build_app(cfg, lockstep=False)
+    app = moving_app(cfg)
     daemon = app.daemon
-    apply_interpreter_settings(cfg.loop)
-
-    def keep_moving() -> None:
-        if daemon.state is DaemonState.HOLD and not app.loop.stopping:
-            daemon.submit(StartTask(cfg.task))
-
-    app.cycle_hooks.append(keep_moving)
     checkpointer = None
     with tempfile.TemporaryDirectory(prefix="wmmd-bench-state-") as tmp:
         if "checkpoint" in variant:

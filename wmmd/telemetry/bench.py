@@ -111,12 +111,9 @@ def bench_telemetry(config: Path, *, phase_s: float, normal_s: float,
     """Run the five phases; return their figures as plain data."""
     import zenoh
 
-    from wmmd.app import apply_interpreter_settings
-    from wmmd.build import build_app
+    from wmmd.bench.loop import moving_app
     from wmmd.loop import LoopStats
     from wmmd.options import load_config
-    from wmmd.requests import StartTask
-    from wmmd.states import DaemonState
     from wmmd.telemetry.service import TelemetryService
     from wmmd.telemetry.tools import free_port
 
@@ -125,15 +122,8 @@ def bench_telemetry(config: Path, *, phase_s: float, normal_s: float,
     tele = dataclasses.replace(cfg.telemetry, enabled=True, listen=(endpoint,), connect=(),
                                robot="bench")
     cfg = dataclasses.replace(cfg, telemetry=tele)
-    app = build_app(cfg, lockstep=False)
+    app = moving_app(cfg)
     daemon = app.daemon
-    apply_interpreter_settings(cfg.loop)
-
-    def keep_moving() -> None:
-        if daemon.state is DaemonState.HOLD and not app.loop.stopping:
-            daemon.submit(StartTask(cfg.task))
-
-    app.cycle_hooks.append(keep_moving)
     service = TelemetryService(app, tele, config_source=str(config), config_digest=cfg.digest)
     daemon.start()
     runner = threading.Thread(target=app.run, name="wmmd-loop")
