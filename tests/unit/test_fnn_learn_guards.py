@@ -25,6 +25,10 @@ def _net(cfg: FnnConfig, m: int = 1) -> Fnn:
     return Fnn(cfg, 1, m, [-1.0], [1.0], ["x"], [f"y{k}" for k in range(m)], "digest")
 
 
+def _flags(r: LearnResult) -> tuple[bool, bool, bool]:
+    return r.added, r.replaced, r.rejected
+
+
 def _state(f: Fnn) -> list[np.ndarray]:
     return [a.copy() for a in (f.C, f.S, f.W, f.P_weight, f.P_premise, f.window.z, f.window.t)]
 
@@ -45,11 +49,12 @@ def test_each_step_reports_what_it_did_and_its_a_priori_error() -> None:
     assert f.learn([0.0], [1.0, -2.0]) == LearnResult(added=True, error_norm=0.0)
     before = f.predict([0.1])
     result = f.learn([0.1], [1.5, -1.0])
-    assert result == LearnResult(error_norm=pytest.approx(np.linalg.norm([1.5, -1.0] - before)))
+    assert _flags(result) == (False, False, False)
+    assert result.error_norm == pytest.approx(np.linalg.norm([1.5, -1.0] - before))
     before = f.predict([0.9])
     result = f.learn([0.9], [4.0, 3.0])
-    assert result == LearnResult(added=True,
-                                 error_norm=pytest.approx(np.linalg.norm([4.0, 3.0] - before)))
+    assert _flags(result) == (True, False, False)
+    assert result.error_norm == pytest.approx(np.linalg.norm([4.0, 3.0] - before))
     assert f.rules == 2 and f.counters["samples"] == 3
 
 
@@ -142,7 +147,8 @@ def test_a_non_finite_proposal_is_rejected_with_nothing_written(make) -> None:
     before, e_norm = _state(f), float(np.linalg.norm(1.0 - f.predict([0.3])))
     with np.errstate(over="ignore", invalid="ignore"):
         result = f.learn([0.3], [1.0])
-    assert result == LearnResult(rejected=True, error_norm=pytest.approx(e_norm))
+    assert _flags(result) == (False, False, True)
+    assert result.error_norm == pytest.approx(e_norm)
     for a, b in zip(before, _state(f), strict=True):
         np.testing.assert_array_equal(a, b)
     assert f.counters["rejected"] == 1 and f.counters["samples"] == 1
