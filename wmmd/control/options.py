@@ -12,7 +12,6 @@ from typing import Literal
 from wmmd.fnn.config import FnnConfig
 
 Kind = Literal["pd", "pd_gravity", "fnn_ekf", "fnn_ekf_paper", "fnn_ekf_ff", "computed_torque"]
-FNN_KINDS = ("fnn_ekf", "fnn_ekf_paper", "fnn_ekf_ff")
 
 
 @dataclass(frozen=True)
