@@ -30,6 +30,11 @@ def apply_interpreter_settings(loop: LoopOptions) -> None:
     sys.setswitchinterval(loop.switch_interval_s)
 
 
+def _name(fn: Callable[[], None]) -> str:
+    """A callable's name for a log line (a bound method: Class.method)."""
+    return str(getattr(fn, "__qualname__", type(fn).__name__))
+
+
 class Application:
     """A daemon, the loop that runs it and the sinks of its cycle.
 
@@ -60,12 +65,20 @@ class Application:
         self.daemon.update()
 
     def write(self) -> None:
-        """Phase 3: the daemon's ``write``, then the sinks and the cycle hooks."""
+        """Phase 3: the daemon's ``write``, then the sinks and the cycle hooks; one that
+        raises is contained (:meth:`Daemon.contain`) and the others still run."""
         cycle = self.daemon.write()
-        self.records(cycle)
-        self.tracking(cycle)
+        for name, sink in (("the record sinks", self.records), ("the tracking statistics",
+                                                                 self.tracking)):
+            try:
+                sink(cycle)
+            except Exception as exc:  # a bug in a sink must not end the loop
+                self.daemon.contain(name, exc)
         for hook in self.cycle_hooks:
-            hook()
+            try:
+                hook()
+            except Exception as exc:  # a bug in a hook must not end the loop
+                self.daemon.contain(f"cycle hook {_name(hook)}", exc)
 
     # -- life ------------------------------------------------------------------------
     def run(self, duration: float | None = None, max_cycles: int | None = None) -> LoopStats:

@@ -24,6 +24,7 @@ import numpy as np
 from drivers.base import (
     Driver,
     DriverError,
+    FaultEvent,
     FloatArray,
     LifecycleState,
     Pose2D,
@@ -107,6 +108,9 @@ class Daemon:
         self._tracked: FloatArray | None = None  # this cycle's error (rad), when tracked
         self._in_lap = False
         self._lap_started = self._lap_ended = False
+        self.exceptions = 0
+        """Exceptions contained so far (see :meth:`contain`)."""
+        self._contained: set[tuple[str, str]] = set()
 
     # -- life ------------------------------------------------------------------------
     @property
@@ -229,12 +233,20 @@ class Daemon:
             self._apply(Stop())
 
     def update(self) -> None:
-        """Phase 2: supervise, sample the reference, run the controller."""
-        snap = self._snap
-        assert snap is not None
+        """Phase 2: supervise, sample the reference, run the controller. An exception
+        raised there is contained (:meth:`contain`): the cycle commands nothing."""
         self._out = None
         if self.state not in (S.HOLD, S.RUNNING, S.STOPPING):
             return
+        try:
+            self._update()
+        except Exception as exc:  # any bug in a controller or a reference
+            self._out = None
+            self.contain("the controller or its reference", exc)
+
+    def _update(self) -> None:
+        snap = self._snap
+        assert snap is not None
         if (v := self.supervisor.check_state(snap)) is not None:
             self._violated(v, snap)
             if self.state not in (S.HOLD, S.RUNNING, S.STOPPING):
@@ -409,6 +421,26 @@ class Daemon:
             t = self._snap.t if self._snap else 0.0
             self._events(Event(t, "command", self.state.value,
                              f"{type(request).__name__} refused: {exc}"))
+        except Exception as exc:  # a bug in planning the request's motion
+            self.contain(f"request {type(request).__name__}", exc)
+
+    def contain(self, where: str, exc: Exception) -> None:
+        """An exception raised in ``where`` (the controller, the reference, a request, a
+        sink or a hook): its traceback logged once per place and kind, then FAULT through
+        the driver's own fault stop, as any fault (on the bus: quick stop, the drives'
+        ramp, then disabled); commands and status stay served, ``reset`` recovers."""
+        self.exceptions += 1
+        key = (where, type(exc).__name__)
+        if key not in self._contained:
+            self._contained.add(key)
+            logger.error("exception in %s (contained: FAULT)", where, exc_info=exc)
+        if self.state in (S.FAULT, S.ESTOP):
+            return
+        t = self._snap.t if self._snap else 0.0
+        cause = f"exception in {where}: {type(exc).__name__}: {exc}"
+        if self.driver.state in (LifecycleState.INACTIVE, LifecycleState.ACTIVE):
+            self.driver.fault(FaultEvent("", cause, 0, t))
+        self.enter(S.FAULT, cause, "fault")
 
     def reset(self) -> None:
         """Clear the driver's fault and re-activate into HOLD (a Reset request)."""

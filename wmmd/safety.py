@@ -1,7 +1,7 @@
 """The safety supervisor: every cycle, before the command is written.
 
-It checks the measured state (finite numbers, fresh data, no drive fault, position and
-velocity limits), the following error against the reference, and the command's torques
+It checks the measured state (no drive fault, every drive enabled, fresh data, finite
+numbers, position and velocity limits: every flag of the snapshot's joint status), the following error against the reference, and the command's torques
 (finite, within the effort limits). The first violation found is returned with the
 check, the joint, the value and the limit; the daemon turns it into a stop (HOLD or
 FAULT, as configured).
@@ -78,6 +78,9 @@ class Supervisor:
         bad_data = (snap.status & (JointStatus.STALE | JointStatus.MISSING)) != 0
         self._stale = np.where(bad_data, self._stale + 1, 0)
         if (v := self._first("drive fault", (snap.status & JointStatus.FAULT) != 0,
+                             snap.status.astype(np.float64), 0.0)) is not None:
+            return v
+        if (v := self._first("drive not enabled", (snap.status & JointStatus.NOT_ENABLED) != 0,
                              snap.status.astype(np.float64), 0.0)) is not None:
             return v
         if (v := self._first("stale data", self._stale > self.options.stale_cycles,

@@ -353,3 +353,63 @@ def test_a_fault_between_the_state_check_and_the_write_names_its_cause(daemon_pa
     assert daemon.state is S.FAULT
     assert daemon.sm.reason == "driver fault: node 6: heartbeat lost (none for 1001 ms)"
     assert events[-1].joint == "arm_4" and events[-1].code == 0x8130
+
+
+class Buggy:
+    """A controller with a bug: raises ZeroDivisionError in ``update`` while ``armed``,
+    else answers as the real controller it wraps."""
+
+    def __init__(self, inner: Any) -> None:
+        self.inner = inner
+        self.name = inner.name
+        self.armed = True
+
+    def update(self, snap: Any, ref: Any, dt: float) -> Any:
+        if self.armed:
+            raise ZeroDivisionError("division by zero in the law")
+        return self.inner.update(snap, ref, dt)
+
+
+def test_an_exception_in_the_controller_faults_through_the_drivers_stop(
+        daemon_parts, caplog: pytest.LogCaptureFixture) -> None:
+    app, events, records = daemon_parts
+    daemon = app.daemon
+    daemon.submit(StartTask("reach"))
+    cycles(app, 20)
+    buggy = Buggy(daemon.controller)
+    daemon.controller = buggy
+    with caplog.at_level("ERROR", logger="wmmd.daemon"):
+        cycles(app, 3)
+    assert daemon.state is S.FAULT
+    fault = daemon.driver.last_fault
+    assert daemon.driver.state is LifecycleState.FAULT  # the driver's own stop ran
+    assert fault is not None and "ZeroDivisionError" in fault.cause
+    assert "exception in the controller" in daemon.sm.reason
+    assert events[-1].state == "fault" and "division by zero" in events[-1].reason
+    tracebacks = [r for r in caplog.records if r.exc_info]
+    assert len(tracebacks) == 1 and tracebacks[0].exc_info[0] is ZeroDivisionError
+    assert records[-1].state == "fault"  # the loop goes on, its records too
+    assert app.status()["state"] == "fault"
+    buggy.armed = False
+    daemon.submit(Reset())
+    cycles(app, 1)
+    assert daemon.state is S.HOLD and daemon.driver.state is LifecycleState.ACTIVE
+
+
+def test_a_hook_that_raises_every_cycle_is_logged_once_and_faults_once(
+        daemon_parts, caplog: pytest.LogCaptureFixture) -> None:
+    app, events, records = daemon_parts
+    daemon = app.daemon
+    n = len(records)
+
+    def broken_hook() -> None:
+        raise KeyError("no such key")
+
+    app.cycle_hooks.insert(0, broken_hook)
+    with caplog.at_level("ERROR", logger="wmmd.daemon"):
+        cycles(app, 5)
+    assert daemon.exceptions == 5
+    assert len([r for r in caplog.records if r.exc_info]) == 1
+    assert [e.state for e in events].count("fault") == 1
+    assert "cycle hook" in daemon.sm.reason and "broken_hook" in daemon.sm.reason
+    assert len(records) == n + 5  # the record sinks ran in every cycle

@@ -70,6 +70,13 @@ def test_drive_fault_flag(sup: Supervisor) -> None:
     assert v is not None and (v.check, v.joint) == ("drive fault", "arm_2")
 
 
+def test_a_drive_that_is_not_enabled_trips_at_once(sup: Supervisor) -> None:
+    """A drive that left operation by itself (switch on disabled, quick stop) while the
+    daemon commands it: no control or learning goes on with a dead joint."""
+    v = sup.check_state(snap(status=[0, 0, int(JointStatus.NOT_ENABLED)]))
+    assert v is not None and (v.check, v.joint) == ("drive not enabled", "arm_2")
+
+
 def test_stale_data_tolerated_for_the_configured_cycles(sup: Supervisor) -> None:
     stale = snap(status=[int(JointStatus.STALE), 0, 0])
     assert sup.check_state(stale) is None
