@@ -13,6 +13,7 @@ from xml.etree import ElementTree
 import numpy as np
 
 from drivers.base import DriveMode, Driver, FloatArray, JointRole, JointSpec, Pose2D
+from drivers.canopen.options import SocketCanOptions
 from drivers.mujoco import MujocoDriver
 from drivers.mujoco_options import DriveGains
 from wmmd.app import Application
@@ -37,8 +38,8 @@ def configured_driver(cfg: WmmdConfig) -> Driver:
     if cfg.backend == "socketcan":
         from drivers.canopen import make_driver as make_socketcan
 
+        bus = socketcan_options(cfg, joints)
         try:
-            bus = dataclasses.replace(cfg.socketcan, sync_period=cfg.loop.period_s)
             return make_socketcan(bus, joints, cfg.robot.geometry())
         except ValueError as exc:
             raise ConfigError(cfg.source, "socketcan", str(exc)) from exc
@@ -54,6 +55,43 @@ def configured_driver(cfg: WmmdConfig) -> Driver:
     options = dataclasses.replace(cfg.mujoco, model=str(cfg.robot.model_path()),
                                   period=cfg.loop.period_s, gains=gains)
     return MujocoDriver(joints, cfg.robot.geometry(), options)
+
+
+GAIN_TOLERANCE = 0.01
+"""Relative difference between a drive's stated fixed gains and the controller's own
+beyond which check-config refuses the pair."""
+
+
+def socketcan_options(cfg: WmmdConfig, joints: Sequence[JointSpec]) -> SocketCanOptions:
+    """The bus options with every drive's loop gains from ``controller.gains`` (one source,
+    as on MuJoCo): derived where the drive's gains are written, checked against the stated
+    ones where they are fixed (ConfigError naming the joint otherwise)."""
+    derived = drive_gains(joints, cfg.controller.gains)
+    out = []
+    for k, bus in enumerate(cfg.socketcan.joints):
+        want = derived.get(bus.name)
+        key = f"socketcan.joints[{k}].gains"
+        if want is None:  # a torque drive: the law commands its torque, no loop assumed
+            out.append(bus)
+        elif bus.write_gains:
+            if bus.gains:
+                raise ConfigError(cfg.source, key, f"{bus.name}: the gains written to the "
+                                  "drive are derived from controller.gains; state them here "
+                                  "only for a drive whose gains cannot be written "
+                                  "(write_gains: false)")
+            out.append(dataclasses.replace(bus, gains=want))
+        elif len(bus.gains) != len(want) or any(
+                abs(a - b) > GAIN_TOLERANCE * max(abs(b), 1e-9)
+                for a, b in zip(bus.gains, want, strict=False)):
+            raise ConfigError(cfg.source, key, f"{bus.name}: the drive's fixed gains "
+                              f"{list(bus.gains)} are not what controller.gains assume "
+                              f"([{want[0]:.6g}, {want[1]:.6g}]: K_P·Λ, K_P for a position "
+                              "loop; K_P, k_i for a velocity loop); change "
+                              f"controller.gains.{bus.name} to match the drive")
+        else:
+            out.append(bus)
+    return dataclasses.replace(cfg.socketcan, sync_period=cfg.loop.period_s,
+                               joints=tuple(out))
 
 
 def kinematic_limits(cfg: WmmdConfig) -> KinematicLimits:

@@ -1,9 +1,10 @@
 """The safety supervisor: every cycle, before the command is written.
 
 It checks the measured state (no drive fault, every drive enabled, fresh data, finite
-numbers, position and velocity limits: every flag of the snapshot's joint status), the following error against the reference, and the command's torques
-(finite, within the effort limits). The first violation found is returned with the
-check, the joint, the value and the limit; the daemon turns it into a stop (HOLD or
+numbers, position and velocity limits: every flag of the snapshot's joint status), the
+following error against the reference, and the command's torques (finite, within the
+effort limits). The first violation found is returned with the check, the joint, the
+value and the limit; the daemon turns it into a stop (HOLD or
 FAULT, as configured).
 """
 

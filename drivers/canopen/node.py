@@ -236,7 +236,7 @@ class DriveNode:
         if self.profile.lwa4:
             self.write(od.SYNC_TIMEOUT_FACTOR, 0, b.sync_timeout_factor)
         self.write(od.MODES_OF_OPERATION, 0, self.profile.op_mode)
-        if self.opts.gains and self.profile.gains is not None:
+        if self.opts.write_gains and self.opts.gains and self.profile.gains is not None:
             for sub, gain in enumerate(self.opts.gains[:2], start=1):
                 self.write(self.profile.gains, sub, round(gain * 1000))
 

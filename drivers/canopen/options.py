@@ -46,10 +46,15 @@ class JointBusOptions:
     zero_offset: float = field(default=0.0, metadata={
         "doc": "joint position at the drive's zero", "unit": "rad"})
     gains: tuple[float, ...] = field(default=(), metadata={
-        "doc": "the drive's own loop gains, written where the profile has them: "
-               "position loop (0x60FB sub1 kp N·m/rad, sub2 kd N·m·s/rad) or velocity loop "
-               "(0x60F9 sub1 kv N·m·s/rad, sub2 ki N·m/rad), as thousandths; "
-               "empty: leave the drive's own"})
+        "doc": "the drive's own loop gains where they cannot be written (write_gains: "
+               "false): position loop (kp N·m/rad, kd N·m·s/rad) or velocity loop (kv "
+               "N·m·s/rad, ki N·m/rad); check-config refuses a controller whose law assumes "
+               "others. Empty where the gains are written: they are derived from "
+               "controller.gains (docs/can.md)"})
+    write_gains: bool = field(default=True, metadata={
+        "doc": "write the loop gains derived from controller.gains at start-up (0x60FB "
+               "sub1/2 position loop, 0x60F9 sub1/2 velocity loop, as thousandths); false: "
+               "the drive's gains are fixed and stated in gains"})
     rpdo: tuple[str, ...] = field(default=(), metadata={
         "doc": "RPDO1 layout as 'index:sub' entries, e.g. ['6040:00', '60C1:01', '60B2:00']; "
                "empty: the profile's default"})

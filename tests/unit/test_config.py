@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 import subprocess
 import sys
 from collections.abc import Callable
@@ -272,7 +273,9 @@ def test_the_emulator_mirrors_the_daemons_validated_configuration() -> None:
     cfg = load_config(path)
     bus, joints, geometry, mujoco = _load(path)
     assert bus.sync_period == cfg.loop.period_s  # the SYNC period is the loop's
-    assert bus == configured_driver(cfg).options  # type: ignore[attr-defined]
+    master = configured_driver(cfg).options  # type: ignore[attr-defined]
+    unwritten = tuple(dataclasses.replace(j, gains=()) for j in master.joints)
+    assert bus == dataclasses.replace(master, joints=unwritten)  # gains: the master's SDO
     assert joints == [j.spec() for j in cfg.robot.joints]
     assert geometry == cfg.robot.geometry()
     assert mujoco is not None and mujoco.model == str(cfg.robot.model_path())

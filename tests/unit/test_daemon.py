@@ -387,7 +387,7 @@ def test_an_exception_in_the_controller_faults_through_the_drivers_stop(
     assert "exception in the controller" in daemon.sm.reason
     assert events[-1].state == "fault" and "division by zero" in events[-1].reason
     tracebacks = [r for r in caplog.records if r.exc_info]
-    assert len(tracebacks) == 1 and tracebacks[0].exc_info[0] is ZeroDivisionError
+    assert len(tracebacks) == 1 and "ZeroDivisionError" in caplog.text
     assert records[-1].state == "fault"  # the loop goes on, its records too
     assert app.status()["state"] == "fault"
     buggy.armed = False

@@ -15,6 +15,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from drivers.canopen import SocketCanOptions
+from wmmd.build import socketcan_options
 from wmmd.options import load_config
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -54,9 +55,11 @@ def bench_config(uml: bool = UML) -> Path:
 
 def bus_options(channel: str, uml: bool = UML) -> SocketCanOptions:
     """The bench's options for a driver in the test process (tests/vcan, tests/contract):
-    the daemon's, read from the bench's file (the SYNC period is its loop period)."""
+    the daemon's, read from the bench's file (the SYNC period is its loop period, the drives'
+    gains derived from its controller's)."""
     cfg = load_config(bench_config(uml))
-    return dataclasses.replace(cfg.socketcan, channel=channel, sync_period=cfg.loop.period_s)
+    joints = [j.spec() for j in cfg.robot.joints]
+    return dataclasses.replace(socketcan_options(cfg, joints), channel=channel)
 
 
 class LineProcess:
