@@ -103,6 +103,16 @@ class LineProcess:
                                  f"{self.proc.args!r}; log {self.log}:\n"
                                  f"{self.log.read_text()[-3000:]}") from None
 
+    def seen(self, text: str) -> bool:
+        """Whether a line not yet taken by :meth:`expect` contains ``text`` (the lines
+        looked at are taken)."""
+        found = False
+        while True:
+            try:
+                found |= text in self.lines.get_nowait()
+            except queue.Empty:
+                return found
+
     def send(self, line: str) -> None:
         """One line to stdin."""
         assert self.proc.stdin is not None
@@ -139,17 +149,44 @@ class EmulatorProcess(LineProcess):
                           "--config", str(BENCH), "--plant", plant, *extra], log)
         self.expect("ready", 60.0)
 
-    def inject(self, command: str) -> None:
-        """A fault-injection line; waits for its ``ok``."""
+    def inject(self, command: str) -> str:
+        """A fault-injection (or query) line; waits for its ``ok``, returns what follows."""
         self.send(command)
-        self.expect(f"ok {command}", 5.0)
+        return self.expect(f"ok {command}", 5.0)[len(f"ok {command}"):].strip()
+
+    def status(self) -> dict[str, str]:
+        """The emulator's ``status`` answer: ``syncs`` and each node's CiA 402 state."""
+        return dict(word.split("=", 1) for word in self.inject("status").split())
+
+    def states(self) -> dict[int, str]:
+        """Each node's CiA 402 state (e.g. ``operation_enabled``)."""
+        return {int(k): v for k, v in self.status().items() if k.isdigit()}
+
+    def syncs(self) -> int:
+        """SYNC frames the emulator has received."""
+        return int(self.status()["syncs"])
 
 
 class DaemonProcess(LineProcess):
-    """``wmmd run --config CONFIG ARGS``; its log (stderr) is read line by line: ``expect``
-    matches a substring of a log line."""
+    """``wmmd run --config CONFIG ARGS`` (``argv0``: another command in place of ``wmmd``);
+    its log (stderr) is read line by line: ``expect`` matches a substring of a log line."""
 
-    def __init__(self, config: Path, log: Path, *extra: str) -> None:
-        wmmd = Path(sys.executable).with_name("wmmd")
-        super().__init__([str(wmmd), "run", "--config", str(config), *extra], log,
+    def __init__(self, config: Path, log: Path, *extra: str,
+                 argv0: Sequence[str] = ()) -> None:
+        wmmd = (str(Path(sys.executable).with_name("wmmd")),)
+        super().__init__([*(argv0 or wmmd), "run", "--config", str(config), *extra], log,
                          merge_stderr=True)
+
+
+def command(config: Path, *words: str, deadline: float | None = None) -> str:
+    """``wmmd cmd WORDS --config CONFIG`` (``status`` is ``wmmd status``); its stdout.
+    Exit 0 is asserted; with ``deadline`` (s) it is retried until then."""
+    wmmd = str(Path(sys.executable).with_name("wmmd"))
+    argv = [wmmd, "status"] if words == ("status",) else [wmmd, "cmd", *words]
+    end = time.monotonic() + (deadline or 0.0)
+    while True:
+        reply = subprocess.run([*argv, "--config", str(config)], check=False,
+                               capture_output=True, text=True, timeout=120)
+        if reply.returncode == 0:
+            return reply.stdout
+        assert time.monotonic() < end, f"{' '.join(words)}: {reply.stdout}{reply.stderr}"

@@ -31,6 +31,7 @@ from tests.vcan.procs import (
     DaemonProcess,
     EmulatorProcess,
     bus_options,
+    command,
     figure,
 )
 from tests.vcan.record import (
@@ -49,7 +50,6 @@ START_TIMEOUT = 180.0
 EXIT_TIMEOUT = 120.0
 """s: from the end of a run to the process's exit (normally 1-3 s; a walk that fails takes
 state_timeout, 10 s, each)."""
-WMMD = Path(sys.executable).with_name("wmmd")
 HB = bus_options(CHANNEL)
 HEARTBEAT_LOSS = HB.heartbeat_producer_time * HB.heartbeat_loss_periods
 """s: the bench's heartbeat silence before a node counts as lost."""
@@ -162,20 +162,11 @@ def test_daemon_faults_quick_stop_every_drive_and_reset_recovers(
             line = daemon.expect("-> FAULT", 10)
             assert "node 5" in line and cause in line, line
             emu.inject("clear 5")
-            deadline = time.monotonic() + 20
-            while True:  # the heartbeat comes back within a producer period or two
-                reply = subprocess.run([str(WMMD), "cmd", "reset", "--config", str(cfg)],
-                                       check=False, capture_output=True, text=True,
-                                       timeout=60)
-                if reply.returncode == 0:
-                    break
-                assert time.monotonic() < deadline, reply.stdout + reply.stderr
+            command(cfg, "reset", deadline=20)  # the heartbeat is back within a period or two
             daemon.expect("state IDLE -> HOLD", 30)
             injected.append((kind, t_inject, time.time()))
         # the end: an e-stop command (every drive quick-stopped, ESTOP), then SIGTERM
-        reply = subprocess.run([str(WMMD), "cmd", "estop", "--config", str(cfg)],
-                               check=False, capture_output=True, text=True, timeout=120)
-        assert reply.returncode == 0, reply.stdout + reply.stderr
+        command(cfg, "estop")
         daemon.expect("-> ESTOP", 30)
     finally:
         rc = daemon.stop(timeout=EXIT_TIMEOUT)

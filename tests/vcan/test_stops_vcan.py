@@ -1,0 +1,277 @@
+"""Whatever fails, every drive stops and the daemon says why (daemon, emulator and candump as
+processes on a vcan; every time below is read from the candump record).
+
+One daemon serves the scenarios that a ``reset`` recovers from (a drive leaving operation
+by itself, two nodes failing in one cycle, an exception in the controller, the daemon
+stopped by SIGSTOP, clock steps), in the order written; a rebooted node (its configuration
+lost: recovery is a re-configuration) ends that daemon, SIGKILL gets a daemon of its own.
+On a host vcan the issue's targets are asserted (a fault named within one cycle of its
+frame, every drive stopped within 100 ms of the last cycle); under User-Mode-Linux the same
+order of events, the times recorded in ``out/can/figures.txt`` and bounded by 400 ms beyond
+the bench's configured timeouts.
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import can
+import pytest
+
+from tests.vcan.conftest import CHANNEL
+from tests.vcan.procs import (
+    BENCH,
+    NODES,
+    PERIOD,
+    PLANT,
+    RECORD_DIR,
+    TARGETS,
+    UML,
+    DaemonProcess,
+    EmulatorProcess,
+    bus_options,
+    command,
+    figure,
+)
+from tests.vcan.record import BusRecorder, frames_of, quick_stop_window
+
+pytestmark = pytest.mark.vcan
+
+START_TIMEOUT = 180.0
+"""s: a cold start of the daemon under User-Mode-Linux."""
+BUS = bus_options(CHANNEL)
+UML_SLACK = 0.4
+"""s: what User-Mode-Linux may add to any time here (the issue's bound)."""
+MASTER_LOSS = max(BUS.master_heartbeat_timeout, BUS.sync_timeout_factor * PERIOD)
+"""s: the drives' own time to notice that the master is gone (0x1016, 0x200E)."""
+HEARTBEAT_LOSS = BUS.heartbeat_producer_time * BUS.heartbeat_loss_periods
+OPERATION_ENABLED = 0x27
+STATE_BITS = 0x6F
+"""The statusword bits that tell the CiA 402 state (with quick stop, bit 5)."""
+BUGGY = Path(__file__).with_name("buggy_run.py")
+"""``wmmd run`` whose controller raises while armed by SIGUSR2 (the controller-exception
+scenario: no real controller raises on request)."""
+
+
+def daemon_config(tmp_path: Path, name: str, port: int) -> Path:
+    """The bench with commands on ``port`` (loopback)."""
+    path = tmp_path / f"{name}.yaml"
+    path.write_text(f"base: {BENCH}\ntelemetry:\n  enabled: true\n  listen: "
+                    f"[tcp/127.0.0.1:{port}]\n  commands: {{enabled: true}}\n")
+    return path
+
+
+class Bench:
+    """The shared daemon of this module and its emulator."""
+
+    def __init__(self, emu: EmulatorProcess, daemon: DaemonProcess, cfg: Path) -> None:
+        self.emu, self.daemon, self.cfg = emu, daemon, cfg
+
+    def reset(self) -> None:
+        """``wmmd cmd reset`` until it is taken (a heartbeat comes back within a producer
+        period or two), then HOLD."""
+        command(self.cfg, "reset", deadline=30.0)
+        self.daemon.expect("state IDLE -> HOLD", 30)
+
+
+@pytest.fixture(scope="module")
+def bench(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Bench]:
+    tmp = tmp_path_factory.mktemp("stops")
+    emu = EmulatorProcess(CHANNEL, RECORD_DIR / "stops.emulator.log", plant=PLANT)
+    cfg = daemon_config(tmp, "stops", 7565)
+    daemon = DaemonProcess(cfg, RECORD_DIR / "daemon-stops.log", argv0=(sys.executable,
+                                                                       str(BUGGY)))
+    try:
+        daemon.expect("state IDLE -> HOLD", START_TIMEOUT)
+        yield Bench(emu, daemon, cfg)
+    finally:
+        daemon.stop(timeout=60)
+        emu.stop()
+
+
+def first_tpdo_leaving_operation(frames: list[can.Message], node: int, t0: float) -> float:
+    """Receive time of the node's first TPDO1 after ``t0`` whose statusword is not
+    Operation Enabled."""
+    for m in frames_of(frames, 0x180 + node):
+        sw = int.from_bytes(m.data[:2], "little")
+        if m.timestamp >= t0 and sw & STATE_BITS != OPERATION_ENABLED:
+            return float(m.timestamp)
+    raise AssertionError(f"node {node}: no TPDO left Operation Enabled after the injection")
+
+
+def assert_all_quick_stopped(frames: list[can.Message], t0: float, what: str,
+                             t_frame: float) -> float:
+    """Every node's quick-stop RPDO before the next SYNC, after ``t0``; returns and records
+    the time from ``t_frame`` (the frame that shows the fault) to the first of them."""
+    t_qs, _t_sync, nodes = quick_stop_window([m for m in frames if m.timestamp >= t0], NODES)
+    assert nodes == set(NODES), f"{what}: no quick stop for nodes {set(NODES) - nodes}"
+    latency = t_qs - t_frame
+    figure(f"{what}: quick stop on all 8 nodes (before the next SYNC) {latency * 1e3:.1f} ms "
+           "after the frame that showed it")
+    assert latency <= (PERIOD if TARGETS else UML_SLACK), f"{what}: {latency * 1e3:.0f} ms"
+    return latency
+
+
+@pytest.mark.parametrize("kind, named", [("disable", "left Operation Enabled"),
+                                         ("quickstop", "left Operation Enabled")])
+def test_a_drive_leaving_operation_by_itself_is_named_within_a_cycle(
+        kind: str, named: str, bench: Bench, recorder: BusRecorder) -> None:
+    t0 = time.time()
+    bench.emu.inject(f"{kind} 5")
+    line = bench.daemon.expect("-> FAULT", 10)
+    assert "node 5" in line and named in line, line
+    frames = recorder.stop()
+    assert_all_quick_stopped(frames, t0, f"drive dropped out by itself ({kind})",
+                             first_tpdo_leaving_operation(frames, 5, t0))
+    bench.emu.inject("clear 5")
+    bench.reset()
+
+
+def test_two_nodes_failing_in_one_cycle_are_both_named(bench: Bench,
+                                                       recorder: BusRecorder) -> None:
+    t0 = time.time()
+    bench.emu.inject("fault 4,6")
+    line = bench.daemon.expect("-> FAULT", 10)
+    assert "node 4" in line and "node 6" in line, line
+    frames = recorder.stop()
+    emcys = [m.timestamp for node in (4, 6) for m in frames_of(frames, 0x80 + node)
+             if m.timestamp >= t0]
+    assert len(emcys) >= 2, "no EMCY from nodes 4 and 6 in the record"
+    assert_all_quick_stopped(frames, t0, "two nodes faulted in one cycle", max(emcys))
+    for node in (4, 6):
+        bench.emu.inject(f"clear {node}")
+    bench.reset()
+
+
+def test_an_exception_in_the_controller_stops_every_drive_and_reset_recovers(
+        bench: Bench, recorder: BusRecorder) -> None:
+    t0 = time.time()
+    bench.daemon.proc.send_signal(signal.SIGUSR2)  # arm: the controller raises
+    line = bench.daemon.expect("-> FAULT", 10)
+    assert "exception in the controller" in line and "ZeroDivisionError" in line, line
+    status = command(bench.cfg, "status")  # status stays served
+    assert '"fault"' in status, status
+    frames = recorder.stop()
+    t_qs, _, nodes = quick_stop_window([m for m in frames if m.timestamp >= t0], NODES)
+    assert nodes == set(NODES), f"no quick stop for nodes {set(NODES) - nodes}"
+    figure(f"exception in the controller: quick stop on all 8 nodes (before the next SYNC) "
+           f"{(t_qs - t0) * 1e3:.0f} ms after the signal that armed it")
+    assert "Traceback" in bench.daemon.log.read_text()
+    bench.daemon.proc.send_signal(signal.SIGUSR2)  # disarm
+    bench.reset()
+
+
+def stopped_by_themselves(emu: EmulatorProcess) -> None:
+    """Wait (deadline 10 s) until no emulated drive is in Operation Enabled any more."""
+    deadline = time.monotonic() + 10.0
+    while True:
+        states = emu.states()
+        if not any(s == "operation_enabled" for s in states.values()):
+            return
+        assert time.monotonic() < deadline, f"drives still enabled: {states}"
+
+
+def assert_stopped_after_last_cycle(frames: list[can.Message], t_stop: float,
+                                    what: str) -> None:
+    """Every node's own EMCY (its stop on master loss) after the last SYNC before it,
+    within the targets; the times recorded."""
+    last_sync = max(m.timestamp for m in frames if m.arbitration_id == 0x080
+                    and m.timestamp <= t_stop + PERIOD)
+    latencies = {}
+    for node in NODES:
+        emcys = [m.timestamp for m in frames_of(frames, 0x80 + node) if m.timestamp > last_sync]
+        assert emcys, f"{what}: node {node} sent no EMCY after the last cycle"
+        latencies[node] = emcys[0] - last_sync
+    worst = max(latencies.values())
+    figure(f"{what}: every drive stopped by itself {worst * 1e3:.0f} ms after the last SYNC "
+           f"(per node, ms: { {n: round(v * 1e3) for n, v in latencies.items()} }; "
+           f"0x1016 {BUS.master_heartbeat_timeout * 1e3:.0f} ms, 0x200E "
+           f"{BUS.sync_timeout_factor} x {PERIOD * 1e3:.0f} ms)")
+    assert worst <= (0.100 if TARGETS else MASTER_LOSS + UML_SLACK), \
+        f"{what}: a drive stopped {worst * 1e3:.0f} ms after the last cycle"
+
+
+def test_a_sigstopped_daemon_leaves_every_drive_stopped_and_reset_recovers(
+        bench: Bench, recorder: BusRecorder) -> None:
+    command(bench.cfg, "start", "demo")
+    bench.daemon.expect("state HOLD -> RUNNING", 30)
+    t_stop = time.time()
+    bench.daemon.proc.send_signal(signal.SIGSTOP)
+    try:
+        stopped_by_themselves(bench.emu)
+    finally:
+        bench.daemon.proc.send_signal(signal.SIGCONT)
+    line = bench.daemon.expect("-> FAULT", 10)
+    assert "node" in line, line
+    frames = recorder.stop()
+    assert_stopped_after_last_cycle(frames, t_stop, "daemon SIGSTOPped mid-task")
+    for node in NODES:
+        bench.emu.inject(f"clear {node}")
+    bench.reset()
+
+
+@pytest.mark.skipif(not UML, reason="steps the wall clock: only inside User-Mode-Linux")
+def test_wall_clock_steps_change_nothing(bench: Bench) -> None:
+    """+2 s, then -10 s: no false loss, and a silent node is still reported in time (the
+    guest's monotonic clock is untouched by ``clock_settime``; the net step is undone)."""
+    stepped = 0.0
+    try:
+        for step in (2.0, -10.0):
+            before = bench.emu.syncs()
+            time.clock_settime(time.CLOCK_REALTIME, time.time() + step)
+            stepped += step
+            while bench.emu.syncs() < before + 2.0 / PERIOD:  # 2 s of cycles
+                assert bench.daemon.proc.poll() is None
+            assert not bench.daemon.seen("-> FAULT"), f"a {step:+g} s step faulted the daemon"
+        t0 = time.monotonic()
+        bench.emu.inject("heartbeat-stop 5")
+        line = bench.daemon.expect("-> FAULT", HEARTBEAT_LOSS + 10)
+        detected = time.monotonic() - t0
+    finally:
+        time.clock_settime(time.CLOCK_REALTIME, time.time() - stepped)
+    assert "node 5" in line and "heartbeat lost" in line, line
+    figure(f"after clock steps of +2 s and -10 s: heartbeat loss named {detected * 1e3:.0f} ms "
+           f"after the injection (lost after {HEARTBEAT_LOSS * 1e3:.0f} ms)")
+    assert detected <= HEARTBEAT_LOSS + UML_SLACK, f"{detected * 1e3:.0f} ms"
+    bench.emu.inject("clear 5")
+    bench.reset()
+
+
+def test_a_rebooted_node_is_named_within_a_cycle_of_its_boot_up(
+        bench: Bench, recorder: BusRecorder) -> None:
+    """Last of the shared daemon: the rebooted node lost its configuration, which a reset
+    does not restore (a new start-up does); SIGTERM still ends the run cleanly."""
+    t0 = time.time()
+    bench.emu.inject("reboot 5 operational")
+    line = bench.daemon.expect("-> FAULT", 10)
+    assert "node 5" in line and "boot-up" in line, line
+    frames = recorder.stop()
+    boot = [m.timestamp for m in frames_of(frames, 0x705) if m.timestamp >= t0
+            and bytes(m.data[:1]) == b"\x00"]
+    assert boot, "no boot-up frame of node 5 in the record"
+    assert_all_quick_stopped(frames, t0, "node rebooted (boot-up, then operational)", boot[0])
+    assert bench.daemon.stop(timeout=60) == 0
+
+
+def test_a_sigkilled_daemon_leaves_every_drive_stopped(
+        emulator_factory: object, recorder: BusRecorder, tmp_path: Path) -> None:
+    emu = emulator_factory(plant=PLANT)  # type: ignore[operator]
+    cfg = daemon_config(tmp_path, "kill", 7566)
+    daemon = DaemonProcess(cfg, RECORD_DIR / "daemon-kill.log")
+    try:
+        daemon.expect("state IDLE -> HOLD", START_TIMEOUT)
+        command(cfg, "start", "demo")
+        daemon.expect("state HOLD -> RUNNING", 30)
+        t_kill = time.time()
+        daemon.proc.kill()
+        assert daemon.wait(30) == -signal.SIGKILL
+        stopped_by_themselves(emu)
+    finally:
+        daemon.stop()
+    frames = recorder.stop()
+    assert_stopped_after_last_cycle(frames, t_kill, "daemon SIGKILLed mid-task")
+
