@@ -3,8 +3,10 @@
 Runs until SIGINT/SIGTERM. Prints ``ready`` on stdout once it serves the bus. Faults are
 injected by lines on stdin, ``KIND NODE [key=value ...]`` with KIND one of heartbeat-stop,
 heartbeat-start, emcy (code=, schunk=), fault (code=, schunk=, persistent=0|1), silence,
-flood (duration=), clear; each answered by ``ok ...`` or ``error ...``. SIGUSR1 puts the
-``--signal-node`` into FAULT, SIGUSR2 stops its heartbeat.
+flood (duration=), disable (the drive drops to Switch On Disabled), quickstop (it enters
+Quick Stop Active, then follows 0x605A), reboot [operational] (boot-up, dictionary reset,
+back pre-operational or operational), clear; each answered by ``ok ...`` or ``error ...``.
+SIGUSR1 puts the ``--signal-node`` into FAULT, SIGUSR2 stops its heartbeat.
 """
 
 from __future__ import annotations
@@ -142,7 +144,9 @@ def _commands(emulator: Emulator, done: threading.Event, wakeup: Wakeup) -> None
             kw: dict[str, Any] = {}
             for word in words[2:]:
                 key, _, value = word.partition("=")
-                if key == "code":
+                if kind == "reboot" and word == "operational":
+                    kw["operational"] = True
+                elif key == "code":
                     kw["code"] = int(value, 0)
                 elif key == "schunk":
                     kw["schunk_code"] = int(value, 0)

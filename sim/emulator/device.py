@@ -1,44 +1,81 @@
-"""One emulated drive: object dictionary, NMT, CiA 402 state machine, PDOs, faults.
+"""One emulated drive: object dictionary, NMT, CiA 402 state machine, PDOs, reactions.
 
-The canopen library's ``LocalNode`` serves SDO from the drive's dictionary and its NMT slave
-keeps the NMT state and the heartbeat; this class adds what a drive does beyond that: live
-objects (statusword, actual values, 0x2050), the controlword acting on the state machine,
-the PDO mappings the master wrote (read back from the dictionary), quick stop, the sync
-timeout, the master-heartbeat consumer, commutation and injected faults.
+The canopen library's ``LocalNode`` serves SDO from the drive's dictionary
+(:mod:`sim.emulator.dictionary`) and its NMT slave keeps the NMT state and the heartbeat;
+this class adds what a drive does beyond that: live objects (statusword, actual values,
+0x2050), the controlword acting on the state machine (:mod:`sim.emulator.ds402`), the PDO
+mappings the master wrote, the quick stop option 0x605A, and its own stops: SYNC timeout
+(LWA4 0x200E), master-heartbeat consumer (0x1016, reaction 0x6007 on wheel drives, FAULT on
+LWA4 modules), RPDO1 deadline (0x1400 sub5, wheel drives), each sending its EMCY before its
+state changes. Every time is monotonic (s, :mod:`sim.emulator.clock`).
 """
 
 from __future__ import annotations
 
 import logging
-import struct
 import threading
-import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import canopen
 from canopen.sdo.exceptions import SdoAbortedError
 
 from drivers.base import DriveMode, JointCommand
-from drivers.canopen import cia402, emcy, od
-from drivers.canopen.cia402 import State
 from drivers.canopen.options import JointBusOptions
-from drivers.canopen.pdo import PdoCodec
-from drivers.canopen.profiles import (
-    OBJECT_TYPES,
-    PROFILES,
-    SUPPORTED_MODES_LWA4,
-    SUPPORTED_MODES_WHEEL,
-    PdoEntry,
+from drivers.mujoco_options import DriveGains
+from sim.emulator import dictionary as odx
+from sim.emulator.clock import Clock
+from sim.emulator.ds402 import (
+    CW_OPERATION_MODE_SPECIFIC,
+    QUICK_STOP_OPTIONS,
+    TORQUE_ON,
+    AbortConnection,
+    Command,
+    State,
+    command_of,
+    next_state,
+    statusword,
 )
+from sim.emulator.frames import EMCY_BASE, PdoLayout, emcy_payload, mappable
 
 logger = logging.getLogger(__name__)
 
-VENDOR_ID = 0x00574D4D
-"""Identity vendor of the emulator ("WMM"): not a real vendor's ID."""
+EMCY_RESET = 0x0000
+EMCY_GENERIC = 0x1000
+EMCY_BRAKE = 0x5441
+"""The error of a drive that comes up in FAULT (brake / safety input)."""
 EMCY_SYNC_TIMEOUT = 0x8100
 EMCY_HEARTBEAT = 0x8130
-EMCY_GENERIC = 0x1000
+EMCY_RPDO_TIMEOUT = 0x8250
+REGISTER_GENERIC = 0x01
+REGISTER_COMMUNICATION = 0x10
+REGISTER_MANUFACTURER = 0x80
+REGISTER_FAULT = REGISTER_GENERIC | REGISTER_MANUFACTURER
+REGISTER_COMM_ERROR = REGISTER_GENERIC | REGISTER_COMMUNICATION
 SCHUNK_ERROR = 0x88
+"""SCHUNK error class, manufacturer byte 0 of an LWA4 EMCY."""
+
+ABORT_NOT_MAPPABLE = 0x06040041
+ABORT_VALUE_RANGE = 0x06090030
+ABORT_DEVICE_STATE = 0x08000022
+"""SDO abort codes (CiA 301)."""
+
+NMT_RESET_NODE = 0x81
+NMT_ENTER_PRE_OPERATIONAL = 0x80
+NMT_START = 0x01
+SYNCHRONOUS_MAX = 240
+"""Transmission types 1...240: a TPDO sent every n-th SYNC (here: every SYNC)."""
+HEARTBEAT_TIME_MASK = 0xFFFF
+HEARTBEAT_NODE_SHIFT = 16
+NODE_MASK = 0x7F
+COB_ID_MASK = 0x7FF
+INT16_MIN, INT16_MAX = -(1 << 15), (1 << 15) - 1
+MS, US = 1e-3, 1e-6
+
+
+SUPERVISED = frozenset((State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE))
+"""States in which the drive watches SYNC, the master's heartbeat and its RPDO (an
+assumption: a drive whose power stage is off has nothing to stop)."""
 
 
 @dataclass
@@ -47,63 +84,64 @@ class Injected:
 
     heartbeat_stopped: bool = False
     silent: bool = False
-    fault_cause: bool = False  # a FAULT that a reset cannot clear until cleared
+    fault_cause: bool = False
+    """A FAULT that a reset cannot clear until cleared."""
 
 
 class EmulatedDrive:
-    """A drive of ``opts.profile`` on node ``opts.node_id``; joint ``index`` of the plant."""
+    """A drive of ``opts.profile`` on node ``opts.node_id``; joint ``index`` of the plant;
+    ``period`` (s) is the SYNC period assumed while 0x1006 is 0."""
 
     QUICK_STOP_TIME = 0.1
-    """s from quick stop to switch-on-disabled (the ramp of a real drive)."""
+    """s from quick stop to standstill (the ramp of a real drive)."""
+    FAULT_REACTION_TIME = 0.02
+    """s in Fault Reaction Active before Fault."""
     COMMUTATION_CYCLES = 10
     """SYNC cycles enabled in mode 7 until the commutation search is done."""
 
     def __init__(self, opts: JointBusOptions, index: int, *, start_in_fault: bool = False,
-                 commutated: bool = False, serial: int = 0) -> None:
+                 commutated: bool = False, period: float = 0.02,
+                 clock: Clock | None = None) -> None:
         self.opts = opts
         self.index = index
         self.id = opts.node_id
-        self.profile = PROFILES[opts.profile]
-        self.local = canopen.LocalNode(self.id, od.build(opts.profile))
+        self.profile = odx.PROFILES[opts.profile]
+        self.period = period
+        self.clock = clock or Clock()
+        self.local = canopen.LocalNode(self.id, odx.build(opts.profile, self.id, opts.name))
+        self.send: Callable[[int, bytes], None] | None = None
+        """Sends a frame (COB-ID, data) on the bus; set by the emulator."""
         self.state = State.FAULT if start_in_fault else State.SWITCH_ON_DISABLED
         self.controlword = 0
-        self.mode = 0
-        self.injected = Injected(fault_cause=False)
-        self.ext_status = (od.EXT_COMMUTATION_DONE | od.EXT_POSITION_VERIFIED
+        self.injected = Injected()
+        self.error_code = EMCY_BRAKE if start_in_fault else EMCY_RESET
+        self.error_register = REGISTER_FAULT if start_in_fault else 0
+        self.ext_status = (odx.EXT_COMMUTATION_DONE | odx.EXT_POSITION_VERIFIED
                            if commutated or not self.profile.lwa4 else 0)
         self._commutation_cycles = 0
-        self._quick_stop_since: float | None = None
-        self.error_code = 0x5441 if start_in_fault else 0
         # live values in device units
         self.position_raw = 0
         self.velocity_raw = 0
         self.torque_raw = 0
         self.setpoint_raw = 0
         self.offset_raw = 0
-        self.latched_q = 0.0  # SI: where the joint stopped when disabled
+        self.latched_q = 0.0
+        """rad: where the joint stopped when its drive left Operation Enabled."""
         self._rpdo: bytes | None = None
-        self._rpdo_codec: PdoCodec | None = None
-        self._tpdo_codecs: list[tuple[int, PdoCodec]] | None = None
-        self.last_sync = 0.0
-        """Receive time (wall clock, s) of the last SYNC; 0 before the first."""
-        self.last_master_heartbeat = 0.0
-        """Receive time (wall clock, s) of the master's last heartbeat; 0 before the first."""
-        self.sync_timeout_factor = 6 if self.profile.lwa4 else 0
-        self.master_timeout = 0.0
+        self._rpdo_layout: PdoLayout | None = None
+        self._tpdo_layouts: list[tuple[int, PdoLayout]] | None = None
+        self._stop_since: float | None = None
+        """When the quick stop or fault reaction began."""
+        self.last_sync: float | None = None
+        """Receive time of the last SYNC (None before the first)."""
+        self.master_seen: float | None = None
+        """Receive time of the master's last heartbeat since 0x1016 was written (None: not
+        supervising)."""
+        self.rpdo_seen: float | None = None
+        """Receive time of the last RPDO1 while operational (None: no deadline running)."""
         self.rpdo_count = 0
         self.sync_count = 0
-        self._lock = threading.Lock()
-        supported = SUPPORTED_MODES_LWA4 if self.profile.lwa4 else SUPPORTED_MODES_WHEEL
-        for (index_, sub), value in {
-            (od.SUPPORTED_MODES, 0): supported,
-            (od.IDENTITY, 1): VENDOR_ID,
-            (od.IDENTITY, 2): 0x4C574134 if self.profile.lwa4 else 0x57484C31,  # LWA4 / WHL1
-            (od.IDENTITY, 3): 0x00010000,
-            (od.IDENTITY, 4): serial or 1000 + self.id,
-        }.items():
-            self._store(index_, sub, value)
-        if not self.profile.lwa4:
-            self._store(od.RATED_TORQUE, 0, 20_000)  # mN·m
+        self._lock = threading.RLock()
         self.local.add_read_callback(self._on_read)  # type: ignore[no-untyped-call]
         self.local.add_write_callback(self._on_write)  # type: ignore[no-untyped-call]
 
@@ -114,11 +152,16 @@ class EmulatedDrive:
             obj = obj[sub]
         return obj
 
-    def _store(self, index: int, sub: int, value: int) -> None:
-        self.local.data_store.setdefault(index, {})[sub] = self._obj(index, sub).encode_raw(value)
+    def offers(self, index: int, sub: int = 0) -> bool:
+        """Whether the dictionary has the object."""
+        od = self.local.object_dictionary
+        if index not in od:
+            return False
+        obj = od[index]
+        return isinstance(obj, canopen.objectdictionary.ODVariable) or sub in obj
 
     def value(self, index: int, sub: int = 0) -> int:
-        """The dictionary's value of an integer object (stored or default)."""
+        """The dictionary's value of an integer object (written or factory default)."""
         obj = self._obj(index, sub)
         raw = self.local.data_store.get(index, {}).get(sub)
         if raw is None:
@@ -129,12 +172,13 @@ class EmulatedDrive:
 
     def _on_read(self, index: int, subindex: int, **_: object) -> int | None:
         live = {
-            0x6041: self.statusword, 0x6064: self.position_raw, 0x606C: self.velocity_raw,
-            0x606B: self.velocity_raw, 0x6077: self.torque_raw, 0x6061: self.mode,
-            0x6040: self.controlword, 0x603F: self.error_code,
-            0x1001: 0x81 if self.state is State.FAULT else 0,
+            odx.STATUSWORD: self.statusword, odx.POSITION_ACTUAL: self.position_raw,
+            odx.VELOCITY_ACTUAL: self.velocity_raw, odx.VELOCITY_DEMAND: self.velocity_raw,
+            odx.TORQUE_ACTUAL: self.torque_raw, odx.CURRENT_ACTUAL: self.torque_raw,
+            odx.MODES_DISPLAY: self.mode, odx.CONTROLWORD: self.controlword,
+            odx.ERROR_CODE: self.error_code, odx.ERROR_REGISTER: self.register,
         }
-        if index == 0x2050 and self.profile.lwa4:
+        if index == odx.EXTENDED_STATUS and self.profile.lwa4:
             return self.ext_status
         if index in live and subindex == 0:
             return live[index]
@@ -142,116 +186,178 @@ class EmulatedDrive:
 
     def _on_write(self, index: int, subindex: int, data: bytes, **_: object) -> None:
         if self.injected.silent:
-            raise SdoAbortedError(0x05040000)
-        if index == 0x6040:
-            self.apply_controlword(struct.unpack("<H", data)[0])
-        elif index == 0x6060:
-            self.mode = struct.unpack("<b", data)[0]
-        elif 0x1400 <= index <= 0x1BFF:
-            self._rpdo_codec = None
-            self._tpdo_codecs = None
-        elif index == od.SYNC_TIMEOUT_FACTOR:
-            self.sync_timeout_factor = data[0]
-        elif index == od.CONSUMER_HEARTBEAT and subindex == 1:
-            self.master_timeout = (struct.unpack("<I", data)[0] & 0xFFFF) / 1000.0
+            raise SdoAbortedError(ABORT_DEVICE_STATE)
+        value = self._obj(index, subindex).decode_raw(data)
+        assert isinstance(value, int)
+        if index == odx.CONTROLWORD:
+            self.apply_controlword(value)
+        elif not self._in_range(index, value):
+            raise SdoAbortedError(ABORT_VALUE_RANGE)
+        elif odx.RPDO_COMM <= index < odx.TPDO_MAP + odx.N_TPDO:
+            self._on_pdo_write(index, subindex, value)
+        elif index == odx.CONSUMER_HEARTBEAT:
+            self.master_seen = None  # monitoring starts at the next heartbeat
+
+    @staticmethod
+    def _in_range(index: int, value: int) -> bool:
+        """Whether an option code is one the drive offers (0x605A, 0x6007)."""
+        if index == odx.QUICK_STOP_OPTION:
+            return value in QUICK_STOP_OPTIONS
+        if index == odx.ABORT_CONNECTION:
+            return value in set(AbortConnection)
+        return True
+
+    def _on_pdo_write(self, index: int, subindex: int, value: int) -> None:
+        is_map = (odx.RPDO_MAP <= index < odx.RPDO_MAP + odx.N_RPDO
+                  or odx.TPDO_MAP <= index < odx.TPDO_MAP + odx.N_TPDO)
+        if is_map and subindex and value and mappable(self.local.object_dictionary,
+                                                      value) is None:
+            raise SdoAbortedError(ABORT_NOT_MAPPABLE)
+        if index == odx.RPDO_COMM and subindex == odx.COMM_EVENT_TIMER:
+            self.rpdo_seen = None
+        self._rpdo_layout = None
+        self._tpdo_layouts = None
+
+    @property
+    def mode(self) -> int:
+        """0x6060 modes of operation (0x6061 displays it)."""
+        return self.value(odx.MODES_OF_OPERATION)
+
+    @property
+    def quick_stop_option(self) -> int:
+        """0x605A."""
+        return self.value(odx.QUICK_STOP_OPTION)
+
+    @property
+    def register(self) -> int:
+        """0x1001: the error register while in a fault state, else 0."""
+        faulted = self.state in (State.FAULT, State.FAULT_REACTION_ACTIVE)
+        return self.error_register if faulted else 0
+
+    def gains(self) -> DriveGains | None:
+        """The loop gains in the dictionary, SI (None: the drive has no gains record)."""
+        index = self.profile.gains
+        if index is None:
+            return None
+        first = self.value(index, odx.GAIN_FIRST) / odx.GAIN_UNIT
+        second = self.value(index, odx.GAIN_SECOND) / odx.GAIN_UNIT
+        if index == odx.POSITION_GAINS:
+            return DriveGains(kp=first, kd=second)
+        return DriveGains(kv=first, ki=second)
 
     # -- state machine -------------------------------------------------------------------
     @property
     def statusword(self) -> int:
-        """0x6041 from the state and the drive's flags."""
-        sw = cia402.STATUSWORD[self.state] | cia402.SW_REMOTE
-        if self.state in (State.OPERATION_ENABLED, State.SWITCHED_ON,
-                          State.READY_TO_SWITCH_ON, State.QUICK_STOP_ACTIVE):
-            sw |= cia402.SW_VOLTAGE_ENABLED
-        if self.state is State.OPERATION_ENABLED and self.controlword & 0x10:
-            sw |= cia402.SW_IP_MODE_ACTIVE
-        return sw
+        """0x6041 from the state (bit 12 in Operation Enabled with controlword bit 4)."""
+        return statusword(self.state, mode_specific=self.state is State.OPERATION_ENABLED
+                          and bool(self.controlword & CW_OPERATION_MODE_SPECIFIC))
 
     @property
     def enabled(self) -> bool:
-        """The power stage is on and the joint follows its setpoint (or quick-stops)."""
-        return self.state in (State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE)
+        """The drive function is on: the joint follows its setpoint or stops under control."""
+        return self.state in TORQUE_ON
+
+    def _enter(self, after: State, why: str) -> None:
+        """Change state (lock held); the quick stop or fault reaction starts its ramp."""
+        before, self.state = self.state, after
+        if after in (State.QUICK_STOP_ACTIVE, State.FAULT_REACTION_ACTIVE):
+            self._stop_since = self.clock.monotonic()
+        logger.debug("node %d: %s -> %s (%s)", self.id, before.value, after.value, why)
+        if after is State.QUICK_STOP_ACTIVE and \
+                QUICK_STOP_OPTIONS[self.quick_stop_option].ramp == "none":
+            self._enter(State.SWITCH_ON_DISABLED, "0x605A 0: drive function disabled")
 
     def apply_controlword(self, cw: int) -> None:
         """A new controlword (from an RPDO at SYNC or by SDO)."""
         with self._lock:
-            command = cia402.command_of(cw, self.controlword)
+            command = command_of(cw, self.controlword)
             self.controlword = cw
             before = self.state
-            if command is cia402.Command.FAULT_RESET and self.injected.fault_cause:
+            if command is Command.FAULT_RESET and self.injected.fault_cause:
                 return  # the cause persists
-            after = cia402.transition(before, command)
+            after = next_state(before, command, self.quick_stop_option)
             if after is before:
                 return
-            self.state = after
-            if after is State.QUICK_STOP_ACTIVE:
-                self._quick_stop_since = time.monotonic()
+            self._enter(after, f"controlword 0x{cw:04X}")
             if before is State.FAULT:
-                self.error_code = 0
-                self.send_emcy(0x0000, 0)
-            logger.debug("node %d: %s -> %s (cw 0x%04X)", self.id, before.value,
-                         after.value, cw)
+                self.error_code = EMCY_RESET
+                self.error_register = 0
+                self.send_emcy(EMCY_RESET, 0)
+
+    def local_command(self, command: Command, why: str) -> None:
+        """A command from the drive itself (an input, a reaction), through the same table."""
+        with self._lock:
+            after = next_state(self.state, command, self.quick_stop_option)
+            if after is not self.state:
+                self._enter(after, why)
 
     def fall_into_fault(self, code: int = EMCY_GENERIC, schunk_code: int = 0,
-                        persistent: bool = False) -> None:
-        """FAULT with an EMCY (``persistent``: a reset fails until :meth:`clear`). The EMCY
-        goes first, as a drive's error handler sends it on the event: a SYNC answered in
-        between shows the old statusword, never a FAULT without its EMCY before it."""
+                        persistent: bool = False, register: int = REGISTER_FAULT) -> None:
+        """Fault Reaction Active, then Fault (``persistent``: a reset fails until
+        :meth:`clear`). The EMCY goes first, as a drive's error handler sends it on the
+        event: a SYNC answered in between shows the old statusword."""
         manufacturer = bytes((SCHUNK_ERROR, schunk_code)) if schunk_code else b""
         with self._lock:
-            self.send_emcy(code, 0x81, manufacturer)
-            self.state = State.FAULT
+            self.send_emcy(code, register, manufacturer)
             self.error_code = code
+            self.error_register = register
             self.injected.fault_cause = persistent
+            if self.state is not State.FAULT:
+                self._enter(State.FAULT_REACTION_ACTIVE, f"error 0x{code:04X}")
 
     def send_emcy(self, code: int, register: int, manufacturer: bytes = b"") -> None:
         """Send an EMCY (not while silent)."""
-        if self.injected.silent or not self.local.has_network():
+        if self.injected.silent or self.send is None:
             return
-        self.local.network.send_message(0x80 + self.id, emcy.encode(code, register,
-                                                                    manufacturer))
+        self.send(EMCY_BASE + self.id, emcy_payload(code, register, manufacturer))
 
     # -- PDOs ------------------------------------------------------------------------------
-    def _mapping(self, map_index: int) -> tuple[PdoEntry, ...]:
+    def _layout(self, map_index: int) -> PdoLayout | None:
         count = self.value(map_index, 0)
-        entries = []
-        for sub in range(1, count + 1):
-            word = self.value(map_index, sub)
-            index, subindex, bits = word >> 16, (word >> 8) & 0xFF, word & 0xFF
-            _size, signed = OBJECT_TYPES.get((index, subindex), (bits, False))
-            entries.append((index, subindex, bits, signed))
-        return tuple(entries)
+        words = [self.value(map_index, sub) for sub in range(1, count + 1)]
+        return PdoLayout.of(self.local.object_dictionary, words)
 
     def rpdo_cob_id(self) -> int | None:
         """The COB-ID of RPDO1 if valid."""
-        cob = self.value(od.RPDO_COMM, 1)
-        return None if cob & 0x80000000 else cob & 0x7FF
+        cob = self.value(odx.RPDO_COMM, odx.COMM_COB_ID)
+        return None if cob & odx.INVALID else cob & COB_ID_MASK
 
-    def rpdo_codec(self) -> PdoCodec | None:
+    def rpdo_layout(self) -> PdoLayout | None:
         """RPDO1's layout as the master mapped it."""
-        if self._rpdo_codec is None:
-            entries = self._mapping(od.RPDO_MAP)
-            self._rpdo_codec = PdoCodec(entries) if entries else None
-        return self._rpdo_codec
+        if self._rpdo_layout is None:
+            self._rpdo_layout = self._layout(odx.RPDO_MAP)
+        return self._rpdo_layout
 
-    def tpdo_codecs(self) -> list[tuple[int, PdoCodec]]:
+    def tpdo_layouts(self) -> list[tuple[int, PdoLayout]]:
         """(COB-ID, layout) of every valid SYNC-triggered TPDO."""
-        if self._tpdo_codecs is None:
+        if self._tpdo_layouts is None:
             out = []
-            for n in range(od.N_TPDO):
-                cob = self.value(od.TPDO_COMM + n, 1)
-                if cob & 0x80000000 or self.value(od.TPDO_COMM + n, 2) > 240:
+            for n in range(odx.N_TPDO):
+                cob = self.value(odx.TPDO_COMM + n, odx.COMM_COB_ID)
+                kind = self.value(odx.TPDO_COMM + n, odx.COMM_TRANSMISSION_TYPE)
+                if cob & odx.INVALID or kind > SYNCHRONOUS_MAX:
                     continue
-                entries = self._mapping(od.TPDO_MAP + n)
-                if entries:
-                    out.append((cob & 0x7FF, PdoCodec(entries)))
-            self._tpdo_codecs = out
-        return self._tpdo_codecs
+                layout = self._layout(odx.TPDO_MAP + n)
+                if layout is not None:
+                    out.append((cob & COB_ID_MASK, layout))
+            self._tpdo_layouts = out
+        return self._tpdo_layouts
 
-    def on_rpdo(self, data: bytes) -> None:
-        """Notifier thread: latch the RPDO for the next SYNC."""
+    def on_rpdo(self, data: bytes, t: float) -> None:
+        """Notifier thread: latch the RPDO (received at ``t``) for the next SYNC."""
         self._rpdo = bytes(data)
         self.rpdo_count += 1
+        if self.operational:
+            self.rpdo_seen = t
+
+    def on_sync_received(self, t: float) -> None:
+        """Notifier thread: a SYNC received at ``t`` (the sync timeout watches reception)."""
+        self.last_sync = t
+
+    def on_master_heartbeat(self, t: float) -> None:
+        """Notifier thread: the master's heartbeat received at ``t``."""
+        if self.value(odx.CONSUMER_HEARTBEAT, 1) & HEARTBEAT_TIME_MASK:
+            self.master_seen = t
 
     @property
     def operational(self) -> bool:
@@ -262,78 +368,169 @@ class EmulatedDrive:
         """The TPDOs to send at this SYNC (the state as it is now)."""
         if not self.operational:
             return []
-        live = {0x6041: self.statusword, 0x6064: self.position_raw, 0x606C: self.velocity_raw,
-                0x606B: self.velocity_raw, 0x6077: self.torque_raw, 0x6078: self.torque_raw,
-                0x6061: self.mode}
-        return [(cob, codec.pack([live.get(i, 0) for i, _s, _b, _g in codec.entries]))
-                for cob, codec in self.tpdo_codecs()]
+        live = {odx.STATUSWORD: self.statusword, odx.POSITION_ACTUAL: self.position_raw,
+                odx.VELOCITY_ACTUAL: self.velocity_raw, odx.VELOCITY_DEMAND: self.velocity_raw,
+                odx.TORQUE_ACTUAL: self.torque_raw, odx.CURRENT_ACTUAL: self.torque_raw,
+                odx.MODES_DISPLAY: self.mode}
+        return [(cob, layout.pack([live.get(i, 0) for i, _s in layout.objects]))
+                for cob, layout in self.tpdo_layouts()]
 
-    def on_sync(self, now: float) -> None:
-        """Apply the RPDO latched since the last SYNC."""
+    def on_sync(self) -> None:
+        """Worker thread: apply the RPDO latched since the last SYNC, then commutation."""
         self.sync_count += 1
         if not self.operational:
             return
         data, self._rpdo = self._rpdo, None
-        codec = self.rpdo_codec()
-        if data is None or codec is None:
-            return
-        try:
-            values = codec.unpack(data)
-        except ValueError:
+        layout = self.rpdo_layout()
+        if data is not None and layout is not None:
+            self._apply_rpdo(layout, data)
+        self._commutate()
+
+    def _apply_rpdo(self, layout: PdoLayout, data: bytes) -> None:
+        values = layout.unpack(data)
+        if values is None:
             logger.warning("node %d: RPDO of %d bytes does not fit its mapping", self.id,
                            len(data))
             return
-        for (index, sub, _b, _s), v in zip(codec.entries, values, strict=True):
-            if index == od.CONTROLWORD:
+        for obj, v in zip(layout.objects, values, strict=True):
+            if obj == (odx.CONTROLWORD, 0):
                 self.apply_controlword(v)
-            elif (index, sub) == self.profile.setpoint:
+            elif obj == self.profile.setpoint:
                 self.setpoint_raw = v
-            elif index == od.TORQUE_OFFSET:
+            elif obj == self.profile.offset:
                 self.offset_raw = v
 
-    def tick(self, now: float, period: float) -> None:
-        """Per-SYNC housekeeping: quick-stop completion, commutation."""
-        if self.state is State.QUICK_STOP_ACTIVE and self._quick_stop_since is not None \
-                and now - self._quick_stop_since >= self.QUICK_STOP_TIME:
-            self.state = State.SWITCH_ON_DISABLED
-        if self.profile.lwa4 and not self.ext_status & od.EXT_COMMUTATION_DONE and \
-                self.state is State.OPERATION_ENABLED and self.mode == 7:
+    def _commutate(self) -> None:
+        if self.profile.lwa4 and not self.ext_status & odx.EXT_COMMUTATION_DONE and \
+                self.state is State.OPERATION_ENABLED and \
+                self.mode == odx.MODE_INTERPOLATED_POSITION:
             self._commutation_cycles += 1
             if self._commutation_cycles >= self.COMMUTATION_CYCLES:
-                self.ext_status |= od.EXT_COMMUTATION_DONE | od.EXT_POSITION_VERIFIED
+                self.ext_status |= odx.EXT_COMMUTATION_DONE | odx.EXT_POSITION_VERIFIED
                 logger.info("node %d: commutation search done", self.id)
 
-    def watchdog(self, now: float, period: float) -> None:
-        """Sync timeout (LWA4 0x200E) and master-heartbeat consumer (0x1016); ``now`` on
-        the frames' clock (see :meth:`Emulator.bus_time`)."""
-        if not self.operational or not self.enabled:
-            return
-        factor = self.sync_timeout_factor
-        if factor and self.last_sync and now - self.last_sync > factor * period:
-            logger.warning("node %d: no SYNC for %.0f ms: quick stop", self.id,
-                           (now - self.last_sync) * 1e3)
-            self.apply_controlword(cia402.CW_QUICK_STOP)
-            self.send_emcy(EMCY_SYNC_TIMEOUT, 0x11, bytes((SCHUNK_ERROR, 0x00)))
-        timeout = self.master_timeout
-        if timeout and self.last_master_heartbeat and \
-                now - self.last_master_heartbeat > timeout:
-            logger.warning("node %d: master heartbeat lost: FAULT", self.id)
-            self.fall_into_fault(EMCY_HEARTBEAT)
+    # -- the drive's own timers --------------------------------------------------------
+    def poll(self, now: float) -> None:
+        """Watchdog thread, every few ms: the end of a quick stop or fault reaction, the
+        SYNC timeout, the master-heartbeat consumer and the RPDO deadline; ``now`` is
+        monotonic, on the frames' time (see :meth:`Emulator.bus_time`)."""
+        with self._lock:
+            self._finish_stop(now)
+            if not self.operational or self.state not in SUPERVISED:
+                return
+            self._watch_sync(now)
+            self._watch_master(now)
+            self._watch_rpdo(now)
 
+    def _finish_stop(self, now: float) -> None:
+        since = self._stop_since
+        if since is None:
+            return
+        if self.state is State.QUICK_STOP_ACTIVE and now - since >= self.QUICK_STOP_TIME:
+            self._stop_since = None
+            if not QUICK_STOP_OPTIONS[self.quick_stop_option].stays:
+                self._enter(State.SWITCH_ON_DISABLED, "quick stop done (transition 12)")
+        elif self.state is State.FAULT_REACTION_ACTIVE and \
+                now - since >= self.FAULT_REACTION_TIME:
+            self._stop_since = None
+            self._enter(State.FAULT, "fault reaction done (transition 14)")
+
+    def _sync_period(self) -> float:
+        """s: 0x1006, else the emulator's period."""
+        return self.value(odx.COMMUNICATION_CYCLE) * US or self.period
+
+    def _watch_sync(self, now: float) -> None:
+        if not self.profile.lwa4 or self.last_sync is None or \
+                self.state is not State.OPERATION_ENABLED:
+            return
+        limit = self.value(odx.SYNC_TIMEOUT_FACTOR) * self._sync_period()
+        if limit and now - self.last_sync > limit:
+            logger.warning("node %d: no SYNC for %.0f ms: quick stop", self.id,
+                           (now - self.last_sync) / MS)
+            self.send_emcy(EMCY_SYNC_TIMEOUT, REGISTER_COMM_ERROR)
+            self.local_command(Command.QUICK_STOP, "SYNC timeout (0x200E)")
+
+    def _watch_master(self, now: float) -> None:
+        word = self.value(odx.CONSUMER_HEARTBEAT, 1)
+        timeout = (word & HEARTBEAT_TIME_MASK) * MS
+        if not timeout or self.master_seen is None or now - self.master_seen <= timeout:
+            return
+        logger.warning("node %d: heartbeat of node %d lost (none for %.0f ms)", self.id,
+                       word >> HEARTBEAT_NODE_SHIFT & NODE_MASK, (now - self.master_seen) / MS)
+        self.master_seen = None
+        self.send_emcy(EMCY_HEARTBEAT, REGISTER_COMM_ERROR)
+        if self.profile.lwa4:
+            self._fault_reaction("master heartbeat lost")
+        else:
+            self._abort_connection("master heartbeat lost")
+
+    def _watch_rpdo(self, now: float) -> None:
+        if not self.offers(odx.RPDO_COMM, odx.COMM_EVENT_TIMER) or self.rpdo_seen is None:
+            return
+        deadline = self.value(odx.RPDO_COMM, odx.COMM_EVENT_TIMER) * MS
+        if not deadline or now - self.rpdo_seen <= deadline:
+            return
+        logger.warning("node %d: no RPDO1 for %.0f ms", self.id, (now - self.rpdo_seen) / MS)
+        self.rpdo_seen = None
+        self.send_emcy(EMCY_RPDO_TIMEOUT, REGISTER_COMM_ERROR)
+        self._abort_connection("RPDO1 deadline (0x1400 sub5)")
+
+    def _fault_reaction(self, why: str) -> None:
+        """Transition 13 (the EMCY already sent)."""
+        self.error_code = EMCY_HEARTBEAT
+        self.error_register = REGISTER_COMM_ERROR
+        self._enter(State.FAULT_REACTION_ACTIVE, why)
+
+    def _abort_connection(self, why: str) -> None:
+        """The 0x6007 reaction (the EMCY already sent)."""
+        option = AbortConnection(self.value(odx.ABORT_CONNECTION))
+        if option is AbortConnection.FAULT:
+            self._fault_reaction(why)
+        elif option is AbortConnection.DISABLE_VOLTAGE:
+            self.local_command(Command.DISABLE_VOLTAGE, why)
+        elif option is AbortConnection.QUICK_STOP:
+            self.local_command(Command.QUICK_STOP, why)
+
+    # -- reboot ----------------------------------------------------------------------------
+    def reboot(self, operational: bool) -> None:
+        """Boot-up frame, then the dictionary at its stored defaults (0x1017 kept), Switch
+        On Disabled, NMT pre-operational (or operational: a drive that starts itself)."""
+        nmt = self.local.nmt
+        with self._lock:
+            nmt.stop_heartbeat()  # type: ignore[no-untyped-call]
+            kept = self.local.data_store.get(odx.PRODUCER_HEARTBEAT)
+            self.local.data_store.clear()
+            if kept is not None:
+                self.local.data_store[odx.PRODUCER_HEARTBEAT] = kept
+            self.state = State.SWITCH_ON_DISABLED
+            self.controlword = 0
+            self.error_code = EMCY_RESET
+            self.error_register = 0
+            self.setpoint_raw = self.offset_raw = 0
+            self._rpdo = None
+            self._rpdo_layout = self._tpdo_layouts = None
+            self._stop_since = self.last_sync = self.master_seen = self.rpdo_seen = None
+            nmt.send_command(NMT_RESET_NODE)  # INITIALISING: the boot-up frame
+            nmt.send_command(NMT_START if operational else NMT_ENTER_PRE_OPERATIONAL)
+            if not (self.injected.heartbeat_stopped or self.injected.silent):
+                nmt.start_heartbeat(self.value(odx.PRODUCER_HEARTBEAT))
+        logger.info("node %d rebooted (NMT %s)", self.id, nmt.state)
+
+    # -- plant -----------------------------------------------------------------------------
     def command(self) -> JointCommand | None:
-        """The plant command of this SYNC (None: power stage off, joint held)."""
+        """The plant command of this SYNC (None: drive function off, joint held)."""
         o = self.opts
         if not self.enabled:
             return None
-        offset = o.sign * self.offset_raw / o.torque_scale
         mode = self.profile.drive_mode
-        if self.state is State.QUICK_STOP_ACTIVE:
+        if self.state is not State.OPERATION_ENABLED:  # stopping: standstill
             if mode is DriveMode.POSITION:
                 return JointCommand(position=self.latched_q)
             return JointCommand(velocity=0.0) if mode is DriveMode.VELOCITY else \
                 JointCommand(effort=0.0)
+        offset = o.sign * self.offset_raw / o.torque_scale
         if mode is DriveMode.POSITION:
-            if not self.controlword & 0x10:  # ip mode not enabled: hold
+            if not self.controlword & CW_OPERATION_MODE_SPECIFIC:  # ip mode off: hold
                 return JointCommand(position=self.latched_q)
             q = o.sign * self.setpoint_raw / o.position_scale + o.zero_offset
             return JointCommand(position=q, effort_offset=offset)
@@ -347,6 +544,6 @@ class EmulatedDrive:
         o = self.opts
         self.position_raw = round(o.sign * o.position_scale * (q - o.zero_offset))
         self.velocity_raw = round(o.sign * o.velocity_scale * v)
-        self.torque_raw = max(-32768, min(32767, round(o.sign * o.torque_scale * tau)))
+        self.torque_raw = max(INT16_MIN, min(INT16_MAX, round(o.sign * o.torque_scale * tau)))
         if self.state is not State.OPERATION_ENABLED:
             self.latched_q = q

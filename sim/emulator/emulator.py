@@ -2,11 +2,14 @@
 
 Frames are received by python-can's notifier (through the canopen network, whose callbacks
 only latch data or queue the SYNC); one worker thread handles each SYNC: TPDOs out (the
-state as it is), RPDOs applied, one period of physics. A watchdog thread plays the drives'
-sync timeout and master-heartbeat consumer, counting silence on the bus as a drive's timer
-does: by the frames' receive times, and while frames still wait in this process's socket
-(the process was not scheduled: a loaded machine), only up to the newest frame handled.
-Faults are injected with :meth:`Emulator.inject`.
+state as it is), RPDOs applied, one period of physics with the drives' servo gains. A
+watchdog thread plays the drives' own timers (end of a quick stop or fault reaction, SYNC
+timeout, master-heartbeat consumer, RPDO deadline), counting silence on the bus as a
+drive's timer does: by the frames' receive times converted to the monotonic clock
+(:mod:`sim.emulator.clock`: a wall-clock step changes nothing), and while frames still wait
+in this process's socket (the process was not scheduled: a loaded machine, SIGSTOP), only up
+to the newest frame handled. Faults are injected with :meth:`Emulator.inject`. Nothing of the
+master's CiA 402, dictionary, PDO or EMCY code is used (docs/emulator.md).
 """
 
 from __future__ import annotations
@@ -28,17 +31,33 @@ from can.interfaces.socketcan.socketcan import SocketcanBus
 from drivers.base import BaseGeometry, JointSpec
 from drivers.canopen.network import FrameSender, frame_sender
 from drivers.canopen.options import SocketCanOptions
-from drivers.canopen.profiles import PROFILES
 from drivers.mujoco_options import MujocoOptions
-from sim.emulator.device import EmulatedDrive
-from sim.emulator.plant import IdealPlant, MujocoPlant, Plant
+from sim.emulator.clock import Clock, StampConverter
+from sim.emulator.device import (
+    NMT_ENTER_PRE_OPERATIONAL,
+    REGISTER_FAULT,
+    SCHUNK_ERROR,
+    EmulatedDrive,
+)
+from sim.emulator.dictionary import PRODUCER_HEARTBEAT, PROFILES
+from sim.emulator.ds402 import Command
+from sim.emulator.plant import IdealPlant, MujocoPlant, Plant, gains_by_joint
 from wmmd.options import DEFAULT_CONFIG, RobotOptions, load_config
 
 logger = logging.getLogger(__name__)
 
 FAULT_KINDS = ("heartbeat-stop", "heartbeat-start", "emcy", "fault", "silence", "flood",
-               "clear")
+               "disable", "quickstop", "reboot", "clear")
 """Faults :meth:`Emulator.inject` knows (``clear`` undoes the others)."""
+NMT_COB_ID = 0x000
+SYNC_COB_ID = 0x080
+RPDO1_BASE = 0x200
+SDO_REQUEST_BASE = 0x600
+HEARTBEAT_BASE = 0x700
+BOOT_UP = bytes((0,))
+WATCHDOG_PERIOD = 0.01
+"""s between two runs of the drives' timers."""
+STANDARD_ID_MASK = 0x7FF
 
 
 @dataclass(frozen=True)
@@ -59,15 +78,15 @@ class EmulatorOptions:
 
 
 class Receipts(can.Listener):
-    """The receive time (s, the frames' wall clock) of the newest frame handled; runs in
-    the notifier thread."""
+    """Converts every frame's receive time to the monotonic clock (the newest handled in
+    ``stamps.latest``); runs in the notifier thread."""
 
-    def __init__(self) -> None:
-        self.latest = 0.0
+    def __init__(self, stamps: StampConverter) -> None:
+        self.stamps = stamps
 
     def on_message_received(self, msg: can.Message) -> None:
         """Note the frame's receive time."""
-        self.latest = msg.timestamp
+        self.stamps.convert(msg.timestamp)
 
     def stop(self) -> None:
         """Nothing to release."""
@@ -89,8 +108,10 @@ class Emulator:
 
     def __init__(self, options: EmulatorOptions, joints: Sequence[JointSpec] | None = None,
                  geometry: BaseGeometry | None = None, plant: Plant | None = None,
-                 mujoco_options: MujocoOptions | None = None) -> None:
+                 mujoco_options: MujocoOptions | None = None, clock: Clock | None = None
+                 ) -> None:
         self.options = options
+        self.clock = clock or Clock()
         bus = options.bus
         self.period = options.period or bus.sync_period
         specs = {j.name: j for j in (joints or default_joints())}
@@ -102,20 +123,18 @@ class Emulator:
                 spec = replace(spec, mode=mode)
             self.joints.append(spec)
         self.drives = [EmulatedDrive(jb, i, start_in_fault=jb.node_id in options.start_in_fault,
-                                     commutated=options.commutated)
+                                     commutated=options.commutated, period=self.period,
+                                     clock=self.clock)
                        for i, jb in enumerate(bus.joints)]
         self._by_id = {d.id: d for d in self.drives}
-        geometry = geometry or default_robot().geometry()
-        if plant is None:
-            plant = (IdealPlant(self.joints, self.period, offset_shift=options.offset_shift)
-                     if options.plant == "ideal"
-                     else MujocoPlant(self.joints, geometry, mujoco_options or MujocoOptions(
-                         model=str(default_robot().model_path()))))
-        self.plant = plant
+        self._gains = [d.gains() for d in self.drives]
+        self.plant = plant or self._plant(geometry or default_robot().geometry(),
+                                          mujoco_options)
         for d, q in zip(self.drives, self.plant.position, strict=True):
             d.update_actuals(float(q), 0.0, 0.0)
         self.network = canopen.Network()
-        self.receipts = Receipts()
+        self.stamps = StampConverter(self.clock)
+        self.receipts = Receipts(self.stamps)
         self.network.listeners.append(self.receipts)  # type: ignore[arg-type]
         self._syncs: queue.SimpleQueue[float | None] = queue.SimpleQueue()
         self._threads: list[threading.Thread] = []
@@ -126,6 +145,16 @@ class Emulator:
         """SYNCs whose physics was skipped because the plant fell behind real time."""
         self._closed = False
         self._send: FrameSender | None = None
+
+    def _plant(self, geometry: BaseGeometry, mujoco_options: MujocoOptions | None) -> Plant:
+        """The plant of the options, with the drives' factory servo gains."""
+        if self.options.plant == "ideal":
+            plant = IdealPlant(self.joints, self.period, offset_shift=self.options.offset_shift)
+            plant.set_gains(self._gains)
+            return plant
+        base = mujoco_options or MujocoOptions(model=str(default_robot().model_path()))
+        return MujocoPlant(self.joints, geometry, replace(
+            base, gains=gains_by_joint(self.joints, self._gains)))
 
     # -- running -----------------------------------------------------------------------
     def start(self, bus: can.BusABC | None = None) -> None:
@@ -141,12 +170,13 @@ class Emulator:
         self._send = frame_sender(self.network.bus)
         for d in self.drives:
             self.network.add_node(d.local)
-            self.network.subscribe(0x200 + d.id, self._rpdo_callback(d))
-        self.network.subscribe(0x080, self._on_sync)
-        self.network.subscribe(0x700 + o.master_node_id, self._on_master_heartbeat)
+            self.network.subscribe(RPDO1_BASE + d.id, self._rpdo_callback(d))
+            d.send = self.network.send_message
+        self.network.subscribe(SYNC_COB_ID, self._on_sync)
+        self.network.subscribe(HEARTBEAT_BASE + o.master_node_id, self._on_master_heartbeat)
         for d in self.drives:
-            d.local.nmt.send_command(0x80)  # INITIALISING -> PRE-OPERATIONAL
-            self.network.send_message(0x700 + d.id, bytes((0,)))  # boot-up
+            d.local.nmt.send_command(NMT_ENTER_PRE_OPERATIONAL)  # from INITIALISING
+            self.network.send_message(HEARTBEAT_BASE + d.id, BOOT_UP)
         for target, name in ((self._worker, "emulator-sync"),
                              (self._watchdog, "emulator-watchdog")):
             t = threading.Thread(target=target, name=name, daemon=True)
@@ -160,10 +190,10 @@ class Emulator:
         """Kernel receive filters: only what a drive consumes (NMT, SYNC, its RPDO and SDO
         requests, the master's heartbeat). Not the other drives' heartbeats, TPDOs or SDO
         responses: under User-Mode-Linux each frame costs the notifier ~0.15 ms of CPU."""
-        ids = [0x000, 0x080, 0x700 + self.options.bus.master_node_id]
+        ids = [NMT_COB_ID, SYNC_COB_ID, HEARTBEAT_BASE + self.options.bus.master_node_id]
         for d in self.drives:
-            ids += [0x200 + d.id, 0x600 + d.id]
-        return [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids]
+            ids += [RPDO1_BASE + d.id, SDO_REQUEST_BASE + d.id]
+        return [{"can_id": i, "can_mask": STANDARD_ID_MASK, "extended": False} for i in ids]
 
     def close(self) -> None:
         """Stop serving, heartbeats and the bus (idempotent)."""
@@ -187,7 +217,7 @@ class Emulator:
     def _rpdo_callback(self, drive: EmulatedDrive):  # type: ignore[no-untyped-def]
         def on_rpdo(can_id: int, data: bytearray, timestamp: float) -> None:
             if drive.rpdo_cob_id() == can_id:
-                drive.on_rpdo(bytes(data))
+                drive.on_rpdo(bytes(data), self.stamps.convert(timestamp))
         return on_rpdo
 
     def _on_sync(self, can_id: int, data: bytearray, timestamp: float) -> None:
@@ -202,13 +232,15 @@ class Emulator:
                         send(cob, payload)
                     except (can.CanError, OSError) as exc:
                         logger.warning("node %d: TPDO 0x%03X not sent: %s", d.id, cob, exc)
+        t = self.stamps.convert(timestamp)
         for d in self.drives:
-            d.last_sync = timestamp  # the sync timeout watches reception, not the physics
-        self._syncs.put(time.monotonic())
+            d.on_sync_received(t)  # the sync timeout watches reception, not the physics
+        self._syncs.put(t)
 
     def _on_master_heartbeat(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        t = self.stamps.convert(timestamp)
         for d in self.drives:
-            d.last_master_heartbeat = timestamp
+            d.on_master_heartbeat(t)
 
     def _worker(self) -> None:
         while True:
@@ -226,29 +258,32 @@ class Emulator:
     def _handle_sync(self, now: float) -> None:
         self.sync_count += 1
         for d in self.drives:
-            d.on_sync(now)
-            d.tick(now, self.period)
+            d.on_sync()
+        gains = [d.gains() for d in self.drives]
+        if gains != self._gains:
+            self._gains = gains
+            self.plant.set_gains(gains)
         self.plant.step([d.command() for d in self.drives])
         p, v, e = self.plant.position, self.plant.velocity, self.plant.effort
         for i, d in enumerate(self.drives):
             d.update_actuals(float(p[i]), float(v[i]), float(e[i]))
 
     def _watchdog(self) -> None:
-        while not self._stop.wait(0.01):
+        while not self._stop.wait(WATCHDOG_PERIOD):
             now = self.bus_time()
             for d in self.drives:
-                d.watchdog(now, self.period)
+                d.poll(now)
 
     def bus_time(self) -> float:
-        """Now on the frames' clock (wall, s); while received frames still wait in the
+        """Now on the frames' time (monotonic s); while received frames still wait in the
         socket, the receive time of the newest frame handled (the drives' timeouts count
         silence on the bus, not this process's lateness)."""
-        now = time.time()
+        now = self.clock.monotonic()
         bus = self.network.bus
         if isinstance(bus, SocketcanBus):
             try:
                 if select.select([bus.socket], [], [], 0.0)[0]:
-                    return self.receipts.latest
+                    return self.stamps.latest
             except (OSError, ValueError):  # closing
                 pass
         return now
@@ -263,8 +298,10 @@ class Emulator:
                 from None
 
     def inject(self, kind: str, node_id: int, *, code: int = 0xFF00, schunk_code: int = 0xDD,
-               duration: float = 1.0, persistent: bool = True) -> None:
-        """Inject a fault into a node (see :data:`FAULT_KINDS`)."""
+               duration: float = 1.0, persistent: bool = True,
+               operational: bool = False) -> None:
+        """Inject a fault into a node (see :data:`FAULT_KINDS`; ``operational``: a reboot
+        comes back NMT operational)."""
         d = self.drive(node_id)
         logger.warning("injecting %s into node %d", kind, node_id)
         if kind == "heartbeat-stop":
@@ -272,9 +309,10 @@ class Emulator:
             d.local.nmt.stop_heartbeat()  # type: ignore[no-untyped-call]
         elif kind == "heartbeat-start":
             d.injected.heartbeat_stopped = False
-            d.local.nmt.start_heartbeat(d.value(0x1017))
+            d.local.nmt.start_heartbeat(d.value(PRODUCER_HEARTBEAT))
         elif kind == "emcy":
-            d.send_emcy(code, 0x81, bytes((0x88, schunk_code)) if schunk_code else b"")
+            d.send_emcy(code, REGISTER_FAULT,
+                        bytes((SCHUNK_ERROR, schunk_code)) if schunk_code else b"")
         elif kind == "fault":
             d.fall_into_fault(code, schunk_code, persistent=persistent)
         elif kind == "silence":
@@ -283,6 +321,12 @@ class Emulator:
             self.network.unsubscribe(d.local.sdo.rx_cobid, d.local.sdo.on_request)
         elif kind == "flood":
             self._flood(d, duration)
+        elif kind == "disable":
+            d.local_command(Command.DISABLE_VOLTAGE, "injected: enable input lost")
+        elif kind == "quickstop":
+            d.local_command(Command.QUICK_STOP, "injected: quick-stop input")
+        elif kind == "reboot":
+            d.reboot(operational)
         elif kind == "clear":
             if d.injected.silent:
                 self.network.subscribe(d.local.sdo.rx_cobid, d.local.sdo.on_request)
@@ -290,7 +334,7 @@ class Emulator:
             d.injected.fault_cause = False
             if d.injected.heartbeat_stopped or d.local.nmt._send_task is None:
                 d.injected.heartbeat_stopped = False
-                d.local.nmt.start_heartbeat(d.value(0x1017))
+                d.local.nmt.start_heartbeat(d.value(PRODUCER_HEARTBEAT))
             ev = self._floods.pop(node_id, None)
             if ev is not None:
                 ev.set()

@@ -3,19 +3,28 @@
 Each SYNC the emulator hands the plant one command per joint (``None`` for a drive that is
 not enabled: the joint is held where it stopped, as its brake would) and advances it by one
 period. ``MujocoPlant`` reuses ``MujocoDriver``, whose drive models (position servo PD +
-effort offset, velocity servo PI + effort offset, torque) mirror the CANopen profiles.
+effort offset, velocity servo PI + effort offset, torque) mirror the CANopen profiles; its
+servo gains are the drives' (0x60FB / 0x60F9 in their dictionaries: what the master wrote,
+else the factory defaults), never MuJoCo's own defaults.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import logging
 import math
 from collections.abc import Sequence
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
 from drivers.base import BaseGeometry, DriveMode, FloatArray, JointCommand, JointSpec
-from drivers.mujoco_options import MujocoOptions
+from drivers.mujoco_options import DriveGains, MujocoOptions
+
+if TYPE_CHECKING:
+    from drivers.mujoco import MujocoDriver
+
+logger = logging.getLogger(__name__)
 
 
 class Plant(Protocol):
@@ -28,8 +37,17 @@ class Plant(Protocol):
     def step(self, commands: Sequence[JointCommand | None]) -> None:
         """Advance one period with ``commands`` (joint order)."""
 
+    def set_gains(self, gains: Sequence[DriveGains | None]) -> None:
+        """The drives' servo gains (joint order; None: a drive without gains)."""
+
     def close(self) -> None:
         """Release the plant (idempotent)."""
+
+
+def gains_by_joint(joints: Sequence[JointSpec], gains: Sequence[DriveGains | None]
+                   ) -> dict[str, DriveGains]:
+    """MujocoOptions.gains from the drives' gains (a drive without: all zero)."""
+    return {j.name: g or DriveGains() for j, g in zip(joints, gains, strict=True)}
 
 
 def _hold_commands(joints: Sequence[JointSpec], commands: Sequence[JointCommand | None],
@@ -49,16 +67,15 @@ def _hold_commands(joints: Sequence[JointSpec], commands: Sequence[JointCommand 
 
 
 class MujocoPlant:
-    """The WMM in MuJoCo (``drivers.mujoco.MujocoDriver``), one period per step."""
+    """The WMM in MuJoCo (``drivers.mujoco.MujocoDriver``), one period per step, with the
+    servo gains in ``options`` (the emulator passes the drives')."""
 
     def __init__(self, joints: Sequence[JointSpec], geometry: BaseGeometry,
                  options: MujocoOptions) -> None:
-        from drivers.mujoco import MujocoDriver
-
         self.joints = tuple(joints)
-        self.driver = MujocoDriver(joints, geometry, options)
-        self.driver.configure()
-        self.driver.activate()
+        self.geometry = geometry
+        self.options = options
+        self.driver = self._start(options)
         snap = self.driver.read()
         self.position = snap.position.copy()
         self.velocity = snap.velocity.copy()
@@ -75,6 +92,35 @@ class MujocoPlant:
         self.driver.write(_hold_commands(self.joints, commands, self._held))
         snap = self.driver.read()
         self.position, self.velocity, self.effort = snap.position, snap.velocity, snap.effort
+
+    def _start(self, options: MujocoOptions) -> MujocoDriver:
+        from drivers.mujoco import MujocoDriver
+
+        driver = MujocoDriver(self.joints, self.geometry, options)
+        driver.configure()
+        driver.activate()
+        return driver
+
+    def set_gains(self, gains: Sequence[DriveGains | None]) -> None:
+        """New servo gains: the simulation restarts from its present state with them
+        (drives write their gains at start-up, before they are enabled)."""
+        wanted = gains_by_joint(self.joints, gains)
+        if wanted == self.options.gains:
+            return
+        options = dataclasses.replace(self.options, gains=wanted)
+        try:
+            driver = self._start(options)
+        except ValueError as exc:
+            logger.warning("servo gains not taken (%s); keeping the previous ones", exc)
+            return
+        import mujoco
+
+        old, new = self.driver.data, driver.data
+        new.qpos[:], new.qvel[:], new.time = old.qpos, old.qvel, old.time
+        mujoco.mj_forward(driver.model, new)
+        self.driver.shutdown()
+        self.driver, self.options = driver, options
+        logger.info("servo gains from the drives: %s", wanted)
 
     def close(self) -> None:
         """Shut the simulation down."""
@@ -93,6 +139,8 @@ class IdealPlant:
     def __init__(self, joints: Sequence[JointSpec], period: float, tau: float = 0.04,
                  initial: Sequence[float] | None = None, offset_shift: float = 0.0) -> None:
         self.offset_shift = offset_shift
+        self.gains: tuple[DriveGains | None, ...] = ()
+        """The drives' gains, kept for inspection only."""
         self.joints = tuple(joints)
         self.period = period
         self.alpha = 1.0 - math.exp(-period / tau)
@@ -128,6 +176,10 @@ class IdealPlant:
                 self.velocity[i] += c.effort * dt
                 self.position[i] += self.velocity[i] * dt
                 self.effort[i] = c.effort
+
+    def set_gains(self, gains: Sequence[DriveGains | None]) -> None:
+        """The drives' gains do not apply: this plant follows its commands with a lag."""
+        self.gains = tuple(gains)
 
     def close(self) -> None:
         """Nothing to release."""

@@ -26,7 +26,7 @@ from drivers.base import (
     Snapshot,
 )
 from drivers.canopen import SocketCanDriver, SocketCanOptions, make_driver
-from drivers.canopen.cia402 import State
+from sim.emulator.ds402 import State
 from sim.emulator.emulator import Emulator, EmulatorOptions, default_joints
 
 logger = logging.getLogger(__name__)
