@@ -278,11 +278,11 @@ class EmulatedDrive:
             after = next_state(before, command, self.quick_stop_option)
             if after is before:
                 return
-            self._enter(after, f"controlword 0x{cw:04X}")
             if before is State.FAULT:
                 self.error_code = EMCY_RESET
                 self.error_register = 0
                 self.send_emcy(EMCY_RESET, 0)
+            self._enter(after, f"controlword 0x{cw:04X}")
 
     def local_command(self, command: Command, why: str) -> None:
         """A command from the drive itself (an input, a reaction), through the same table."""
