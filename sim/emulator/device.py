@@ -61,6 +61,7 @@ ABORT_DEVICE_STATE = 0x08000022
 """SDO abort codes (CiA 301)."""
 
 NMT_RESET_NODE = 0x81
+NMT_RESET_COMMUNICATION = 0x82
 NMT_ENTER_PRE_OPERATIONAL = 0x80
 NMT_START = 0x01
 SYNCHRONOUS_MAX = 240
@@ -492,21 +493,22 @@ class EmulatedDrive:
             self.local_command(Command.QUICK_STOP, why)
 
     # -- reboot ----------------------------------------------------------------------------
-    def reboot(self, operational: bool) -> None:
+    def reboot(self, operational: bool = False, application: bool = True) -> None:
         """Boot-up frame, then the dictionary at its stored defaults (0x1017 kept), Switch
-        On Disabled, NMT pre-operational (or operational: a drive that starts itself)."""
+        On Disabled, NMT pre-operational (or operational: a drive that starts itself).
+        ``application`` False (NMT reset communication): only the communication objects
+        (0x1000...0x1FFF) are reset; the drive's state and its other objects stay."""
         nmt = self.local.nmt
         with self._lock:
             nmt.stop_heartbeat()  # type: ignore[no-untyped-call]
-            kept = self.local.data_store.get(odx.PRODUCER_HEARTBEAT)
-            self.local.data_store.clear()
-            if kept is not None:
-                self.local.data_store[odx.PRODUCER_HEARTBEAT] = kept
-            self.state = State.SWITCH_ON_DISABLED
-            self.controlword = 0
-            self.error_code = EMCY_RESET
-            self.error_register = 0
-            self.setpoint_raw = self.offset_raw = 0
+            store = self.local.data_store
+            kept = {i: v for i, v in store.items() if i == odx.PRODUCER_HEARTBEAT
+                    or not (application or odx.COMMUNICATION_AREA.start <= i
+                            < odx.COMMUNICATION_AREA.stop)}
+            store.clear()
+            store.update(kept)
+            if application:
+                self._reset_application()
             self._rpdo = None
             self._rpdo_layout = self._tpdo_layouts = None
             self._stop_since = self.last_sync = self.master_seen = self.rpdo_seen = None
@@ -515,6 +517,13 @@ class EmulatedDrive:
             if not (self.injected.heartbeat_stopped or self.injected.silent):
                 nmt.start_heartbeat(self.value(odx.PRODUCER_HEARTBEAT))
         logger.info("node %d rebooted (NMT %s)", self.id, nmt.state)
+
+    def _reset_application(self) -> None:
+        self.state = State.SWITCH_ON_DISABLED
+        self.controlword = 0
+        self.error_code = EMCY_RESET
+        self.error_register = 0
+        self.setpoint_raw = self.offset_raw = 0
 
     # -- plant -----------------------------------------------------------------------------
     def command(self) -> JointCommand | None:

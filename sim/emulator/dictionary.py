@@ -21,6 +21,7 @@ from drivers.base import DriveMode
 logger = logging.getLogger(__name__)
 
 # CiA 301 communication objects
+COMMUNICATION_AREA = range(0x1000, 0x2000)
 DEVICE_TYPE = 0x1000
 ERROR_REGISTER = 0x1001
 COB_ID_SYNC = 0x1005

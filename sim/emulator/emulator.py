@@ -35,6 +35,8 @@ from drivers.mujoco_options import MujocoOptions
 from sim.emulator.clock import Clock, StampConverter
 from sim.emulator.device import (
     NMT_ENTER_PRE_OPERATIONAL,
+    NMT_RESET_COMMUNICATION,
+    NMT_RESET_NODE,
     REGISTER_FAULT,
     SCHUNK_ERROR,
     EmulatedDrive,
@@ -58,6 +60,8 @@ BOOT_UP = bytes((0,))
 WATCHDOG_PERIOD = 0.01
 """s between two runs of the drives' timers."""
 STANDARD_ID_MASK = 0x7FF
+NMT_COMMAND_BYTES = 2
+NMT_RESETS = frozenset((NMT_RESET_NODE, NMT_RESET_COMMUNICATION))
 
 
 @dataclass(frozen=True)
@@ -172,6 +176,7 @@ class Emulator:
             self.network.add_node(d.local)
             self.network.subscribe(RPDO1_BASE + d.id, self._rpdo_callback(d))
             d.send = self.network.send_message
+        self.network.subscribe(NMT_COB_ID, self._on_nmt)
         self.network.subscribe(SYNC_COB_ID, self._on_sync)
         self.network.subscribe(HEARTBEAT_BASE + o.master_node_id, self._on_master_heartbeat)
         for d in self.drives:
@@ -219,6 +224,15 @@ class Emulator:
             if drive.rpdo_cob_id() == can_id:
                 drive.on_rpdo(bytes(data), self.stamps.convert(timestamp))
         return on_rpdo
+
+    def _on_nmt(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        """Notifier thread (after the NMT slaves took the command): reset node reboots a
+        drive, reset communication resets its communication objects (both boot up)."""
+        if len(data) != NMT_COMMAND_BYTES or data[0] not in NMT_RESETS:
+            return
+        for d in self.drives:
+            if data[1] in (0, d.id):
+                d.reboot(application=data[0] == NMT_RESET_NODE)
 
     def _on_sync(self, can_id: int, data: bytearray, timestamp: float) -> None:
         """Notifier thread: the TPDOs go out at once (the state as of this SYNC: packing

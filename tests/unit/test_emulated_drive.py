@@ -527,3 +527,20 @@ def test_servo_gains_are_the_dictionary_values() -> None:
         assert plant.driver.options.gains["arm_1"] == DriveGains(kp=1500.0, kd=45.0)
     finally:
         emu.close()
+
+
+@pytest.mark.parametrize(("command", "mode_after"), [(0x81, 0), (0x82, 9)])
+def test_nmt_reset_from_the_bus_boots_the_drive_up(emulator: tuple[Emulator, can.BusABC],
+                                                   command: int, mode_after: int) -> None:
+    """Reset node: the whole dictionary; reset communication: 0x1000...0x1FFF only."""
+    emu, tap = emulator
+    d = emu.drive(2)
+    write(d, 0x1017, 0, "<H", 50)
+    write(d, 0x1016, 1, "<I", (MASTER << 16) | 80)
+    write(d, 0x6060, 0, "b", 9)
+    while tap.recv(0.0) is not None:
+        pass
+    tap.send(can.Message(arbitration_id=0x000, data=bytes((command, 2)), is_extended_id=False))
+    assert after_boot_up(tap, 2, 1) == [b"\x00", b"\x7f"]
+    assert wait_for(lambda: d.local.nmt.state == "PRE-OPERATIONAL")
+    assert (d.value(0x1017), d.value(0x1016, 1), d.value(0x6060)) == (50, 0, mode_after)
