@@ -417,7 +417,10 @@ class EmulatedDrive:
         monotonic, on the frames' time (see :meth:`Emulator.bus_time`)."""
         with self._lock:
             self._finish_stop(now)
-            if not self.operational or self.state not in SUPERVISED:
+            if not self.operational:
+                self.rpdo_seen = None  # the deadline runs again from the next RPDO
+                return
+            if self.state not in SUPERVISED:
                 return
             self._watch_sync(now)
             self._watch_master(now)
@@ -461,9 +464,9 @@ class EmulatedDrive:
         self.master_seen = None
         self.send_emcy(EMCY_HEARTBEAT, REGISTER_COMM_ERROR)
         if self.profile.lwa4:
-            self._fault_reaction("master heartbeat lost")
+            self._fault_reaction(EMCY_HEARTBEAT, "master heartbeat lost")
         else:
-            self._abort_connection("master heartbeat lost")
+            self._abort_connection(EMCY_HEARTBEAT, "master heartbeat lost")
 
     def _watch_rpdo(self, now: float) -> None:
         if not self.offers(odx.RPDO_COMM, odx.COMM_EVENT_TIMER) or self.rpdo_seen is None:
@@ -474,19 +477,19 @@ class EmulatedDrive:
         logger.warning("node %d: no RPDO1 for %.0f ms", self.id, (now - self.rpdo_seen) / MS)
         self.rpdo_seen = None
         self.send_emcy(EMCY_RPDO_TIMEOUT, REGISTER_COMM_ERROR)
-        self._abort_connection("RPDO1 deadline (0x1400 sub5)")
+        self._abort_connection(EMCY_RPDO_TIMEOUT, "RPDO1 deadline (0x1400 sub5)")
 
-    def _fault_reaction(self, why: str) -> None:
-        """Transition 13 (the EMCY already sent)."""
-        self.error_code = EMCY_HEARTBEAT
+    def _fault_reaction(self, code: int, why: str) -> None:
+        """Transition 13 for error ``code`` (its EMCY already sent)."""
+        self.error_code = code
         self.error_register = REGISTER_COMM_ERROR
         self._enter(State.FAULT_REACTION_ACTIVE, why)
 
-    def _abort_connection(self, why: str) -> None:
-        """The 0x6007 reaction (the EMCY already sent)."""
+    def _abort_connection(self, code: int, why: str) -> None:
+        """The 0x6007 reaction to error ``code`` (its EMCY already sent)."""
         option = AbortConnection(self.value(odx.ABORT_CONNECTION))
         if option is AbortConnection.FAULT:
-            self._fault_reaction(why)
+            self._fault_reaction(code, why)
         elif option is AbortConnection.DISABLE_VOLTAGE:
             self.local_command(Command.DISABLE_VOLTAGE, why)
         elif option is AbortConnection.QUICK_STOP:

@@ -324,6 +324,25 @@ def test_rpdo_deadline_runs_only_after_an_rpdo_while_operational() -> None:
     assert d.state is State.OPERATION_ENABLED and sent.frames == []
 
 
+def test_rpdo_deadline_restarts_after_nmt_leaves_operational() -> None:
+    """Pre-operational for a while, then started again: the deadline runs from the next
+    RPDO1, not from the last one before (fault 1: the factory 0x6007)."""
+    fake = FakeClock()
+    d, sent = enabled(WHEEL, fake)
+    write(d, 0x1400, 5, "<H", 100)
+    d.on_rpdo(bytes(6), fake.t)
+    d.local.nmt.send_command(0x80)
+    d.poll(fake.t + 0.05)
+    d.local.nmt.send_command(0x01)
+    d.poll(fake.t + 5.0)
+    assert d.state is State.OPERATION_ENABLED and sent.frames == []
+    d.on_rpdo(bytes(6), fake.t + 5.0)
+    d.poll(fake.t + 5.1 + EPS)
+    assert sent.frames == [(0x081, EMCY_RPDO, SW[State.OPERATION_ENABLED])]
+    assert d.state is State.FAULT_REACTION_ACTIVE
+    assert d.local.get_data(0x603F, 0) == b"\x50\x82"  # error code: RPDO timeout
+
+
 def test_lwa4_has_no_rpdo_deadline() -> None:
     d, _ = make(ARM, FakeClock())
     with pytest.raises(SdoAbortedError) as err:
