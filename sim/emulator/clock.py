@@ -35,8 +35,8 @@ class StampConverter:
     clock: Clock = field(default_factory=Clock)
     latest: float = 0.0
     """The newest converted stamp (monotonic s); 0 before the first frame."""
-    _stamp: float | None = None
-    _lock: threading.Lock = field(default_factory=threading.Lock)
+    _stamp: float | None = field(default=None, init=False)
+    _lock: threading.Lock = field(default_factory=threading.Lock, init=False)
 
     def convert(self, stamp: float) -> float:
         """The monotonic receive time of a frame stamped ``stamp`` (wall s); the same stamp

@@ -265,7 +265,7 @@ class EmulatedDrive:
             self._stop_since = self.clock.monotonic()
         logger.debug("node %d: %s -> %s (%s)", self.id, before.value, after.value, why)
         if after is State.QUICK_STOP_ACTIVE and \
-                QUICK_STOP_OPTIONS[self.quick_stop_option].ramp == "none":
+                QUICK_STOP_OPTIONS[self.quick_stop_option].ramp is None:
             self._enter(State.SWITCH_ON_DISABLED, "0x605A 0: drive function disabled")
 
     def apply_controlword(self, cw: int) -> None:

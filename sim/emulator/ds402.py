@@ -151,15 +151,15 @@ QUICK_STOP_RETURN = 16
 
 @dataclass(frozen=True, slots=True)
 class QuickStopOption:
-    """What one 0x605A value does: ramp (``none`` for an immediate stop) and whether the drive
-    stays in Quick Stop Active at standstill."""
+    """What one 0x605A value does: its ramp (None: the drive function is disabled at once)
+    and whether the drive stays in Quick Stop Active at standstill."""
 
-    ramp: str
+    ramp: str | None
     stays: bool
 
 
 QUICK_STOP_OPTIONS: dict[int, QuickStopOption] = {
-    0: QuickStopOption("none", False),  # disable drive function
+    0: QuickStopOption(None, False),  # disable drive function
     1: QuickStopOption("slow down ramp", False),
     2: QuickStopOption("quick stop ramp", False),
     3: QuickStopOption("current limit", False),
