@@ -563,3 +563,36 @@ def test_nmt_reset_from_the_bus_boots_the_drive_up(emulator: tuple[Emulator, can
     assert after_boot_up(tap, 2, 1) == [b"\x00", b"\x7f"]
     assert wait_for(lambda: d.local.nmt.state == "PRE-OPERATIONAL")
     assert (d.value(0x1017), d.value(0x1016, 1), d.value(0x6060)) == (50, 0, mode_after)
+
+
+def test_heartbeat_loss_on_the_bus_emcy_before_any_tpdo_shows_the_stop(
+        emulator: tuple[Emulator, can.BusABC]) -> None:
+    """The tap plays the master: one heartbeat, then SYNCs only. No TPDO before the EMCY
+    0x8130 shows anything but Operation Enabled; then the drive quick-stops (0x6007 = 3)."""
+    emu, tap = emulator
+    d = emu.drive(1)
+    for index, sub, fmt, value in ((0x1A00, 0, "B", 0), (0x1A00, 1, "<I", 0x60410010),
+                                   (0x1A00, 0, "B", 1), (0x1800, 1, "<I", 0x00000181),
+                                   (0x1016, 1, "<I", (MASTER << 16) | 80),
+                                   (0x6007, 0, "<h", 3)):
+        write(d, index, sub, fmt, value)
+    tap.send(can.Message(arbitration_id=0x000, data=b"\x01\x01", is_extended_id=False))
+    assert wait_for(lambda: d.operational)
+    for cw in (0x0006, 0x0007, 0x000F):
+        d.apply_controlword(cw)
+    tap.send(can.Message(arbitration_id=0x77F, data=b"\x05", is_extended_id=False))
+    record: list[tuple[int, bytes]] = []
+
+    def sync_and_take() -> bool:
+        tap.send(can.Message(arbitration_id=0x080, data=b"", is_extended_id=False))
+        while (m := tap.recv(0.05)) is not None:
+            if m.arbitration_id in (0x081, 0x181):
+                record.append((m.arbitration_id, bytes(m.data)))
+            if m.arbitration_id == 0x181:
+                break
+        return (0x181, bytes.fromhex("1702")) in record
+
+    assert wait_for(sync_and_take), record
+    emcy = record.index((0x081, EMCY_HEARTBEAT))
+    assert {data for _cob, data in record[:emcy]} <= {bytes.fromhex("3702")}
+    assert record[-1] == (0x181, bytes.fromhex("1702"))
