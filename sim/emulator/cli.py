@@ -6,6 +6,8 @@ heartbeat-start, emcy (code=, schunk=), fault (code=, schunk=, persistent=0|1), 
 flood (duration=), disable (the drive drops to Switch On Disabled), quickstop (it enters
 Quick Stop Active, then follows 0x605A), reboot [operational] (boot-up, dictionary reset,
 back pre-operational or operational), clear; each answered by ``ok ...`` or ``error ...``.
+NODE may list several, ``4,6``: injected between the same two SYNCs. ``status`` answers
+``ok status syncs=N 1=operation_enabled 2=...`` (the SYNCs handled, each node's state).
 SIGUSR1 puts the ``--signal-node`` into FAULT, SIGUSR2 stops its heartbeat.
 """
 
@@ -137,8 +139,11 @@ def _commands(emulator: Emulator, done: threading.Event, wakeup: Wakeup) -> None
             done.set()
             wakeup.set()
             return
+        if words[0] == "status":
+            print(f"ok status {emulator.status()}", flush=True)
+            continue
         try:
-            kind, node = words[0], int(words[1], 0)
+            kind, nodes = words[0], [int(n, 0) for n in words[1].split(",")]
             if kind not in FAULT_KINDS:
                 raise ValueError(f"unknown fault {kind!r}")
             kw: dict[str, Any] = {}
@@ -156,7 +161,7 @@ def _commands(emulator: Emulator, done: threading.Event, wakeup: Wakeup) -> None
                     kw["persistent"] = value not in ("0", "false", "no")
                 else:
                     raise ValueError(f"unknown key {key!r}")
-            emulator.inject(kind, node, **kw)
+            emulator.inject_all(kind, nodes, **kw)
             print(f"ok {line.strip()}", flush=True)
         except (ValueError, IndexError) as exc:
             print(f"error {line.strip()}: {exc}", flush=True)

@@ -23,6 +23,7 @@ import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import can
 import canopen
@@ -131,6 +132,7 @@ class Emulator:
                                      clock=self.clock)
                        for i, jb in enumerate(bus.joints)]
         self._by_id = {d.id: d for d in self.drives}
+        self._answering = threading.Lock()  # a SYNC's TPDOs, or one injection into many
         self._gains = [d.gains() for d in self.drives]
         self.plant = plant or self._plant(geometry or default_robot().geometry(),
                                           mujoco_options)
@@ -240,12 +242,14 @@ class Emulator:
         worker."""
         send = self._send
         if send is not None:
-            for d in self.drives:
-                for cob, payload in d.tpdo_frames():
-                    try:
-                        send(cob, payload)
-                    except (can.CanError, OSError) as exc:
-                        logger.warning("node %d: TPDO 0x%03X not sent: %s", d.id, cob, exc)
+            with self._answering:
+                for d in self.drives:
+                    for cob, payload in d.tpdo_frames():
+                        try:
+                            send(cob, payload)
+                        except (can.CanError, OSError) as exc:
+                            logger.warning("node %d: TPDO 0x%03X not sent: %s", d.id, cob,
+                                           exc)
         t = self.stamps.convert(timestamp)
         for d in self.drives:
             d.on_sync_received(t)  # the sync timeout watches reception, not the physics
@@ -310,6 +314,18 @@ class Emulator:
         except KeyError:
             raise ValueError(f"no emulated node {node_id} (nodes: {sorted(self._by_id)})") \
                 from None
+
+    def inject_all(self, kind: str, node_ids: Sequence[int], **kw: Any) -> None:
+        """:meth:`inject` into each of ``node_ids`` between the same two SYNCs (no SYNC's
+        TPDOs go out in between): several nodes failing in one cycle."""
+        with self._answering:
+            for node_id in node_ids:
+                self.inject(kind, node_id, **kw)
+
+    def status(self) -> str:
+        """``syncs=N`` and each node's CiA 402 state, e.g. ``3=operation_enabled``."""
+        states = " ".join(f"{d.id}={d.state.name.lower()}" for d in self.drives)
+        return f"syncs={self.sync_count} {states}"
 
     def inject(self, kind: str, node_id: int, *, code: int = 0xFF00, schunk_code: int = 0xDD,
                duration: float = 1.0, persistent: bool = True,

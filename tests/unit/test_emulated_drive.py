@@ -440,22 +440,28 @@ class Injections:
     def __init__(self) -> None:
         self.calls: list[tuple[str, int, dict[str, object]]] = []
 
-    def inject(self, kind: str, node: int, **kw: object) -> None:
-        self.calls.append((kind, node, kw))
+    def inject_all(self, kind: str, nodes: list[int], **kw: object) -> None:
+        self.calls.extend((kind, node, kw) for node in nodes)
+
+    def status(self) -> str:
+        return "syncs=7 5=fault"
 
 
 def test_cli_lines_of_the_new_injections(monkeypatch: pytest.MonkeyPatch,
                                          capsys: pytest.CaptureFixture[str]) -> None:
     monkeypatch.setattr("sys.stdin", io.StringIO(
-        "disable 5\nquickstop 6\nreboot 7\nreboot 8 operational\nreboot 8 now\nquit\n"))
+        "disable 5\nquickstop 6\nreboot 7\nreboot 8 operational\nreboot 8 now\n"
+        "fault 4,6\nstatus\nquit\n"))
     rec = Injections()
     cli._commands(rec, threading.Event(), Wakeup())  # type: ignore[arg-type]
     assert rec.calls == [("disable", 5, {}), ("quickstop", 6, {}), ("reboot", 7, {}),
-                         ("reboot", 8, {"operational": True})]
+                         ("reboot", 8, {"operational": True}), ("fault", 4, {}),
+                         ("fault", 6, {})]
     out = capsys.readouterr().out.splitlines()
     assert out[:4] == ["ok disable 5", "ok quickstop 6", "ok reboot 7",
                        "ok reboot 8 operational"]
     assert out[4].startswith("error reboot 8 now")
+    assert out[5:] == ["ok fault 4,6", "ok status syncs=7 5=fault"]
 
 
 # -- on the bus: reboot, injections, gains ----------------------------------------------
@@ -528,6 +534,18 @@ def test_inject_disable_and_quickstop_on_the_bus(emulator: tuple[Emulator, can.B
         assert d.statusword == SW[after]
     # 0x605A = 2: the quick-stopped drive ends in Switch On Disabled by the watchdog thread
     assert wait_for(lambda: emu.drive(4).state is State.SWITCH_ON_DISABLED, WAIT)
+
+
+def test_one_injection_into_several_nodes_and_the_status_line(
+        emulator: tuple[Emulator, can.BusABC]) -> None:
+    emu, _ = emulator
+    emu.inject_all("fault", [4, 6], persistent=False)
+    assert emu.drive(4).state in (State.FAULT_REACTION_ACTIVE, State.FAULT)
+    assert emu.drive(6).state in (State.FAULT_REACTION_ACTIVE, State.FAULT)
+    assert wait_for(lambda: emu.drive(6).state is State.FAULT, WAIT)
+    words = dict(w.split("=") for w in emu.status().split())
+    assert words["syncs"] == str(emu.sync_count)
+    assert words["4"] == words["6"] == "fault" and words["3"] == "switch_on_disabled"
 
 
 def test_servo_gains_are_the_dictionary_values() -> None:
