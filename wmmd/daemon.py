@@ -413,16 +413,21 @@ class Daemon:
                         joint=f.joint if f else "", code=f.code if f else 0)
 
     def _apply(self, request: Request) -> None:
+        error = ""
         try:
             request.check(self)
             request.apply(self)
         except (RequestError, PlanningError, TransitionError) as exc:
+            error = str(exc)
             logger.warning("request %s dropped: %s", type(request).__name__, exc)
             t = self._snap.t if self._snap else 0.0
             self._events(Event(t, "command", self.state.value,
                              f"{type(request).__name__} refused: {exc}"))
         except Exception as exc:  # a bug in planning the request's motion
+            error = f"internal error: {exc}"
             self.contain(f"request {type(request).__name__}", exc)
+        finally:
+            request.done.set(self.state, error)  # the submitter's reply: the state after
 
     def contain(self, where: str, exc: Exception) -> None:
         """An exception raised in ``where`` (the controller, the reference, a request, a

@@ -4,17 +4,20 @@ Each request checks itself against the daemon twice, and applies itself once: ``
 when it is submitted (any thread: it only reads) and again, followed by ``apply``, at the
 next cycle boundary on the control thread. Adding a command is one class here: its fields,
 ``check`` (raise :class:`RequestError` saying why it cannot apply now) and ``apply``.
+Every request carries a :class:`Completion` the control thread sets once it applied (or
+dropped) it, so that a command's reply can tell the state after the request took effect.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+import threading
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
 
-from drivers.base import FaultEvent, FloatArray
+from drivers.base import FaultEvent, FloatArray, JointRole
 from wmmd.plan.base_path import wheel_rates
 from wmmd.plan.moves import RuckigMove
 from wmmd.states import DaemonState
@@ -29,9 +32,35 @@ class RequestError(ValueError):
     """A request the daemon refuses in its current state or with its limits."""
 
 
+class Completion:
+    """Set once by the control thread after the request's cycle boundary: the daemon's
+    state then, and why the request was dropped (empty: it applied)."""
+
+    def __init__(self) -> None:
+        self._done = threading.Event()
+        self.state: DaemonState | None = None
+        self.error = ""
+
+    def set(self, state: DaemonState, error: str = "") -> None:
+        """Note the outcome (control thread) and wake the waiter."""
+        self.state, self.error = state, error
+        self._done.set()
+
+    def wait(self, timeout: float) -> bool:
+        """Wait up to ``timeout`` s for the outcome; False if it has not come."""
+        return self._done.wait(timeout)
+
+
+WHEEL_ROLES = (JointRole.WHEEL_LEFT, JointRole.WHEEL_RIGHT)
+"""Joint roles moved only through base_velocity or a task, never one by one."""
+
+
 @dataclass(frozen=True, slots=True)
 class Request:
     """What every request does; see the module docstring."""
+
+    done: Completion = field(default_factory=Completion, kw_only=True, repr=False,
+                             compare=False)
 
     def check(self, daemon: Daemon) -> None:
         """Raise RequestError unless the request can apply in the daemon's state now
@@ -85,6 +114,9 @@ class MoveJoints(Request):
             if name not in names:
                 raise RequestError(f"unknown joint {name!r}")
             spec = daemon.driver.joints[names.index(name)]
+            if spec.role in WHEEL_ROLES:
+                raise RequestError(f"{name} is a {spec.role.value} joint: the base moves only "
+                                   "through base_velocity or a task")
             if not (math.isfinite(value) and spec.position_min <= value <= spec.position_max):
                 raise RequestError(f"{name}: goal {value!r} outside [{spec.position_min}, "
                                    f"{spec.position_max}] rad")

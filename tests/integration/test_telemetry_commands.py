@@ -98,6 +98,8 @@ BAD = [
     ("move_joints", {"goal": {"elbow": 0.1}}, "unknown joint"),
     ("move_joints", {"goal": {"arm_1": True}}, "must be a number"),
     ("stop", {"now": True}, "unknown field"),
+    ("move_joints", {"goal": {"wheel_l": 1.0}}, "wheel_l is a wheel"),
+    ("base_velocity", '{"v": 0.1, "omega": 0, "v": 0.2}', "key 'v' twice"),
     ("reset", None, "nothing to reset"),
 ]
 
@@ -119,6 +121,7 @@ def test_start_then_stop(plant: Plant) -> None:
     n = len(plant.events())
     ok, body = plant.cmd("start", {"task": "demo"})
     assert ok and body["accepted"] is True
+    assert body["applied"] is True and body["state"] == "running"  # the state after it
     ev = plant.wait_state("running", n)
     assert ev["kind"] == "command" and "demo" in str(ev["reason"])
     ok, body = plant.cmd("start", {"task": "demo"})
@@ -168,14 +171,15 @@ def test_estop_within_a_cycle_then_reset(plant: Plant) -> None:
     plant.wait_state("running", n)
     before = plant.seen.of("state")[-1].body
     ok, body = plant.cmd("estop", {"reason": "test"})
-    assert ok
+    assert ok and body["applied"] is True and body["state"] == "estop"
     ev = plant.wait_state("estop", n)
     assert ev["reason"] == "test"
     assert float(ev["t"]) - before["t"] <= 0.1  # type: ignore[arg-type]
     ok, body = plant.cmd("start", {"task": "demo"})
     assert not ok and "ESTOP" in str(body["error"])
     n = len(plant.events())
-    assert plant.cmd("reset")[0]
+    ok, body = plant.cmd("reset")
+    assert ok and body["state"] == "hold"
     plant.wait_state("hold", n)
 
 

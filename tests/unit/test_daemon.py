@@ -104,6 +104,36 @@ def test_requests_refused_with_reasons(daemon_parts) -> None:
         daemon.submit(StartTask("reach"))
 
 
+def test_move_joints_refuses_the_wheels_by_role(daemon_parts) -> None:
+    app, events, _ = daemon_parts
+    daemon = app.daemon
+    for name in ("wheel_l", "wheel_r"):
+        with pytest.raises(RequestError, match=f"{name} is a wheel_(left|right) joint: the "
+                                               "base moves only through base_velocity"):
+            daemon.submit(MoveJoints({"arm_1": 0.2, name: 1.0}))
+    cycles(app, 5)
+    assert daemon.state is S.HOLD and [e.state for e in events] == ["hold"]
+
+
+def test_completion_tells_the_state_after_the_request(daemon_parts) -> None:
+    app, _, _ = daemon_parts
+    daemon = app.daemon
+    move = MoveJoints({"arm_1": 0.2})
+    daemon.submit(move)
+    assert not move.done.wait(0.0)  # applied at the next cycle boundary, not before
+    cycles(app, 1)
+    assert move.done.wait(0.0) and move.done.state is S.RUNNING and move.done.error == ""
+    cycles(app, 200)
+    assert daemon.state is S.HOLD
+    estop, start = EStop("test"), StartTask("reach")
+    daemon.submit(estop)
+    daemon.submit(start)  # checked in HOLD; dropped when it applies after the e-stop
+    cycles(app, 1)
+    assert estop.done.wait(0.0) and estop.done.state is S.ESTOP and estop.done.error == ""
+    assert start.done.wait(0.0) and start.done.state is S.ESTOP
+    assert "cannot start a task in state ESTOP" in start.done.error
+
+
 def test_move_joints_reaches_the_goal(daemon_parts) -> None:
     app, _, _ = daemon_parts
     daemon = app.daemon

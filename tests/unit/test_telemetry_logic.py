@@ -24,8 +24,9 @@ from wmmd.telemetry.publisher import DropOldestQueue
 from wmmd.telemetry.queryables import CommandContext, CommandError, parse_payload, to_request
 from wmmd.telemetry.session import access_control, client_options, daemon_options, zenoh_config
 
-CTX = CommandContext(frozenset({"demo"}), {"wheel_l": (-math.inf, math.inf),
-                                           "arm_1": (-2.9, 2.9)})
+CTX = CommandContext(frozenset({"demo"}), {"drive_a": (-math.inf, math.inf),
+                                           "arm_1": (-2.9, 2.9)}, frozenset({"drive_a"}))
+"""``drive_a``: a joint of wheel role; refused by its role, whatever its name."""
 
 
 def record(seq: int = 7, nan: bool = False) -> CycleRecord:
@@ -83,8 +84,7 @@ def test_event_and_loop_payloads() -> None:
     ("estop", {}, EStop("e-stop (command)")),
     ("estop", {"reason": "hand"}, EStop("hand")),
     ("reset", {}, Reset()),
-    ("move_joints", {"goal": {"arm_1": 1, "wheel_l": 40.0}},
-     MoveJoints({"arm_1": 1.0, "wheel_l": 40.0})),
+    ("move_joints", {"goal": {"arm_1": 1}}, MoveJoints({"arm_1": 1.0})),
     ("base_velocity", {"v": 0.2, "omega": -0.1}, BaseVelocity(0.2, -0.1)),
 ])
 def test_valid_commands(verb: str, payload: dict[str, object], expected: object) -> None:
@@ -97,6 +97,8 @@ def test_valid_commands(verb: str, payload: dict[str, object], expected: object)
     ("start", {"task": "nope"}, "unknown task"),
     ("start", {"task": "demo", "x": 1}, "unknown field"),
     ("move_joints", {"goal": {}}, "at least one joint"),
+    ("move_joints", {"goal": {"arm_1": 1, "drive_a": 1.0}},
+     "drive_a is a wheel: the base moves only through base_velocity or a task"),
     ("move_joints", {"goal": {"arm_1": 3.0}}, "outside"),
     ("move_joints", {"goal": {"arm_9": 0.0}}, "unknown joint"),
     ("move_joints", {"goal": {"arm_1": "1"}}, "must be a number"),
@@ -113,6 +115,8 @@ def test_invalid_commands(verb: str, payload: dict[str, object], message: str) -
 @pytest.mark.parametrize(("raw", "message"), [
     (b'{"v": NaN}', "NaN"), (b'{"v": Infinity}', "Infinity"), (b"[]", "JSON object"),
     (b"{", "not JSON"), (b"\xff\xfe", "UTF-8|not JSON"), (b" " * 5000, None),
+    (b'{"v": 1, "omega": 0, "v": 2}', "key 'v' twice"),
+    (b'{"goal": {"arm_1": 0.1, "arm_1": 0.2}}', "key 'arm_1' twice"),
 ])
 def test_parse_payload(raw: bytes, message: str | None) -> None:
     if message is None:

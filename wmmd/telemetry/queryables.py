@@ -3,7 +3,9 @@
 Payload validation is plain Python (:func:`parse_payload`, :func:`to_request`), checked
 before anything reaches the daemon; the daemon's ``submit`` then checks the state and its
 limits. Whatever either refuses gets ``reply_err`` with ``{"error": message}`` and changes
-nothing. Handlers run on Zenoh's threads, never on the control thread.
+nothing. An accepted command's reply waits (up to :data:`APPLY_TIMEOUT_S`) for the control
+thread to apply it at the next cycle boundary and carries the state after it took effect.
+Handlers run on Zenoh's threads, never on the control thread.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import zenoh
 
 from wmmd.daemon import Daemon
 from wmmd.requests import (
+    WHEEL_ROLES,
     BaseVelocity,
     EStop,
     MoveJoints,
@@ -35,6 +38,8 @@ logger = logging.getLogger(__name__)
 
 MAX_PAYLOAD = 4096
 """Largest command payload accepted (bytes)."""
+APPLY_TIMEOUT_S = 1.0
+"""How long a command's reply waits for the control thread to apply it (s)."""
 
 
 class CommandError(ValueError):
@@ -43,16 +48,20 @@ class CommandError(ValueError):
 
 @dataclass(frozen=True)
 class CommandContext:
-    """What validation needs to know of the daemon: task names and joint limits (rad)."""
+    """What validation needs to know of the daemon: task names, joint limits (rad) and
+    the wheel joints (which move_joints refuses: the base moves through base_velocity)."""
 
     tasks: frozenset[str]
     limits: Mapping[str, tuple[float, float]]
+    wheels: frozenset[str] = frozenset()
 
     @classmethod
     def of(cls, daemon: Daemon) -> CommandContext:
         """The context of a built daemon."""
+        joints = daemon.driver.joints
         return cls(frozenset(daemon.tasks),
-                   {j.name: (j.position_min, j.position_max) for j in daemon.driver.joints})
+                   {j.name: (j.position_min, j.position_max) for j in joints},
+                   frozenset(j.name for j in joints if j.role in WHEEL_ROLES))
 
 
 def _reject_constant(name: str) -> float:
@@ -60,14 +69,26 @@ def _reject_constant(name: str) -> float:
                        "NaN or Infinity): send finite numbers only")
 
 
+def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    """A JSON object's members as a dict; a key given twice is refused, named."""
+    out: dict[str, Any] = {}
+    for name, value in pairs:
+        if name in out:
+            raise CommandError(f"payload gives key {name!r} twice")
+        out[name] = value
+    return out
+
+
 def parse_payload(raw: bytes | None) -> dict[str, Any]:
-    """A command payload as a JSON object; empty means ``{}``. NaN / Infinity refused."""
+    """A command payload as a JSON object; empty means ``{}``. NaN / Infinity and a key
+    given twice in one object refused."""
     if not raw or not raw.strip():
         return {}
     if len(raw) > MAX_PAYLOAD:
         raise CommandError(f"payload of {len(raw)} bytes exceeds {MAX_PAYLOAD}")
     try:
-        value = json.loads(raw, parse_constant=_reject_constant)
+        value = json.loads(raw, parse_constant=_reject_constant,
+                           object_pairs_hook=_unique_keys)
     except UnicodeDecodeError as exc:
         raise CommandError("payload is not UTF-8 text") from exc
     except json.JSONDecodeError as exc:
@@ -129,6 +150,9 @@ def to_request(verb: str, payload: Mapping[str, Any], ctx: CommandContext) -> Re
             if name not in ctx.limits:
                 raise CommandError(f"move_joints: unknown joint {name!r}; joints: "
                                    f"{', '.join(ctx.limits)}")
+            if name in ctx.wheels:
+                raise CommandError(f"move_joints: {name} is a wheel: the base moves only "
+                                   "through base_velocity or a task")
             value = _number(goal, name, "move_joints")
             lo, hi = ctx.limits[name]
             if not lo <= value <= hi:
@@ -181,18 +205,34 @@ class Queryables:
                             encoding=zenoh.Encoding.APPLICATION_JSON)
 
     def handle(self, verb: str, raw: bytes | None) -> tuple[bool, dict[str, Any]]:
-        """Validate and submit one command: (accepted, reply body)."""
+        """Validate and submit one command, then wait for the control thread to apply it:
+        (accepted, reply body with the state after it took effect)."""
         base = {"schema": schema.SCHEMA_VERSION, "robot": self.robot, "verb": verb}
         try:
             request = to_request(verb, parse_payload(raw), self.ctx)
             self.daemon.submit(request)
         except (CommandError, RequestError) as exc:
-            self.refused += 1
-            logger.warning("command %s refused: %s", verb, exc)
-            return False, {**base, "error": str(exc), "state": self.daemon.state.value}
+            return self._refused(verb, base, str(exc), self.daemon.state.value)
+        done = request.done
+        if not done.wait(APPLY_TIMEOUT_S):
+            self.accepted += 1
+            logger.info("command %s accepted, not applied yet: %s", verb, request)
+            return True, {**base, "accepted": True, "applied": False,
+                          "state": self.daemon.state.value,
+                          "note": f"not applied within {APPLY_TIMEOUT_S:g} s: the control "
+                                  "loop is late or stopping; see events for its outcome"}
+        assert done.state is not None  # set with the outcome
+        if done.error:
+            return self._refused(verb, base, done.error, done.state.value)
         self.accepted += 1
-        logger.info("command %s accepted: %s", verb, request)
-        return True, {**base, "accepted": True, "state": self.daemon.state.value}
+        logger.info("command %s applied: %s", verb, request)
+        return True, {**base, "accepted": True, "applied": True, "state": done.state.value}
+
+    def _refused(self, verb: str, base: dict[str, Any], error: str,
+                 state: str) -> tuple[bool, dict[str, Any]]:
+        self.refused += 1
+        logger.warning("command %s refused: %s", verb, error)
+        return False, {**base, "error": error, "state": state}
 
     def _on_cmd(self, query: zenoh.Query) -> None:
         verb = str(query.key_expr).rsplit("/", 1)[-1]
