@@ -89,7 +89,11 @@ def cmd_run(args: argparse.Namespace) -> int:
         return replace_config(loaded, telemetry=daemon_options(loaded.telemetry, args))
 
     cfg, path = _config_or_exit(args.config)
-    cfg = with_overrides(cfg)
+    try:
+        cfg = with_overrides(cfg)
+    except ValueError as exc:  # a robot id or an endpoint the options refuse
+        print(f"wmmd run: --robot/--listen/--connect: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
     app = _built_or_exit(cfg, lockstep=args.lockstep)
     daemon = app.daemon
     apply_interpreter_settings(cfg.loop)

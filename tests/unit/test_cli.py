@@ -42,3 +42,15 @@ def test_every_subcommand_is_still_registered() -> None:
     assert {"loop", "telemetry", "fnn", "realtime", "tracking"} <= set(subcommands(top["bench"]))
     assert set(subcommands(subcommands(_parser("bench"))["bench"])) == \
         set(subcommands(top["bench"]))
+
+
+@pytest.mark.parametrize("robot", ["a/b", "*", "rc**"])
+def test_run_refuses_a_robot_id_that_is_not_one_key_chunk(
+        robot: str, capsys: pytest.CaptureFixture[str]) -> None:
+    from wmmd.cli import EXIT_CONFIG, main
+
+    assert main(["run", "--robot", robot, "--duration", "1"]) == EXIT_CONFIG
+    err = capsys.readouterr().err
+    assert f"wmmd run: --robot/--listen/--connect: robot id {robot!r} must be one key " \
+           "chunk (letters, digits, _ - .)" in err
+    assert "Traceback" not in err
