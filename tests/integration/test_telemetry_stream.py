@@ -169,3 +169,22 @@ def test_bad_endpoint_fails_cleanly(tmp_path: Path) -> None:
     out = run("wmmd.cli", "run", "--config", str(cfg), "--lockstep", "--duration", "0.1")
     assert out.returncode != 0
     assert "cannot open the Zenoh session" in out.stderr and "not-a-port" in out.stderr
+
+
+@pytest.mark.parametrize("tool", ["echo", "record"])
+def test_a_wrong_robot_id_gets_a_line_and_exit_3(daemon: tuple[DaemonProcess, str],
+                                                 tmp_path: Path, tool: str) -> None:
+    """A daemon publishes, but not for this robot id: the tool gives up after --wait."""
+    _, endpoint = daemon
+    out = tmp_path / "rec.mcap"
+    extra = ["--out", str(out)] if tool == "record" else ["state"]
+    done = run("wmmd.telemetry.cli", tool, *extra, "--robot", "nosuch", "--wait", "2",
+               "--connect", endpoint)
+    awaited = keys.key("nosuch", keys.STATE) if tool == "echo" else keys.everything("nosuch")
+    assert done.returncode == 3, done.stderr
+    assert f"wmmd {tool}: no sample on {awaited} in " in done.stderr
+    assert f"(connecting to {endpoint}; is a daemon with robot id 'nosuch' running" \
+        in done.stderr
+    assert done.stdout == ""
+    if tool == "record":
+        assert not out.exists() and f"removed {out}" in done.stderr

@@ -3,7 +3,8 @@
 Each takes ``--config --robot --listen --connect --mode`` (and ``--tls-*`` for a mutual-TLS
 command endpoint). By default a tool is a peer that listens nowhere and connects to where
 the configured daemon listens (tcp/127.0.0.1:7447). Exit codes: 0 ok, 1 refused (an error
-reply), 2 bad usage or configuration, 3 no reply (nothing answered, or access denied).
+reply), 2 bad usage or configuration, 3 no reply (nothing answered, or access denied; for
+``echo`` and ``record``: no sample arrived, within ``--wait`` or before they ended).
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import sys
 import threading
 import time
 from collections.abc import Sequence
+from functools import partial
 from pathlib import Path
 from typing import Any, cast
 
@@ -37,6 +39,8 @@ EXIT_OK = 0
 EXIT_REFUSED = 1
 EXIT_USAGE = 2
 EXIT_NO_REPLY = 3
+DEFAULT_WAIT_S = 10.0
+"""How long ``echo`` and ``record`` wait for a first sample before giving up (s)."""
 
 POSITIONAL = {"start": ("task",), "estop": ("reason",), "base_velocity": ("v", "omega")}
 """How bare ``wmmd cmd VERB ARG ...`` arguments map onto payload fields."""
@@ -74,6 +78,14 @@ def _stop_on_signals() -> SignalFlags:
     """SIGINT/SIGTERM ask the tool to finish (the loops look at the flag at least every
     0.2 s); a third signal ends it at once (:data:`wmmd.signals.TOOL_FORCE_EXIT_AFTER`)."""
     return stop_signals(force_exit_after=TOOL_FORCE_EXIT_AFTER)
+
+
+def _nothing_arrived(tool: str, selector: str, opts: TelemetryOptions, waited: float) -> None:
+    """The stderr line of a tool that received no sample: what it awaited, where."""
+    where = ", ".join(opts.connect) or "no endpoint (--connect)"
+    print(f"wmmd {tool}: no sample on {selector} in {waited:.1f} s (connecting to {where}; "
+          f"is a daemon with robot id {opts.robot!r} running and reachable?)",
+          file=sys.stderr)
 
 
 def _key_expr(robot: str, key: str | None) -> str:
@@ -129,11 +141,13 @@ def run_echo(args: argparse.Namespace) -> int:
         sub = session.liveliness().declare_subscriber(sel, on_alive, history=True)
     else:
         sub = session.declare_subscriber(sel, on_sample)
-    end = None if args.duration is None else time.monotonic() + args.duration
+    start = time.monotonic()
+    end = None if args.duration is None else start + args.duration
     printed = 0
     try:
         while not stop.is_set() and (wanted is None or printed < wanted):
-            if end is not None and time.monotonic() >= end:
+            now = time.monotonic()
+            if (end is not None and now >= end) or (not printed and now - start >= args.wait):
                 break
             with cond:
                 cond.wait_for(lambda: bool(lines), timeout=0.2)
@@ -146,6 +160,9 @@ def run_echo(args: argparse.Namespace) -> int:
     finally:
         undeclare(sub)
         close(session)
+    if not printed:
+        _nothing_arrived("echo", sel, opts, time.monotonic() - start)
+        return EXIT_NO_REPLY
     return EXIT_OK
 
 
@@ -247,16 +264,24 @@ def run_record(args: argparse.Namespace) -> int:
         raise UsageError(f"--out {out}: {out.parent} is not a directory")
     stop = _stop_on_signals()  # first: a signal while the session opens is noticed
     session, opts = _open(args)
+    start = time.monotonic()
     try:
         recorder = Recorder(session, opts.robot, out)
         try:
-            if args.ready_file:
-                Path(args.ready_file).write_text("ready\n")
-            counts = recorder.run(args.duration, cast(threading.Event, stop))  # is_set only
+            first = partial(Path(args.ready_file).write_text, "ready\n") \
+                if args.ready_file else None
+            counts = recorder.run(args.duration, cast(threading.Event, stop),  # is_set only
+                                  wait=args.wait, on_first=first)
         finally:
             recorder.close()
     finally:
         close(session)
+    if not counts:
+        _nothing_arrived("record", keys.everything(opts.robot), opts,
+                         time.monotonic() - start)
+        out.unlink()
+        print(f"wmmd record: removed {out}: it would hold no message", file=sys.stderr)
+        return EXIT_NO_REPLY
     print(json.dumps({"out": args.out, "messages": counts}))
     return EXIT_OK
 
@@ -272,6 +297,23 @@ def _guard(func: Any) -> Any:
     return run
 
 
+def _seconds(text: str) -> float:
+    """An argparse type: a number of seconds > 0."""
+    try:
+        value = float(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from exc
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"{text} must be > 0 s")
+    return value
+
+
+def _add_wait(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--wait", type=_seconds, default=DEFAULT_WAIT_S, metavar="S",
+                   help="give up (exit 3) when no sample arrived within S seconds "
+                        f"(default {DEFAULT_WAIT_S:g})")
+
+
 def add_parser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Register ``echo``, ``status``, ``cmd`` and ``record`` on a ``wmmd`` sub-parser."""
     echo = subparsers.add_parser("echo", help="print telemetry samples as JSON lines")
@@ -280,6 +322,7 @@ def add_parser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) 
     echo.add_argument("--table", action="store_true", help="a compact line per state sample")
     echo.add_argument("--count", type=int, help="stop after this many samples")
     echo.add_argument("--duration", type=float, help="stop after this many seconds (s)")
+    _add_wait(echo)
     add_session_arguments(echo)
     echo.set_defaults(func=_guard(run_echo))
 
@@ -306,7 +349,8 @@ def add_parser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) 
     rec = subparsers.add_parser("record", help="record telemetry into an MCAP file")
     rec.add_argument("--out", required=True, help="MCAP file to write")
     rec.add_argument("--duration", type=float, help="stop after this many seconds (s)")
-    rec.add_argument("--ready-file", help=argparse.SUPPRESS)
+    _add_wait(rec)
+    rec.add_argument("--ready-file", help=argparse.SUPPRESS)  # written at the first sample
     add_session_arguments(rec)
     rec.set_defaults(func=_guard(run_record))
 

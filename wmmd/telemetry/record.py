@@ -14,6 +14,7 @@ import logging
 import queue
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import IO, Any, cast
 
@@ -75,17 +76,26 @@ class Recorder:
                                  sequence=seq if isinstance(seq, int) else 0)
         self.counts[topic] = self.counts.get(topic, 0) + 1
 
-    def run(self, duration: float | None, stop: threading.Event) -> dict[str, int]:
-        """Write samples until ``duration`` s passed or ``stop`` is set; return counts."""
-        end = None if duration is None else time.monotonic() + duration
+    def run(self, duration: float | None, stop: threading.Event, *, wait: float,
+            on_first: Callable[[], object] | None = None) -> dict[str, int]:
+        """Write samples until ``duration`` s passed, ``stop`` is set, or ``wait`` s passed
+        without a first sample; ``on_first`` is called once the first one is written.
+        Returns the counts per topic (empty: nothing arrived)."""
+        start = time.monotonic()
+        end = None if duration is None else start + duration
         while not stop.is_set():
-            timeout = 0.2 if end is None else min(0.2, end - time.monotonic())
+            now = time.monotonic()
+            if not self.counts and now - start >= wait:
+                break
+            timeout = 0.2 if end is None else min(0.2, end - now)
             if timeout <= 0:
                 break
             try:
                 self._write(*self._inbox.get(timeout=timeout))
             except queue.Empty:
                 continue
+            if on_first is not None and sum(self.counts.values()) == 1:
+                on_first()
         return self.counts
 
     def close(self) -> None:
