@@ -34,6 +34,9 @@ if TYPE_CHECKING:  # the run-time core loads with the subcommand that runs it
 logger = logging.getLogger("wmmd")
 
 EXIT_CONFIG = 2
+DAEMONS = ("run", "emulate")
+"""Subcommands that run until stopped: they log what they do at INFO by default (the
+journal's record); every other command logs only warnings and errors unless ``-v``."""
 
 
 def _config_or_exit(path: str | None) -> tuple[WmmdConfig, Path]:
@@ -205,7 +208,9 @@ def _positive(kind: type[int] | type[float]) -> Callable[[str], int | float]:
 def _parser(command: str | None = None) -> argparse.ArgumentParser:
     """The ``wmmd`` parser; ``command``: the subcommand named (see :data:`OPTIONAL`)."""
     p = argparse.ArgumentParser(prog="wmmd", description=__doc__.splitlines()[0])
-    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    p.add_argument("-v", "--verbose", action="count", default=0,
+                   help="more log lines on stderr: INFO (-vv: DEBUG); run and emulate log "
+                        "INFO already (-v: DEBUG), the other commands only warnings")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     run = sub.add_parser("run", help="run the daemon")
@@ -298,11 +303,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     words = sys.argv[1:] if argv is None else list(argv)
     named = next((w for w in words if not w.startswith("-")), None)
     args = _parser(named).parse_args(words)
-    listener = _log_through_a_queue(logging.DEBUG if args.verbose else logging.INFO)
+    listener = _log_through_a_queue(log_level(args.command, args.verbose))
     try:
         return int(args.func(args))
     finally:
         listener.stop()
+
+
+def log_level(command: str, verbose: int) -> int:
+    """The stderr log level of ``command`` given ``-v`` ``verbose`` times."""
+    levels = (logging.WARNING, logging.INFO, logging.DEBUG)
+    return levels[min(len(levels) - 1, verbose + (command in DAEMONS))]
 
 
 def _log_through_a_queue(level: int) -> logging.handlers.QueueListener:

@@ -54,3 +54,29 @@ def test_run_refuses_a_robot_id_that_is_not_one_key_chunk(
     assert f"wmmd run: --robot/--listen/--connect: robot id {robot!r} must be one key " \
            "chunk (letters, digits, _ - .)" in err
     assert "Traceback" not in err
+
+
+def test_log_levels_per_command() -> None:
+    import logging
+
+    from wmmd.cli import log_level
+
+    assert [log_level("echo", v) for v in (0, 1, 2, 3)] == [
+        logging.WARNING, logging.INFO, logging.DEBUG, logging.DEBUG]
+    assert [log_level("run", v) for v in (0, 1)] == [logging.INFO, logging.DEBUG]
+    assert log_level("emulate", 0) == logging.INFO
+
+
+@pytest.mark.parametrize(("flags", "info"), [([], False), (["-v"], True)])
+def test_a_tool_is_quiet_unless_verbose(flags: list[str], info: bool) -> None:
+    """``wmmd echo`` with nothing to hear: its only line is the one saying so (-v: INFO)."""
+    from wmmd.telemetry.tools import free_port
+
+    out = subprocess.run([sys.executable, "-m", "wmmd.cli", *flags, "echo", "--wait", "0.5",
+                          "--connect", f"tcp/127.0.0.1:{free_port()}"],
+                         capture_output=True, text=True, timeout=120, check=False)
+    assert out.returncode == 3
+    assert ("INFO wmmd.telemetry.session: zenoh peer session" in out.stderr) is info
+    lines = out.stderr.splitlines()
+    assert lines[-1].startswith("wmmd echo: no sample on wmm/rcamc1/**")
+    assert len(lines) == 1 + info, out.stderr
