@@ -21,6 +21,7 @@ import logging  # noqa: E402
 import logging.handlers  # noqa: E402
 import queue  # noqa: E402
 import sys  # noqa: E402
+import time  # noqa: E402
 from collections.abc import Callable, Sequence  # noqa: E402
 from pathlib import Path  # noqa: E402
 from typing import TYPE_CHECKING  # noqa: E402
@@ -143,7 +144,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         realtime.apply(cfg.realtime, memory_locked=True)  # last: only this thread (logged)
         logger.info("running %s (%s, %s clock), pid %d", path, cfg.backend,
                     "lockstep" if args.lockstep else "real-time", os.getpid())
+        started = time.monotonic()
         app.run(duration=args.duration)
+        wall_s = time.monotonic() - started
     finally:
         with contextlib.ExitStack() as closing:  # each step runs even when one before raises
             if viewer is not None:
@@ -153,7 +156,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             closing.callback(service.close)
             closing.callback(daemon.close)  # second: the drives disabled, the driver shut down
             closing.callback(service.notifier.stopping)  # first (the stack unwinds backwards)
-    summary = summarize(app, memory)
+    summary = summarize(app, memory, wall_s=wall_s, lockstep=args.lockstep)
     if args.summary_json:
         Path(args.summary_json).write_text(json.dumps(summary, indent=2) + "\n")
     print(format_summary(summary))
@@ -215,7 +218,9 @@ def _parser(command: str | None = None) -> argparse.ArgumentParser:
 
     run = sub.add_parser("run", help="run the daemon")
     run.add_argument("--config", help=f"configuration file (default {DEFAULT_CONFIG})")
-    run.add_argument("--duration", type=_positive(float), help="stop after this many seconds (s)")
+    run.add_argument("--duration", type=_positive(float),
+                     help="stop after this many seconds of driver time (s; simulated time on "
+                          "MuJoCo: the summary gives the wall time beside it)")
     run.add_argument("--lockstep", action="store_true",
                      help="advance simulated time one period per cycle, as fast as possible")
     run.add_argument("--laps", type=_positive(int), help="autostart: run the task this many times "

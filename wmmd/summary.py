@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 
 from drivers.base import JointRole
+from drivers.mujoco import MujocoDriver
 from wmmd.app import Application
 from wmmd.control.base import learning_stats
 
@@ -35,8 +36,25 @@ class MemoryProbe:
             self.rss_mb = rss_mb()
 
 
-def summarize(app: Application, memory: MemoryProbe | None = None) -> dict[str, Any]:
-    """Plain data describing a finished run (SI units; timing in µs)."""
+def time_note(*, simulated: bool, lockstep: bool, skipped: int, period_s: float,
+              elapsed_s: float, wall_s: float) -> str:
+    """Why the run's driver time (``elapsed_s``) and wall time (``wall_s``) differ (s)."""
+    if lockstep:
+        return ("lockstep: the simulation advanced one period per cycle as fast as the "
+                "machine allowed, unpaced by the wall clock")
+    if simulated and skipped:
+        return (f"the loop skipped {skipped} periods it woke too late for "
+                f"({skipped * period_s:.2f} s); the simulation advances one period per "
+                f"cycle, so it fell {wall_s - elapsed_s:.2f} s behind the wall clock")
+    if simulated:
+        return "one period per cycle, every period kept: the simulation kept to the wall clock"
+    return "driver time is the drives' clock: it runs with the wall clock"
+
+
+def summarize(app: Application, memory: MemoryProbe | None = None, *,
+              wall_s: float | None = None, lockstep: bool = False) -> dict[str, Any]:
+    """Plain data describing a finished run (SI units; timing in µs); ``wall_s``: how
+    long the run took by the wall clock (s), ``lockstep``: whether it ran in lockstep."""
     daemon, tracking = app.daemon, app.tracking
     loop = app.loop.stats.summary()
     rms = tracking.rms()
@@ -46,6 +64,7 @@ def summarize(app: Application, memory: MemoryProbe | None = None) -> dict[str, 
     names = daemon.layout.names
     out: dict[str, Any] = {
         "elapsed_s": daemon.elapsed,
+        "wall_s": wall_s,
         "state": daemon.state.value,
         "state_reason": daemon.sm.reason,
         **loop,
@@ -60,6 +79,11 @@ def summarize(app: Application, memory: MemoryProbe | None = None) -> dict[str, 
         "rss_mb": {"after_first_minute": memory.rss_mb if memory else None, "end": rss_mb()},
         "learning": learning_stats(daemon.controller),
     }
+    if wall_s is not None:
+        out["time_note"] = time_note(
+            simulated=isinstance(daemon.driver, MujocoDriver), lockstep=lockstep,
+            skipped=app.loop.stats.missed_cycles, period_s=daemon.period,
+            elapsed_s=daemon.elapsed, wall_s=wall_s)
     if snap is not None:
         out["final_position_rad"] = dict(zip(names, snap.position.tolist(), strict=True))
         out["odometry"] = {"x": snap.odometry.x, "y": snap.odometry.y,
@@ -72,7 +96,9 @@ def format_summary(s: dict[str, Any]) -> str:
     lat, comp = s["lateness_us"], s["compute_us"]
     lines = [
         "wmmd run summary",
-        f"  ended       {s['state']} ({s['state_reason']}) after {s['elapsed_s']:.2f} s",
+        f"  ended       {s['state']} ({s['state_reason']}) after {s['elapsed_s']:.2f} s "
+        "of driver time" + ("" if s["wall_s"] is None else f", {s['wall_s']:.2f} s of wall time"),
+        *([f"  time        {s['time_note']}"] if "time_note" in s else []),
         f"  cycles      {s['cycles']}  overruns {s['overruns']}  "
         f"skipped periods {s['missed_cycles']}",
         f"  lateness    p50 {lat['p50']:.0f} µs  p99 {lat['p99']:.0f} µs  "

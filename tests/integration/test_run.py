@@ -31,6 +31,10 @@ def test_lockstep_run_reaches_the_goal(tmp_path: Path) -> None:
     assert s["cycles"] == pytest.approx(250, abs=2)  # 5 s at 20 ms
     assert s["overruns"] == 0  # lockstep: the clock waits for the work
     assert s["tracked_cycles"] > 0
+    assert s["elapsed_s"] == pytest.approx(5.0, abs=0.05) and s["wall_s"] > 0
+    assert s["time_note"].startswith("lockstep: the simulation advanced one period per cycle")
+    assert f"s of driver time, {s['wall_s']:.2f} s of wall time" in out.stdout
+    assert "  time        lockstep:" in out.stdout
     goal = yaml.safe_load(TEST_CONFIG.read_text())["tasks"]["reach"]["waypoints"][0]
     for joint, target in goal.items():
         if joint.startswith("arm_"):
