@@ -132,7 +132,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         if cfg.autostart:
             from wmmd.requests import StartTask
 
-            daemon.submit(StartTask(cfg.task, laps=args.laps or cfg.laps))
+            daemon.submit(StartTask(cfg.task, laps=args.laps or cfg.laps, autostart=True))
         if args.view:
             from wmmd.build import open_viewer
 

@@ -323,7 +323,7 @@ class Daemon:
         self._hold(end.q, f"task {self.task_name} done")
         if self.laps_left > 0 and self.task_name in self.tasks:
             self.laps_left -= 1
-            self._requests.put(StartTask(self.task_name))
+            self._requests.put(StartTask(self.task_name, autostart=True))
 
     def _violated(self, v: Violation, snap: Snapshot) -> None:
         self.laps_left = 0
@@ -353,14 +353,16 @@ class Daemon:
             (self._snap.t if self._snap else 0.0) + teleop_s
 
     def start_motion(self, traj: Trajectory, task: str, reason: str,
-                     teleop_s: float | None = None, *, lap: bool = False) -> None:
+                     teleop_s: float | None = None, *, lap: bool = False,
+                     kind: str = "command") -> None:
         """RUNNING along ``traj``, reported as ``task`` (control thread, a request);
-        ``lap``: a run of a task starts (the tracking statistics start a lap)."""
+        ``lap``: a run of a task starts (the tracking statistics start a lap); ``kind``:
+        the event's."""
         if lap:
             self._lap_started = True
         self.task_name = task
         self.set_trajectory(traj, teleop_s)
-        self.enter(S.RUNNING, reason, "command")
+        self.enter(S.RUNNING, reason, kind)
 
     @property
     def reference(self) -> Sample:

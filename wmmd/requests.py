@@ -74,10 +74,12 @@ class Request:
 @dataclass(frozen=True, slots=True)
 class StartTask(Request):
     """Run the named task from the current position; ``laps``: this many runs of it
-    in a row (autostart's repetitions; None: as many as the daemon has left)."""
+    in a row (autostart's repetitions; None: as many as the daemon has left);
+    ``autostart``: a lap of autostart's, not a command (its event's kind says so)."""
 
     task: str
     laps: int | None = None
+    autostart: bool = False
 
     def check(self, daemon: Daemon) -> None:
         if self.task not in daemon.tasks:
@@ -92,7 +94,8 @@ class StartTask(Request):
         if self.laps is not None:
             daemon.laps_left = self.laps - 1
         traj = daemon.tasks[self.task].build(daemon.here().q, snap.odometry)
-        daemon.start_motion(traj, self.task, f"task {self.task}", lap=True)
+        daemon.start_motion(traj, self.task, f"task {self.task}", lap=True,
+                            kind="autostart" if self.autostart else "command")
 
 
 @dataclass(frozen=True, slots=True)

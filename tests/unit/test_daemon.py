@@ -134,6 +134,18 @@ def test_completion_tells_the_state_after_the_request(daemon_parts) -> None:
     assert "cannot start a task in state ESTOP" in start.done.error
 
 
+def test_autostart_laps_are_events_of_their_own_kind(daemon_parts) -> None:
+    app, events, _ = daemon_parts
+    daemon = app.daemon
+    daemon.submit(StartTask("reach", laps=2, autostart=True))
+    cycles(app, 600)
+    assert daemon.state is S.HOLD
+    daemon.submit(StartTask("reach"))  # a command's start, for comparison
+    cycles(app, 1)
+    running = [e.kind for e in events if e.state == "running"]
+    assert running == ["autostart", "autostart", "command"]
+
+
 def test_move_joints_reaches_the_goal(daemon_parts) -> None:
     app, _, _ = daemon_parts
     daemon = app.daemon
