@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import os
+import textwrap
 from typing import Any
 
 import numpy as np
@@ -98,7 +99,8 @@ def format_summary(s: dict[str, Any]) -> str:
         "wmmd run summary",
         f"  ended       {s['state']} ({s['state_reason']}) after {s['elapsed_s']:.2f} s "
         "of driver time" + ("" if s["wall_s"] is None else f", {s['wall_s']:.2f} s of wall time"),
-        *([f"  time        {s['time_note']}"] if "time_note" in s else []),
+        *(textwrap.wrap(s["time_note"], 92, initial_indent="  time        ",
+                        subsequent_indent=" " * 14) if "time_note" in s else []),
         f"  cycles      {s['cycles']}  overruns {s['overruns']}  "
         f"skipped periods {s['missed_cycles']}",
         f"  lateness    p50 {lat['p50']:.0f} µs  p99 {lat['p99']:.0f} µs  "

@@ -36,3 +36,9 @@ def test_the_first_lines_give_both_times() -> None:
     assert lines[1] == ("  ended       hold (task done) after 30.34 s of driver time, "
                         "35.06 s of wall time")
     assert lines[2] == "  time        why"
+    s["time_note"] = time_note(simulated=True, lockstep=False, skipped=236, period_s=0.02,
+                               elapsed_s=30.34, wall_s=35.06)
+    lines = format_summary(s).splitlines()
+    assert lines[2:4] == [  # wrapped under its heading
+        "  time        the loop skipped 236 periods it woke too late for (4.72 s); the simulation",
+        "              advances one period per cycle, so it fell 4.72 s behind the wall clock"]
