@@ -2,7 +2,7 @@
 # /etc/wmmd/wmmd-service.yaml beside the robot's /etc/wmmd/wmmd.yaml). It takes the robot's
 # configuration (`base:`, relative to this file) and overrides only what the service needs:
 # the service never moves by itself: after a start or a watchdog restart it comes up in
-# HOLD and waits for a command. Keys: README.md ("Configuration reference"), docs/service.md.
+# HOLD and waits for a command. Keys: docs/configuration.md, docs/service.md.
 
 base: wmmd.yaml
 

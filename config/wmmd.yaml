@@ -1,5 +1,5 @@
 # wmmd default configuration: the daemon on the MuJoCo backend (the demo).
-# Every key is documented in README.md ("Configuration reference"); units are SI
+# Every key is documented in docs/configuration.md; units are SI
 # (m, s, rad, rad/s, N·m). `wmmd check-config config/wmmd.yaml` validates a file.
 
 backend: mujoco          # mujoco: the simulated WMM (sim/models/wmm.xml)
