@@ -164,8 +164,8 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_snapshot(args: argparse.Namespace) -> int:
-    """Render the simulated robot offscreen to a PNG."""
-    from wmmd.build import snapshot
+    """Render the simulated robot offscreen to a PNG, framed whole."""
+    from wmmd.snapshot import snapshot
 
     cfg, _ = _config_or_exit(args.config)
     out = Path(args.out)
