@@ -21,6 +21,7 @@ import logging  # noqa: E402
 import logging.handlers  # noqa: E402
 import queue  # noqa: E402
 import sys  # noqa: E402
+import time  # noqa: E402
 from collections.abc import Callable, Sequence  # noqa: E402
 from pathlib import Path  # noqa: E402
 from typing import TYPE_CHECKING  # noqa: E402
@@ -34,6 +35,9 @@ if TYPE_CHECKING:  # the run-time core loads with the subcommand that runs it
 logger = logging.getLogger("wmmd")
 
 EXIT_CONFIG = 2
+DAEMONS = ("run", "emulate")
+"""Subcommands that run until stopped: they log what they do at INFO by default (the
+journal's record); every other command logs only warnings and errors unless ``-v``."""
 
 
 def _config_or_exit(path: str | None) -> tuple[WmmdConfig, Path]:
@@ -89,7 +93,11 @@ def cmd_run(args: argparse.Namespace) -> int:
         return replace_config(loaded, telemetry=daemon_options(loaded.telemetry, args))
 
     cfg, path = _config_or_exit(args.config)
-    cfg = with_overrides(cfg)
+    try:
+        cfg = with_overrides(cfg)
+    except ValueError as exc:  # a robot id or an endpoint the options refuse
+        print(f"wmmd run: --robot/--listen/--connect: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
     app = _built_or_exit(cfg, lockstep=args.lockstep)
     daemon = app.daemon
     apply_interpreter_settings(cfg.loop)
@@ -124,7 +132,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         if cfg.autostart:
             from wmmd.requests import StartTask
 
-            daemon.submit(StartTask(cfg.task, laps=args.laps or cfg.laps))
+            daemon.submit(StartTask(cfg.task, laps=args.laps or cfg.laps, autostart=True))
         if args.view:
             from wmmd.build import open_viewer
 
@@ -136,7 +144,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         realtime.apply(cfg.realtime, memory_locked=True)  # last: only this thread (logged)
         logger.info("running %s (%s, %s clock), pid %d", path, cfg.backend,
                     "lockstep" if args.lockstep else "real-time", os.getpid())
+        started = time.monotonic()
         app.run(duration=args.duration)
+        wall_s = time.monotonic() - started
     finally:
         with contextlib.ExitStack() as closing:  # each step runs even when one before raises
             if viewer is not None:
@@ -146,7 +156,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             closing.callback(service.close)
             closing.callback(daemon.close)  # second: the drives disabled, the driver shut down
             closing.callback(service.notifier.stopping)  # first (the stack unwinds backwards)
-    summary = summarize(app, memory)
+    summary = summarize(app, memory, wall_s=wall_s, lockstep=args.lockstep)
     if args.summary_json:
         Path(args.summary_json).write_text(json.dumps(summary, indent=2) + "\n")
     print(format_summary(summary))
@@ -154,8 +164,8 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_snapshot(args: argparse.Namespace) -> int:
-    """Render the simulated robot offscreen to a PNG."""
-    from wmmd.build import snapshot
+    """Render the simulated robot offscreen to a PNG, framed whole."""
+    from wmmd.snapshot import snapshot
 
     cfg, _ = _config_or_exit(args.config)
     out = Path(args.out)
@@ -201,12 +211,16 @@ def _positive(kind: type[int] | type[float]) -> Callable[[str], int | float]:
 def _parser(command: str | None = None) -> argparse.ArgumentParser:
     """The ``wmmd`` parser; ``command``: the subcommand named (see :data:`OPTIONAL`)."""
     p = argparse.ArgumentParser(prog="wmmd", description=__doc__.splitlines()[0])
-    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    p.add_argument("-v", "--verbose", action="count", default=0,
+                   help="more log lines on stderr: INFO (-vv: DEBUG); run and emulate log "
+                        "INFO already (-v: DEBUG), the other commands only warnings")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     run = sub.add_parser("run", help="run the daemon")
     run.add_argument("--config", help=f"configuration file (default {DEFAULT_CONFIG})")
-    run.add_argument("--duration", type=_positive(float), help="stop after this many seconds (s)")
+    run.add_argument("--duration", type=_positive(float),
+                     help="stop after this many seconds of driver time (s; simulated time on "
+                          "MuJoCo: the summary gives the wall time beside it)")
     run.add_argument("--lockstep", action="store_true",
                      help="advance simulated time one period per cycle, as fast as possible")
     run.add_argument("--laps", type=_positive(int), help="autostart: run the task this many times "
@@ -294,11 +308,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     words = sys.argv[1:] if argv is None else list(argv)
     named = next((w for w in words if not w.startswith("-")), None)
     args = _parser(named).parse_args(words)
-    listener = _log_through_a_queue(logging.DEBUG if args.verbose else logging.INFO)
+    listener = _log_through_a_queue(log_level(args.command, args.verbose))
     try:
         return int(args.func(args))
     finally:
         listener.stop()
+
+
+def log_level(command: str, verbose: int) -> int:
+    """The stderr log level of ``command`` given ``-v`` ``verbose`` times."""
+    levels = (logging.WARNING, logging.INFO, logging.DEBUG)
+    return levels[min(len(levels) - 1, verbose + (command in DAEMONS))]
 
 
 def _log_through_a_queue(level: int) -> logging.handlers.QueueListener:

@@ -323,7 +323,7 @@ class Daemon:
         self._hold(end.q, f"task {self.task_name} done")
         if self.laps_left > 0 and self.task_name in self.tasks:
             self.laps_left -= 1
-            self._requests.put(StartTask(self.task_name))
+            self._requests.put(StartTask(self.task_name, autostart=True))
 
     def _violated(self, v: Violation, snap: Snapshot) -> None:
         self.laps_left = 0
@@ -353,14 +353,16 @@ class Daemon:
             (self._snap.t if self._snap else 0.0) + teleop_s
 
     def start_motion(self, traj: Trajectory, task: str, reason: str,
-                     teleop_s: float | None = None, *, lap: bool = False) -> None:
+                     teleop_s: float | None = None, *, lap: bool = False,
+                     kind: str = "command") -> None:
         """RUNNING along ``traj``, reported as ``task`` (control thread, a request);
-        ``lap``: a run of a task starts (the tracking statistics start a lap)."""
+        ``lap``: a run of a task starts (the tracking statistics start a lap); ``kind``:
+        the event's."""
         if lap:
             self._lap_started = True
         self.task_name = task
         self.set_trajectory(traj, teleop_s)
-        self.enter(S.RUNNING, reason, "command")
+        self.enter(S.RUNNING, reason, kind)
 
     @property
     def reference(self) -> Sample:
@@ -413,16 +415,21 @@ class Daemon:
                         joint=f.joint if f else "", code=f.code if f else 0)
 
     def _apply(self, request: Request) -> None:
+        error = ""
         try:
             request.check(self)
             request.apply(self)
         except (RequestError, PlanningError, TransitionError) as exc:
+            error = str(exc)
             logger.warning("request %s dropped: %s", type(request).__name__, exc)
             t = self._snap.t if self._snap else 0.0
             self._events(Event(t, "command", self.state.value,
                              f"{type(request).__name__} refused: {exc}"))
         except Exception as exc:  # a bug in planning the request's motion
+            error = f"internal error: {exc}"
             self.contain(f"request {type(request).__name__}", exc)
+        finally:
+            request.done.set(self.state, error)  # the submitter's reply: the state after
 
     def contain(self, where: str, exc: Exception) -> None:
         """An exception raised in ``where`` (the controller, the reference, a request, a
