@@ -198,32 +198,6 @@ def build_app(cfg: WmmdConfig, *, lockstep: bool = False) -> Application:
     return Application(daemon, events, cfg.loop, clock=LockstepClock() if lockstep else None)
 
 
-def snapshot(cfg: WmmdConfig, *, at: float, out: Path, width: int, height: int) -> None:
-    """Run the configuration in lockstep for ``at`` s and render the robot to ``out``."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    app = build_app(cfg, lockstep=True)
-    daemon = app.daemon
-    try:
-        daemon.start()
-        if cfg.autostart and at > 0:
-            from wmmd.requests import StartTask
-
-            daemon.submit(StartTask(cfg.task))
-        if at > 0:
-            app.run(max_cycles=round(at / cfg.loop.period_s))
-        assert isinstance(daemon.driver, MujocoDriver)
-        image = daemon.driver.render(width, height)
-    finally:
-        daemon.close()
-    if image.size == 0 or not image.any():
-        raise RuntimeError("the renderer returned an empty image")
-    plt.imsave(out, image)
-
-
 def open_viewer(app: Application) -> Any:
     """MuJoCo's passive viewer on the simulated robot, synced after every cycle."""
     driver = app.daemon.driver
