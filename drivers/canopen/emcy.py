@@ -12,6 +12,9 @@ from __future__ import annotations
 import struct
 from dataclasses import dataclass
 
+EMCY_BASE = 0x080
+"""COB-ID of a node's EMCY: this + node ID."""
+
 ERROR_CODES: dict[int, str] = {
     0x0000: "error reset / no error",
     0x1000: "generic error",

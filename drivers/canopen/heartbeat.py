@@ -1,23 +1,19 @@
-"""Heartbeat: a consumer that flags lost nodes, and the master's own producer.
+"""Heartbeat consumer: every node's heartbeat frames, queued for the cycle's supervision.
 
-The canopen library's NMT master records heartbeats but never flags a timeout; this consumer
-keeps the kernel receive time and NMT state of every node's heartbeat (the callback only
-stores them). :meth:`HeartbeatConsumer.lost` measures each node's silence against the newest
-frame the receiving thread has processed (``latest``), not against the wall clock: when
-that thread is late (a loaded machine), heartbeats still queued in the socket are not
-mistaken for lost ones. Only when nothing at all arrived for longer than the timeout is the
-wall clock used (a silent bus loses every node).
+The canopen library's NMT master records only the latest heartbeat and never flags a
+timeout. This consumer (its callback runs in python-can's notifier thread and only
+stores) keeps each node's newest receive time and NMT state and queues every frame, so
+that supervision examines each one: a node that rebooted and came back operational between
+two cycles shows its boot-up frame. Times are monotonic (:mod:`drivers.canopen.stamps`).
 """
 
 from __future__ import annotations
 
-import logging
 import threading
-import time
 from collections.abc import Iterable
 from dataclasses import dataclass
 
-logger = logging.getLogger(__name__)
+from drivers.canopen.stamps import StampClock
 
 HEARTBEAT_BASE = 0x700
 NMT_BOOTUP = 0x00
@@ -26,6 +22,17 @@ NMT_OPERATIONAL = 0x05
 NMT_PRE_OPERATIONAL = 0x7F
 NMT_STATE_NAMES = {NMT_BOOTUP: "boot-up", NMT_STOPPED: "stopped",
                    NMT_OPERATIONAL: "operational", NMT_PRE_OPERATIONAL: "pre-operational"}
+NMT_TOGGLE = 0x80
+"""The toggle bit of a node-guarding answer, cleared from a heartbeat's state."""
+
+
+@dataclass(frozen=True, slots=True)
+class HeartbeatFrame:
+    """One heartbeat: the node, its NMT state, its monotonic receive time (s)."""
+
+    node_id: int
+    state: int
+    t: float
 
 
 @dataclass(slots=True)
@@ -39,53 +46,51 @@ class NodeHeartbeat:
 
 
 class HeartbeatConsumer:
-    """Heartbeat consumer for ``node_ids`` with a loss timeout in s."""
+    """Heartbeat consumer for ``node_ids``, receive times converted by ``clock``."""
 
-    def __init__(self, node_ids: Iterable[int], timeout: float) -> None:
-        self.timeout = timeout
+    def __init__(self, node_ids: Iterable[int], clock: StampClock) -> None:
+        self.clock = clock
         self.nodes = {n: NodeHeartbeat() for n in node_ids}
         self.malformed = 0
-        self._since = time.time()
+        self._since = clock.now()
+        self._queue: list[HeartbeatFrame] = []
         self._lock = threading.Lock()
 
     def on_frame(self, can_id: int, data: bytearray, timestamp: float) -> None:
-        """Notifier-thread callback: record arrival time and state."""
+        """Notifier-thread callback: record and queue the frame."""
         node = self.nodes.get(can_id - HEARTBEAT_BASE)
         if node is None:
             return
         if len(data) != 1:
             self.malformed += 1
             return
+        frame = HeartbeatFrame(can_id - HEARTBEAT_BASE, data[0] & ~NMT_TOGGLE,
+                               self.clock.convert(timestamp))
         with self._lock:
-            node.last = timestamp
-            node.state = data[0] & 0x7F
+            node.last = frame.t
+            node.state = frame.state
             node.count += 1
-            if node.state == NMT_BOOTUP:
+            if frame.state == NMT_BOOTUP:
                 node.boots += 1
+            self._queue.append(frame)
 
     def arm(self) -> None:
-        """Start supervising now: a node never heard from counts as lost after the timeout
-        from this moment."""
+        """Start supervising now: a node never heard from counts as silent from now."""
         with self._lock:
-            self._since = time.time()
+            self._since = self.clock.now()
 
-    def lost(self, now: float | None = None,
-             latest: float | None = None) -> list[tuple[int, float]]:
-        """Nodes silent for longer than the timeout, with the silence in s.
-
-        ``now`` is the wall-clock time (s, default ``time.time()``), ``latest`` the kernel
-        receive time of the newest frame processed (see the module docstring).
-        """
-        now = time.time() if now is None else now
-        ref = now if latest is None or now - latest > self.timeout else max(latest, 0.0)
-        out = []
+    def drain(self) -> list[HeartbeatFrame]:
+        """Every frame received since the last call, in order of arrival."""
         with self._lock:
-            for node_id, hb in self.nodes.items():
-                last = self._since if hb.last is None else max(hb.last, self._since)
-                age = ref - last
-                if age > self.timeout:
-                    out.append((node_id, age))
-        return out
+            frames, self._queue = self._queue, []
+        return frames
+
+    def last_heard(self) -> dict[int, float]:
+        """Per node, the monotonic time (s) since which it is silent: its newest heartbeat
+        or the arming, whichever is later."""
+        with self._lock:
+            return {n: self._since if hb.last is None else max(hb.last, self._since)
+                    for n, hb in self.nodes.items()}
 
     def state(self, node_id: int) -> int | None:
         """The NMT state of the node's last heartbeat (None before the first)."""

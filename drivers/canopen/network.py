@@ -2,8 +2,8 @@
 
 The canopen library handles SDO, NMT and PDO configuration for the nodes added here. This
 module adds what it lacks: a monitor of every received frame (error frames, bus-off,
-frames nobody expects), SYNC sent on demand by the cycle, NMT broadcast, and the master's
-heartbeat (a kernel-timed periodic frame).
+frames nobody expects, the newest frame's monotonic receive time), frames sent on demand by
+the cycle (RPDOs, SYNC, the master's heartbeat) and NMT broadcast.
 """
 
 from __future__ import annotations
@@ -17,6 +17,8 @@ import can
 import canopen
 from can.interfaces.socketcan.socketcan import SocketcanBus, build_can_frame
 
+from drivers.canopen.stamps import StampClock
+
 logger = logging.getLogger(__name__)
 
 SYNC_ID = 0x080
@@ -26,6 +28,10 @@ NMT_STOP = 0x02
 NMT_PRE_OPERATIONAL = 0x80
 NMT_RESET_NODE = 0x81
 NMT_RESET_COMMUNICATION = 0x82
+SDO_TX_BASE = 0x580
+"""COB-ID of a node's SDO answers: this + node ID."""
+SDO_RX_BASE = 0x600
+"""COB-ID of the SDO requests to a node: this + node ID."""
 
 CAN_ERR_LOSTARB = 0x00000002
 CAN_ERR_CRTL = 0x00000004
@@ -63,20 +69,21 @@ def frame_sender(bus: can.BusABC) -> FrameSender:
 class BusMonitor(can.Listener):
     """Counts received frames by kind; runs in the notifier thread (counting only)."""
 
-    def __init__(self) -> None:
+    def __init__(self, clock: StampClock) -> None:
+        self.clock = clock
         self.known: frozenset[int] = frozenset()
         self.received = 0
         self.unexpected = 0
         self.error_frames = 0
         self.bus_off = False
-        self.latest = 0.0
-        """Kernel receive time (s, wall clock) of the newest frame processed."""
+        self.latest = clock.now()
+        """Receive time (monotonic s) of the newest frame processed (start: creation)."""
         self.on_bus_off: Callable[[], None] | None = None
 
     def on_message_received(self, msg: can.Message) -> None:
         """Count one frame; flag bus-off from an error frame."""
         self.received += 1
-        self.latest = msg.timestamp
+        self.latest = self.clock.convert(msg.timestamp)
         if msg.is_error_frame:
             self.error_frames += 1
             if msg.arbitration_id & CAN_ERR_BUSOFF:
@@ -96,13 +103,13 @@ class BusMonitor(can.Listener):
 class CanNetwork:
     """One CAN bus with the canopen library's network on it."""
 
-    def __init__(self, channel: str, interface: str = "socketcan") -> None:
+    def __init__(self, channel: str, interface: str = "socketcan",
+                 clock: StampClock | None = None) -> None:
         self.channel = channel
         self.interface = interface
         self.network = canopen.Network()
-        self.monitor = BusMonitor()
+        self.monitor = BusMonitor(clock or StampClock())
         self.network.listeners.append(self.monitor)  # type: ignore[arg-type]
-        self._heartbeat: can.broadcastmanager.CyclicSendTaskABC | None = None
         self._send: FrameSender | None = None
         self._send_lock = threading.Lock()
         self._closed = False
@@ -151,27 +158,13 @@ class CanNetwork:
         """An NMT command to ``node_id`` (0: every node)."""
         self.send(NMT_ID, bytes((command, node_id)))
 
-    def start_master_heartbeat(self, node_id: int, period: float) -> None:
-        """Produce the master's heartbeat (operational) every ``period`` s, kernel-timed
-        (a hung daemon is caught by the drives' sync timeout, its SYNC stopping)."""
-        self.stop_master_heartbeat()
-        msg = can.Message(arbitration_id=0x700 + node_id, data=b"\x05", is_extended_id=False)
-        self._heartbeat = self.bus.send_periodic(msg, period)
-
-    def stop_master_heartbeat(self) -> None:
-        """Stop the master's heartbeat."""
-        if self._heartbeat is not None:
-            self._heartbeat.stop()
-            self._heartbeat = None
-
     def close(self) -> None:
-        """Stop the heartbeat, the notifier and the bus (idempotent)."""
+        """Stop the notifier and the bus (idempotent)."""
         if self._closed:
             return
         self._closed = True
         try:
             if self.network.bus is not None:
-                self.stop_master_heartbeat()
                 self.network.disconnect()
         except (OSError, can.CanError, RuntimeError) as exc:
             logger.warning("closing %s: %s", self.channel, exc)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import math
+import struct
 import time
 from dataclasses import dataclass
 
@@ -18,6 +19,7 @@ from canopen.sdo.exceptions import SdoAbortedError, SdoCommunicationError
 
 from drivers.base import DriverError, JointCommand, JointSpec
 from drivers.canopen import cia402, od
+from drivers.canopen.emcy import EMCY_BASE
 from drivers.canopen.options import JointBusOptions, SocketCanOptions
 from drivers.canopen.pdo import (
     RPDO1_BASE,
@@ -29,6 +31,8 @@ from drivers.canopen.pdo import (
     PdoCodec,
 )
 from drivers.canopen.profiles import (
+    MODE_CSV,
+    MODE_INTERPOLATED_POSITION,
     PROFILES,
     Profile,
     mode_list,
@@ -60,6 +64,36 @@ class Identity:
     def __str__(self) -> str:
         return (f"vendor 0x{self.vendor:08X} product 0x{self.product:08X} "
                 f"revision 0x{self.revision:08X} serial {self.serial}")
+
+
+@dataclass(frozen=True, slots=True)
+class StopOnLoss:
+    """What a drive accepted of the objects that stop it on its own when the master is
+    gone (each written non-zero and not refused by an SDO abort)."""
+
+    heartbeat: bool
+    """0x1016: the master's heartbeat consumed."""
+    quick_stop: bool
+    """0x6007 = 3: its reaction to a lost connection is a quick stop (else its own)."""
+    sync_timeout: bool
+    """LWA4 0x200E: a quick stop after missed SYNCs."""
+    rpdo_deadline: bool
+    """0x1400 sub5: a stop when RPDO1 stops coming."""
+
+    @property
+    def any(self) -> bool:
+        """At least one mechanism stops the drive on its own."""
+        return self.heartbeat or self.sync_timeout or self.rpdo_deadline
+
+    def describe(self) -> str:
+        """E.g. ``heartbeat consumer 0x1016 (reaction: quick stop, 0x6007 = 3), ...``."""
+        reaction = "quick stop, 0x6007 = 3" if self.quick_stop else \
+            "the drive's own, 0x6007 not offered"
+        parts = {f"heartbeat consumer 0x1016 (reaction: {reaction})": self.heartbeat,
+                 "SYNC timeout 0x200E": self.sync_timeout,
+                 "RPDO deadline 0x1400 sub5": self.rpdo_deadline}
+        accepted = [k for k, v in parts.items() if v]
+        return ", ".join(accepted) or "none"
 
 
 @dataclass(slots=True)
@@ -94,7 +128,7 @@ class DriveNode:
         self.rpdo_id = RPDO1_BASE + self.id
         self.tpdo1_id = TPDO1_BASE + self.id
         self.tpdo2_id = TPDO2_BASE + self.id
-        self.emcy_id = 0x80 + self.id
+        self.emcy_id = EMCY_BASE + self.id
         self.remote: canopen.RemoteNode | None = None
         self.identity: Identity | None = None
         self.supported_modes = 0
@@ -152,17 +186,38 @@ class DriveNode:
 
     def write(self, index: int, subindex: int, value: int) -> None:
         """Download an integer object by SDO, sized by the dictionary."""
+        try:
+            self._download(index, subindex, value)
+        except (SdoAbortedError, SdoCommunicationError) as exc:
+            raise self.error(f"writing {od.describe(index, subindex)} = {value} failed: "
+                             f"{exc}") from exc
+
+    def offer(self, index: int, subindex: int, value: int) -> bool:
+        """Download an object the drive may lack: False (logged) when it refuses with an
+        SDO abort, a NodeError when it does not answer."""
+        try:
+            self._download(index, subindex, value)
+        except SdoAbortedError as exc:
+            logger.info("node %d (%s): %s not offered (%s)", self.id, self.name,
+                        od.describe(index, subindex), exc)
+            return False
+        except SdoCommunicationError as exc:
+            raise self.error(f"writing {od.describe(index, subindex)} = {value} failed: "
+                             f"{exc}") from exc
+        return True
+
+    def _download(self, index: int, subindex: int, value: int) -> None:
         sdo = self._sdo()
+        fmt = od.OPTIONAL_OBJECTS.get((index, subindex))
+        if fmt is not None:
+            sdo.download(index, subindex, struct.pack(fmt, value))
+            return
         obj = sdo.od.get(index)
         if isinstance(obj, canopen.objectdictionary.ODRecord | canopen.objectdictionary.ODArray):
             obj = obj.get(subindex)
         if obj is None:
             raise self.error(f"object {od.describe(index, subindex)} not in its dictionary")
-        try:
-            sdo.download(index, subindex, obj.encode_raw(value))
-        except (SdoAbortedError, SdoCommunicationError) as exc:
-            raise self.error(f"writing {od.describe(index, subindex)} = {value} failed: "
-                             f"{exc}") from exc
+        sdo.download(index, subindex, obj.encode_raw(value))
 
     def wait_present(self, timeout: float) -> None:
         """Poll the device type (0x1000) until the node answers."""
@@ -175,7 +230,7 @@ class DriveNode:
                 if time.monotonic() > deadline:
                     raise self.error(f"no SDO answer within {timeout:g} s (reading "
                                      f"{od.describe(od.DEVICE_TYPE)}): {exc}") from exc
-        if device_type & 0xFFFF != 402:
+        if device_type & od.DEVICE_PROFILE_MASK != od.DEVICE_PROFILE_CIA402:
             raise self.error(f"{od.describe(od.DEVICE_TYPE)} = 0x{device_type:08X}: not a "
                              "CiA 402 drive")
 
@@ -218,27 +273,42 @@ class DriveNode:
             for comm, cob in ((od.RPDO_COMM + 1, RPDO2_BASE + self.id),
                               (od.TPDO_COMM + 2, TPDO3_BASE + self.id),
                               (od.TPDO_COMM + 3, TPDO4_BASE + self.id)):
-                self.write(comm, 1, 0xC0000000 | cob)
+                self.write(comm, 1, od.PDO_COB_INVALID | od.PDO_COB_NO_RTR | cob)
         except (SdoAbortedError, SdoCommunicationError) as exc:
             raise self.error(f"PDO configuration (0x1400/0x1600, 0x1800/0x1A00) failed: "
                              f"{exc}") from exc
 
-    def configure_drive(self, master_id: int) -> None:
-        """Timing, heartbeat, LWA4 objects, mode of operation and gains, by SDO."""
+    def configure_drive(self, master_id: int) -> StopOnLoss:
+        """Timing, heartbeat, stop on master loss, mode of operation and gains, by SDO;
+        returns which stop-on-loss objects the drive accepted."""
         b = self.bus_opts
         period_ms = round(b.sync_period * 1000)
         self.write(od.COMMUNICATION_CYCLE, 0, round(b.sync_period * 1e6))
         self.write(od.INTERPOLATION_PERIOD, 1, period_ms)
         self.write(od.INTERPOLATION_PERIOD, 2, -3)  # 10^-3 s
         self.write(od.PRODUCER_HEARTBEAT, 0, round(b.heartbeat_producer_time * 1000))
-        consumer = (master_id << 16) | round(b.master_heartbeat_timeout * 1000)
-        self.write(od.CONSUMER_HEARTBEAT, 1, consumer if b.master_heartbeat_timeout else 0)
-        if self.profile.lwa4:
-            self.write(od.SYNC_TIMEOUT_FACTOR, 0, b.sync_timeout_factor)
+        stops = self._configure_stop_on_loss(master_id)
         self.write(od.MODES_OF_OPERATION, 0, self.profile.op_mode)
         if self.opts.gains and self.profile.gains is not None:
             for sub, gain in enumerate(self.opts.gains[:2], start=1):
                 self.write(self.profile.gains, sub, round(gain * 1000))
+        return stops
+
+    def _configure_stop_on_loss(self, master_id: int) -> StopOnLoss:
+        """0x1016 master heartbeat consumer, 0x6007 quick stop on a lost connection,
+        0x1400 sub5 RPDO deadline, LWA4 0x200E SYNC timeout: each where offered."""
+        b = self.bus_opts
+        consumer_ms = round(b.master_heartbeat_timeout * 1000)
+        consumer = (master_id << 16) | consumer_ms if consumer_ms else 0
+        heartbeat = self.offer(od.CONSUMER_HEARTBEAT, 1, consumer) and consumer_ms > 0
+        quick_stop = self.offer(od.ABORT_CONNECTION_OPTION, 0, od.ABORT_QUICK_STOP)
+        deadline_ms = round(b.rpdo_deadline * 1000)
+        deadline = self.offer(od.RPDO_COMM, od.RPDO_EVENT_TIMER, deadline_ms) and \
+            deadline_ms > 0
+        sync_timeout = self.profile.lwa4 and \
+            self.offer(od.SYNC_TIMEOUT_FACTOR, 0, b.sync_timeout_factor) and \
+            b.sync_timeout_factor > 0
+        return StopOnLoss(heartbeat, quick_stop, sync_timeout, deadline)
 
     def read_statusword(self) -> int:
         """0x6041 by SDO (start-up only)."""
@@ -266,11 +336,11 @@ class DriveNode:
         v[self._cw_pos] = controlword
         if jc is not None:
             offset = jc.effort_offset or 0.0
-            if self.profile.op_mode == 7:
+            if self.profile.op_mode == MODE_INTERPOLATED_POSITION:
                 assert jc.position is not None
                 self.last_setpoint = jc.position
                 v[self._sp_pos] = self.to_device(jc.position, o.position_scale, o.zero_offset)
-            elif self.profile.op_mode == 9:
+            elif self.profile.op_mode == MODE_CSV:
                 assert jc.velocity is not None
                 self.last_setpoint = jc.velocity
                 v[self._sp_pos] = self.to_device(jc.velocity, o.velocity_scale)
@@ -287,7 +357,7 @@ class DriveNode:
         o = self.opts
         v = self.rpdo_values
         v[self._cw_pos] = controlword
-        if self.profile.op_mode == 7:
+        if self.profile.op_mode == MODE_INTERPOLATED_POSITION:
             q = self.feedback.position
             if math.isfinite(q):
                 self.last_setpoint = q
@@ -311,18 +381,22 @@ class DriveNode:
         """The RPDO of this cycle."""
         return self.rpdo.pack(self.rpdo_values)
 
-    def decode(self, codec: PdoCodec, data: bytes) -> None:
-        """Apply one TPDO's values to the feedback (ValueError if malformed)."""
+    def decode(self, codec: PdoCodec, data: bytes) -> bool:
+        """Apply one TPDO's values to the feedback (ValueError if malformed); True when
+        it carried the statusword."""
         values = codec.unpack(data)
         o = self.opts
         fb = self.feedback
+        status = False
         for (index, _sub, _b, _s), raw in zip(codec.entries, values, strict=True):
             if index == od.STATUSWORD:
                 fb.statusword = raw
                 self.state = cia402.decode(raw)
+                status = True
             elif index == od.POSITION_ACTUAL:
                 fb.position = self.from_device(raw, o.position_scale, o.zero_offset)
             elif index == od.VELOCITY_ACTUAL:
                 fb.velocity = self.from_device(raw, o.velocity_scale)
             elif index == od.TORQUE_ACTUAL:
                 fb.effort = self.from_device(raw, o.torque_scale)
+        return status

@@ -1,9 +1,9 @@
 """Object dictionaries of the drives, built in code (no vendor EDS is public).
 
-One dictionary per drive profile holds the objects the backend reads and writes and the
-emulator serves: communication objects (CiA 301), the CiA 402 drive objects the profile's
-modes use and, for the LWA4, its manufacturer objects. The master's RemoteNode and the
-emulator's LocalNode use the same dictionary, so SDO sizes and PDO mappings agree.
+One dictionary per drive profile holds the objects the backend reads and writes:
+communication objects (CiA 301), the CiA 402 drive objects the profile's modes use and,
+for the LWA4, its manufacturer objects. ``OPTIONAL_OBJECTS`` are written where a drive
+offers them (an SDO abort says it does not).
 """
 
 from __future__ import annotations
@@ -29,7 +29,14 @@ SYNC_TIMEOUT_FACTOR = 0x200E
 EXTENDED_STATUS = 0x2050
 EXT_COMMUTATION_DONE = 0x01
 EXT_POSITION_VERIFIED = 0x02
+RPDO_EVENT_TIMER = 5
+"""Subindex of an RPDO's communication object: its deadline (ms, 0 off)."""
+PDO_COB_INVALID = 0x80000000
+PDO_COB_NO_RTR = 0x40000000
 # CiA 402 drive objects
+ABORT_CONNECTION_OPTION = 0x6007
+ABORT_QUICK_STOP = 3
+"""0x6007 value: a lost connection (heartbeat, RPDO deadline) quick-stops the drive."""
 ERROR_CODE = 0x603F
 CONTROLWORD = 0x6040
 STATUSWORD = 0x6041
@@ -55,6 +62,14 @@ SUPPORTED_MODES = 0x6502
 
 DEVICE_TYPE_SERVO = 0x00020192
 """CiA 402 (0x192), servo drive."""
+DEVICE_PROFILE_MASK = 0xFFFF
+DEVICE_PROFILE_CIA402 = 402
+"""0x1000's low word of a CiA 402 drive."""
+
+OPTIONAL_OBJECTS: dict[tuple[int, int], str] = {
+    (ABORT_CONNECTION_OPTION, 0): "<h", (RPDO_COMM, RPDO_EVENT_TIMER): "<H"}
+"""Objects the master writes where a drive offers them, absent from these dictionaries
+(the LWA4's list of objects is not public): the struct format of each."""
 
 N_RPDO = 2
 N_TPDO = 4

@@ -99,16 +99,22 @@ class SocketCanOptions:
     heartbeat_loss_periods: float = field(default=3.0, metadata={
         "doc": "a node is lost after this many producer periods without a heartbeat",
         "min": 1.5, "max": 20.0})
-    master_heartbeat_time: float = field(default=0.05, metadata={
-        "doc": "period of the master's own heartbeat", "unit": "s", "min": 0.005,
-        "max": 10.0})
-    master_heartbeat_timeout: float = field(default=0.2, metadata={
-        "doc": "consumer time written to the drives (0x1016): they stop on their own when "
-               "the master's heartbeat is missing this long; 0 disables", "unit": "s",
-        "min": 0.0, "max": 60.0})
-    sync_timeout_factor: int = field(default=6, metadata={
-        "doc": "LWA4 0x200E: missed SYNC periods before a module quick-stops on its own",
-        "min": 0, "max": 255})
+    master_heartbeat_timeout: float = field(default=0.08, metadata={
+        "doc": "consumer time written to the drives (0x1016) for the master's heartbeat, "
+               "which the cycle sends after every SYNC: a drive stops on its own (0x6007 "
+               "quick stop where offered) when it is missing this long; 0 disables",
+        "unit": "s", "min": 0.0, "max": 60.0})
+    rpdo_deadline: float = field(default=0.1, metadata={
+        "doc": "RPDO1 deadline written where the drive offers it (0x1400 sub5 event "
+               "timer): a drive stops on its own when no RPDO came this long; 0 disables",
+        "unit": "s", "min": 0.0, "max": 60.0})
+    sync_timeout_factor: int = field(default=4, metadata={
+        "doc": "LWA4 0x200E: missed SYNC periods before a module quick-stops on its own; "
+               "0 disables", "min": 0, "max": 255})
+    allow_unsupervised_drives: bool = field(default=False, metadata={
+        "doc": "start drives that accepted none of 0x1016, 0x200E, 0x1400 sub5 (they would "
+               "not stop on their own when the master is gone), with a WARNING each; "
+               "false: such a drive fails the start-up"})
     sdo_timeout: float = field(default=0.3, metadata={
         "doc": "SDO response timeout", "unit": "s", "min": 0.01, "max": 10.0})
     boot_timeout: float = field(default=2.0, metadata={
@@ -123,7 +129,7 @@ class SocketCanOptions:
     hold_cycles: int = field(default=5, metadata={
         "doc": "cycles the setpoint is held at the measured position after enabling",
         "min": 1, "max": 1000})
-    stall_cycles: int = field(default=5, metadata={
+    stall_cycles: int = field(default=3, metadata={
         "doc": "while ACTIVE, once the control loop has read, cycles the bus may run "
                "without it (holding) before the backend faults", "min": 1, "max": 1000})
     send_error_limit: int = field(default=5, metadata={

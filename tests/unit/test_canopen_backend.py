@@ -290,9 +290,9 @@ def test_a_late_read_takes_the_background_cycle_instead_of_waiting() -> None:
                 late.append((cycles, d.counters.cycles, snap))
 
         taken_over = d.counters.background_cycles
-        d.on_cycle = read_late
+        d.cycle.on_cycle = read_late
         assert wait_for(lambda: bool(late))
-        d.on_cycle = None
+        d.cycle.on_cycle = None
         before, after, snap = late[0]
         assert after == before  # no bus cycle of its own: no wait for one
         assert healthy(snap)
@@ -310,8 +310,8 @@ def test_no_stall_before_the_loop_first_reads(bench: Bench) -> None:
     d.activate()  # the daemon then sets up (mlockall, telemetry) before its loop starts
     target = d.counters.background_cycles + 3 * bench.options.stall_cycles
     while d.counters.background_cycles < target:
-        with d._cycle_done:
-            d._cycle_done.wait(1.0)
+        with d.cycle.done:
+            d.cycle.done.wait(1.0)
     assert d.state is LifecycleState.ACTIVE, d.last_fault
     assert healthy(bench.cycles(3))
 

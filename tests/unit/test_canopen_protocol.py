@@ -1,16 +1,14 @@
 """Protocol logic of the CANopen backend: CiA 402 state machine, EMCY, PDO codec, profiles,
-heartbeat consumer, object dictionaries."""
+object dictionaries (the heartbeat consumer and supervision: test_canopen_supervise.py)."""
 
 from __future__ import annotations
 
 import struct
-import time
 
 import pytest
 
 from drivers.canopen import cia402, emcy, od
 from drivers.canopen.cia402 import Command, State
-from drivers.canopen.heartbeat import HeartbeatConsumer
 from drivers.canopen.pdo import PdoCodec, TpdoCollector
 from drivers.canopen.profiles import (
     PROFILES,
@@ -102,22 +100,6 @@ def test_dictionaries_hold_the_profile_objects() -> None:
     assert od.TARGET_TORQUE not in lwa4 and od.SYNC_TIMEOUT_FACTOR in lwa4
     assert od.TARGET_VELOCITY in wheel and od.TARGET_TORQUE in wheel
     assert od.describe(0x60C1, 1) == "0x60C1 sub1 (interpolation data 1)"
-
-
-def test_heartbeat_consumer_flags_loss_after_timeout() -> None:
-    hb = HeartbeatConsumer([3, 4], timeout=0.12)
-    hb.arm()
-    t = time.time()
-    hb.on_frame(0x703, bytearray(b"\x05"), t)
-    hb.on_frame(0x704, bytearray(b"\x05\x05"), t)  # malformed
-    assert hb.malformed == 1
-    assert hb.lost(t + 0.1, latest=t + 0.1) == []
-    assert set(dict(hb.lost(t + 0.2, latest=t + 0.19))) == {3, 4}
-    # the receiving thread is behind (newest frame processed 0.1 s after the heartbeat):
-    assert hb.lost(t + 0.2, latest=t + 0.1) == []
-    # nothing at all received for longer than the timeout: the wall clock decides
-    assert set(dict(hb.lost(t + 0.3, latest=t + 0.1))) == {3, 4}
-    assert hb.state(3) == 5
 
 
 def test_tpdo_collector_completes_a_cycle() -> None:

@@ -12,11 +12,9 @@ import time
 from collections.abc import Callable
 
 import can
-import pytest
 
 from drivers.base import DriverError, LifecycleState
 from drivers.canopen import SocketCanDriver
-from drivers.canopen.heartbeat import HeartbeatConsumer, NodeHeartbeat
 from tests.unit.test_canopen_backend import Bench, bench  # noqa: F401 (the fixture)
 
 NODE = 6  # arm_4
@@ -142,7 +140,7 @@ def test_heartbeat_loss_names_the_silence_and_the_time(bench: Bench) -> None:  #
     t1 = d.read().t
     fault = d.last_fault
     assert fault is not None and fault.joint == "arm_4"
-    m = re.fullmatch(r"node 6: heartbeat lost \(none for (\d+) ms\)", fault.cause)
+    m = re.fullmatch(r"node 6 \(arm_4\): heartbeat lost \(none for (\d+) ms\)", fault.cause)
     assert m is not None, fault.cause
     timeout_ms = d.options.heartbeat_producer_time * d.options.heartbeat_loss_periods * 1e3
     assert timeout_ms <= int(m.group(1)) <= timeout_ms + DEADLINE * 1e3
@@ -154,26 +152,6 @@ def test_heartbeat_loss_names_the_silence_and_the_time(bench: Bench) -> None:  #
     assert _run_until(bench, lambda: "node 7" in _refusal(d))
     assert re.fullmatch(r"cannot reset: heartbeat still lost from node 6 \(arm_4, \d+ ms\), "
                         r"node 7 \(arm_5, \d+ ms\)", _refusal(d)), _refusal(d)
-
-
-def test_the_consumer_keeps_what_it_knows_of_each_node() -> None:
-    made = time.time()
-    hb = HeartbeatConsumer([5, 6], timeout=0.5)
-    lost = hb.lost(now=made + 1.0)  # never heard of, not yet armed: silent since made
-    assert [n for n, _ in lost] == [5, 6] and lost[0][1] == pytest.approx(1.0, abs=0.1)
-    hb.on_frame(0x705, bytearray(b"\x00"), 10.0)  # boot-up
-    hb.on_frame(0x705, bytearray(b"\x00"), 10.05)  # booted again
-    for t in (10.06, 10.08):
-        hb.on_frame(0x705, bytearray(b"\x7f"), t)  # pre-operational
-    hb.on_frame(0x705, bytearray(b"\x85"), 10.1)  # operational, toggle bit set
-    hb.on_frame(0x705, bytearray(b"\x05\x05"), 10.2)  # malformed: ignored, counted
-    hb.on_frame(0x705, bytearray(), 10.2)
-    hb.on_frame(0x707, bytearray(b"\x05"), 10.2)  # not supervised
-    assert hb.snapshot(5) == NodeHeartbeat(last=10.1, state=0x05, boots=2, count=5)
-    assert hb.snapshot(6) == NodeHeartbeat()
-    assert hb.state(5) == 0x05 and hb.state(6) is None
-    assert hb.malformed == 2
-
 
 
 def test_an_emcy_fault_is_dated_on_the_driver_clock(bench: Bench) -> None:  # noqa: F811

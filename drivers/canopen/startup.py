@@ -1,0 +1,132 @@
+"""The start-up steps by SDO (before SYNC, in a pool of one thread per node), the check that
+every drive stops on its own when the master is gone, and the LWA4 commutation search.
+
+The sequence itself (docs/can.md "Start-up") is :meth:`SocketCanDriver._startup`; every
+step here raises :class:`NodeError` naming the node, the joint and the object.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+from drivers.canopen import cia402, od
+from drivers.canopen.cia402 import State
+from drivers.canopen.cycle import BusCycle
+from drivers.canopen.node import DriveNode, NodeError, StopOnLoss
+from drivers.canopen.options import SocketCanOptions
+
+logger = logging.getLogger(__name__)
+
+FAULT_RESET_POLL = 0.02
+"""s between two statusword reads of a fault reset by SDO."""
+
+
+@dataclass(frozen=True, slots=True)
+class NodeStartup:
+    """What a node's start-up by SDO found."""
+
+    stops: StopOnLoss
+    uncommutated: bool
+    """An LWA4 module whose commutation search is not done (0x2050 bit 0 clear)."""
+
+
+def configure_nodes(nodes: Sequence[DriveNode], options: SocketCanOptions
+                    ) -> list[NodeStartup]:
+    """Every node's start-up by SDO, in parallel; the first error is raised, the others
+    logged."""
+    with ThreadPoolExecutor(max_workers=len(nodes),
+                            thread_name_prefix="canopen-startup") as pool:
+        futures = [pool.submit(configure_node, n, options) for n in nodes]
+        errors = [f.exception() for f in futures]
+    failed = [e for e in errors if e is not None]
+    if failed:
+        for e in failed[1:]:
+            logger.error("start-up: %s", e)
+        raise failed[0]
+    return [f.result() for f in futures]
+
+
+def configure_node(node: DriveNode, options: SocketCanOptions) -> NodeStartup:
+    """One node's start-up by SDO (a pool thread; touches this node only). 0x2050 is read
+    here, before SYNC: SDO answers get lost or late among the cycle's frames on a loaded
+    machine."""
+    node.wait_present(options.boot_timeout)
+    node.read_identity()
+    node.check_modes()
+    node.configure_pdos()
+    stops = node.configure_drive(options.master_node_id)
+    node.feedback.position = node.from_device(
+        node.read(od.POSITION_ACTUAL), node.opts.position_scale, node.opts.zero_offset)
+    sw = node.read_statusword()
+    node.state = cia402.decode(sw)
+    if node.state in (State.FAULT, State.FAULT_REACTION_ACTIVE):
+        fault_reset_sdo(node, sw, options.state_timeout)
+    return NodeStartup(stops, node.profile.lwa4 and not node.commutation_done())
+
+
+def fault_reset_sdo(node: DriveNode, statusword: int, timeout: float) -> None:
+    """Fault reset by SDO before SYNC: 0x6040 = 0, then bit 7 rising, then poll 0x6041."""
+    logger.warning("node %d (%s) came up in FAULT (statusword 0x%04X): resetting",
+                   node.id, node.name, statusword)
+    deadline = time.monotonic() + timeout
+    while True:
+        node.write(od.CONTROLWORD, 0, cia402.CW_DISABLE_VOLTAGE)
+        node.write(od.CONTROLWORD, 0, cia402.CW_FAULT_RESET)
+        sw = node.read_statusword()
+        node.state = cia402.decode(sw)
+        if node.state not in (State.FAULT, State.FAULT_REACTION_ACTIVE):
+            node.write(od.CONTROLWORD, 0, cia402.CW_SHUTDOWN)
+            return
+        if time.monotonic() > deadline:
+            raise node.error(f"still in FAULT after fault reset by SDO (0x6041 statusword "
+                             f"0x{sw:04X})")
+        time.sleep(FAULT_RESET_POLL)
+
+
+def check_stop_on_loss(nodes: Sequence[DriveNode], found: Sequence[NodeStartup],
+                       allow_unsupervised: bool) -> None:
+    """Log per node which stop-on-master-loss objects it accepted; a node that accepted
+    none fails the start-up (NodeError), or with ``allow_unsupervised`` gets a WARNING."""
+    refused: list[NodeError] = []
+    for node, result in zip(nodes, found, strict=True):
+        if result.stops.any:
+            logger.info("node %d (%s) stops on its own when the master is gone: %s",
+                        node.id, node.name, result.stops.describe())
+            continue
+        text = ("accepted none of the objects that stop a drive on its own when the master "
+                "is gone (0x1016 consumer heartbeat time, 0x200E sync timeout factor, "
+                "0x1400 sub5 RPDO deadline)")
+        if allow_unsupervised:
+            logger.warning("node %d (%s) %s: running it anyway "
+                           "(socketcan.allow_unsupervised_drives)", node.id, node.name, text)
+        else:
+            refused.append(node.error(f"{text}; refusing to enable it (socketcan."
+                                      "allow_unsupervised_drives: true runs it anyway)"))
+    for e in refused[1:]:
+        logger.error("start-up: %s", e)
+    if refused:
+        raise refused[0]
+
+
+def commutate(todo: list[DriveNode], cycle: BusCycle, options: SocketCanOptions,
+              walk: Callable[[State, list[DriveNode]], None],
+              check_pending: Callable[[], None]) -> None:
+    """LWA4: enable the uncommutated modules ``todo`` (mode 7, setpoint held, SYNC
+    running) until the search sets 0x2050 bit 0 (polled by SDO)."""
+    if not todo:
+        return
+    logger.info("commutation search on nodes %s", [n.id for n in todo])
+    walk(State.OPERATION_ENABLED, todo)
+    deadline = time.monotonic() + options.commutation_timeout
+    while todo:
+        todo = [n for n in todo if not n.commutation_done()]
+        if todo and time.monotonic() > deadline:
+            raise todo[0].error(
+                f"commutation search not done after {options.commutation_timeout:g} s"
+                f" (0x2050 extended status bit 0 clear)")
+        check_pending()
+        time.sleep(cycle.period * 2.5)
