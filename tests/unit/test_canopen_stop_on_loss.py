@@ -1,0 +1,209 @@
+"""Every drive stops on its own when the master is gone, and every state change of every
+drive is seen: the master's heartbeat from the cycle, the stop-on-loss objects written at
+start-up (and a drive accepting none refused), faults named within a cycle. Against the
+in-process emulator on python-can's ``virtual`` bus (see test_canopen_backend.py)."""
+
+from __future__ import annotations
+
+import logging
+import struct
+from collections.abc import Iterator
+from dataclasses import replace
+
+import can
+import pytest
+from canopen import objectdictionary as cod
+from canopen.objectdictionary import datatypes as dt
+from canopen.sdo.exceptions import SdoAbortedError
+
+from drivers.base import DriverError, LifecycleState
+from drivers.canopen import SocketCanDriver, make_driver, od
+from drivers.canopen.cia402 import State
+from sim.emulator.emulator import default_joints
+from tests.unit.test_canopen_backend import GEOMETRY, Bench, wait_for
+
+MASTER_HEARTBEAT = 0x700 + 127
+SYNC = 0x080
+SDO_REQUEST = 0x600
+EXPEDITED = {0x2F: 1, 0x2B: 2, 0x27: 3, 0x23: 4}
+"""Command byte of an expedited SDO download request: its data size."""
+
+
+@pytest.fixture
+def bench() -> Iterator[Bench]:
+    b = Bench(commutated=True)
+    yield b
+    b.close()
+
+
+def driver(b: Bench, **options: object) -> SocketCanDriver:
+    """A driver on the bench with ``options`` changed (the bench closes it)."""
+    b.driver.shutdown()
+    b.driver = make_driver(replace(b.options, **options), default_joints(),  # type: ignore[arg-type]
+                           GEOMETRY)
+    return b.driver
+
+
+def drain(b: Bench) -> list[can.Message]:
+    """The tap's frames so far."""
+    out = []
+    while (m := b.frames.get_message(0.0)) is not None:
+        out.append(m)
+    return out
+
+
+def downloads(frames: list[can.Message]) -> dict[tuple[int, int, int], int]:
+    """(node, index, subindex) -> value of every expedited SDO download the master asked."""
+    out = {}
+    for m in frames:
+        if SDO_REQUEST < m.arbitration_id <= SDO_REQUEST + 127 and m.data[0] in EXPEDITED:
+            index, sub = struct.unpack_from("<HB", m.data, 1)
+            raw = bytes(m.data[4:4 + EXPEDITED[m.data[0]]])
+            out[(m.arbitration_id - SDO_REQUEST, index, sub)] = int.from_bytes(
+                raw, "little", signed=index == od.ABORT_CONNECTION_OPTION)
+    return out
+
+
+def offer(b: Bench, node_id: int) -> None:
+    """Give the emulated drive ``node_id`` 0x6007 and 0x1400 sub5 (the emulator of this
+    tree does not offer them)."""
+    dictionary = b.emulator.drive(node_id).local.object_dictionary
+    v = cod.ODVariable("abort connection option code", od.ABORT_CONNECTION_OPTION, 0)
+    v.data_type, v.access_type, v.default = dt.INTEGER16, "rw", 1
+    dictionary.add_object(v)
+    timer = cod.ODVariable("event timer", od.RPDO_COMM, od.RPDO_EVENT_TIMER)
+    timer.data_type, timer.access_type, timer.default = dt.UNSIGNED16, "rw", 0
+    rpdo_comm = dictionary[od.RPDO_COMM]
+    assert isinstance(rpdo_comm, cod.ODRecord)
+    rpdo_comm.add_member(timer)
+
+
+def refuse(b: Bench, node_id: int, index: int) -> None:
+    """The emulated drive ``node_id`` answers a write of ``index`` with an SDO abort."""
+    def abort(index: int, subindex: int, od: object, data: bytes) -> None:
+        if index == refused:
+            raise SdoAbortedError(0x06090030)
+
+    refused = index
+    b.emulator.drive(node_id).local.add_write_callback(abort)  # type: ignore[no-untyped-call]
+
+
+def test_the_master_heartbeat_follows_every_sync_and_stops_with_the_cycle(bench: Bench) -> None:
+    d = bench.driver
+    d.configure()
+    d.activate()
+    bench.cycles(10)
+    d.shutdown()
+    frames = [m for m in drain(bench) if m.arbitration_id in (SYNC, MASTER_HEARTBEAT)]
+    syncs = [i for i, m in enumerate(frames) if m.arbitration_id == SYNC]
+    assert len(syncs) >= 10
+    for i in syncs:  # one heartbeat (operational) right after each SYNC, none elsewhere
+        assert frames[i + 1].arbitration_id == MASTER_HEARTBEAT
+        assert bytes(frames[i + 1].data) == b"\x05"
+    assert len(frames) == 2 * len(syncs)
+    assert frames[0].arbitration_id == SYNC  # none before the first cycle
+
+
+def test_drives_stop_on_their_own_when_the_master_stops_cycling(bench: Bench) -> None:
+    """The process stops cycling (hung): no SYNC, no heartbeat; the wheel drives, whose
+    only stop-on-loss object here is 0x1016, fault by themselves (2 s on the bench)."""
+    d = bench.driver
+    d.configure()
+    d.activate()
+    bench.cycles(5)
+    d.cycle.stop_clock()  # as if the process hung: no read(), no background cycle
+    wheels = [bench.emulator.drive(n) for n in (1, 2)]
+    assert wait_for(lambda: all(w.state is State.FAULT for w in wheels))
+    assert all(w.error_code == 0x8130 for w in wheels)
+
+
+def test_startup_writes_the_stop_on_loss_objects_and_logs_what_each_drive_accepted(
+        bench: Bench, caplog: pytest.LogCaptureFixture) -> None:
+    offer(bench, 1)
+    d = bench.driver
+    with caplog.at_level(logging.INFO, logger="drivers.canopen"):
+        d.configure()
+    o = bench.options
+    asked = downloads(drain(bench))
+    consumer = (127 << 16) | round(o.master_heartbeat_timeout * 1000)
+    for node in range(1, 9):
+        assert asked[(node, od.CONSUMER_HEARTBEAT, 1)] == consumer
+        assert asked[(node, od.ABORT_CONNECTION_OPTION, 0)] == od.ABORT_QUICK_STOP
+        assert asked[(node, od.RPDO_COMM, od.RPDO_EVENT_TIMER)] == 100
+        assert ((node, od.SYNC_TIMEOUT_FACTOR, 0) in asked) is (node >= 3)
+    assert asked[(3, od.SYNC_TIMEOUT_FACTOR, 0)] == o.sync_timeout_factor
+    drive = bench.emulator.drive(1)  # the one offering everything keeps what was written
+    assert drive.value(od.ABORT_CONNECTION_OPTION) == od.ABORT_QUICK_STOP
+    assert drive.value(od.RPDO_COMM, od.RPDO_EVENT_TIMER) == 100
+    said = {r.getMessage() for r in caplog.records}
+    on_loss = "stops on its own when the master is gone: "
+    assert f"node 1 (wheel_l) {on_loss}heartbeat consumer 0x1016 (reaction: quick stop, " \
+           "0x6007 = 3), RPDO deadline 0x1400 sub5" in said
+    assert f"node 2 (wheel_r) {on_loss}heartbeat consumer 0x1016 (reaction: the drive's " \
+           "own, 0x6007 not offered)" in said
+    assert f"node 3 (arm_1) {on_loss}heartbeat consumer 0x1016 (reaction: the drive's own, " \
+           "0x6007 not offered), SYNC timeout 0x200E" in said
+    assert d.state is LifecycleState.INACTIVE
+
+
+def test_a_drive_accepting_no_stop_on_loss_object_is_refused(bench: Bench) -> None:
+    refuse(bench, 2, od.CONSUMER_HEARTBEAT)  # node 2 offers neither 0x6007 nor 0x1400 sub5
+    d = bench.driver
+    with pytest.raises(DriverError, match=r"^node 2 \(wheel_r\): accepted none of the "
+                                          r"objects that stop a drive on its own"):
+        d.configure()
+    assert d.state is LifecycleState.UNCONFIGURED
+
+
+def test_unsupervised_drives_run_only_when_allowed_with_a_warning_each(
+        bench: Bench, caplog: pytest.LogCaptureFixture) -> None:
+    off = {"master_heartbeat_timeout": 0.0, "sync_timeout_factor": 0, "rpdo_deadline": 0.0}
+    d = driver(bench, **off)
+    with pytest.raises(DriverError, match=r"^node 1 \(wheel_l\): accepted none"):
+        d.configure()
+    d = driver(bench, allow_unsupervised_drives=True, **off)
+    with caplog.at_level(logging.WARNING, logger="drivers.canopen"):
+        d.configure()
+    assert d.state is LifecycleState.INACTIVE
+    warned = [r.getMessage() for r in caplog.records
+              if r.levelno == logging.WARNING and "accepted none" in r.getMessage()]
+    assert [w.split(" (")[0] for w in warned] == [f"node {n}" for n in range(1, 9)]
+
+
+def test_a_drive_leaving_operation_enabled_faults_and_two_make_one_event(
+        bench: Bench) -> None:
+    d = bench.driver
+    d.configure()
+    d.activate()
+    bench.cycles(3)
+
+    dropped: list[int] = []
+
+    def both_drop() -> None:  # right after a cycle: the next SYNC's TPDOs show both
+        d.cycle.on_cycle = None
+        for node in (5, 6):
+            bench.emulator.drive(node).state = State.SWITCH_ON_DISABLED
+        dropped.append(d.counters.cycles)
+
+    d.cycle.on_cycle = both_drop
+    assert bench.cycles_until(lambda _: d.state is LifecycleState.FAULT)
+    # the next cycle normally; a bound that only a hang breaks (a TPDO may come late)
+    assert d.counters.cycles - dropped[0] <= 10
+    fault = d.last_fault
+    assert fault is not None and fault.joint == "arm_3, arm_4", fault
+    assert fault.cause == (
+        "node 5 (arm_3): left Operation Enabled, now switch on disabled (0x6041 statusword "
+        "0x0240); node 6 (arm_4): left Operation Enabled, now switch on disabled (0x6041 "
+        "statusword 0x0240)")
+
+
+def test_a_node_that_rebooted_faults_though_it_is_operational_again(bench: Bench) -> None:
+    d = bench.driver
+    d.configure()
+    d.activate()
+    bench.cycles(3)
+    for state in (b"\x00", b"\x05"):  # boot-up, then operational (it starts itself)
+        bench.tap.send(can.Message(arbitration_id=0x705, data=state, is_extended_id=False))
+    assert bench.cycles_until(lambda _: d.state is LifecycleState.FAULT)
+    assert d.last_fault is not None and d.last_fault.joint == "arm_3"
+    assert d.last_fault.cause.startswith("node 5 (arm_3): booted (boot-up heartbeat)")
