@@ -58,7 +58,6 @@ from drivers.base import (
     FaultEvent,
     JointCommand,
     JointSpec,
-    JointStatus,
     LifecycleState,
     Snapshot,
 )
@@ -67,18 +66,13 @@ from drivers.canopen.cia402 import State
 from drivers.canopen.cycle import BusCycle, Counters
 from drivers.canopen.emcy import EMCY_BASE
 from drivers.canopen.heartbeat import (
-    HEARTBEAT_BASE,
     NMT_OPERATIONAL,
-    NMT_STATE_NAMES,
     HeartbeatConsumer,
 )
 from drivers.canopen.network import (
     NMT_PRE_OPERATIONAL,
     NMT_START,
     NMT_STOP,
-    SDO_RX_BASE,
-    SDO_TX_BASE,
-    SYNC_ID,
     CanNetwork,
 )
 from drivers.canopen.node import DriveNode
@@ -155,7 +149,9 @@ class SocketCanDriver(Driver):
 
     def _startup(self, net: CanNetwork) -> None:
         o = self.options
-        self._subscribe(net)
+        startup.subscribe(net, self.nodes, self._hb, self.cycle, self._on_emcy)
+        net.monitor.on_bus_off = lambda: self.detected(FaultEvent("", "bus off", 0,
+                                                                  self._now()))
         # 1. every node to pre-operational; 2. per node by SDO, in parallel
         net.nmt(NMT_PRE_OPERATIONAL)
         found = startup.configure_nodes(self.nodes, o)
@@ -176,22 +172,6 @@ class SocketCanDriver(Driver):
         # 5. every drive shut down (ready to switch on): INACTIVE
         self._walk(State.READY_TO_SWITCH_ON)
         self._supervise = True
-
-    def _subscribe(self, net: CanNetwork) -> None:
-        """The notifier callbacks of every node, and the COB-IDs the monitor expects."""
-        for node in self.nodes:
-            node.attach(net.network)
-            net.network.subscribe(HEARTBEAT_BASE + node.id, self._hb.on_frame)
-            net.network.subscribe(node.emcy_id, self._on_emcy)
-            for cob in (node.tpdo1_id, node.tpdo2_id):
-                net.network.subscribe(cob, self.cycle.on_tpdo)
-        net.monitor.known = frozenset(
-            {SYNC_ID, HEARTBEAT_BASE + self.options.master_node_id}
-            | {c for n in self.nodes for c in (n.tpdo1_id, n.tpdo2_id, n.emcy_id, n.rpdo_id,
-                                                SDO_TX_BASE + n.id, SDO_RX_BASE + n.id,
-                                                HEARTBEAT_BASE + n.id)})
-        net.monitor.on_bus_off = lambda: self.detected(FaultEvent("", "bus off", 0,
-                                                                  self._now()))
 
     def _activate(self) -> None:
         self._check_pending()
@@ -412,41 +392,19 @@ class SocketCanDriver(Driver):
 
     # -- helpers -------------------------------------------------------------------------
     def _describe_not_operational(self) -> list[str]:
-        out = []
-        for i, n in enumerate(self.nodes):
-            hb = self._hb.snapshot(n.id)
-            if hb.state != NMT_OPERATIONAL:
-                state = "no heartbeat" if hb.state is None else \
-                    f"NMT {NMT_STATE_NAMES.get(hb.state, hex(hb.state))}"
-                out.append(f"node {n.id} ({n.name}): {state} (0x1017 heartbeat)")
-            elif not self.cycle.received_once[i]:
-                out.append(f"node {n.id} ({n.name}): no TPDO (0x1800/0x1801) on SYNC")
-        return out
+        return startup.not_operational(self.nodes, self._hb,
+                                       self.cycle.received_once.tolist())
 
     def _now(self) -> float:
         return time.monotonic() - self._t0
 
     def _snapshot(self) -> Snapshot:
-        n = len(self.nodes)
-        pos, vel, eff = np.empty(n), np.empty(n), np.empty(n)
-        status = np.zeros(n, dtype=np.int32)
-        stopping = self.cycle.stop_latch.is_set()
-        for i, node in enumerate(self.nodes):
-            fb = node.feedback
-            pos[i], vel[i], eff[i] = fb.position, fb.velocity, fb.effort
-            s = 0
-            if not self.cycle.received_once[i]:
-                s |= JointStatus.MISSING
-            elif not self.cycle.fresh[i]:
-                s |= JointStatus.STALE
-            if node.state in (State.FAULT, State.FAULT_REACTION_ACTIVE):
-                s |= JointStatus.FAULT
-            if node.state is not State.OPERATION_ENABLED or stopping:
-                s |= JointStatus.NOT_ENABLED  # quick-stopped: commands no longer apply
-            status[i] = s
+        fb = [n.feedback for n in self.nodes]
+        pos = np.array([f.position for f in fb])
         left, right = self.wheels
         odometry = self._odometry.update(float(pos[left]), float(pos[right]))
-        return Snapshot(t=self._now(), position=pos, velocity=vel, effort=eff, status=status,
+        return Snapshot(t=self._now(), position=pos, velocity=np.array([f.velocity for f in fb]),
+                        effort=np.array([f.effort for f in fb]), status=self.cycle.status(),
                         odometry=odometry)
 
 

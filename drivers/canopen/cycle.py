@@ -19,8 +19,9 @@ from typing import Protocol
 
 import can
 import numpy as np
+import numpy.typing as npt
 
-from drivers.base import DriverError, FaultEvent
+from drivers.base import DriverError, FaultEvent, JointStatus
 from drivers.canopen import cia402
 from drivers.canopen.cia402 import State
 from drivers.canopen.heartbeat import HEARTBEAT_BASE, NMT_OPERATIONAL
@@ -221,6 +222,24 @@ class BusCycle:
             self.received_once[i] |= seen
         self.fresh = fresh
         self.statuswords = statuswords
+
+    def status(self) -> npt.NDArray[np.int32]:
+        """Every node's JointStatus bits: missing, stale, fault, not enabled (or
+        quick-stopped: commands no longer apply)."""
+        status = np.zeros(len(self.nodes), dtype=np.int32)
+        stopping = self.stop_latch.is_set()
+        for i, node in enumerate(self.nodes):
+            s = 0
+            if not self.received_once[i]:
+                s |= JointStatus.MISSING
+            elif not self.fresh[i]:
+                s |= JointStatus.STALE
+            if node.state in (State.FAULT, State.FAULT_REACTION_ACTIVE):
+                s |= JointStatus.FAULT
+            if node.state is not State.OPERATION_ENABLED or stopping:
+                s |= JointStatus.NOT_ENABLED
+            status[i] = s
+        return status
 
     def clear_faults(self) -> None:
         """Lift the quick-stop latch and the send-error count (a fault reset)."""

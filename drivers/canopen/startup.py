@@ -1,5 +1,6 @@
-"""The start-up steps by SDO (before SYNC, in a pool of one thread per node), the check that
-every drive stops on its own when the master is gone, and the LWA4 commutation search.
+"""Start-up: the nodes' notifier callbacks, the steps by SDO (before SYNC, in a pool of one
+thread per node), the check that every drive stops on its own when the master is gone, and
+the LWA4 commutation search.
 
 The sequence itself (docs/can.md "Start-up") is :meth:`SocketCanDriver._startup`; every
 step here raises :class:`NodeError` naming the node, the joint and the object.
@@ -16,10 +17,20 @@ from dataclasses import dataclass
 from drivers.canopen import cia402, od
 from drivers.canopen.cia402 import State
 from drivers.canopen.cycle import BusCycle
+from drivers.canopen.heartbeat import (
+    HEARTBEAT_BASE,
+    NMT_OPERATIONAL,
+    NMT_STATE_NAMES,
+    HeartbeatConsumer,
+)
+from drivers.canopen.network import SDO_RX_BASE, SDO_TX_BASE, SYNC_ID, CanNetwork
 from drivers.canopen.node import DriveNode, NodeError, StopOnLoss
 from drivers.canopen.options import SocketCanOptions
 
 logger = logging.getLogger(__name__)
+
+FrameCallback = Callable[[int, bytearray, float], None]
+"""A notifier callback: COB-ID, payload, kernel stamp (wall clock, s)."""
 
 FAULT_RESET_POLL = 0.02
 """s between two statusword reads of a fault reset by SDO."""
@@ -32,6 +43,38 @@ class NodeStartup:
     stops: StopOnLoss
     uncommutated: bool
     """An LWA4 module whose commutation search is not done (0x2050 bit 0 clear)."""
+
+
+def subscribe(net: CanNetwork, nodes: Sequence[DriveNode], hb: HeartbeatConsumer,
+              cycle: BusCycle, on_emcy: FrameCallback) -> None:
+    """Attach every node to the network with its notifier callbacks (heartbeat, EMCY,
+    TPDOs), and tell the bus monitor every COB-ID it may expect."""
+    for node in nodes:
+        node.attach(net.network)
+        net.network.subscribe(HEARTBEAT_BASE + node.id, hb.on_frame)
+        net.network.subscribe(node.emcy_id, on_emcy)
+        for cob in (node.tpdo1_id, node.tpdo2_id):
+            net.network.subscribe(cob, cycle.on_tpdo)
+    net.monitor.known = frozenset(
+        {SYNC_ID, HEARTBEAT_BASE + cycle.options.master_node_id}
+        | {c for n in nodes for c in (n.tpdo1_id, n.tpdo2_id, n.emcy_id, n.rpdo_id,
+                                      SDO_TX_BASE + n.id, SDO_RX_BASE + n.id,
+                                      HEARTBEAT_BASE + n.id)})
+
+
+def not_operational(nodes: Sequence[DriveNode], hb: HeartbeatConsumer,
+                    received_once: Sequence[bool]) -> list[str]:
+    """Why each node that is not yet (or no longer) NMT operational with TPDOs is not."""
+    out = []
+    for n, received in zip(nodes, received_once, strict=True):
+        known = hb.snapshot(n.id)
+        if known.state != NMT_OPERATIONAL:
+            state = "no heartbeat" if known.state is None else \
+                f"NMT {NMT_STATE_NAMES.get(known.state, hex(known.state))}"
+            out.append(f"node {n.id} ({n.name}): {state} (0x1017 heartbeat)")
+        elif not received:
+            out.append(f"node {n.id} ({n.name}): no TPDO (0x1800/0x1801) on SYNC")
+    return out
 
 
 def configure_nodes(nodes: Sequence[DriveNode], options: SocketCanOptions

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import logging
 import struct
+import time
 from collections.abc import Iterator
 from dataclasses import replace
 
@@ -52,6 +53,20 @@ def drain(b: Bench) -> list[can.Message]:
     return out
 
 
+def until_nmt_stop(b: Bench, timeout: float = 10.0) -> list[can.Message]:
+    """The tap's frames up to the driver's last one, the NMT stop (waiting up to
+    ``timeout`` s: the tap's notifier delivers in its thread)."""
+    out: list[can.Message] = []
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        m = b.frames.get_message(0.05)
+        if m is not None:
+            out.append(m)
+            if m.arbitration_id == 0 and bytes(m.data[:1]) == b"\x02":
+                return out
+    raise AssertionError("no NMT stop on the bus")
+
+
 def downloads(frames: list[can.Message]) -> dict[tuple[int, int, int], int]:
     """(node, index, subindex) -> value of every expedited SDO download the master asked."""
     out = {}
@@ -94,7 +109,7 @@ def test_the_master_heartbeat_follows_every_sync_and_stops_with_the_cycle(bench:
     d.activate()
     bench.cycles(10)
     d.shutdown()
-    frames = [m for m in drain(bench) if m.arbitration_id in (SYNC, MASTER_HEARTBEAT)]
+    frames = [m for m in until_nmt_stop(bench) if m.arbitration_id in (SYNC, MASTER_HEARTBEAT)]
     syncs = [i for i, m in enumerate(frames) if m.arbitration_id == SYNC]
     assert len(syncs) >= 10
     for i in syncs:  # one heartbeat (operational) right after each SYNC, none elsewhere
@@ -179,13 +194,18 @@ def test_a_drive_leaving_operation_enabled_faults_and_two_make_one_event(
 
     dropped: list[int] = []
 
-    def both_drop() -> None:  # right after a cycle: the next SYNC's TPDOs show both
-        d.cycle.on_cycle = None
-        for node in (5, 6):
-            bench.emulator.drive(node).state = State.SWITCH_ON_DISABLED
-        dropped.append(d.counters.cycles)
+    def both_drop() -> bool:
+        """Both drives drop out between two SYNCs: under the cycle's lock (no SYNC goes
+        out) once every drive has answered the last SYNC (its TPDOs fresh)."""
+        with d.cycle.lock:
+            if not d.cycle.fresh.all():
+                return False
+            for node in (5, 6):
+                bench.emulator.drive(node).state = State.SWITCH_ON_DISABLED
+            dropped.append(d.counters.cycles)
+            return True
 
-    d.cycle.on_cycle = both_drop
+    assert bench.cycles_until(lambda _: both_drop())
     assert bench.cycles_until(lambda _: d.state is LifecycleState.FAULT)
     # the next cycle normally; a bound that only a hang breaks (a TPDO may come late)
     assert d.counters.cycles - dropped[0] <= 10
