@@ -86,9 +86,9 @@ class Command(enum.Enum):
 
 def command_of(controlword: int, previous: int = 0) -> Command | None:
     """The command a controlword gives (fault reset on the rising edge of bit 7)."""
-    if controlword & 0x80 and not previous & 0x80:
+    if controlword & CW_FAULT_RESET and not previous & CW_FAULT_RESET:
         return Command.FAULT_RESET
-    if controlword & 0x80:
+    if controlword & CW_FAULT_RESET:
         return None
     cw = controlword & 0x0F
     if cw & 0x02 == 0:

@@ -103,14 +103,14 @@ def _record(od: cod.ObjectDictionary, name: str, index: int,
 def _pdo_objects(od: cod.ObjectDictionary) -> None:
     for n in range(N_RPDO):
         _record(od, f"RPDO{n + 1} communication", RPDO_COMM + n, [
-            ("COB-ID", 1, dt.UNSIGNED32, "rw", 0x80000000 | (0x200 + 0x100 * n)),
+            ("COB-ID", 1, dt.UNSIGNED32, "rw", PDO_COB_INVALID | (0x200 + 0x100 * n)),
             ("transmission type", 2, dt.UNSIGNED8, "rw", 1)])
         _record(od, f"RPDO{n + 1} mapping", RPDO_MAP + n, [
             (f"mapped object {i}", i, dt.UNSIGNED32, "rw", 0) for i in range(1, 9)])
         _fix_count(od, RPDO_MAP + n)
     for n in range(N_TPDO):
         _record(od, f"TPDO{n + 1} communication", TPDO_COMM + n, [
-            ("COB-ID", 1, dt.UNSIGNED32, "rw", 0x80000000 | (0x180 + 0x100 * n)),
+            ("COB-ID", 1, dt.UNSIGNED32, "rw", PDO_COB_INVALID | (0x180 + 0x100 * n)),
             ("transmission type", 2, dt.UNSIGNED8, "rw", 1 if n < 3 else 254),
             ("inhibit time", 3, dt.UNSIGNED16, "rw", 0),
             ("event timer", 5, dt.UNSIGNED16, "rw", 0)])

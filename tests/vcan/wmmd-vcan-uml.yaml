@@ -18,6 +18,7 @@ socketcan:
   boot_timeout: 10.0
   state_timeout: 10.0
   master_heartbeat_timeout: 1.0
+  rpdo_deadline: 1.0       # the wheel drives' RPDO deadline (0x1400 sub5), as generous
   heartbeat_producer_time: 0.1   # lost after 1 s, like the SYNC and master timeouts: this
   heartbeat_loss_periods: 10.0   # guest stalls on a loaded host (1.2 s seen, a 358 ms
                                  # heartbeat gap on the bus faulted a run)
