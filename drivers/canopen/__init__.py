@@ -2,8 +2,10 @@
 
 Modules, one per protocol concept: ``options`` (configuration), ``od`` (object
 dictionaries), ``profiles`` (drive profiles), ``cia402`` (drive state machine), ``pdo``
-(cyclic exchange), ``emcy`` (EMCY decoding), ``heartbeat`` (consumer), ``network`` (the bus),
-``node`` (one drive as the master sees it), ``backend`` (``SocketCanDriver``). The backend
+(cyclic exchange), ``emcy`` (EMCY decoding), ``heartbeat`` (consumer), ``stamps``
+(monotonic receive times), ``network`` (the bus), ``node`` (one drive as the master sees
+it); the driver: ``startup`` (start-up steps), ``cycle`` (the bus cycle and its clock),
+``supervision`` (frames to faults, pure), ``backend`` (``SocketCanDriver``). The backend
 (and python-can) is imported on first use, so that a configuration loading ``options``
 does not load it.
 """

@@ -450,6 +450,12 @@ def make_driver(options: SocketCanOptions, joints: Sequence[JointSpec],
         raise ValueError(f"socketcan.tpdo_deadline ({options.tpdo_deadline * 1e3:g} ms) must "
                          f"be shorter than the SYNC period ({options.sync_period * 1e3:g} ms, "
                          f"the loop's period)")
+    for name in ("master_heartbeat_timeout", "rpdo_deadline"):
+        value = getattr(options, name)
+        if 0 < value <= options.sync_period:
+            raise ValueError(f"socketcan.{name} ({value * 1e3:g} ms) must be longer than the "
+                             f"SYNC period ({options.sync_period * 1e3:g} ms): the master's "
+                             f"heartbeat and RPDOs come once a cycle (0 disables)")
     for joint in joints:
         bus = options.joint(joint.name)
         if PROFILES[bus.profile].drive_mode is not joint.mode:

@@ -18,7 +18,7 @@ from canopen.objectdictionary import datatypes as dt
 from canopen.sdo.exceptions import SdoAbortedError
 
 from drivers.base import DriverError, LifecycleState
-from drivers.canopen import SocketCanDriver, make_driver, od
+from drivers.canopen import SocketCanDriver, SocketCanOptions, make_driver, od
 from drivers.canopen.cia402 import State
 from sim.emulator.emulator import default_joints
 from tests.unit.test_canopen_backend import GEOMETRY, Bench, wait_for
@@ -227,3 +227,17 @@ def test_a_node_that_rebooted_faults_though_it_is_operational_again(bench: Bench
     assert bench.cycles_until(lambda _: d.state is LifecycleState.FAULT)
     assert d.last_fault is not None and d.last_fault.joint == "arm_3"
     assert d.last_fault.cause.startswith("node 5 (arm_3): booted (boot-up heartbeat)")
+
+
+@pytest.mark.parametrize("name", ["master_heartbeat_timeout", "rpdo_deadline"])
+def test_a_loss_timeout_within_one_cycle_is_refused(name: str) -> None:
+    """The heartbeat and the RPDOs come once a cycle: a timeout not longer than the SYNC
+    period would stop the drives every cycle."""
+    def options(value: float) -> SocketCanOptions:
+        return SocketCanOptions(channel="x", interface="virtual", sync_period=0.05,
+                                **{name: value})  # type: ignore[arg-type]
+
+    make_driver(options(0.0), default_joints(), GEOMETRY)  # off
+    make_driver(options(0.06), default_joints(), GEOMETRY)
+    with pytest.raises(ValueError, match=rf"socketcan.{name} \(50 ms\) must be longer"):
+        make_driver(options(0.05), default_joints(), GEOMETRY)
