@@ -159,6 +159,7 @@ def test_startup_activate_track_and_shutdown(bench: Bench) -> None:
 
     assert bench.cycles_until(tracking), d.read()
     d.shutdown()
+    assert d.last_fault is None  # the shutdown's own walk is no drive leaving Operation Enabled
     assert all(dr.state is State.SWITCH_ON_DISABLED for dr in bench.emulator.drives)
     # the NMT stop is the driver's last frame: the emulator's notifier takes it in its time
     assert wait_for(lambda: all(dr.local.nmt.state == "STOPPED"
