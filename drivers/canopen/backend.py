@@ -123,6 +123,8 @@ class SocketCanDriver(Driver):
         self._pending: collections.deque[FaultEvent] = collections.deque(maxlen=64)
         self._supervise = False
         self._enabled_expected = False
+        self._boots: dict[int, int] = {}
+        """Boot-up frames seen per node until the end of the start-up."""
         self._odometry = DiffDriveOdometry(geometry)
         self._t0 = time.monotonic()
         self.startup_time = math.nan
@@ -155,8 +157,9 @@ class SocketCanDriver(Driver):
         # 1. every node to pre-operational; 2. per node by SDO, in parallel
         net.nmt(NMT_PRE_OPERATIONAL)
         found = startup.configure_nodes(self.nodes, o)
+        # 3. what each drive accepted of the stop-on-master-loss objects
         startup.check_stop_on_loss(self.nodes, found, o.allow_unsupervised_drives)
-        # 3. NMT start, then the cycle (SYNC + the master's heartbeat)
+        # 4. NMT start, then the cycle (SYNC + the master's heartbeat)
         for node in self.nodes:
             node.hold(cia402.CW_SHUTDOWN if node.state is not State.FAULT
                       else cia402.CW_DISABLE_VOLTAGE)
@@ -166,11 +169,12 @@ class SocketCanDriver(Driver):
         self.cycle.wait(lambda: all(self._hb.state(n.id) == NMT_OPERATIONAL for n in self.nodes)
                         and bool(self.cycle.received_once.all()), o.state_timeout,
                         lambda: "; ".join(self._describe_not_operational()))
-        # 4. LWA4 commutation where it is not done
+        # 5. LWA4 commutation where it is not done
         startup.commutate([n for n, f in zip(self.nodes, found, strict=True) if f.uncommutated],
                           self.cycle, o, self._walk, self._check_pending)
-        # 5. every drive shut down (ready to switch on): INACTIVE
+        # 6. every drive shut down (ready to switch on): INACTIVE
         self._walk(State.READY_TO_SWITCH_ON)
+        self._boots = self._boot_counts()
         self._supervise = True
 
     def _activate(self) -> None:
@@ -192,6 +196,11 @@ class SocketCanDriver(Driver):
         self._quick_stop_now()
 
     def _reset_fault(self) -> None:
+        rebooted = [n for n, count in self._boot_counts().items() if count > self._boots[n]]
+        if rebooted:
+            raise DriverError("cannot reset: " + ", ".join(
+                f"node {n} ({self._names[n]})" for n in rebooted) + " rebooted since the "
+                "start-up (its configuration is lost): shut down and configure again")
         lost = self._lost()
         if lost:
             raise DriverError("cannot reset: heartbeat still lost from " + ", ".join(
@@ -391,6 +400,9 @@ class SocketCanDriver(Driver):
             self.counters.malformed += 1
 
     # -- helpers -------------------------------------------------------------------------
+    def _boot_counts(self) -> dict[int, int]:
+        return {n: self._hb.snapshot(n).boots for n in self._names}
+
     def _describe_not_operational(self) -> list[str]:
         return startup.not_operational(self.nodes, self._hb,
                                        self.cycle.received_once.tolist())

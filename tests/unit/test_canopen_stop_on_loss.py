@@ -227,6 +227,10 @@ def test_a_node_that_rebooted_faults_though_it_is_operational_again(bench: Bench
     assert bench.cycles_until(lambda _: d.state is LifecycleState.FAULT)
     assert d.last_fault is not None and d.last_fault.joint == "arm_3"
     assert d.last_fault.cause.startswith("node 5 (arm_3): booted (boot-up heartbeat)")
+    with pytest.raises(DriverError, match=r"^cannot reset: node 5 \(arm_3\) rebooted since "
+                                          r"the start-up \(its configuration is lost\)"):
+        d.reset_fault()
+    assert d.state is LifecycleState.FAULT
 
 
 @pytest.mark.parametrize("name", ["master_heartbeat_timeout", "rpdo_deadline"])
