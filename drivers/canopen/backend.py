@@ -361,21 +361,8 @@ class SocketCanDriver(Driver):
         return reference_time(now, net.monitor.latest, self._hb_timeout, net.backlog)
 
     def _quick_stop_now(self) -> None:
-        """Latch the quick stop and send it to every drive at once (applied at the next
-        SYNC; the cycles after keep sending it)."""
-        self.cycle.stop_latch.set()
-        net = self.cycle.net
-        if net is None:
-            return
-        with self.cycle.lock:
+        if self.cycle.quick_stop():
             self.quick_stop_at = time.monotonic()
-            for node in self.nodes:
-                node.hold(cia402.CW_QUICK_STOP)
-                try:
-                    net.send(node.rpdo_id, node.rpdo_payload())
-                except (can.CanError, OSError) as exc:
-                    logger.error("node %d (%s): quick stop RPDO not sent: %s", node.id,
-                                 node.name, exc)
 
     def _check_pending(self, walking: bool = False) -> None:
         """In the control thread: turn a fault seen by the bus into the lifecycle's FAULT

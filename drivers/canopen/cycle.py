@@ -241,6 +241,23 @@ class BusCycle:
             status[i] = s
         return status
 
+    def quick_stop(self) -> bool:
+        """Latch the quick stop and send it to every drive at once (applied at the next
+        SYNC; the cycles after keep sending it); False when the bus is not open."""
+        self.stop_latch.set()
+        net = self.net
+        if net is None:
+            return False
+        with self.lock:
+            for node in self.nodes:
+                node.hold(cia402.CW_QUICK_STOP)
+                try:
+                    net.send(node.rpdo_id, node.rpdo_payload())
+                except (can.CanError, OSError) as exc:
+                    logger.error("node %d (%s): quick stop RPDO not sent: %s", node.id,
+                                 node.name, exc)
+        return True
+
     def clear_faults(self) -> None:
         """Lift the quick-stop latch and the send-error count (a fault reset)."""
         self._consecutive_send_errors = 0

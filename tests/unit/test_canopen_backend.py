@@ -40,17 +40,19 @@ WAIT = 10.0
 def bench_options(channel: str, sync_period: float = 0.02) -> SocketCanOptions:
     """The bench's options: every supervision time >= 10x what it normally takes, at least
     1 s: heartbeats every 0.1 s, lost after 1 s; the drives' sync timeout and the loop's
-    stall limit 1 s of cycles; the master's heartbeat lost after 2 s; SDO answers awaited
-    3 s. Emulator, driver, tap and test loop share this process and python-can's in-process
-    bus, where a stall of the process (a loaded machine, a first import) stops the
-    emulator's heartbeats, the driver's SYNC and the test's reads alike: the production
-    times (0.12 s, 0.12 s, 5 cycles, 0.2 s, 0.3 s) would turn it into a real fault, and a
-    late SDO answer taken for the next request's. These tests check the protocol; the times
-    are measured on vcan (tests/vcan)."""
+    stall limit 1 s of cycles; the master's heartbeat lost after 2 s, its RPDOs (where a
+    drive offers the deadline) after 1 s; SDO answers awaited 3 s. Emulator, driver, tap
+    and test loop share this process and python-can's in-process bus, where a stall of the
+    process (a loaded machine, a first import) stops the emulator's heartbeats, the
+    driver's SYNC and the test's reads alike: the production times (0.12 s, 0.08 s,
+    3 cycles, 0.08 s, 0.1 s, 0.3 s) would turn it into a real fault, and a late SDO answer
+    taken for the next request's. These tests check the protocol; the times are measured on
+    vcan (tests/vcan)."""
     cycles_per_s = round(1.0 / sync_period)
     return SocketCanOptions(channel=channel, interface="virtual", sync_period=sync_period,
                             heartbeat_producer_time=0.1, heartbeat_loss_periods=10.0,
-                            master_heartbeat_timeout=2.0, sync_timeout_factor=cycles_per_s,
+                            master_heartbeat_timeout=2.0, rpdo_deadline=1.0,
+                            sync_timeout_factor=cycles_per_s,
                             stall_cycles=cycles_per_s, sdo_timeout=3.0, boot_timeout=10.0,
                             state_timeout=3.0)
 

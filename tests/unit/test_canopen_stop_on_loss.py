@@ -144,12 +144,12 @@ def test_startup_writes_the_stop_on_loss_objects_and_logs_what_each_drive_accept
     for node in range(1, 9):
         assert asked[(node, od.CONSUMER_HEARTBEAT, 1)] == consumer
         assert asked[(node, od.ABORT_CONNECTION_OPTION, 0)] == od.ABORT_QUICK_STOP
-        assert asked[(node, od.RPDO_COMM, od.RPDO_EVENT_TIMER)] == 100
+        assert asked[(node, od.RPDO_COMM, od.RPDO_EVENT_TIMER)] == round(o.rpdo_deadline * 1e3)
         assert ((node, od.SYNC_TIMEOUT_FACTOR, 0) in asked) is (node >= 3)
     assert asked[(3, od.SYNC_TIMEOUT_FACTOR, 0)] == o.sync_timeout_factor
     drive = bench.emulator.drive(1)  # the one offering everything keeps what was written
     assert drive.value(od.ABORT_CONNECTION_OPTION) == od.ABORT_QUICK_STOP
-    assert drive.value(od.RPDO_COMM, od.RPDO_EVENT_TIMER) == 100
+    assert drive.value(od.RPDO_COMM, od.RPDO_EVENT_TIMER) == round(o.rpdo_deadline * 1e3)
     said = {r.getMessage() for r in caplog.records}
     on_loss = "stops on its own when the master is gone: "
     assert f"node 1 (wheel_l) {on_loss}heartbeat consumer 0x1016 (reaction: quick stop, " \
