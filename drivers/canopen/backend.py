@@ -21,18 +21,23 @@ Threads, and what each may touch:
   ``Driver._lock``), start-up, walks, ``read()`` (a cycle) and ``write()`` (the nodes' RPDO
   values, under ``BusCycle.lock``).
 - **bus clock** (``canopen-sync``, :class:`~drivers.canopen.cycle.BusCycle`): background
-  cycles under ``BusCycle.lock`` (which serialises every cycle and every change of RPDO
-  values, whoever runs it), the heartbeat-loss check between cycles, and supervision at
-  the end of each cycle; a fault it sees goes through :meth:`SocketCanDriver.detected`,
-  which takes the lifecycle lock only if it is free (else the control thread takes the
-  event from ``_pending``).
-- **python-can notifier** (one per bus): callbacks that only store, each under its own
-  small lock or in a deque: TPDOs (``TpdoCollector``), heartbeats (``HeartbeatConsumer``),
-  EMCYs (``_emcy``), the bus monitor (counters, newest receive time, bus-off, which
-  quick-stops through ``detected``). Only this thread converts kernel stamps
-  (``StampClock``).
+  cycles under ``BusCycle.lock`` (an RLock serialising every cycle and every change of RPDO
+  values, whoever makes it), the heartbeat-loss check between cycles (outside it).
+  Supervision runs at the end of every cycle, in the thread that ran it, under that lock.
+- **python-can notifier** (one per bus): callbacks that only store: TPDOs
+  (``TpdoCollector``, its own lock), heartbeats (``HeartbeatConsumer``, its own lock),
+  EMCYs (the ``_emcy`` deque), the bus monitor (counters, the newest receive time). Only
+  this thread converts kernel stamps (``StampClock``, unlocked for that reason). A bus-off
+  error frame quick-stops from here through ``detected`` (which may wait for a cycle to
+  finish: ``BusCycle.lock``).
 - **start-up pool** (``canopen-startup``, one thread per node, before SYNC): the SDO steps
-  of its own node only (``startup.configure_node``).
+  of its own node only (``startup.configure_node``; its own SDO client).
+
+A fault seen by any thread goes through :meth:`SocketCanDriver.detected`: the quick stop
+under ``BusCycle.lock`` at once, the event into ``_pending`` (a deque), the lifecycle's FAULT
+only if ``Driver._lock`` is free (else the control thread takes it from ``_pending`` at its
+next ``read()``). ``_supervise`` and ``_enabled_expected`` are single assignments (the
+control thread and ``detected`` write them, the cycle reads them).
 
 Every supervision time is monotonic (:mod:`~drivers.canopen.stamps`).
 """
