@@ -62,6 +62,8 @@ CW_QUICK_STOP = 0x0002
 CW_DISABLE_OPERATION = 0x0007
 CW_FAULT_RESET = 0x0080
 CW_HALT = 0x0100
+CW_ENABLE_IP_MODE = 0x0010
+"""Mode 7 (interpolated position): the drive follows the interpolation data."""
 
 
 def decode(statusword: int) -> State:

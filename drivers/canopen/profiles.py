@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from drivers.base import DriveMode
-from drivers.canopen import od
+from drivers.canopen import cia402, od
 
 PdoEntry = tuple[int, int, int, bool]
 """(index, subindex, size in bits, signed)."""
@@ -92,7 +92,7 @@ PROFILES: dict[str, Profile] = {
         (od.INTERPOLATION_DATA, 1), (od.TORQUE_OFFSET, 0),
         (entry(od.CONTROLWORD), entry(od.INTERPOLATION_DATA, 1), entry(od.TORQUE_OFFSET)),
         _TPDO1, (entry(od.VELOCITY_DEMAND), entry(od.VELOCITY_ACTUAL)),
-        od.POSITION_GAINS, True, 0x0010),
+        od.POSITION_GAINS, True, cia402.CW_ENABLE_IP_MODE),
     "cia402_csv": Profile(
         "cia402_csv", DriveMode.VELOCITY, MODE_CSV, (od.TARGET_VELOCITY, 0),
         (od.TORQUE_OFFSET, 0),
