@@ -311,13 +311,13 @@ class SocketCanDriver(Driver):
     def supervise_cycle(self) -> None:
         """Every heartbeat and EMCY since the last cycle and this cycle's statuswords
         through :func:`~drivers.canopen.supervision.supervise`."""
+        supervising = self._supervise
         heartbeats = self._hb.drain()
-        if not self._supervise:
-            return
-        emcys = [self._emcy.popleft() for _ in range(len(self._emcy))]
+        # EMCYs wait for supervision (one sent during start-up faults once it is done)
+        emcys = [self._emcy.popleft() for _ in range(len(self._emcy))] if supervising else []
         frames = CycleFrames(self._reference_time(), self._hb.last_heard(), heartbeats, emcys,
                              self.cycle.statuswords)
-        verdict = supervise(frames, Expectations(True, self._enabled_expected,
+        verdict = supervise(frames, Expectations(supervising, self._enabled_expected,
                                                  self._hb_timeout), self._names)
         for warning in verdict.warnings:
             logger.warning("%s", warning)
