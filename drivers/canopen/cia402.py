@@ -62,6 +62,8 @@ CW_QUICK_STOP = 0x0002
 CW_DISABLE_OPERATION = 0x0007
 CW_FAULT_RESET = 0x0080
 CW_HALT = 0x0100
+CW_ENABLE_IP_MODE = 0x0010
+"""Mode 7 (interpolated position): the drive follows the interpolation data."""
 
 
 def decode(statusword: int) -> State:
@@ -86,9 +88,9 @@ class Command(enum.Enum):
 
 def command_of(controlword: int, previous: int = 0) -> Command | None:
     """The command a controlword gives (fault reset on the rising edge of bit 7)."""
-    if controlword & 0x80 and not previous & 0x80:
+    if controlword & CW_FAULT_RESET and not previous & CW_FAULT_RESET:
         return Command.FAULT_RESET
-    if controlword & 0x80:
+    if controlword & CW_FAULT_RESET:
         return None
     cw = controlword & 0x0F
     if cw & 0x02 == 0:

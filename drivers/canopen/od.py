@@ -1,9 +1,9 @@
 """Object dictionaries of the drives, built in code (no vendor EDS is public).
 
-One dictionary per drive profile holds the objects the backend reads and writes and the
-emulator serves: communication objects (CiA 301), the CiA 402 drive objects the profile's
-modes use and, for the LWA4, its manufacturer objects. The master's RemoteNode and the
-emulator's LocalNode use the same dictionary, so SDO sizes and PDO mappings agree.
+One dictionary per drive profile holds the objects the backend reads and writes:
+communication objects (CiA 301), the CiA 402 drive objects the profile's modes use and,
+for the LWA4, its manufacturer objects. ``OPTIONAL_OBJECTS`` are written where a drive
+offers them (an SDO abort says it does not).
 """
 
 from __future__ import annotations
@@ -29,7 +29,14 @@ SYNC_TIMEOUT_FACTOR = 0x200E
 EXTENDED_STATUS = 0x2050
 EXT_COMMUTATION_DONE = 0x01
 EXT_POSITION_VERIFIED = 0x02
+RPDO_EVENT_TIMER = 5
+"""Subindex of an RPDO's communication object: its deadline (ms, 0 off)."""
+PDO_COB_INVALID = 0x80000000
+PDO_COB_NO_RTR = 0x40000000
 # CiA 402 drive objects
+ABORT_CONNECTION_OPTION = 0x6007
+ABORT_QUICK_STOP = 3
+"""0x6007 value: a lost connection (heartbeat, RPDO deadline) quick-stops the drive."""
 ERROR_CODE = 0x603F
 CONTROLWORD = 0x6040
 STATUSWORD = 0x6041
@@ -55,6 +62,14 @@ SUPPORTED_MODES = 0x6502
 
 DEVICE_TYPE_SERVO = 0x00020192
 """CiA 402 (0x192), servo drive."""
+DEVICE_PROFILE_MASK = 0xFFFF
+DEVICE_PROFILE_CIA402 = 402
+"""0x1000's low word of a CiA 402 drive."""
+
+OPTIONAL_OBJECTS: dict[tuple[int, int], str] = {
+    (ABORT_CONNECTION_OPTION, 0): "<h", (RPDO_COMM, RPDO_EVENT_TIMER): "<H"}
+"""Objects the master writes where a drive offers them, absent from these dictionaries
+(the LWA4's list of objects is not public): the struct format of each."""
 
 N_RPDO = 2
 N_TPDO = 4
@@ -88,14 +103,14 @@ def _record(od: cod.ObjectDictionary, name: str, index: int,
 def _pdo_objects(od: cod.ObjectDictionary) -> None:
     for n in range(N_RPDO):
         _record(od, f"RPDO{n + 1} communication", RPDO_COMM + n, [
-            ("COB-ID", 1, dt.UNSIGNED32, "rw", 0x80000000 | (0x200 + 0x100 * n)),
+            ("COB-ID", 1, dt.UNSIGNED32, "rw", PDO_COB_INVALID | (0x200 + 0x100 * n)),
             ("transmission type", 2, dt.UNSIGNED8, "rw", 1)])
         _record(od, f"RPDO{n + 1} mapping", RPDO_MAP + n, [
             (f"mapped object {i}", i, dt.UNSIGNED32, "rw", 0) for i in range(1, 9)])
         _fix_count(od, RPDO_MAP + n)
     for n in range(N_TPDO):
         _record(od, f"TPDO{n + 1} communication", TPDO_COMM + n, [
-            ("COB-ID", 1, dt.UNSIGNED32, "rw", 0x80000000 | (0x180 + 0x100 * n)),
+            ("COB-ID", 1, dt.UNSIGNED32, "rw", PDO_COB_INVALID | (0x180 + 0x100 * n)),
             ("transmission type", 2, dt.UNSIGNED8, "rw", 1 if n < 3 else 254),
             ("inhibit time", 3, dt.UNSIGNED16, "rw", 0),
             ("event timer", 5, dt.UNSIGNED16, "rw", 0)])

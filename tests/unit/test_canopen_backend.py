@@ -40,17 +40,19 @@ WAIT = 10.0
 def bench_options(channel: str, sync_period: float = 0.02) -> SocketCanOptions:
     """The bench's options: every supervision time >= 10x what it normally takes, at least
     1 s: heartbeats every 0.1 s, lost after 1 s; the drives' sync timeout and the loop's
-    stall limit 1 s of cycles; the master's heartbeat lost after 2 s; SDO answers awaited
-    3 s. Emulator, driver, tap and test loop share this process and python-can's in-process
-    bus, where a stall of the process (a loaded machine, a first import) stops the
-    emulator's heartbeats, the driver's SYNC and the test's reads alike: the production
-    times (0.12 s, 0.12 s, 5 cycles, 0.2 s, 0.3 s) would turn it into a real fault, and a
-    late SDO answer taken for the next request's. These tests check the protocol; the times
-    are measured on vcan (tests/vcan)."""
+    stall limit 1 s of cycles; the master's heartbeat lost after 2 s, its RPDOs (where a
+    drive offers the deadline) after 1 s; SDO answers awaited 3 s. Emulator, driver, tap
+    and test loop share this process and python-can's in-process bus, where a stall of the
+    process (a loaded machine, a first import) stops the emulator's heartbeats, the
+    driver's SYNC and the test's reads alike: the production times (0.12 s, 0.08 s,
+    3 cycles, 0.08 s, 0.1 s, 0.3 s) would turn it into a real fault, and a late SDO answer
+    taken for the next request's. These tests check the protocol; the times are measured on
+    vcan (tests/vcan)."""
     cycles_per_s = round(1.0 / sync_period)
     return SocketCanOptions(channel=channel, interface="virtual", sync_period=sync_period,
                             heartbeat_producer_time=0.1, heartbeat_loss_periods=10.0,
-                            master_heartbeat_timeout=2.0, sync_timeout_factor=cycles_per_s,
+                            master_heartbeat_timeout=2.0, rpdo_deadline=1.0,
+                            sync_timeout_factor=cycles_per_s,
                             stall_cycles=cycles_per_s, sdo_timeout=3.0, boot_timeout=10.0,
                             state_timeout=3.0)
 
@@ -159,6 +161,7 @@ def test_startup_activate_track_and_shutdown(bench: Bench) -> None:
 
     assert bench.cycles_until(tracking), d.read()
     d.shutdown()
+    assert d.last_fault is None  # the shutdown's own walk is no drive leaving Operation Enabled
     assert all(dr.state is State.SWITCH_ON_DISABLED for dr in bench.emulator.drives)
     # the NMT stop is the driver's last frame: the emulator's notifier takes it in its time
     assert wait_for(lambda: all(dr.local.nmt.state == "STOPPED"
@@ -290,9 +293,9 @@ def test_a_late_read_takes_the_background_cycle_instead_of_waiting() -> None:
                 late.append((cycles, d.counters.cycles, snap))
 
         taken_over = d.counters.background_cycles
-        d.on_cycle = read_late
+        d.cycle.on_cycle = read_late
         assert wait_for(lambda: bool(late))
-        d.on_cycle = None
+        d.cycle.on_cycle = None
         before, after, snap = late[0]
         assert after == before  # no bus cycle of its own: no wait for one
         assert healthy(snap)
@@ -310,8 +313,8 @@ def test_no_stall_before_the_loop_first_reads(bench: Bench) -> None:
     d.activate()  # the daemon then sets up (mlockall, telemetry) before its loop starts
     target = d.counters.background_cycles + 3 * bench.options.stall_cycles
     while d.counters.background_cycles < target:
-        with d._cycle_done:
-            d._cycle_done.wait(1.0)
+        with d.cycle.done:
+            d.cycle.done.wait(1.0)
     assert d.state is LifecycleState.ACTIVE, d.last_fault
     assert healthy(bench.cycles(3))
 
