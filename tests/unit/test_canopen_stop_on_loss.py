@@ -13,13 +13,11 @@ from dataclasses import replace
 
 import can
 import pytest
-from canopen import objectdictionary as cod
-from canopen.objectdictionary import datatypes as dt
 from canopen.sdo.exceptions import SdoAbortedError
 
 from drivers.base import DriverError, LifecycleState
 from drivers.canopen import SocketCanDriver, SocketCanOptions, make_driver, od
-from drivers.canopen.cia402 import State
+from sim.emulator.ds402 import State
 from sim.emulator.emulator import default_joints
 from tests.unit.test_canopen_backend import GEOMETRY, Bench, wait_for
 
@@ -79,27 +77,14 @@ def downloads(frames: list[can.Message]) -> dict[tuple[int, int, int], int]:
     return out
 
 
-def offer(b: Bench, node_id: int) -> None:
-    """Give the emulated drive ``node_id`` 0x6007 and 0x1400 sub5 (the emulator of this
-    tree does not offer them)."""
-    dictionary = b.emulator.drive(node_id).local.object_dictionary
-    v = cod.ODVariable("abort connection option code", od.ABORT_CONNECTION_OPTION, 0)
-    v.data_type, v.access_type, v.default = dt.INTEGER16, "rw", 1
-    dictionary.add_object(v)
-    timer = cod.ODVariable("event timer", od.RPDO_COMM, od.RPDO_EVENT_TIMER)
-    timer.data_type, timer.access_type, timer.default = dt.UNSIGNED16, "rw", 0
-    rpdo_comm = dictionary[od.RPDO_COMM]
-    assert isinstance(rpdo_comm, cod.ODRecord)
-    rpdo_comm.add_member(timer)
-
-
-def refuse(b: Bench, node_id: int, index: int) -> None:
-    """The emulated drive ``node_id`` answers a write of ``index`` with an SDO abort."""
+def refuse(b: Bench, node_id: int, index: int, subindex: int = 0) -> None:
+    """The emulated drive ``node_id`` answers a write of ``index:subindex`` with an SDO
+    abort."""
     def abort(index: int, subindex: int, od: object, data: bytes) -> None:
-        if index == refused:
+        if (index, subindex) == refused:
             raise SdoAbortedError(0x06090030)
 
-    refused = index
+    refused = (index, subindex)
     b.emulator.drive(node_id).local.add_write_callback(abort)  # type: ignore[no-untyped-call]
 
 
@@ -120,21 +105,22 @@ def test_the_master_heartbeat_follows_every_sync_and_stops_with_the_cycle(bench:
 
 
 def test_drives_stop_on_their_own_when_the_master_stops_cycling(bench: Bench) -> None:
-    """The process stops cycling (hung): no SYNC, no heartbeat; the wheel drives, whose
-    only stop-on-loss object here is 0x1016, fault by themselves (2 s on the bench)."""
+    """The process stops cycling (hung): no SYNC, no heartbeat, no RPDO; every drive stops
+    by itself (the bench's times: 1-2 s): the wheels quick-stop (0x6007 = 3), the LWA4
+    modules on their SYNC timeout or their heartbeat consumer."""
     d = bench.driver
     d.configure()
     d.activate()
     bench.cycles(5)
     d.cycle.stop_clock()  # as if the process hung: no read(), no background cycle
-    wheels = [bench.emulator.drive(n) for n in (1, 2)]
-    assert wait_for(lambda: all(w.state is State.FAULT for w in wheels))
-    assert all(w.error_code == 0x8130 for w in wheels)
+    drives = [bench.emulator.drive(n) for n in range(1, 9)]
+    assert wait_for(lambda: not any(w.state is State.OPERATION_ENABLED for w in drives))
+    stopped = (State.QUICK_STOP_ACTIVE, State.SWITCH_ON_DISABLED)
+    assert all(w.state in stopped for w in drives[:2]), [w.state for w in drives]
 
 
 def test_startup_writes_the_stop_on_loss_objects_and_logs_what_each_drive_accepted(
         bench: Bench, caplog: pytest.LogCaptureFixture) -> None:
-    offer(bench, 1)
     d = bench.driver
     with caplog.at_level(logging.INFO, logger="drivers.canopen"):
         d.configure()
@@ -147,22 +133,23 @@ def test_startup_writes_the_stop_on_loss_objects_and_logs_what_each_drive_accept
         assert asked[(node, od.RPDO_COMM, od.RPDO_EVENT_TIMER)] == round(o.rpdo_deadline * 1e3)
         assert ((node, od.SYNC_TIMEOUT_FACTOR, 0) in asked) is (node >= 3)
     assert asked[(3, od.SYNC_TIMEOUT_FACTOR, 0)] == o.sync_timeout_factor
-    drive = bench.emulator.drive(1)  # the one offering everything keeps what was written
+    drive = bench.emulator.drive(1)  # a wheel drive offers everything, keeps what was written
     assert drive.value(od.ABORT_CONNECTION_OPTION) == od.ABORT_QUICK_STOP
     assert drive.value(od.RPDO_COMM, od.RPDO_EVENT_TIMER) == round(o.rpdo_deadline * 1e3)
     said = {r.getMessage() for r in caplog.records}
     on_loss = "stops on its own when the master is gone: "
     assert f"node 1 (wheel_l) {on_loss}heartbeat consumer 0x1016 (reaction: quick stop, " \
            "0x6007 = 3), RPDO deadline 0x1400 sub5" in said
-    assert f"node 2 (wheel_r) {on_loss}heartbeat consumer 0x1016 (reaction: the drive's " \
-           "own, 0x6007 not offered)" in said
+    assert f"node 2 (wheel_r) {on_loss}heartbeat consumer 0x1016 (reaction: quick stop, " \
+           "0x6007 = 3), RPDO deadline 0x1400 sub5" in said
     assert f"node 3 (arm_1) {on_loss}heartbeat consumer 0x1016 (reaction: the drive's own, " \
            "0x6007 not offered), SYNC timeout 0x200E" in said
     assert d.state is LifecycleState.INACTIVE
 
 
 def test_a_drive_accepting_no_stop_on_loss_object_is_refused(bench: Bench) -> None:
-    refuse(bench, 2, od.CONSUMER_HEARTBEAT)  # node 2 offers neither 0x6007 nor 0x1400 sub5
+    refuse(bench, 2, od.CONSUMER_HEARTBEAT, 1)
+    refuse(bench, 2, od.RPDO_COMM, od.RPDO_EVENT_TIMER)
     d = bench.driver
     with pytest.raises(DriverError, match=r"^node 2 \(wheel_r\): accepted none of the "
                                           r"objects that stop a drive on its own"):
