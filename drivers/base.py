@@ -173,6 +173,25 @@ class JointCommand:
     effort: float | None = None
     effort_offset: float | None = None
 
+    @classmethod
+    def for_mode(cls, mode: DriveMode, value: float,
+                 effort_offset: float | None = None) -> JointCommand:
+        """The command of a ``mode`` drive: ``value`` on its primary interface (rad, rad/s
+        or N·m), ``effort_offset`` (N·m) beside it on a position or velocity drive. A torque
+        drive has no offset: a non-zero one is a ValueError, zero or None is left out."""
+        if mode is DriveMode.POSITION:
+            return cls(position=value, effort_offset=effort_offset)
+        if mode is DriveMode.VELOCITY:
+            return cls(velocity=value, effort_offset=effort_offset)
+        if effort_offset:
+            raise ValueError(f"a torque drive takes no effort_offset ({effort_offset} N·m)")
+        return cls(effort=value)
+
+    def setpoint(self, mode: DriveMode) -> float | None:
+        """The value on the primary interface of a ``mode`` drive (None if not set)."""
+        value: float | None = getattr(self, _PRIMARY_FIELD[mode])
+        return value
+
     def interfaces(self) -> frozenset[Interface]:
         """The interfaces this command sets."""
         return frozenset(i for name, i in _FIELDS if getattr(self, name) is not None)
@@ -180,6 +199,9 @@ class JointCommand:
 
 _FIELDS = tuple((i.value, i) for i in Interface)
 """(JointCommand field, interface) pairs, resolved once (enum access is slow per cycle)."""
+
+_PRIMARY_FIELD: Mapping[DriveMode, str] = {m: i.value for m, i in PRIMARY_INTERFACE.items()}
+"""The JointCommand field of each mode's primary interface, resolved once."""
 
 Command = Mapping[str, JointCommand]
 """A command for every joint of a driver, by joint name."""

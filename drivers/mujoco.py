@@ -310,13 +310,12 @@ class MujocoDriver(Driver):
         with self._lock:
             for i, joint in enumerate(self.joints):
                 jc = command[joint.name]
-                offset = jc.effort_offset or 0.0
-                if joint.mode is DriveMode.POSITION:
-                    self._q_ref[i], self._feedforward[i] = jc.position, offset
-                elif joint.mode is DriveMode.VELOCITY:
-                    self._v_ref[i], self._feedforward[i] = jc.velocity, offset
-                else:
-                    self._feedforward[i] = jc.effort
+                value = jc.setpoint(joint.mode)
+                if joint.mode is DriveMode.EFFORT:
+                    self._feedforward[i] = value
+                    continue
+                reference = self._q_ref if joint.mode is DriveMode.POSITION else self._v_ref
+                reference[i], self._feedforward[i] = value, jc.effort_offset or 0.0
             if not self._commanded and self._torque_drive.any():
                 self._enable(np.ones(len(self.joints)))
                 self._set_brakes(np.zeros(len(self.joints), dtype=bool))

@@ -23,20 +23,6 @@ class DriveGains:
         "doc": "velocity servo: integral gain", "unit": "N·m/rad", "min": 0.0})
 
 
-DEFAULT_GAINS: dict[str, DriveGains] = {
-    "wheel_l": DriveGains(kv=6.0, ki=30.0),
-    "wheel_r": DriveGains(kv=6.0, ki=30.0),
-    "arm_1": DriveGains(kp=2000.0, kd=60.0),
-    "arm_2": DriveGains(kp=2000.0, kd=60.0),
-    "arm_3": DriveGains(kp=1000.0, kd=30.0),
-    "arm_4": DriveGains(kp=500.0, kd=15.0),
-    "arm_5": DriveGains(kp=100.0, kd=3.5),
-    "arm_6": DriveGains(kp=80.0, kd=3.0),
-}
-"""Gains for wmm.xml at its 1 ms step: damping ratio 0.5–1.2 over the arm's inertia range,
-h·kd/I ≤ 0.2 (the explicit servo's stability needs < 2)."""
-
-
 @dataclass(frozen=True, slots=True)
 class Disturbance:
     """A disturbance torque ``amplitude · sin(omega · t)`` on one joint, t the sim time."""
@@ -70,8 +56,8 @@ class MujocoOptions:
     period: float = field(default=0.02, metadata={
         "doc": "control period: simulated time advanced per read (a multiple of the "
                "model's timestep)", "unit": "s", "min": 1e-4})
-    gains: dict[str, DriveGains] = field(default_factory=lambda: dict(DEFAULT_GAINS),
-                                         metadata={"doc": "servo gains per joint"})
+    gains: dict[str, DriveGains] = field(default_factory=dict, metadata={
+        "doc": "servo gains per joint (the daemon derives them from controller.gains)"})
     initial_positions: dict[str, float] = field(default_factory=dict, metadata={
         "doc": "joint positions at configure (others at the file's zero)", "unit": "rad"})
     perturbations: Perturbations = field(default_factory=Perturbations, metadata={

@@ -23,9 +23,9 @@ from typing import Literal
 
 from drivers.base import BaseGeometry, DriveMode, JointRole, JointSpec
 from drivers.canopen.options import SocketCanOptions
-from drivers.mujoco_options import MujocoOptions
+from drivers.mujoco_options import DriveGains, MujocoOptions
 from wmmd.config import ConfigError, build, digest, load_layered
-from wmmd.control.options import TrackingOptions
+from wmmd.control.options import TrackingOptions, drive_gains
 from wmmd.realtime import RealtimeOptions
 from wmmd.safety import SafetyOptions
 from wmmd.statestore import StateOptions
@@ -172,6 +172,24 @@ class WmmdConfig:
         "doc": "learned state: periodic and at-stop saving, loading at start"})
     source: str = field(default="", init=False)
     digest: str = field(default="", init=False)
+
+    def mujoco_options(self) -> MujocoOptions:
+        """The MuJoCo backend's options as the daemon runs them: ``mujoco`` with the model
+        of robot.model, the period of loop.period_s and each simulated drive's loop set to
+        realise the controller's K_P ξ (:func:`wmmd.control.options.drive_gains`)."""
+        joints = [j.spec() for j in self.robot.joints]
+        loops = drive_gains(joints, self.controller.gains)
+        gains = {}
+        for joint in joints:
+            a, b = loops.get(joint.name, (0.0, 0.0))
+            if joint.mode is DriveMode.POSITION:
+                gains[joint.name] = DriveGains(kp=a, kd=b)
+            elif joint.mode is DriveMode.VELOCITY:
+                gains[joint.name] = DriveGains(kv=a, ki=b)
+            else:
+                gains[joint.name] = DriveGains()
+        return dataclasses.replace(self.mujoco, model=str(self.robot.model_path()),
+                                   period=self.loop.period_s, gains=gains)
 
 
 def replace_config(cfg: WmmdConfig, **changes: object) -> WmmdConfig:

@@ -9,6 +9,7 @@ inside User-Mode-Linux where the kernel has no CAN).
 from __future__ import annotations
 
 import atexit
+import dataclasses
 import os
 import time
 from collections.abc import Callable
@@ -22,9 +23,17 @@ from drivers.mujoco_options import MujocoOptions
 from tests.vcan.procs import RECORD_DIR, EmulatorProcess, bus_options
 from wmmd.options import DEFAULT_CONFIG, load_config
 
-DEFAULT_ROBOT = load_config(DEFAULT_CONFIG).robot
+DEFAULT = load_config(DEFAULT_CONFIG)
+DEFAULT_ROBOT = DEFAULT.robot
 """The default robot (config/wmmd.yaml): wheels on velocity drives, the arm on position
 drives."""
+VELOCITY_INTEGRAL = 30.0
+"""N·m/rad: the suite's velocity drives integrate the rate error, as a real drive's PI does
+(the daemon's derivation leaves it 0 unless controller.gains sets ki)."""
+GAINS = {name: dataclasses.replace(g, ki=VELOCITY_INTEGRAL) if g.kv > 0 else g
+         for name, g in DEFAULT.mujoco_options().gains.items()}
+"""The default robot's simulated drive gains: derived from its controller.gains as the
+daemon derives them, the velocity drives with an integral term."""
 GEOMETRY = DEFAULT_ROBOT.geometry()
 MODEL = str(DEFAULT_ROBOT.model_path())
 """The default robot's description file (MJCF)."""
@@ -55,7 +64,7 @@ class MujocoBackend:
     """The MuJoCo backend with its default options (no perturbation)."""
 
     def make(self) -> Driver:
-        return MujocoDriver(wmm_joints(), GEOMETRY, MujocoOptions(model=MODEL))
+        return MujocoDriver(wmm_joints(), GEOMETRY, MujocoOptions(model=MODEL, gains=GAINS))
 
     def inject_fault(self, driver: Driver, joint: str) -> None:
         assert isinstance(driver, MujocoDriver)

@@ -71,16 +71,10 @@ def run(d: Driver, cycles: int, command: Callable[[Snapshot], dict[str, JointCom
 
 def hold_command(d: Driver, snap: Snapshot, **override: JointCommand) -> dict[str, JointCommand]:
     """Hold every joint where ``snap`` has it (velocity drives at rest); ``override`` wins."""
-    cmd: dict[str, JointCommand] = {}
-    for joint, q in zip(d.joints, snap.position, strict=True):
-        if joint.mode is DriveMode.POSITION:
-            cmd[joint.name] = JointCommand(position=float(q))
-        elif joint.mode is DriveMode.VELOCITY:
-            cmd[joint.name] = JointCommand(velocity=0.0)
-        else:
-            cmd[joint.name] = JointCommand(effort=0.0)
-    cmd.update(override)
-    return cmd
+    cmd = {joint.name: JointCommand.for_mode(
+               joint.mode, float(q) if joint.mode is DriveMode.POSITION else 0.0)
+           for joint, q in zip(d.joints, snap.position, strict=True)}
+    return cmd | override
 
 
 def assert_state(d: Driver, state: LifecycleState) -> None:

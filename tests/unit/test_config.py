@@ -12,6 +12,7 @@ from typing import Any
 import pytest
 import yaml
 
+from drivers.mujoco_options import DriveGains
 from wmmd.config import ConfigError
 from wmmd.options import DEFAULT_CONFIG, WmmdConfig, load_config
 
@@ -34,6 +35,18 @@ def test_default_config_loads() -> None:
                                                         *["arm"] * 6]
     assert cfg.loop.period_s == 0.02
     assert len(cfg.digest) == 16
+
+
+def test_mujoco_options_realise_the_controllers_kp_xi() -> None:
+    cfg = load_config(DEFAULT_CONFIG)
+    options = cfg.mujoco_options()
+    arm_1, wheel_l = cfg.controller.gains["arm_1"], cfg.controller.gains["wheel_l"]
+    assert options.gains["arm_1"] == DriveGains(kp=arm_1.kp * arm_1.lam, kd=arm_1.kp)
+    assert options.gains["wheel_l"] == DriveGains(kv=wheel_l.kp, ki=wheel_l.ki)
+    assert set(options.gains) == {j.name for j in cfg.robot.joints}
+    assert options.model == str(cfg.robot.model_path())
+    assert options.period == cfg.loop.period_s
+    assert options.perturbations == cfg.mujoco.perturbations
 
 
 HEAVY = ("ruckig", "pinocchio", "mujoco", "zenoh", "can", "wmmd.fnn.model",

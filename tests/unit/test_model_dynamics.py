@@ -14,7 +14,7 @@ import pytest
 from drivers.base import Pose2D
 from drivers.mujoco import MujocoDriver
 from drivers.mujoco_options import MujocoOptions, Perturbations
-from tests.contract.backends import GEOMETRY, MODEL, wmm_joints
+from tests.contract.backends import GAINS, GEOMETRY, MODEL, wmm_joints
 from wmmd.model import ACTUATED_JOINTS, RobotModel
 
 MODEL_PATH = Path(__file__).resolve().parents[2] / "sim" / "models" / "wmm.xml"
@@ -38,7 +38,7 @@ def oracle() -> RobotModel:
 def _mujoco(perturbations: Perturbations | None = None) -> mujoco.MjModel:
     """The simulator's model, perturbed exactly as the MuJoCo driver does it."""
     driver = MujocoDriver(wmm_joints(), GEOMETRY,
-                          MujocoOptions(model=MODEL,
+                          MujocoOptions(model=MODEL, gains=GAINS,
                                         perturbations=perturbations or Perturbations()))
     driver.configure()
     model = driver.model

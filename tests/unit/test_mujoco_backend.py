@@ -17,18 +17,18 @@ from drivers.base import (
     DriveMode,
     DriverError,
     JointCommand,
+    JointRole,
     JointSpec,
     LifecycleState,
 )
 from drivers.mujoco import MujocoDriver
 from drivers.mujoco_options import (
-    DEFAULT_GAINS,
     Disturbance,
     MujocoOptions,
     Perturbations,
 )
-from tests.contract.backends import GEOMETRY, MODEL, wmm_joints
-from wmmd.model import ARM_JOINTS, RobotModel
+from tests.contract.backends import GAINS, GEOMETRY, MODEL, wmm_joints
+from wmmd.model import RobotModel
 
 G = 9.81
 FLANGE_LEVER = 0.350 + 0.305 + 0.100  # m from the J2 axis with the arm horizontal
@@ -36,11 +36,12 @@ FLANGE_LEVER = 0.350 + 0.305 + 0.100  # m from the J2 axis with the arm horizont
 
 def torque_joints() -> tuple[JointSpec, ...]:
     """The default joints with the arm on torque drives (open-loop dynamics tests)."""
-    return tuple(dataclasses.replace(j, mode=DriveMode.EFFORT) if j.name in ARM_JOINTS else j
+    return tuple(dataclasses.replace(j, mode=DriveMode.EFFORT) if j.role is JointRole.ARM else j
                  for j in wmm_joints())
 
 
 def make(joints: tuple[JointSpec, ...] | None = None, **options: object) -> MujocoDriver:
+    options = {"gains": GAINS, **options}
     d = MujocoDriver(joints or wmm_joints(), GEOMETRY, MujocoOptions(model=MODEL, **options))  # type: ignore[arg-type]
     d.configure()
     return d
@@ -82,7 +83,7 @@ def test_each_read_advances_exactly_one_period(period, substeps):
 
 
 def test_period_not_a_multiple_of_the_step_is_refused():
-    d = MujocoDriver(wmm_joints(), GEOMETRY, MujocoOptions(model=MODEL, period=0.0125))
+    d = MujocoDriver(wmm_joints(), GEOMETRY, MujocoOptions(model=MODEL, gains=GAINS, period=0.0125))
     with pytest.raises(DriverError, match="multiple"):
         d.configure()
     assert d.state is LifecycleState.UNCONFIGURED
@@ -91,12 +92,12 @@ def test_period_not_a_multiple_of_the_step_is_refused():
 def test_unknown_joint_in_options_is_refused():
     with pytest.raises(ValueError, match="friction_loss"):
         MujocoDriver(wmm_joints(), GEOMETRY,
-                     MujocoOptions(model=MODEL, perturbations=Perturbations(
+                     MujocoOptions(model=MODEL, gains=GAINS, perturbations=Perturbations(
                          friction_loss={"arm_9": 1.0})))
 
 
 def test_position_drive_without_gain_is_refused():
-    wheels_only = {n: g for n, g in DEFAULT_GAINS.items() if n.startswith("wheel")}
+    wheels_only = {j.name: GAINS[j.name] for j in wmm_joints() if j.role is not JointRole.ARM}
     with pytest.raises(ValueError, match=r"arm_1.*kp"):
         MujocoDriver(wmm_joints(), GEOMETRY, MujocoOptions(model=MODEL, gains=wheels_only))
     with pytest.raises(ValueError, match=r"wheel_l.*kv"):
@@ -192,7 +193,8 @@ def test_no_model_is_refused():
 
 
 def test_missing_model_file_is_a_driver_error(tmp_path):
-    d = MujocoDriver(wmm_joints(), GEOMETRY, MujocoOptions(model=str(tmp_path / "no.xml")))
+    d = MujocoDriver(wmm_joints(), GEOMETRY,
+                     MujocoOptions(model=str(tmp_path / "no.xml"), gains=GAINS))
     with pytest.raises(DriverError, match="cannot load"):
         d.configure()
     assert d.state is LifecycleState.UNCONFIGURED
@@ -205,8 +207,8 @@ import sys
 import numpy as np
 from drivers.mujoco import MujocoDriver
 from drivers.mujoco_options import MujocoOptions
-from tests.contract.backends import GEOMETRY, MODEL, wmm_joints
-d = MujocoDriver(wmm_joints(), GEOMETRY, MujocoOptions(model=MODEL))
+from tests.contract.backends import GAINS, GEOMETRY, MODEL, wmm_joints
+d = MujocoDriver(wmm_joints(), GEOMETRY, MujocoOptions(model=MODEL, gains=GAINS))
 d.configure()
 d.read()
 try:

@@ -8,12 +8,11 @@ import numpy as np
 import pytest
 
 from drivers.base import DriveMode, JointRole, JointSpec, Pose2D, Snapshot
-from wmmd.control.options import JointGains, TrackingOptions
+from wmmd.control.options import JointGains, TrackingOptions, drive_gains
 from wmmd.control.tracking import (
     FnnEkf,
     LawController,
     ModelTerms,
-    drive_gains,
     make_controller,
 )
 from wmmd.fnn import FnnConfig

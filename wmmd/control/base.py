@@ -44,16 +44,9 @@ class ControlOutput:
 
     def command(self, joints: Sequence[JointSpec]) -> Command:
         """The driver command: for each joint the interfaces of its drive mode."""
-        cmd: dict[str, JointCommand] = {}
-        for i, joint in enumerate(joints):
-            sp, off = float(self.setpoint[i]), float(self.effort_offset[i])
-            if joint.mode is DriveMode.POSITION:
-                cmd[joint.name] = JointCommand(position=sp, effort_offset=off)
-            elif joint.mode is DriveMode.VELOCITY:
-                cmd[joint.name] = JointCommand(velocity=sp, effort_offset=off)
-            else:
-                cmd[joint.name] = JointCommand(effort=sp)
-        return cmd
+        return {joint.name: JointCommand.for_mode(joint.mode, float(self.setpoint[i]),
+                                                  float(self.effort_offset[i]))
+                for i, joint in enumerate(joints)}
 
 
 class Controller(Protocol):

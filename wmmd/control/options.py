@@ -1,14 +1,16 @@
 """Options of the controllers (``controller`` in ``wmmd.yaml``): which law runs and its gains.
 
-Imports only the standard library and the FNN's own options, so that loading a
-configuration does not load the controllers (Ruckig, the network).
+Imports only the standard library, the driver interface and the FNN's own options, so
+that loading a configuration does not load the controllers (Ruckig, the network).
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
+from drivers.base import DriveMode, JointSpec
 from wmmd.fnn.config import FnnConfig
 
 Kind = Literal["pd", "pd_gravity", "fnn_ekf", "fnn_ekf_paper", "fnn_ekf_ff", "computed_torque"]
@@ -61,3 +63,20 @@ class TrackingOptions:
     fnn: FnnConfig = field(default_factory=FnnConfig, metadata={
         "doc": "the FNN's thresholds and filters (docs/fnn.md)"})
     learn: bool = field(default=True, metadata={"doc": "learn online every cycle"})
+
+
+def drive_gains(joints: Sequence[JointSpec], gains: Mapping[str, JointGains]
+                ) -> dict[str, tuple[float, float]]:
+    """Each drive's own loop gains that realise K_P ξ exactly.
+
+    Position drives: (stiffness K_P·Λ in N·m/rad, damping K_P in N·m·s/rad); velocity
+    drives: (gain K_P on the rate error, the configured integral gain, 0 by default);
+    torque drives: none."""
+    out: dict[str, tuple[float, float]] = {}
+    for j in joints:
+        g = gains[j.name]
+        if j.mode is DriveMode.POSITION:
+            out[j.name] = (g.kp * g.lam, g.kp)
+        elif j.mode is DriveMode.VELOCITY:
+            out[j.name] = (g.kp, g.ki)
+    return out

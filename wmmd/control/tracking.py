@@ -43,7 +43,6 @@ import numpy as np
 
 from drivers.base import (
     BaseGeometry,
-    DriveMode,
     FloatArray,
     JointSpec,
     Pose2D,
@@ -51,10 +50,20 @@ from drivers.base import (
     wheel_indices,
 )
 from wmmd.control.base import ControlOutput, JointLayout
-from wmmd.control.options import JointGains, Kind, TrackingOptions
+from wmmd.control.options import (
+    Kind,
+    TrackingOptions,
+    drive_gains,
+)
 from wmmd.fnn import Fnn
 from wmmd.plan.base_path import wheel_rates
 from wmmd.plan.moves import BaseRef, Sample
+
+__all__ = ["CONTROLLERS", "ComputedTorque", "FnnEkf", "FnnEkfFf", "FnnEkfPaper",
+           "LawController", "ModelTerms", "Pd", "PdGravity", "drive_gains", "make_controller",
+           "sat"]
+"""``drive_gains`` lives in :mod:`wmmd.control.options` (the emulator's layer needs it); it
+is re-exported here while wmmd.build imports it from here."""
 
 logger = logging.getLogger(__name__)
 
@@ -67,23 +76,6 @@ class ModelTerms:
     gravity: Callable[[FloatArray], FloatArray]  # arm q (6) → arm torques (6)
     inverse_dynamics: Callable[[Pose2D, FloatArray, FloatArray, FloatArray], FloatArray] | None
     friction: Callable[[FloatArray], FloatArray] | None = None  # v (8) → torques (8)
-
-
-def drive_gains(joints: Sequence[JointSpec], gains: dict[str, JointGains]
-                ) -> dict[str, tuple[float, float]]:
-    """Each drive's own loop gains that realise K_P ξ exactly.
-
-    Position drives: (stiffness K_P·Λ in N·m/rad, damping K_P in N·m·s/rad); velocity
-    drives: (gain K_P on the rate error, the configured integral gain, 0 by default);
-    torque drives: none."""
-    out: dict[str, tuple[float, float]] = {}
-    for j in joints:
-        g = gains[j.name]
-        if j.mode is DriveMode.POSITION:
-            out[j.name] = (g.kp * g.lam, g.kp)
-        elif j.mode is DriveMode.VELOCITY:
-            out[j.name] = (g.kp, g.ki)
-    return out
 
 
 def sat(x: FloatArray) -> FloatArray:
