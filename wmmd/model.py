@@ -32,17 +32,12 @@ logger = logging.getLogger(__name__)
 
 FloatArray = npt.NDArray[np.float64]
 
-ARM_JOINTS: tuple[str, ...] = ("arm_1", "arm_2", "arm_3", "arm_4", "arm_5", "arm_6")
-"""Names of the arm joints, base to flange."""
-
-WHEEL_JOINTS: tuple[str, str] = ("wheel_l", "wheel_r")
-"""Names of the drive wheels' joints, left then right."""
-
-ACTUATED_JOINTS: tuple[str, ...] = (*WHEEL_JOINTS, *ARM_JOINTS)
-"""The 8 actuated joints in driver order: the order of q8, v8, a8 and τ."""
-
-ARM_LINKS: tuple[str, ...] = tuple(f"arm_link_{i}" for i in range(1, 7))
-"""Names of the arm's link bodies, in joint order."""
+ARM_DOF = 6
+"""Joints of the arm (the LWA4)."""
+ACTUATED_DOF = 2 + ARM_DOF
+"""Actuated joints: the two drive wheels and the arm; the length of q8, v8, a8 and τ."""
+_ROOT = 1
+"""Pinocchio's index of the root joint (the base's free joint; 0 is the universe)."""
 
 _BASE_VX, _BASE_WZ = 0, 5
 """Rows of the base's forward speed and yaw rate in the free-flyer's LOCAL twist."""
@@ -85,27 +80,26 @@ class RobotModel:
         self.data = model.createData()
         self.path = path
         self.digest = digest
-        missing = [n for n in ACTUATED_JOINTS if not model.existJointName(n)]
-        missing += [f for f in (self.ARM_BASE_FRAME, self.FLANGE_FRAME)
-                    if not model.existFrame(f)]
+        missing = [f for f in (self.ARM_BASE_FRAME, self.FLANGE_FRAME)
+                   if not model.existFrame(f)]
         if missing:
             raise ValueError(f"{path}: the model lacks {missing}")
-        if model.joints[1].shortname() != "JointModelFreeFlyer":
-            raise ValueError(f"{path}: the root joint is not the base's free joint")
-        if any(model.joints[model.getJointId(n)].shortname() != "JointModelRY"
-               for n in WHEEL_JOINTS):
-            raise ValueError(f"{path}: the wheels must be hinges about the base's +y axis")
-        joint_ids = [model.getJointId(name) for name in ARM_JOINTS]
+        self.joint_names = actuated_joints(model, path)
+        """The actuated joints' names in driver order (wheels left, right, then the arm
+        base to flange): the order of q8, v8, a8 and τ."""
+        self.arm_joints = self.joint_names[2:]
+        """The arm joints' names, base to flange."""
+        joint_ids = [model.getJointId(name) for name in self.arm_joints]
         self.arm_q_index = np.array([model.joints[j].idx_q for j in joint_ids])
         """Indices of the arm joints in the full configuration vector q."""
         self.arm_v_index = np.array([model.joints[j].idx_v for j in joint_ids])
         """Indices of the arm joints in the full velocity vector v."""
-        actuated = [model.getJointId(name) for name in ACTUATED_JOINTS]
+        actuated = [model.getJointId(name) for name in self.joint_names]
         self._q8_index = np.array([model.joints[j].idx_q for j in actuated])
         self._v8_index = np.array([model.joints[j].idx_v for j in actuated])
         self.wheel_radius = wheel_radius
         """Drive wheel radius in m (also the height of the base frame above the ground)."""
-        self.track = _track(model)
+        self.track = _track(model, self.joint_names[:2])
         """Distance between the drive wheels' centres in m."""
         self.S = self._constraint_map()
         """Constant nonholonomic map (nv×8) from v8 to the full velocity (LOCAL base twist)."""
@@ -135,15 +129,17 @@ class RobotModel:
         path = Path(path)
         digest = hashlib.sha256(path.read_bytes()).hexdigest()
         model = pin.buildModelFromMJCF(str(path))
+        names = actuated_joints(model, path)
         _add_payload(model, payload_mass)
-        for name, value in _checked(armature, "armature").items():
+        for name, value in _checked(armature, "armature", names).items():
             model.armature[model.joints[model.getJointId(name)].idx_v] += value
-        radius = _wheel_radius(model, path)
+        radius = _wheel_radius(model, path, names[:2])
         logger.info("model %s (sha256 %s): nq=%d nv=%d, wheel radius %.4f m, payload %.3f kg",
                     path, digest[:12], model.nq, model.nv, radius, payload_mass)
         return cls(model, path, digest, radius,
-                   damping=_as_vector8(_checked(damping, "damping")),
-                   friction_loss=_as_vector8(_checked(friction_loss, "friction_loss")))
+                   damping=_as_vector8(_checked(damping, "damping", names), names),
+                   friction_loss=_as_vector8(_checked(friction_loss, "friction_loss", names),
+                                             names))
 
     # -- description ------------------------------------------------------------------
     @property
@@ -161,12 +157,12 @@ class RobotModel:
         """Masses of the six arm links in kg, in joint order (an oracle's last link includes
         its payload)."""
         return np.array([self.model.inertias[self.model.getJointId(n)].mass
-                         for n in ARM_JOINTS])
+                         for n in self.arm_joints])
 
     # -- arm alone, base level at the origin (kept for the arm's planners) ------------
     def _configuration(self, q_arm: FloatArray) -> FloatArray:
         """Full configuration: base at the origin, level, wheels at zero, arm at ``q_arm``."""
-        self._q[self.arm_q_index] = _shaped(q_arm, 6, "q_arm")
+        self._q[self.arm_q_index] = _shaped(q_arm, ARM_DOF, "q_arm")
         return self._q
 
     def gravity(self, q_arm: FloatArray) -> FloatArray:
@@ -194,12 +190,12 @@ class RobotModel:
         q[2] = self.wheel_radius
         q[5] = math.sin(0.5 * pose.theta)  # quaternion (x, y, z, w) about +z
         q[6] = math.cos(0.5 * pose.theta)
-        q[self._q8_index] = _shaped(q8, 8, "q8")
+        q[self._q8_index] = _shaped(q8, ACTUATED_DOF, "q8")
         return q
 
     def full_velocity(self, v8: FloatArray) -> FloatArray:
         """Full generalized velocity S·v8 (nv,): LOCAL base twist, wheel and arm rates."""
-        return np.asarray(self.S @ _shaped(v8, 8, "v8"), dtype=np.float64)
+        return np.asarray(self.S @ _shaped(v8, ACTUATED_DOF, "v8"), dtype=np.float64)
 
     def pose_rate_map(self, theta: float) -> FloatArray:
         """World-frame differential-drive kinematics (3×2): [ẋ, ẏ, θ̇] (m/s, rad/s) from the
@@ -235,8 +231,8 @@ class RobotModel:
         full model with S·v8, S·a8 (Ṡ = 0), then Sᵀ. Excludes :meth:`friction_torque`."""
         S = self.S
         q = self.configuration(pose, q8)
-        tau = pin.rnea(self.model, self.data, q, S @ _shaped(v8, 8, "v8"),
-                       S @ _shaped(a8, 8, "a8"))
+        tau = pin.rnea(self.model, self.data, q, S @ _shaped(v8, ACTUATED_DOF, "v8"),
+                       S @ _shaped(a8, ACTUATED_DOF, "a8"))
         return np.asarray(S.T @ tau, dtype=np.float64)
 
     def friction_torque(self, v8: FloatArray, smooth: float = 0.0) -> FloatArray:
@@ -244,15 +240,15 @@ class RobotModel:
         rates ``v8`` (rad/s): damping·v + friction_loss·sign(v), the sign smoothed to
         tanh(v/smooth) when ``smooth`` (rad/s) > 0 (a feed-forward must not flip ± the
         friction at rest); zero for the nominal model."""
-        v = _shaped(v8, 8, "v8")
+        v = _shaped(v8, ACTUATED_DOF, "v8")
         sign = np.tanh(v / smooth) if smooth > 0.0 else np.sign(v)
         return np.asarray(self.damping * v + self.friction_loss * sign, dtype=np.float64)
 
     def flange_world_pose(self, pose: Pose2D, q_arm: FloatArray) -> FloatArray:
         """Homogeneous transform (4×4, m) of the ``flange`` frame in the world frame (the
         ground, z up) for the base at ``pose`` and the arm at ``q_arm`` (rad)."""
-        q = self.configuration(pose, np.zeros(8))
-        q[self.arm_q_index] = _shaped(q_arm, 6, "q_arm")
+        q = self.configuration(pose, np.zeros(ACTUATED_DOF))
+        q[self.arm_q_index] = _shaped(q_arm, ARM_DOF, "q_arm")
         pin.forwardKinematics(self.model, self.data, q)
         placement = pin.updateFramePlacement(self.model, self.data, self._flange)
         return np.asarray(placement.homogeneous, dtype=np.float64)
@@ -261,8 +257,8 @@ class RobotModel:
         """S (nv×8): rolling without slipping on flat ground. The base frame (origin at the
         axle's middle) moves forward at r(ϑ̇_l + ϑ̇_r)/2 and yaws at r(ϑ̇_r − ϑ̇_l)/track,
         with no lateral, vertical, roll or pitch rate; the joints' rates pass through."""
-        S = np.zeros((self.model.nv, 8))
-        S[self._v8_index, np.arange(8)] = 1.0
+        S = np.zeros((self.model.nv, ACTUATED_DOF))
+        S[self._v8_index, np.arange(ACTUATED_DOF)] = 1.0
         r, b = self.wheel_radius, self.track
         S[_BASE_VX, :2] = 0.5 * r
         S[_BASE_WZ, :2] = (-r / b, r / b)
@@ -279,13 +275,34 @@ def _shaped(x: FloatArray, n: int, name: str) -> FloatArray:
 
 def _vector8(x: FloatArray | None) -> FloatArray:
     """A copy of ``x`` (8,), zeros if None."""
-    return np.zeros(8) if x is None else _shaped(x, 8, "per-joint vector").copy()
+    if x is None:
+        return np.zeros(ACTUATED_DOF)
+    return _shaped(x, ACTUATED_DOF, "per-joint vector").copy()
 
 
-def _checked(values: Mapping[str, float] | None, what: str) -> dict[str, float]:
-    """Per-joint ``values`` keyed by actuated joint names, each ≥ 0, or ValueError."""
+def actuated_joints(model: pin.Model, path: Path) -> tuple[str, ...]:
+    """The actuated joints of the file in driver order, read from its tree, never from
+    names: every joint below the base's free joint; the drive wheels are the two hinges
+    about the base's y axis mounted on the base itself (left at +y, then right), the arm
+    the six others in the file's order, base to flange. ValueError if the tree is not so."""
+    if model.joints[_ROOT].shortname() != "JointModelFreeFlyer":
+        raise ValueError(f"{path}: the root joint is not the base's free joint")
+    below = range(_ROOT + 1, model.njoints)
+    wheels = sorted((j for j in below if model.parents[j] == _ROOT
+                     and model.joints[j].shortname() == "JointModelRY"),
+                    key=lambda j: -model.jointPlacements[j].translation[1])
+    arm = [j for j in below if j not in wheels]
+    if len(wheels) != 2 or len(arm) != ARM_DOF:
+        raise ValueError(f"{path}: expected two wheel hinges about the base's y axis and "
+                         f"{ARM_DOF} arm joints, found {len(wheels)} and {len(arm)}")
+    return tuple(model.names[j] for j in (*wheels, *arm))
+
+
+def _checked(values: Mapping[str, float] | None, what: str,
+             names: tuple[str, ...]) -> dict[str, float]:
+    """Per-joint ``values`` keyed by actuated joint ``names``, each ≥ 0, or ValueError."""
     values = dict(values or {})
-    unknown = set(values) - set(ACTUATED_JOINTS)
+    unknown = set(values) - set(names)
     if unknown:
         raise ValueError(f"{what}: unknown joint(s) {sorted(unknown)}")
     negative = sorted(n for n, v in values.items() if not v >= 0.0)
@@ -294,9 +311,10 @@ def _checked(values: Mapping[str, float] | None, what: str) -> dict[str, float]:
     return values
 
 
-def _as_vector8(values: dict[str, float]) -> FloatArray:
-    """Per-joint ``values`` as an (8,) array in driver order, zero where not given."""
-    return np.array([values.get(n, 0.0) for n in ACTUATED_JOINTS])
+def _as_vector8(values: dict[str, float], names: tuple[str, ...]) -> FloatArray:
+    """Per-joint ``values`` as an (8,) array in the order of ``names``, zero where not
+    given."""
+    return np.array([values.get(n, 0.0) for n in names])
 
 
 def _add_payload(model: pin.Model, mass: float) -> None:
@@ -314,11 +332,11 @@ def _add_payload(model: pin.Model, mass: float) -> None:
     model.inertias[joint] = model.inertias[joint] + pin.Inertia(mass, lever, np.zeros((3, 3)))
 
 
-def _track(model: pin.Model) -> float:
-    """Wheel track in m from the wheel joints' placements; ValueError unless the wheels sit
-    symmetrically on the base frame's y axis (the axle's middle is the frame origin)."""
-    left, right = (model.jointPlacements[model.getJointId(n)].translation
-                   for n in WHEEL_JOINTS)
+def _track(model: pin.Model, wheels: tuple[str, ...]) -> float:
+    """Wheel track in m from the placements of the ``wheels`` joints (left, right);
+    ValueError unless they sit symmetrically on the base frame's y axis (the axle's middle
+    is the frame origin)."""
+    left, right = (model.jointPlacements[model.getJointId(n)].translation for n in wheels)
     if not (np.allclose(left + right, 0.0) and np.allclose(left[[0, 2]], 0.0)
             and left[1] > 0.0):
         raise ValueError(f"wheels at {left} and {right}: not on the base's y axis, "
@@ -326,10 +344,11 @@ def _track(model: pin.Model) -> float:
     return float(left[1] - right[1])
 
 
-def _wheel_radius(model: pin.Model, path: Path) -> float:
-    """Radius in m of the wheels' cylinder geoms (one value for both), or ValueError."""
+def _wheel_radius(model: pin.Model, path: Path, wheels: tuple[str, ...]) -> float:
+    """Radius in m of the cylinder geoms of the ``wheels`` joints (one value for both), or
+    ValueError."""
     geoms = pin.buildGeomFromMJCF(model, str(path), pin.GeometryType.COLLISION)
-    ids = {model.getJointId(n) for n in WHEEL_JOINTS}
+    ids = {model.getJointId(n) for n in wheels}
     radii = {float(g.geometry.radius) for g in geoms.geometryObjects
              if g.parentJoint in ids and hasattr(g.geometry, "radius")}
     if len(radii) != 1:

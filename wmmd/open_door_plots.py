@@ -18,7 +18,6 @@ from typing import Any
 import numpy as np
 
 from wmmd.build import kinematic_limits
-from wmmd.model import ARM_JOINTS
 from wmmd.options import DEFAULT_CONFIG, load_config
 from wmmd.plan.open_door import DEFAULT_TASK, OpenDoorTrajectory, open_door_task
 from wmmd.plan.splines import FloatArray
@@ -61,8 +60,8 @@ def plot_platform(traj: OpenDoorTrajectory, s: dict[str, FloatArray], out: Path)
     ax.margins(0.15)
     ax_th.plot(s["t"], np.degrees(th))
     ax_th.set(xlabel="t (s)", ylabel="θ (deg, ccw)", title="heading")
-    ax_w.plot(s["t"], s["v"][:, 0], label="wheel_l")
-    ax_w.plot(s["t"], s["v"][:, 1], label="wheel_r")
+    for j, name in enumerate(traj.plan.joints[:2]):
+        ax_w.plot(s["t"], s["v"][:, j], label=name)
     ax_w.set(xlabel="t (s)", ylabel="rad/s", title="wheel rate references")
     ax_w.legend(fontsize=8)
     for a in (ax_th, ax_w):
@@ -77,7 +76,7 @@ def plot_arm(traj: OpenDoorTrajectory, s: dict[str, FloatArray], out: Path) -> N
     import matplotlib.pyplot as plt
 
     fig, (ax_q, ax_v) = plt.subplots(1, 2, figsize=(12, 3.8), dpi=DPI)
-    for j, name in enumerate(ARM_JOINTS):
+    for j, name in enumerate(traj.plan.joints[2:]):
         ax_q.plot(s["t"], np.degrees(s["q"][:, 2 + j]), label=name, color=f"C{j}")
         ax_q.plot(traj.key_times, np.degrees(traj.plan.arm.key_q[:, j]), "o", ms=3,
                   color=f"C{j}")
@@ -134,9 +133,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     cfg = load_config(DEFAULT_CONFIG)
     model = RobotModel.from_mjcf(cfg.robot.model_path())
-    start = np.zeros(2 + len(ARM_JOINTS))
+    start = np.zeros(len(model.joint_names))
     for name, value in cfg.mujoco.initial_positions.items():
-        start[2 + ARM_JOINTS.index(name)] = value
+        start[model.joint_names.index(name)] = value
     traj = open_door_task(args.task, model, kinematic_limits(cfg), start)
     s = _samples(traj)
     args.out.mkdir(parents=True, exist_ok=True)

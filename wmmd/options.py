@@ -56,8 +56,9 @@ class LoopOptions:
 class JointOptions:
     """One joint: name, role, how its drive is commanded, and its limits."""
 
-    name: str = field(metadata={"doc": "joint name, as in the robot model (wheel_l, wheel_r, "
-                                       "arm_1 … arm_6)"})
+    name: str = field(metadata={"doc": "joint name, as in the robot description (robot.model); "
+                                       "listed in its order: the left wheel, the right wheel, "
+                                       "then the arm from base to flange"})
     role: JointRole = field(metadata={
         "doc": "what the joint is to the robot: wheel_left, wheel_right (the base's drive "
                "wheels: odometry, base paths) or arm; never inferred from the name"})

@@ -9,7 +9,9 @@ import mujoco
 import numpy as np
 import pytest
 
-from wmmd.model import ARM_JOINTS, RobotModel
+from drivers.base import JointRole, wheel_indices
+from tests.contract.backends import wmm_joints
+from wmmd.model import RobotModel
 
 MODEL_PATH = Path(__file__).resolve().parents[2] / "sim" / "models" / "wmm.xml"
 PUBLIC_MASSES = (0.294, 1.683, 2.1, 1.683, 0.807, 0.819)  # kg, lwa4-canopen.md
@@ -28,13 +30,21 @@ def mj() -> tuple[mujoco.MjModel, mujoco.MjData]:
 
 
 def _arm_dofs(model: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray]:
-    joints = [model.joint(n) for n in ARM_JOINTS]
+    joints = [model.joint(j.name) for j in wmm_joints() if j.role is JointRole.ARM]
     return (np.array([j.qposadr[0] for j in joints]), np.array([j.dofadr[0] for j in joints]))
 
 
 def _random_arm_poses(nominal: RobotModel, n: int) -> np.ndarray:
     lim = nominal.arm_limits
     return np.random.default_rng(7).uniform(lim.position_min, lim.position_max, (n, 6))
+
+
+def test_the_joints_read_from_the_file_are_the_default_robots(nominal):
+    joints = wmm_joints()
+    assert nominal.joint_names == tuple(j.name for j in joints)
+    assert nominal.arm_joints == tuple(j.name for j in joints if j.role is JointRole.ARM)
+    assert [nominal.joint_names[i] for i in wheel_indices(joints)] == list(
+        nominal.joint_names[:2])
 
 
 def test_gravity_matches_mujoco_bias_at_rest(nominal, mj):
@@ -87,3 +97,14 @@ def test_digest_is_the_sha256_of_the_file(nominal):
 def test_gravity_rejects_a_wrong_shape(nominal):
     with pytest.raises(ValueError, match="shape"):
         nominal.gravity(np.zeros(5))
+
+
+def test_a_tree_without_two_wheel_hinges_is_refused(tmp_path):
+    lone_arm = """<mujoco><worldbody><body name="base"><freejoint name="base"/>
+      <geom type="box" size="0.1 0.1 0.1"/>
+      <body name="link" pos="0 0.2 0"><joint name="j" type="hinge" axis="0 0 1"/>
+        <geom type="sphere" size="0.05"/></body></body></worldbody></mujoco>"""
+    path = tmp_path / "lone.xml"
+    path.write_text(lone_arm)
+    with pytest.raises(ValueError, match="two wheel hinges"):
+        RobotModel.from_mjcf(path)

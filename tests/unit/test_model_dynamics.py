@@ -15,7 +15,7 @@ from drivers.base import Pose2D
 from drivers.mujoco import MujocoDriver
 from drivers.mujoco_options import MujocoOptions, Perturbations
 from tests.contract.backends import GAINS, GEOMETRY, MODEL, wmm_joints
-from wmmd.model import ACTUATED_JOINTS, RobotModel
+from wmmd.model import RobotModel
 
 MODEL_PATH = Path(__file__).resolve().parents[2] / "sim" / "models" / "wmm.xml"
 R, TRACK = 0.10, 0.50  # m, stated in wmm.xml
@@ -47,7 +47,7 @@ def _mujoco(perturbations: Perturbations | None = None) -> mujoco.MjModel:
 
 
 def _addresses(model: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray]:
-    joints = [model.joint(n) for n in ACTUATED_JOINTS]
+    joints = [model.joint(j.name) for j in wmm_joints()]
     return (np.array([j.qposadr[0] for j in joints]), np.array([j.dofadr[0] for j in joints]))
 
 

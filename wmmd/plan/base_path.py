@@ -14,7 +14,7 @@ from typing import Literal
 
 import numpy as np
 
-from drivers.base import BaseGeometry
+from drivers.base import BaseGeometry, JointRole
 from wmmd.plan.moves import PlanningError
 from wmmd.plan.splines import (
     FloatArray,
@@ -28,8 +28,11 @@ from wmmd.plan.splines import (
 
 logger = logging.getLogger(__name__)
 
-BASE_COLUMNS: tuple[str, ...] = ("x", "y", "theta", "wheel_l", "wheel_r")
-"""Columns of the base pieces: pose (m, m, rad) then wheel angles (rad)."""
+BASE_COLUMNS: tuple[str, ...] = ("x", "y", "theta", JointRole.WHEEL_LEFT.value,
+                                 JointRole.WHEEL_RIGHT.value)
+"""Columns of the base pieces: pose (m, m, rad) then the drive wheels' angles (rad)."""
+POSE_COLUMNS = 3
+"""The first columns of the base pieces: the pose (x, y, θ)."""
 POSITION_TOL = 1e-4
 """m: key positions closer than this are the same place; largest accepted sideways offset."""
 HEADING_TOL = 1e-3

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
-from wmmd.model import ARM_JOINTS, RobotModel
+from wmmd.model import ARM_DOF, RobotModel
 from wmmd.plan.splines import FloatArray
 
 logger = logging.getLogger(__name__)
@@ -55,6 +55,7 @@ class ArmIk:
         self._qi = model.arm_q_index
         self._vi = model.arm_v_index
         self._flange = self._m.getFrameId(model.FLANGE_FRAME)
+        self._names = model.arm_joints
         limits = model.arm_limits
         margin = self.options.joint_margin
         self.lower = limits.position_min + margin
@@ -62,7 +63,7 @@ class ArmIk:
         if np.any(self.lower >= self.upper):
             raise ValueError(f"joint margin {margin} rad leaves no range")
         self._q = np.array(pin.neutral(self._m), dtype=np.float64)
-        zero = np.zeros(len(ARM_JOINTS))
+        zero = np.zeros(ARM_DOF)
         self._base_inv = self._placement(model.ARM_BASE_FRAME, zero).inverse()
         self._shoulder, self._reach, self._wrist_to_flange = self._geometry(zero)
 
@@ -141,7 +142,7 @@ class ArmIk:
 
     def _why(self, q: FloatArray, e_pos: float, e_rot: float, iterations: int) -> str:
         left = f"{e_pos * 1e3:.3f} mm / {np.degrees(e_rot):.3f}° left"
-        held = [f"{ARM_JOINTS[i]} at {q[i]:+.3f} rad" for i in range(q.size)
+        held = [f"{self._names[i]} at {q[i]:+.3f} rad" for i in range(q.size)
                 if q[i] <= self.lower[i] + 1e-9 or q[i] >= self.upper[i] - 1e-9]
         if held:
             return f"joint limit: {', '.join(held)} (margin included); {left}"

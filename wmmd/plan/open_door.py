@@ -32,8 +32,8 @@ from scipy.spatial.transform import Rotation
 
 from drivers.base import BaseGeometry, Pose2D
 from wmmd.config import ConfigError, build, load_yaml
-from wmmd.model import ARM_JOINTS, RobotModel
-from wmmd.plan.base_path import BASE_COLUMNS, base_pieces
+from wmmd.model import ACTUATED_DOF, ARM_DOF, RobotModel
+from wmmd.plan.base_path import BASE_COLUMNS, POSE_COLUMNS, base_pieces
 from wmmd.plan.ik import ArmIk, IkOptions
 from wmmd.plan.moves import BaseRef, KinematicLimits, PlanningError, RuckigMove, Sample
 from wmmd.plan.splines import (
@@ -50,8 +50,6 @@ from wmmd.plan.splines import (
 
 logger = logging.getLogger(__name__)
 
-JOINTS: tuple[str, ...] = ("wheel_l", "wheel_r", *ARM_JOINTS)
-"""The trajectory's coordinates, in driver order."""
 DEFAULT_TASK = Path(__file__).resolve().parents[2] / "config" / "tasks" / "open_door.yaml"
 CHECK_STEP = 1e-3
 """s between the samples at which the limits are checked (plus every break point)."""
@@ -316,13 +314,13 @@ def _sample_times(spec: OpenDoorSpec, first: int, last: int) -> tuple[FloatArray
     return np.array(ts), keys
 
 
-def _solve_run(spec: OpenDoorSpec, ik: ArmIk, run: ArmRun,
-               start: FloatArray) -> tuple[FloatArray, FloatArray, list[int]]:
+def _solve_run(spec: OpenDoorSpec, ik: ArmIk, run: ArmRun, start: FloatArray,
+               names: tuple[str, ...]) -> tuple[FloatArray, FloatArray, list[int]]:
     """IK along a run that starts at rest at ``start`` (rad): sample times, joint positions,
-    and the sample index of each of the run's points."""
+    and the sample index of each of the run's points; ``names``: the arm joints'."""
     ts, keys = _sample_times(spec, run.first, run.last)
     tool_inv = np.linalg.inv(spec.tool)
-    qs = np.empty((ts.size, len(ARM_JOINTS)))
+    qs = np.empty((ts.size, ARM_DOF))
     q = qs[0] = start
     for i, t in enumerate(ts[1:], start=1):
         result = ik.solve(run.tool_pose(float(t)) @ tool_inv, q)
@@ -335,7 +333,7 @@ def _solve_run(spec: OpenDoorSpec, ik: ArmIk, run: ArmRun,
         if np.max(jump) > spec.max_joint_step:
             j = int(np.argmax(jump))
             raise PlanningError(
-                f"{spec.path}: {where}: {ARM_JOINTS[j]} jumps {math.degrees(jump[j]):.1f}° "
+                f"{spec.path}: {where}: {names[j]} jumps {math.degrees(jump[j]):.1f}° "
                 f"between IK samples (limit {math.degrees(spec.max_joint_step):.1f}°): a "
                 "configuration change or a singularity on the path")
         q = qs[i] = result.q
@@ -374,7 +372,7 @@ def plan_arm(spec: OpenDoorSpec, model: RobotModel) -> ArmPlan:
         if spec.times[a] > t_here:
             pieces.append(constant_piece(t_here, float(spec.times[a]), q_here))
         run = _make_run(spec, a, b)
-        ts, qs, keys = _solve_run(spec, ik, run, q_here)
+        ts, qs, keys = _solve_run(spec, ik, run, q_here, model.arm_joints)
         key_q[a:b + 1] = qs[keys]
         pieces.append(spline_piece(rest_to_rest(ts, qs, spec.degree)))
         runs.append(run)
@@ -401,16 +399,17 @@ class Peaks:
 
 def _peaks(table: PiecewisePolynomial) -> Peaks:
     ts = np.union1d(np.arange(table.t0, table.t1, CHECK_STEP), table.breaks)
-    cols = slice(len(BASE_COLUMNS) - 2, None)  # wheel angles, then the arm
+    cols = slice(POSE_COLUMNS, None)  # wheel angles, then the arm
     v, a, j = (np.abs(table.evaluate(ts, nu)[:, cols]) for nu in (1, 2, 3))
     return Peaks(v.max(0), a.max(0), j.max(0), ts[np.argmax(v, axis=0)],
                  ts[np.argmax(a, axis=0)], ts[np.argmax(j, axis=0)])
 
 
 def check_limits(peaks: Peaks, limits: KinematicLimits, times: FloatArray,
-                 path: Path) -> None:
+                 path: Path, names: tuple[str, ...]) -> None:
     """Refuse a plan whose velocity, acceleration or jerk exceeds a joint's limit, naming
-    the joint, the segment and the slow-down the timing needs."""
+    the joint (``names`` in driver order), the segment and the slow-down the timing
+    needs."""
     checks = (("velocity", peaks.velocity, peaks.velocity_at, limits.velocity, "rad/s", 1.0),
               ("acceleration", peaks.acceleration, peaks.acceleration_at, limits.acceleration,
                "rad/s²", 2.0),
@@ -421,7 +420,7 @@ def check_limits(peaks: Peaks, limits: KinematicLimits, times: FloatArray,
         if over[j] > 1.0 + 1e-9:
             raise PlanningError(
                 f"{path}: {_segment_name(times, float(at[j]))} at t = {at[j]:.2f} s: "
-                f"{JOINTS[j]} {what} peaks at {peak[j]:.3f} {unit}, above its limit "
+                f"{names[j]} {what} peaks at {peak[j]:.3f} {unit}, above its limit "
                 f"{limit[j]:.3f} {unit}; stretch the timing by at least "
                 f"{over[j] ** (1.0 / order):.2f}×")
 
@@ -436,6 +435,8 @@ class OpenDoorPlan:
     arm: ArmPlan
     peaks: Peaks
     geometry: BaseGeometry
+    joints: tuple[str, ...]
+    """The names of the eight coordinates, in driver order (the model's)."""
 
     @property
     def duration(self) -> float:
@@ -464,12 +465,12 @@ def plan_open_door(spec: OpenDoorSpec, model: RobotModel, limits: KinematicLimit
         raise PlanningError(f"{spec.path}: {exc}") from exc
     table = tabulate([base, arm.pieces], spec.degree)
     peaks = _peaks(table)
-    check_limits(peaks, limits, spec.times, spec.path)
+    check_limits(peaks, limits, spec.times, spec.path, model.joint_names)
     _check_positions(table, model, spec)
     logger.info("open-door task planned in %.0f ms: %.1f s, %d IK samples, peak rates %s rad/s",
                 (time.perf_counter() - started) * 1e3, spec.times[-1],
                 sum(ts.size for ts, _ in arm.samples), np.round(peaks.velocity, 3).tolist())
-    return OpenDoorPlan(spec, table, arm, peaks, geometry)
+    return OpenDoorPlan(spec, table, arm, peaks, geometry, model.joint_names)
 
 
 def place(table: PiecewisePolynomial, origin: Pose2D,
@@ -489,7 +490,7 @@ def _check_positions(table: PiecewisePolynomial, model: RobotModel, spec: OpenDo
     ts = np.union1d(np.arange(table.t0, table.t1, CHECK_STEP), table.breaks)
     q = table.evaluate(ts, 0)[:, len(BASE_COLUMNS):]
     lim = model.arm_limits
-    for j, name in enumerate(ARM_JOINTS):
+    for j, name in enumerate(model.arm_joints):
         low, high = np.argmin(q[:, j]), np.argmax(q[:, j])
         for i, bad in ((low, q[low, j] < lim.position_min[j]),
                        (high, q[high, j] > lim.position_max[j])):
@@ -517,7 +518,7 @@ class OpenDoorTrajectory:
         self._approach = approach
         self.task_start = approach.duration if approach is not None else 0.0
         self._duration = self.task_start + plan.duration
-        self._cut = len(BASE_COLUMNS) - 2
+        self._cut = POSE_COLUMNS
         self._base_to_arm = base_to_arm
         self._tool_inv = np.linalg.inv(plan.spec.tool)
         first = table.evaluate(np.array([0.0]), 0)[0]
@@ -583,7 +584,7 @@ def _base_to_arm(model: RobotModel) -> FloatArray:
     ``wheel_radius`` above it), from the model with the base at the origin."""
     m = model.model
     data = m.createData()
-    pin.framesForwardKinematics(m, data, model.configuration(Pose2D(), np.zeros(len(JOINTS))))
+    pin.framesForwardKinematics(m, data, model.configuration(Pose2D(), np.zeros(ACTUATED_DOF)))
     return np.array(data.oMf[m.getFrameId(model.ARM_BASE_FRAME)].homogeneous)
 
 
@@ -603,8 +604,8 @@ class OpenDoorTask:
         """The trajectory from the driver-order position ``start_q`` (rad), the platform's
         point 1 being ``origin``, its odometry pose at the start (default the origin)."""
         start_q = np.asarray(start_q, dtype=np.float64)
-        if start_q.shape != (len(JOINTS),):
-            raise PlanningError(f"start_q must hold {len(JOINTS)} positions, not "
+        if start_q.shape != (ACTUATED_DOF,):
+            raise PlanningError(f"start_q must hold {ACTUATED_DOF} positions, not "
                                 f"{start_q.shape}")
         table = place(self.plan.table, origin or Pose2D(),
                       (float(start_q[0]), float(start_q[1])))
@@ -613,7 +614,7 @@ class OpenDoorTask:
         approach = None
         if np.max(np.abs(start_q[arm] - goal)) > 1e-9:
             lim = self._limits
-            z = np.zeros(len(ARM_JOINTS))
+            z = np.zeros(ARM_DOF)
             approach = RuckigMove(Sample(start_q[arm].copy(), z, z.copy()),
                                   KinematicLimits(lim.velocity[arm], lim.acceleration[arm],
                                                   lim.jerk[arm]), goal=goal)
