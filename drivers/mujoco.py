@@ -46,6 +46,9 @@ BRAKE_SOLREF = (0.002, 1.0)
 BRAKE_SOLIMP = (0.99, 0.999, 0.001, 0.5, 2.0)
 """Brake constraint impedance: stiff (holds an arm joint under gravity to ~1e-5 rad)."""
 
+PERIOD_TOLERANCE = 1e-6
+"""How far the period may be from a whole number of physics steps, in steps."""
+
 _BAD_STATE_WARNINGS = (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQVEL,
                        mujoco.mjtWarning.mjWARN_BADQPOS)
 
@@ -93,7 +96,7 @@ class MujocoDriver(Driver):
         model = _build_model(self.options, self.joint_names)
         steps = self.options.period / model.opt.timestep
         self.substeps = round(steps)
-        if self.substeps < 1 or abs(steps - self.substeps) > 1e-6:
+        if self.substeps < 1 or abs(steps - self.substeps) > PERIOD_TOLERANCE:
             raise DriverError(f"period {self.options.period} s is not a multiple of the "
                               f"model's timestep {model.opt.timestep} s")
         data = mujoco.MjData(model)

@@ -58,6 +58,10 @@ OUTPUT_NAMES = ["tau1", "tau2"]
 INPUT_RANGE = 0.6
 """θ components are normalised over [-0.6, 0.6] (rad/s, rad/s²): covers both references."""
 MODEL_DIGEST = "paper-5.1-two-link-eq74"
+PROGRESS_INTERVAL_S = 0.2
+"""s between redraws of the progress bar."""
+MIN_SAMPLES = 60
+"""The fewest cycles ``--samples`` accepts (5/6 of them train, the rest validate)."""
 
 PAPER_FNN = FnnConfig(
     max_rules=64, e_max=5.0, e_min=0.1, beta=0.995, d_max=1.0, d_floor=0.1, gamma=0.995,
@@ -120,7 +124,7 @@ class Progress:
         """Count n more units of work."""
         self.done += n
         now = time.monotonic()
-        if self.enabled and (now - self._last > 0.2 or self.done >= self.total):
+        if self.enabled and (now - self._last > PROGRESS_INTERVAL_S or self.done >= self.total):
             self._last = now
             frac = min(self.done / self.total, 1.0)
             bar = "#" * int(40 * frac)
@@ -429,8 +433,8 @@ def _arguments(p: argparse.ArgumentParser) -> None:
 
 def _samples(text: str) -> int:
     n = int(text)
-    if n < 60:
-        raise argparse.ArgumentTypeError(f"--samples must be ≥ 60, got {n}")
+    if n < MIN_SAMPLES:
+        raise argparse.ArgumentTypeError(f"--samples must be ≥ {MIN_SAMPLES}, got {n}")
     return n
 
 

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -23,6 +23,11 @@ from typing import Any, Literal
 from wmmd.config import ConfigError
 
 logger = logging.getLogger(__name__)
+
+SHOWN_RESTARTS = 3
+"""How many of the changes that need a restart a refused reload names."""
+SHOWN_LIVE = 4
+"""How many of the changes an applied reload names."""
 
 RULES: tuple[tuple[str, bool], ...] = (
     # (key path prefix, applies live)
@@ -167,12 +172,14 @@ def plan_reload(path: Path, running: Any, load: Callable[[Path], Any],
     if not d.changes:
         return ReloadOutcome("unchanged", f"reload: {path} has no changes", d)
     if not d.applicable:
-        shown = "; ".join(str(c) for c in d.restart[:3])
-        more = f" (+{len(d.restart) - 3} more)" if len(d.restart) > 3 else ""
         return ReloadOutcome(
             "restart", f"reload refused, configuration unchanged: needs a restart: "
-            f"{shown}{more}", d)
-    shown = "; ".join(str(c) for c in d.live[:4])
-    more = f" (+{len(d.live) - 4} more)" if len(d.live) > 4 else ""
-    return ReloadOutcome("apply", f"reload: applying {len(d.live)} change(s): {shown}{more}",
-                         d, new)
+            f"{_listed(d.restart, SHOWN_RESTARTS)}", d)
+    return ReloadOutcome("apply", f"reload: applying {len(d.live)} change(s): "
+                         f"{_listed(d.live, SHOWN_LIVE)}", d, new)
+
+
+def _listed(changes: Sequence[object], most: int) -> str:
+    """The first ``most`` of ``changes``, then how many more there are."""
+    more = f" (+{len(changes) - most} more)" if len(changes) > most else ""
+    return "; ".join(str(c) for c in changes[:most]) + more

@@ -12,6 +12,11 @@ from drivers.base import JointRole
 from wmmd.app import Application
 from wmmd.control.base import learning_stats
 
+SOAK_LAPS = 8
+"""More laps than this are a soak: the summary shows only its first and last ones."""
+SOAK_SHOWN = 3
+"""How many of a soak's first and of its last laps the summary shows."""
+
 
 def rss_mb() -> float:
     """Resident memory of this process in MB (from /proc/self/statm)."""
@@ -86,9 +91,9 @@ def format_summary(s: dict[str, Any]) -> str:
         lines.append(f"    {name:<8} rms {rms:.5f} rad ({math.degrees(rms):.3f}°)  "
                      f"max {peak:.5f} rad")
     laps = list(enumerate(s["laps"], 1))
-    if len(laps) > 8:  # a soak: the first and the last laps tell the story
+    if len(laps) > SOAK_LAPS:  # a soak: the first and the last laps tell the story
         lines.append(f"  laps        {len(laps)}; the first three and the last three:")
-        laps = laps[:3] + laps[-3:]
+        laps = laps[:SOAK_SHOWN] + laps[-SOAK_SHOWN:]
     roles = s["roles"]
     for i, lap in laps:
         arm = {n: v for n, v in lap["rms_rad"].items() if roles[n] == JointRole.ARM}

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from wmmd.fnn import Fnn, FnnConfig
+from wmmd.fnn.config import MAX_RULES_LIMIT
 from wmmd.fnn.growth import generalisation_factor
 
 logger = logging.getLogger(__name__)
@@ -103,8 +104,9 @@ def _rule_list(text: str) -> list[int]:
     except ValueError:
         raise argparse.ArgumentTypeError(f"--rules: expected integers like 8,16,32, got {text!r}"
                                          ) from None
-    if not rules or min(rules) < 1 or max(rules) > 4096:
-        raise argparse.ArgumentTypeError(f"--rules: each count must be in [1, 4096], got {text!r}")
+    if not rules or min(rules) < 1 or max(rules) > MAX_RULES_LIMIT:
+        raise argparse.ArgumentTypeError(
+            f"--rules: each count must be in [1, {MAX_RULES_LIMIT}], got {text!r}")
     return rules
 
 

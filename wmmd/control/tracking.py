@@ -59,13 +59,29 @@ from wmmd.fnn import Fnn
 from wmmd.plan.base_path import wheel_rates
 from wmmd.plan.moves import BaseRef, Sample
 
-__all__ = ["CONTROLLERS", "ComputedTorque", "FnnEkf", "FnnEkfFf", "FnnEkfPaper",
-           "LawController", "ModelTerms", "Pd", "PdGravity", "drive_gains", "make_controller",
-           "sat"]
+__all__ = [
+    "CONTROLLERS",
+    "ROBUST_STEP_LIMIT",
+    "ComputedTorque",
+    "FnnEkf",
+    "FnnEkfFf",
+    "FnnEkfPaper",
+    "LawController",
+    "ModelTerms",
+    "Pd",
+    "PdGravity",
+    "drive_gains",
+    "make_controller",
+    "sat",
+]
 """``drive_gains`` lives in :mod:`wmmd.control.options` (the emulator's layer needs it); it
 is re-exported here while wmmd.build imports it from here."""
 
 logger = logging.getLogger(__name__)
+
+ROBUST_STEP_LIMIT = 2.0
+"""d·T/(δ·λ) at or above which the sampled robust term d·sat(ξ/δ) overshoots its boundary
+layer every cycle (chatters): the explicit step's stability limit."""
 
 
 
@@ -119,11 +135,12 @@ class LawController:
         for name, lam in zip(self.layout.names, self.inertia, strict=True):
             g = options.gains[name]
             ratio = g.d * self.period / (g.delta * lam)
-            if ratio >= 2.0:
+            if ratio >= ROBUST_STEP_LIMIT:
                 raise ValueError(
-                    f"controller.gains.{name}.delta: d·T/(δ·λ) = {ratio:.2f} ≥ 2 with d = "
-                    f"{g.d} N·m, T = {self.period} s, λ = {lam:.4f} kg·m²: the robust term "
-                    f"chatters; widen δ above {g.d * self.period / (2 * lam):.3g} rad/s")
+                    f"controller.gains.{name}.delta: d·T/(δ·λ) = {ratio:.2f} ≥ "
+                    f"{ROBUST_STEP_LIMIT:g} with d = {g.d} N·m, T = {self.period} s, "
+                    f"λ = {lam:.4f} kg·m²: the robust term chatters; widen δ above "
+                    f"{g.d * self.period / (ROBUST_STEP_LIMIT * lam):.3g} rad/s")
             if self.learns and not g.fnn_limit > 0.0:
                 raise ValueError(f"controller.gains.{name}.fnn_limit: {g.fnn_limit} N·m; "
                                  f"{options.kind} needs a bound > 0 on the FNN torque")

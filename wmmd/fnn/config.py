@@ -17,6 +17,10 @@ from typing import Any, cast
 logger = logging.getLogger(__name__)
 
 CAP_POLICIES = ("stop", "replace")
+MAX_RULES_LIMIT = 4096
+"""The largest rule cap (max_rules) a configuration may set."""
+MAX_GF_CYCLES = 65536
+"""The largest growth-test window and interval (gf_window, gf_interval), in cycles."""
 PARAMETER_LEARNING = ("ekf", "weights_kf", "gradient")
 PREMISE_MODES = ("decoupled", "global")
 
@@ -176,12 +180,12 @@ def _check_range(name: str, value: Any, where: str) -> None:
         expected = "a number ≥ 0"
     elif name == "k_overlap" and not value > 1.0:
         expected = "a number > 1"
-    elif name == "max_rules" and not 1 <= value <= 4096:
-        expected = "an integer in [1, 4096]"
-    elif name == "gf_window" and not 2 <= value <= 65536:
-        expected = "an integer in [2, 65536]"
-    elif name == "gf_interval" and not 1 <= value <= 65536:
-        expected = "an integer in [1, 65536]"
+    elif name == "max_rules" and not 1 <= value <= MAX_RULES_LIMIT:
+        expected = f"an integer in [1, {MAX_RULES_LIMIT}]"
+    elif name == "gf_window" and not 2 <= value <= MAX_GF_CYCLES:  # a window spans two samples
+        expected = f"an integer in [2, {MAX_GF_CYCLES}]"
+    elif name == "gf_interval" and not 1 <= value <= MAX_GF_CYCLES:
+        expected = f"an integer in [1, {MAX_GF_CYCLES}]"
     elif name == "cap_policy" and value not in CAP_POLICIES:
         expected = f"one of {CAP_POLICIES}"
     elif name == "parameter_learning" and value not in PARAMETER_LEARNING:

@@ -88,7 +88,7 @@ def primitives(poses: FloatArray) -> list[Primitive]:
     Raises :class:`PlanningError` naming the points of a segment a differential drive
     cannot follow."""
     poses = np.asarray(poses, dtype=np.float64)
-    if poses.ndim != 2 or poses.shape[1] != 3 or poses.shape[0] < 2:
+    if poses.ndim != 2 or poses.shape[1] != POSE_COLUMNS or poses.shape[0] < 2:
         raise PlanningError(f"base: need at least two poses (x, y, θ), got {poses.shape}")
     runs: list[Primitive] = []
     for k in range(poses.shape[0] - 1):

@@ -19,6 +19,12 @@ from wmmd.plan.splines import FloatArray
 
 logger = logging.getLogger(__name__)
 
+STALL_ITERATIONS = 30
+"""Iterations without a 0.1 % smaller error after which the solver gives up."""
+NEAR_SINGULAR = 1e-2
+"""The Jacobian's smallest singular value below which a failure is said to be near a
+singularity."""
+
 
 @dataclass(frozen=True, slots=True)
 class IkOptions:
@@ -131,7 +137,7 @@ class ArmIk:
             e_pos, e_rot = float(np.linalg.norm(err[:3])), float(np.linalg.norm(err[3:]))
             if e_pos <= opt.position_tolerance and e_rot <= opt.orientation_tolerance:
                 return IkResult(q, True, e_pos, e_rot, it, "converged")
-            if problem is not None or it == opt.max_iterations or stalled > 30:
+            if problem is not None or it == opt.max_iterations or stalled > STALL_ITERATIONS:
                 break
             size = e_pos + e_rot
             best, stalled = (size, 0) if size < 0.999 * best else (best, stalled + 1)
@@ -151,4 +157,4 @@ class ArmIk:
         sigma = float(np.linalg.svd(jac[:, self._vi], compute_uv=False)[-1])
         return (f"no convergence after {iterations} iterations: {left} "
                 f"(smallest singular value of the Jacobian {sigma:.2e}"
-                f"{': near a singularity' if sigma < 1e-2 else ''})")
+                f"{': near a singularity' if sigma < NEAR_SINGULAR else ''})")

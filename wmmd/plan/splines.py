@@ -48,6 +48,9 @@ def _qmul(a: FloatArray, b: FloatArray) -> FloatArray:
 
 
 _CONJ = np.array([-1.0, -1.0, -1.0, 1.0])
+MIN_REST_DEGREE = 5
+"""The lowest degree of a rest-to-rest spline: a quintic, at rest in velocity and
+acceleration."""
 
 
 def _qconj(q: FloatArray) -> FloatArray:
@@ -137,7 +140,7 @@ def rest_to_rest(t: FloatArray, y: FloatArray, degree: int = 7) -> BSpline:
     Degree ``k`` (odd, ≥ 5) is C^(k−1) inside; derivatives 1 … (k−1)/2 are zero at both ends:
     velocity and acceleration for a quintic, also jerk for the default septic, so that the
     jerk stays continuous into a standstill before or after."""
-    if degree < 5 or degree % 2 == 0:
+    if degree < MIN_REST_DEGREE or degree % 2 == 0:
         raise ValueError(f"degree must be odd and at least 5, not {degree}")
     t = np.asarray(t, dtype=np.float64)
     y = np.asarray(y, dtype=np.float64)

@@ -27,6 +27,9 @@ logger = logging.getLogger(__name__)
 
 T = TypeVar("T")
 
+ERROR_LOG_INTERVAL_S = 10.0
+"""s: at most one warning per this interval about failing puts (each one is counted)."""
+
 
 class DropOldestQueue(Generic[T]):
     """A bounded single-producer, single-consumer queue that drops its oldest item when
@@ -143,7 +146,7 @@ class Publisher:
         except zenoh.ZError as exc:
             self.errors += 1
             now = time.monotonic()
-            if now - self._last_error_log > 10.0:
+            if now - self._last_error_log > ERROR_LOG_INTERVAL_S:
                 self._last_error_log = now
                 logger.warning("telemetry put failed (%d so far): %s", self.errors, exc)
 

@@ -34,6 +34,8 @@ from wmmd.telemetry.session import undeclare
 logger = logging.getLogger(__name__)
 
 MAX_PAYLOAD = 4096
+MAX_REASON_CHARS = 200
+"""The longest e-stop reason a command may carry."""
 """Largest command payload accepted (bytes)."""
 
 
@@ -112,8 +114,9 @@ def to_request(verb: str, payload: Mapping[str, Any], ctx: CommandContext) -> Re
     if verb == "estop":
         _only(payload, verb, ("reason",))
         reason = payload.get("reason", "e-stop (command)")
-        if not isinstance(reason, str) or len(reason) > 200:
-            raise CommandError("estop: reason must be a string of at most 200 characters")
+        if not isinstance(reason, str) or len(reason) > MAX_REASON_CHARS:
+            raise CommandError(f"estop: reason must be a string of at most {MAX_REASON_CHARS} "
+                               "characters")
         return EStop(reason)
     if verb == "reset":
         _only(payload, verb, ())

@@ -23,6 +23,14 @@ COMMANDS_CONFIG = Path(__file__).resolve().parents[2] / "config" / "wmmd-command
 
 PORT_LOCKS = Path(tempfile.gettempdir()) / "wmmd-test-ports"
 """One lock file per port handed out by :func:`free_port` (shared by every test process)."""
+LINUX_EPHEMERAL_PORTS = (32768, 60999)
+"""Linux's default ``ip_local_port_range`` (where /proc does not tell)."""
+LOWEST_TEST_PORT = 10000
+"""Test ports start here, above the well-known and most registered services' ports."""
+MIN_TEST_PORTS = 2000
+"""Ports below the ephemeral range are used only if there are at least this many."""
+PORT_LIMIT = 65536
+"""One above the highest TCP/UDP port."""
 _reserved: list[int] = []
 """Descriptors of this process's port locks (held until it exits)."""
 
@@ -34,8 +42,9 @@ def _port_candidates() -> range:
         low, high = (int(v) for v in Path("/proc/sys/net/ipv4/ip_local_port_range")
                      .read_text().split())
     except (OSError, ValueError):
-        low, high = 32768, 60999
-    return range(10000, low) if low - 10000 >= 2000 else range(high + 1, 65536)
+        low, high = LINUX_EPHEMERAL_PORTS
+    fits_below = low - LOWEST_TEST_PORT >= MIN_TEST_PORTS
+    return range(LOWEST_TEST_PORT, low) if fits_below else range(high + 1, PORT_LIMIT)
 
 
 def _bindable(port: int) -> bool:
