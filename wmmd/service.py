@@ -34,7 +34,7 @@ from wmmd.options import WmmdConfig, load_config
 from wmmd.records import Event
 from wmmd.reload import ReloadOutcome, diff, plan_reload
 from wmmd.signals import Flag, SignalFlags, Wakeup
-from wmmd.statestore import Checkpointer, FnnState, LoadResult, Persistable
+from wmmd.statestore import Checkpointer, LoadResult, Persistable
 from wmmd.statestore import attach as attach_state
 
 logger = logging.getLogger(__name__)
@@ -153,7 +153,7 @@ class Service:
 def learned_state_source(daemon: Daemon) -> Persistable | None:
     """The learned state to persist: a learning controller's network (None otherwise)."""
     ctrl = daemon.controller
-    return FnnState(ctrl.fnn) if isinstance(ctrl, Learning) else None
+    return ctrl.fnn if isinstance(ctrl, Learning) else None
 
 
 def attach_service(app: Application, cfg: WmmdConfig, path: Path,

@@ -31,14 +31,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal, Protocol
 
-import numpy as np
-
 from wmmd.fnn import persist
 from wmmd.fnn.persist import FnnStateError
 from wmmd.realtime import demote_current_thread
 
 if TYPE_CHECKING:
-    from wmmd.fnn.model import Fnn
     from wmmd.fnn.network import Array
 
 logger = logging.getLogger(__name__)
@@ -61,7 +58,7 @@ class StateOptions:
 
 
 class Persistable(Protocol):
-    """What owns learned state (the FNN-EKF controller of issue 4 implements this).
+    """What owns learned state (:class:`wmmd.fnn.model.Fnn` implements it).
 
     ``export_state`` runs on the control thread: it must return *copies* quickly and never
     touch the disk. ``import_state`` runs before the loop and raises FnnStateError, leaving
@@ -70,38 +67,6 @@ class Persistable(Protocol):
     def export_state(self) -> tuple[dict[str, Any], dict[str, Array]]: ...
 
     def import_state(self, header: Mapping[str, Any], arrays: Mapping[str, Array]) -> None: ...
-
-
-class FnnState:
-    """:class:`Persistable` over one :class:`wmmd.fnn.model.Fnn`, in the layout of
-    ``Fnn.save`` (so ``Fnn.load`` reads these files too)."""
-
-    def __init__(self, fnn: Fnn) -> None:
-        self.fnn = fnn
-
-    def export_state(self) -> tuple[dict[str, Any], dict[str, Array]]:
-        """Header and copies of every array (µs to a few ms: O(rules × inputs²))."""
-        f = self.fnn
-        header = {"identity": f.identity(), "counters": dict(f.counters),
-                  "last_gf": float(f.last_gf), "window_next": f.window.next,
-                  "window_count": f.window.count}
-        arrays = {"centres": f.C, "widths": f.S, "weights": f.W, "p_weight": f.P_weight,
-                  "p_premise": f.P_premise, "window_z": f.window.z, "window_t": f.window.t}
-        return header, {k: np.array(v, copy=True) for k, v in arrays.items()}
-
-    def import_state(self, header: Mapping[str, Any], arrays: Mapping[str, Array]) -> None:
-        """Check identity and shapes (FnnStateError), then replace the whole state."""
-        from wmmd.fnn.growth import SampleWindow
-
-        f = self.fnn
-        head, arr = dict(header), dict(arrays)
-        f._check_loaded(head, arr)
-        f.C, f.S, f.W = arr["centres"], arr["widths"], arr["weights"]
-        f.P_weight, f.P_premise = arr["p_weight"], arr["p_premise"]
-        f.window = SampleWindow(arr["window_z"], arr["window_t"], int(head["window_next"]),
-                                int(head["window_count"]))
-        f.counters = {k: int(v) for k, v in head["counters"].items()}
-        f.last_gf = float(head["last_gf"])
 
 
 def state_directory(options: StateOptions, env: Mapping[str, str] | None = None) -> Path:

@@ -20,7 +20,6 @@ from wmmd.fnn.persist import FnnStateError
 from wmmd.statecli import main as state_main
 from wmmd.statestore import (
     Checkpointer,
-    FnnState,
     StateOptions,
     StateStore,
     state_directory,
@@ -46,9 +45,9 @@ def test_round_trip_through_store_and_fnn_load(tmp_path: Path) -> None:
     f = _trained()
     store = StateStore(tmp_path)
     store.open()
-    store.save(*FnnState(f).export_state())
+    store.save(*f.export_state())
     g = _net()
-    result = store.load_into(FnnState(g))
+    result = store.load_into(g)
     assert result.status == "loaded"
     x = np.array([0.3, -0.4])
     np.testing.assert_array_equal(f.predict(x), g.predict(x))
@@ -62,20 +61,20 @@ def test_previous_good_file_is_kept(tmp_path: Path) -> None:
     store = StateStore(tmp_path)
     store.open()
     f = _trained()
-    store.save(*FnnState(f).export_state())
+    store.save(*f.export_state())
     first_rules = f.rules
     rng = np.random.default_rng(5)
     for _ in range(200):
         x = rng.uniform(-1, 1, 2)
         f.learn(x, [np.cos(4 * x[1]), x[0]])
-    store.save(*FnnState(f).export_state())
+    store.save(*f.export_state())
     assert store.previous.exists()
     # the current file is damaged: the previous one loads
     data = bytearray(store.path.read_bytes())
     data[len(data) // 2] ^= 0xFF
     store.path.write_bytes(bytes(data))
     g = _net()
-    result = store.load_into(FnnState(g))
+    result = store.load_into(g)
     assert result.status == "loaded-previous"
     assert g.rules == first_rules
     assert [p.name.split("-")[0] for p in result.set_aside] == ["fnn.state.corrupt"]
@@ -85,12 +84,12 @@ def test_state_of_another_shape_is_set_aside(tmp_path: Path, caplog: pytest.LogC
                                              ) -> None:
     store = StateStore(tmp_path)
     store.open()
-    store.save(*FnnState(_trained(n_inputs=3)).export_state())
-    store.save(*FnnState(_trained(n_inputs=3, seed=1)).export_state())
+    store.save(*_trained(n_inputs=3).export_state())
+    store.save(*_trained(n_inputs=3, seed=1).export_state())
     g = _net(n_inputs=2)
     before = g.stats()
     with caplog.at_level("WARNING"):
-        result = store.load_into(FnnState(g))
+        result = store.load_into(g)
     assert result.status == "set-aside"
     assert "does not match" in result.message and "fresh start" in result.message
     assert any("does not match" in r.getMessage() for r in caplog.records)
@@ -99,15 +98,15 @@ def test_state_of_another_shape_is_set_aside(tmp_path: Path, caplog: pytest.LogC
     names = sorted(p.name for p in tmp_path.iterdir())
     assert len(names) == 2 and all(".mismatch-" in n for n in names)
     # a fresh start then saves normally beside the files set aside
-    store.save(*FnnState(g).export_state())
-    assert store.load_into(FnnState(_net())).status == "loaded"
+    store.save(*g.export_state())
+    assert store.load_into(_net()).status == "loaded"
 
 
 def test_state_of_another_robot_is_set_aside(tmp_path: Path) -> None:
     store = StateStore(tmp_path)
     store.open()
-    store.save(*FnnState(_trained(digest="model-a")).export_state())
-    result = store.load_into(FnnState(_net(digest="model-b")))
+    store.save(*_trained(digest="model-a").export_state())
+    result = store.load_into(_net(digest="model-b"))
     assert result.status == "set-aside" and "model_digest" in result.message
 
 
@@ -123,7 +122,7 @@ def test_checkpoints_are_written_by_the_saver_thread(tmp_path: Path) -> None:
     now = [0]
     store = Recording(tmp_path)
     store.open()
-    cp = Checkpointer(store, FnnState(f), period_s=1.0, clock=lambda: now[0])
+    cp = Checkpointer(store, f, period_s=1.0, clock=lambda: now[0])
     for _cycle in range(250):  # 5 s of 20 ms cycles
         now[0] += 20_000_000
         cp.cycle_hook()
@@ -133,13 +132,13 @@ def test_checkpoints_are_written_by_the_saver_thread(tmp_path: Path) -> None:
     assert threading.current_thread().name not in writers
     assert cp.written + cp.superseded == 6  # 5 periodic + 1 at stop
     assert cp.failures == 0
-    assert store.load_into(FnnState(_net())).status == "loaded"
+    assert store.load_into(_net()).status == "loaded"
 
 
 def test_checkpoint_hook_does_no_io_when_not_due(tmp_path: Path) -> None:
     f = _trained()
     store = StateStore(tmp_path)
-    cp = Checkpointer(store, FnnState(f), period_s=0.0)
+    cp = Checkpointer(store, f, period_s=0.0)
     for _ in range(100):
         cp.cycle_hook()
     assert cp.written == 0 and not tmp_path.joinpath("fnn.state").exists()
@@ -275,7 +274,7 @@ def test_state_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     store = StateStore(d)
     store.open()
     f = _trained()
-    store.save(*FnnState(f).export_state())
+    store.save(*f.export_state())
     assert state_main(["show", "--dir", str(d)]) == 0
     out = capsys.readouterr().out
     assert "fnn.state" in out and f"rules: {f.rules}" in out and "model-a" in out
@@ -288,7 +287,7 @@ def test_state_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert "no learned state" in capsys.readouterr().out
     assert state_main(["import", str(exported), "--dir", str(d)]) == 0
     g = _net()
-    assert store.load_into(FnnState(g)).status == "loaded" and g.rules == f.rules
+    assert store.load_into(g).status == "loaded" and g.rules == f.rules
     bad = tmp_path / "bad.state"
     bad.write_bytes(b"not a state file")
     assert state_main(["import", str(bad), "--dir", str(d)]) == 1

@@ -63,7 +63,7 @@ class Controller(Protocol):
 @runtime_checkable
 class Learning(Protocol):
     """A controller that learns online: its network (the learned state the service
-    persists, :class:`wmmd.statestore.FnnState`) and its learning statistics."""
+    persists, a :class:`wmmd.statestore.Persistable`) and its learning statistics."""
 
     fnn: Fnn
 

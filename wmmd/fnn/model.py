@@ -16,8 +16,10 @@ One :meth:`Fnn.learn` call per control cycle does, for a sample (x, target):
 from __future__ import annotations
 
 import logging
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -62,6 +64,12 @@ class Fnn:
 
     ``input_low``/``input_high`` are the configured ranges of the raw inputs (caller's units);
     they map to [-1, 1]. ``model_digest`` identifies the robot model the state is learned on.
+
+    Why one class of about 300 lines: growth, the two filters and the saved state all change
+    the same arrays (C, S, W, both covariances, the window) and must commit them together or
+    not at all; the mathematics lives in pure functions (:mod:`~wmmd.fnn.network`,
+    :mod:`~wmmd.fnn.growth`, :mod:`~wmmd.fnn.ekf`), this class sequences them. The growth
+    test is :meth:`_grow` alone; checking a saved state is :func:`_check_state`.
     """
 
     def __init__(
@@ -317,16 +325,33 @@ class Fnn:
             "gf_window": self.config.gf_window,
         }
 
-    def save(self, path: str | Path) -> None:
-        """Write the complete learned state to ``path`` atomically."""
+    def export_state(self) -> tuple[dict[str, Any], dict[str, Array]]:
+        """The complete learned state: a header and a copy of every array (µs to a few ms,
+        O(rules × inputs²)), for a saver thread; what :meth:`save` writes."""
         header = {
             "identity": self.identity(),
-            "counters": self.counters,
-            "last_gf": self.last_gf,
+            "counters": dict(self.counters),
+            "last_gf": float(self.last_gf),
             "window_next": self.window.next,
             "window_count": self.window.count,
         }
-        persist.write(Path(path), header, self._arrays())
+        return header, {k: np.array(v, copy=True) for k, v in self._arrays().items()}
+
+    def import_state(self, header: Mapping[str, Any], arrays: Mapping[str, Array]) -> None:
+        """Replace the whole state by one :meth:`export_state` gave. Raises
+        :class:`persist.FnnStateError` (state unchanged) unless it fits this network."""
+        header, arrays = dict(header), dict(arrays)
+        _check_state(self, header, arrays)
+        self.C, self.S, self.W = arrays["centres"], arrays["widths"], arrays["weights"]
+        self.P_weight, self.P_premise = arrays["p_weight"], arrays["p_premise"]
+        self.window = SampleWindow(arrays["window_z"], arrays["window_t"],
+                                   int(header["window_next"]), int(header["window_count"]))
+        self.counters = {k: int(header["counters"][k]) for k in _COUNTERS}
+        self.last_gf = float(header["last_gf"])
+
+    def save(self, path: str | Path) -> None:
+        """Write the complete learned state to ``path`` atomically."""
+        persist.write(Path(path), *self.export_state())
 
     def _arrays(self) -> dict[str, Array]:
         return {
@@ -341,53 +366,48 @@ class Fnn:
         Raises :class:`persist.FnnStateError` (state unchanged) for a missing, corrupt,
         truncated or foreign file, another format version or a mismatching identity/shape.
         """
-        header, arrays = persist.read(Path(path))
-        self._check_loaded(header, arrays)
-        self.C, self.S, self.W = arrays["centres"], arrays["widths"], arrays["weights"]
-        self.P_weight, self.P_premise = arrays["p_weight"], arrays["p_premise"]
-        self.window = SampleWindow(arrays["window_z"], arrays["window_t"],
-                                   int(header["window_next"]), int(header["window_count"]))
-        self.counters = {k: int(header["counters"][k]) for k in _COUNTERS}
-        self.last_gf = float(header["last_gf"])
+        self.import_state(*persist.read(Path(path)))
         logger.info("FNN state loaded from %s: %d rules", path, self.rules)
 
-    def _check_loaded(self, header: dict[str, object], arrays: dict[str, Array]) -> None:
-        """Raise FnnStateError unless the loaded state fits this network exactly."""
-        mine, theirs = self.identity(), header.get("identity")
-        if not isinstance(theirs, dict):
-            raise persist.FnnStateError("state file has no identity header")
-        for key, value in mine.items():
-            if theirs.get(key) != value:
-                raise persist.FnnStateError(
-                    f"state file {key} is {theirs.get(key)!r}, this network has {value!r}"
-                )
-        if set(arrays) != set(self._arrays()):
+
+def _check_state(net: Fnn, header: dict[str, Any], arrays: dict[str, Array]) -> None:
+    """Raise FnnStateError unless a saved state fits the network ``net`` exactly: its
+    identity, array names and shapes, finite numbers, positive widths, counters, window."""
+    mine, theirs = net.identity(), header.get("identity")
+    if not isinstance(theirs, dict):
+        raise persist.FnnStateError("state file has no identity header")
+    for key, value in mine.items():
+        if theirs.get(key) != value:
             raise persist.FnnStateError(
-                f"state file holds arrays {sorted(arrays)}, expected {sorted(self._arrays())}"
+                f"state file {key} is {theirs.get(key)!r}, this network has {value!r}"
             )
-        u = arrays["centres"].shape[0] if arrays["centres"].ndim == 2 else -1
-        r, m, n = self.n_inputs, self.n_outputs, self.config.gf_window
-        if not 0 <= u <= self.config.max_rules:
+    if set(arrays) != set(net._arrays()):
+        raise persist.FnnStateError(
+            f"state file holds arrays {sorted(arrays)}, expected {sorted(net._arrays())}"
+        )
+    u = arrays["centres"].shape[0] if arrays["centres"].ndim == 2 else -1
+    r, m, n = net.n_inputs, net.n_outputs, net.config.gf_window
+    if not 0 <= u <= net.config.max_rules:
+        raise persist.FnnStateError(
+            f"state file holds {u} rules, the configured cap is {net.config.max_rules}"
+        )
+    premise = (u, 2 * r, 2 * r) if net._decoupled else (2 * r * u, 2 * r * u)
+    expected = {"centres": (u, r), "widths": (u, r), "weights": (m, u), "p_weight": (u, u),
+                "p_premise": premise, "window_z": (n, r), "window_t": (n, m)}
+    for name, shape in expected.items():
+        if arrays[name].shape != shape:
             raise persist.FnnStateError(
-                f"state file holds {u} rules, the configured cap is {self.config.max_rules}"
+                f"state file array {name} has shape {arrays[name].shape}, expected {shape}"
             )
-        premise = (u, 2 * r, 2 * r) if self._decoupled else (2 * r * u, 2 * r * u)
-        expected = {"centres": (u, r), "widths": (u, r), "weights": (m, u), "p_weight": (u, u),
-                    "p_premise": premise, "window_z": (n, r), "window_t": (n, m)}
-        for name, shape in expected.items():
-            if arrays[name].shape != shape:
-                raise persist.FnnStateError(
-                    f"state file array {name} has shape {arrays[name].shape}, expected {shape}"
-                )
-            if not np.all(np.isfinite(arrays[name])):
-                raise persist.FnnStateError(f"state file array {name} holds non-finite values")
-        if not np.all(arrays["widths"] > 0.0):
-            raise persist.FnnStateError("state file holds non-positive widths")
-        counters = header.get("counters")
-        if not (isinstance(counters, dict) and all(
-                isinstance(counters.get(k), int) for k in _COUNTERS)):
-            raise persist.FnnStateError("state file counters are missing or malformed")
-        count, nxt = header.get("window_count"), header.get("window_next")
-        if not (isinstance(count, int) and isinstance(nxt, int) and 0 <= count <= n
-                and 0 <= nxt < n and isinstance(header.get("last_gf"), float)):
-            raise persist.FnnStateError("state file window/GF fields are malformed")
+        if not np.all(np.isfinite(arrays[name])):
+            raise persist.FnnStateError(f"state file array {name} holds non-finite values")
+    if not np.all(arrays["widths"] > 0.0):
+        raise persist.FnnStateError("state file holds non-positive widths")
+    counters = header.get("counters")
+    if not (isinstance(counters, dict) and all(
+            isinstance(counters.get(k), int) for k in _COUNTERS)):
+        raise persist.FnnStateError("state file counters are missing or malformed")
+    count, nxt = header.get("window_count"), header.get("window_next")
+    if not (isinstance(count, int) and isinstance(nxt, int) and 0 <= count <= n
+            and 0 <= nxt < n and isinstance(header.get("last_gf"), float)):
+        raise persist.FnnStateError("state file window/GF fields are malformed")
