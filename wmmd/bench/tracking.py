@@ -19,21 +19,17 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import numpy.typing as npt
 
 from drivers.base import FloatArray, JointRole, Pose2D
 from wmmd.app import Application
 from wmmd.build import build_app
-from wmmd.control.base import JointLayout, learning_stats
+from wmmd.control.base import learning_stats
 from wmmd.daemon import Daemon
 from wmmd.model import RobotModel
 from wmmd.options import DEFAULT_CONFIG, WmmdConfig, load_config, replace_config
 from wmmd.records import CycleRecord
 from wmmd.requests import StartTask
 from wmmd.states import DaemonState
-
-IndexArray = npt.NDArray[np.int64]
-"""Indices of joints in driver order (the arm's, found by role)."""
 
 logger = logging.getLogger(__name__)
 
@@ -57,7 +53,7 @@ class LapRecorder:
     the arm's approach move to point 1 (bench only: it does the flange kinematics on the
     control thread, which a daemon's sink must never do)."""
 
-    def __init__(self, daemon: Daemon, model: RobotModel, arm: IndexArray) -> None:
+    def __init__(self, daemon: Daemon, model: RobotModel, arm: slice) -> None:
         self.daemon = daemon
         self.model = model
         self.arm = arm
@@ -82,7 +78,7 @@ class LapRecorder:
         lap.flange_err.append(float(np.linalg.norm(f - f_ref)))
 
 
-def lap_metrics(lap: Lap, arm: IndexArray) -> dict[str, Any]:
+def lap_metrics(lap: Lap, arm: slice) -> dict[str, Any]:
     """Per-lap errors: arm joint RMS and peak (rad), platform and flange RMS (m)."""
     if not lap.t:
         raise RuntimeError("the lap recorded no running cycle with a platform reference")
@@ -107,7 +103,7 @@ def _progress(done: int, total: int, label: str, t0: float) -> None:
           file=sys.stderr, flush=True)
 
 
-def run_laps(app: Application, task: str, laps: int, recorder: LapRecorder, arm: IndexArray,
+def run_laps(app: Application, task: str, laps: int, recorder: LapRecorder, arm: slice,
              max_lap_s: float, on_lap: Any = None) -> list[dict[str, Any]]:
     """Run ``task`` ``laps`` times from HOLD; return the metrics of each lap."""
     out = []
@@ -137,7 +133,7 @@ def bench_controller(cfg: WmmdConfig, kind: str, laps: int, task: str,
     app = build_app(cfg, lockstep=True)
     daemon = app.daemon
     model = RobotModel.from_mjcf(cfg.robot.model_path())
-    arm = JointLayout(daemon.driver.joints).arm
+    arm = slice(2, 8)
     recorder = LapRecorder(daemon, model, arm)
     app.record_sinks.append(recorder)
     try:
