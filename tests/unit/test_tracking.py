@@ -222,3 +222,11 @@ def test_the_model_kinds_need_inverse_dynamics() -> None:
     for kind in ("fnn_ekf_ff", "computed_torque"):
         with pytest.raises(ValueError, match=f"controller.kind {kind} needs the model's inverse"):
             controller(kind)
+
+
+def test_the_bench_finds_the_arm_columns_by_role() -> None:
+    from wmmd.bench.tracking import arm_columns
+
+    assert arm_columns(JOINTS) == slice(2, 8)
+    with pytest.raises(ValueError, match="not contiguous"):
+        arm_columns([JOINTS[2], JOINTS[0], *JOINTS[3:], JOINTS[1]])

@@ -15,12 +15,13 @@ import json
 import logging
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from drivers.base import FloatArray, JointRole, Pose2D
+from drivers.base import FloatArray, JointRole, JointSpec, Pose2D
 from wmmd.app import Application
 from wmmd.build import build_app
 from wmmd.control.base import learning_stats
@@ -125,6 +126,15 @@ def run_laps(app: Application, task: str, laps: int, recorder: LapRecorder, arm:
     return out
 
 
+def arm_columns(joints: Sequence[JointSpec]) -> slice:
+    """The arm joints' columns in driver order, found by role, as a slice (the metrics
+    reduce a view of the records); ValueError unless they are contiguous."""
+    at = [i for i, j in enumerate(joints) if j.role is JointRole.ARM]
+    if not at or at != list(range(at[0], at[-1] + 1)):
+        raise ValueError(f"the arm joints are not contiguous in driver order: {at}")
+    return slice(at[0], at[-1] + 1)
+
+
 def bench_controller(cfg: WmmdConfig, kind: str, laps: int, task: str,
                      on_lap: Any = None) -> dict[str, Any]:
     """All laps of one controller: per-lap metrics, final rule count, update timing."""
@@ -133,7 +143,7 @@ def bench_controller(cfg: WmmdConfig, kind: str, laps: int, task: str,
     app = build_app(cfg, lockstep=True)
     daemon = app.daemon
     model = RobotModel.from_mjcf(cfg.robot.model_path())
-    arm = slice(2, 8)
+    arm = arm_columns(daemon.driver.joints)
     recorder = LapRecorder(daemon, model, arm)
     app.record_sinks.append(recorder)
     try:
