@@ -44,16 +44,9 @@ class ControlOutput:
 
     def command(self, joints: Sequence[JointSpec]) -> Command:
         """The driver command: for each joint the interfaces of its drive mode."""
-        cmd: dict[str, JointCommand] = {}
-        for i, joint in enumerate(joints):
-            sp, off = float(self.setpoint[i]), float(self.effort_offset[i])
-            if joint.mode is DriveMode.POSITION:
-                cmd[joint.name] = JointCommand(position=sp, effort_offset=off)
-            elif joint.mode is DriveMode.VELOCITY:
-                cmd[joint.name] = JointCommand(velocity=sp, effort_offset=off)
-            else:
-                cmd[joint.name] = JointCommand(effort=sp)
-        return cmd
+        return {joint.name: JointCommand.for_mode(joint.mode, float(self.setpoint[i]),
+                                                  float(self.effort_offset[i]))
+                for i, joint in enumerate(joints)}
 
 
 class Controller(Protocol):
@@ -70,7 +63,7 @@ class Controller(Protocol):
 @runtime_checkable
 class Learning(Protocol):
     """A controller that learns online: its network (the learned state the service
-    persists, :class:`wmmd.statestore.FnnState`) and its learning statistics."""
+    persists, a :class:`wmmd.statestore.Persistable`) and its learning statistics."""
 
     fnn: Fnn
 

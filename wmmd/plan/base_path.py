@@ -14,7 +14,7 @@ from typing import Literal
 
 import numpy as np
 
-from drivers.base import BaseGeometry
+from drivers.base import BaseGeometry, JointRole
 from wmmd.plan.moves import PlanningError
 from wmmd.plan.splines import (
     FloatArray,
@@ -28,8 +28,11 @@ from wmmd.plan.splines import (
 
 logger = logging.getLogger(__name__)
 
-BASE_COLUMNS: tuple[str, ...] = ("x", "y", "theta", "wheel_l", "wheel_r")
-"""Columns of the base pieces: pose (m, m, rad) then wheel angles (rad)."""
+BASE_COLUMNS: tuple[str, ...] = ("x", "y", "theta", JointRole.WHEEL_LEFT.value,
+                                 JointRole.WHEEL_RIGHT.value)
+"""Columns of the base pieces: pose (m, m, rad) then the drive wheels' angles (rad)."""
+POSE_COLUMNS = 3
+"""The first columns of the base pieces: the pose (x, y, θ)."""
 POSITION_TOL = 1e-4
 """m: key positions closer than this are the same place; largest accepted sideways offset."""
 HEADING_TOL = 1e-3
@@ -85,7 +88,7 @@ def primitives(poses: FloatArray) -> list[Primitive]:
     Raises :class:`PlanningError` naming the points of a segment a differential drive
     cannot follow."""
     poses = np.asarray(poses, dtype=np.float64)
-    if poses.ndim != 2 or poses.shape[1] != 3 or poses.shape[0] < 2:
+    if poses.ndim != 2 or poses.shape[1] != POSE_COLUMNS or poses.shape[0] < 2:
         raise PlanningError(f"base: need at least two poses (x, y, θ), got {poses.shape}")
     runs: list[Primitive] = []
     for k in range(poses.shape[0] - 1):

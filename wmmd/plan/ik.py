@@ -14,10 +14,16 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
-from wmmd.model import ARM_JOINTS, RobotModel
+from wmmd.model import ARM_DOF, RobotModel
 from wmmd.plan.splines import FloatArray
 
 logger = logging.getLogger(__name__)
+
+STALL_ITERATIONS = 30
+"""Iterations without a 0.1 % smaller error after which the solver gives up."""
+NEAR_SINGULAR = 1e-2
+"""The Jacobian's smallest singular value below which a failure is said to be near a
+singularity."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -55,6 +61,7 @@ class ArmIk:
         self._qi = model.arm_q_index
         self._vi = model.arm_v_index
         self._flange = self._m.getFrameId(model.FLANGE_FRAME)
+        self._names = model.arm_joints
         limits = model.arm_limits
         margin = self.options.joint_margin
         self.lower = limits.position_min + margin
@@ -62,7 +69,7 @@ class ArmIk:
         if np.any(self.lower >= self.upper):
             raise ValueError(f"joint margin {margin} rad leaves no range")
         self._q = np.array(pin.neutral(self._m), dtype=np.float64)
-        zero = np.zeros(len(ARM_JOINTS))
+        zero = np.zeros(ARM_DOF)
         self._base_inv = self._placement(model.ARM_BASE_FRAME, zero).inverse()
         self._shoulder, self._reach, self._wrist_to_flange = self._geometry(zero)
 
@@ -130,7 +137,7 @@ class ArmIk:
             e_pos, e_rot = float(np.linalg.norm(err[:3])), float(np.linalg.norm(err[3:]))
             if e_pos <= opt.position_tolerance and e_rot <= opt.orientation_tolerance:
                 return IkResult(q, True, e_pos, e_rot, it, "converged")
-            if problem is not None or it == opt.max_iterations or stalled > 30:
+            if problem is not None or it == opt.max_iterations or stalled > STALL_ITERATIONS:
                 break
             size = e_pos + e_rot
             best, stalled = (size, 0) if size < 0.999 * best else (best, stalled + 1)
@@ -141,7 +148,7 @@ class ArmIk:
 
     def _why(self, q: FloatArray, e_pos: float, e_rot: float, iterations: int) -> str:
         left = f"{e_pos * 1e3:.3f} mm / {np.degrees(e_rot):.3f}° left"
-        held = [f"{ARM_JOINTS[i]} at {q[i]:+.3f} rad" for i in range(q.size)
+        held = [f"{self._names[i]} at {q[i]:+.3f} rad" for i in range(q.size)
                 if q[i] <= self.lower[i] + 1e-9 or q[i] >= self.upper[i] - 1e-9]
         if held:
             return f"joint limit: {', '.join(held)} (margin included); {left}"
@@ -150,4 +157,4 @@ class ArmIk:
         sigma = float(np.linalg.svd(jac[:, self._vi], compute_uv=False)[-1])
         return (f"no convergence after {iterations} iterations: {left} "
                 f"(smallest singular value of the Jacobian {sigma:.2e}"
-                f"{': near a singularity' if sigma < 1e-2 else ''})")
+                f"{': near a singularity' if sigma < NEAR_SINGULAR else ''})")
