@@ -12,13 +12,13 @@ from xml.etree import ElementTree
 
 import numpy as np
 
-from drivers.base import DriveMode, Driver, FloatArray, JointRole, JointSpec, Pose2D
+from drivers.base import Driver, FloatArray, JointRole, JointSpec, Pose2D
 from drivers.canopen.options import SocketCanOptions
 from drivers.mujoco import MujocoDriver
-from drivers.mujoco_options import DriveGains
 from wmmd.app import Application
 from wmmd.config import ConfigError
-from wmmd.control.tracking import ModelTerms, drive_gains, make_controller
+from wmmd.control.options import drive_gains
+from wmmd.control.tracking import ModelTerms, make_controller
 from wmmd.daemon import Daemon, TaskPlan, waypoint_task
 from wmmd.loop import LockstepClock
 from wmmd.model import RobotModel
@@ -43,18 +43,7 @@ def configured_driver(cfg: WmmdConfig) -> Driver:
             return make_socketcan(bus, joints, cfg.robot.geometry())
         except ValueError as exc:
             raise ConfigError(cfg.source, "socketcan", str(exc)) from exc
-    gains = {}
-    for joint in joints:
-        a, b = drive_gains(joints, cfg.controller.gains).get(joint.name, (0.0, 0.0))
-        if joint.mode is DriveMode.POSITION:
-            gains[joint.name] = DriveGains(kp=a, kd=b)
-        elif joint.mode is DriveMode.VELOCITY:
-            gains[joint.name] = DriveGains(kv=a, ki=b)
-        else:
-            gains[joint.name] = DriveGains()
-    options = dataclasses.replace(cfg.mujoco, model=str(cfg.robot.model_path()),
-                                  period=cfg.loop.period_s, gains=gains)
-    return MujocoDriver(joints, cfg.robot.geometry(), options)
+    return MujocoDriver(joints, cfg.robot.geometry(), cfg.mujoco_options())
 
 
 GAIN_TOLERANCE = 0.01
@@ -152,6 +141,11 @@ def check_against_model(cfg: WmmdConfig, model: RobotModel) -> None:
         if abs(mine - theirs) > 1e-9:
             raise ConfigError(cfg.source, key, f"got {mine} m, but {model.path.name} has "
                               f"{theirs:.6g} m")
+    names = tuple(j.name for j in cfg.robot.joints)
+    if names != model.joint_names:
+        raise ConfigError(cfg.source, "robot.joints", f"joints {list(names)}, but "
+                          f"{model.path.name}'s actuated joints are {list(model.joint_names)} "
+                          "(wheels left then right, then the arm from base to flange)")
     lim = model.arm_limits
     arm = [(k, j) for k, j in enumerate(cfg.robot.joints) if j.role is JointRole.ARM]
     for i, (k, j) in enumerate(arm):

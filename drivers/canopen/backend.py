@@ -82,7 +82,7 @@ from drivers.canopen.network import (
 )
 from drivers.canopen.node import DriveNode
 from drivers.canopen.options import SocketCanOptions
-from drivers.canopen.profiles import MODE_CSV, MODE_INTERPOLATED_POSITION, PROFILES
+from drivers.canopen.profiles import MODE_CSV, PROFILES
 from drivers.canopen.stamps import StampClock
 from drivers.canopen.supervision import (
     CycleFrames,
@@ -438,12 +438,9 @@ def ramp_to_rest(cycle: BusCycle, o: SocketCanOptions) -> None:
         with cycle.lock:
             for i, n in enumerate(nodes):
                 cw = cia402.CW_ENABLE_OPERATION | n.profile.enable_bits
-                if n.profile.op_mode == MODE_INTERPOLATED_POSITION:
-                    n.set_command(cw, JointCommand(position=float(q[i])))
-                elif n.profile.op_mode == MODE_CSV:
-                    n.set_command(cw, JointCommand(velocity=float(v[i])))
-                else:
-                    n.set_command(cw, JointCommand(effort=0.0))
+                ramp = {DriveMode.POSITION: q[i], DriveMode.VELOCITY: v[i]}
+                n.set_command(cw, JointCommand.for_mode(n.joint.mode,
+                                                        float(ramp.get(n.joint.mode, 0.0))))
         cycle.run(foreground=True)
 
 

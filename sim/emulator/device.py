@@ -535,21 +535,15 @@ class EmulatedDrive:
         if not self.enabled:
             return None
         mode = self.profile.drive_mode
-        if self.state is not State.OPERATION_ENABLED:  # stopping: standstill
-            if mode is DriveMode.POSITION:
-                return JointCommand(position=self.latched_q)
-            return JointCommand(velocity=0.0) if mode is DriveMode.VELOCITY else \
-                JointCommand(effort=0.0)
-        offset = o.sign * self.offset_raw / o.torque_scale
-        if mode is DriveMode.POSITION:
-            if not self.controlword & CW_OPERATION_MODE_SPECIFIC:  # ip mode off: hold
-                return JointCommand(position=self.latched_q)
-            q = o.sign * self.setpoint_raw / o.position_scale + o.zero_offset
-            return JointCommand(position=q, effort_offset=offset)
-        if mode is DriveMode.VELOCITY:
-            return JointCommand(velocity=o.sign * self.setpoint_raw / o.velocity_scale,
-                                effort_offset=offset)
-        return JointCommand(effort=o.sign * self.setpoint_raw / o.torque_scale)
+        position = mode is DriveMode.POSITION
+        if self.state is not State.OPERATION_ENABLED or (  # stopping: standstill
+                position and not self.controlword & CW_OPERATION_MODE_SPECIFIC):  # ip mode off
+            return JointCommand.for_mode(mode, self.latched_q if position else 0.0)
+        scale = {DriveMode.POSITION: o.position_scale,
+                 DriveMode.VELOCITY: o.velocity_scale}.get(mode, o.torque_scale)
+        value = o.sign * self.setpoint_raw / scale + (o.zero_offset if position else 0.0)
+        offset = None if mode is DriveMode.EFFORT else o.sign * self.offset_raw / o.torque_scale
+        return JointCommand.for_mode(mode, value, offset)
 
     def update_actuals(self, q: float, v: float, tau: float) -> None:
         """New actual values from the plant (SI)."""

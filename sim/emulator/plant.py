@@ -54,15 +54,8 @@ def _hold_commands(joints: Sequence[JointSpec], commands: Sequence[JointCommand 
                    held: FloatArray) -> dict[str, JointCommand]:
     out = {}
     for i, (j, given) in enumerate(zip(joints, commands, strict=True)):
-        c = given
-        if c is None:
-            if j.mode is DriveMode.POSITION:
-                c = JointCommand(position=float(held[i]))
-            elif j.mode is DriveMode.VELOCITY:
-                c = JointCommand(velocity=0.0)
-            else:
-                c = JointCommand(effort=0.0)
-        out[j.name] = c
+        held_value = float(held[i]) if j.mode is DriveMode.POSITION else 0.0
+        out[j.name] = given or JointCommand.for_mode(j.mode, held_value)
     return out
 
 

@@ -210,6 +210,13 @@ def test_reference_in_the_docs_is_current() -> None:
     assert "`mujoco.gains`" not in out.stdout  # refused in a file: not documented as a key
 
 
+def _swap_joints(i: int, k: int) -> Callable[[dict[str, Any]], None]:
+    def mutate(data: dict[str, Any]) -> None:
+        joints = data["robot"]["joints"]
+        joints[i], joints[k] = joints[k], joints[i]
+    return mutate
+
+
 BUILD_CASES = [
     ("period off the physics step", _set("loop.period_s", 0.0015),
      "loop.period_s: got 0.0015 s, expected a multiple of the model's physics step 0.001 s"),
@@ -219,6 +226,9 @@ BUILD_CASES = [
      "robot.joints[4]: arm_3: limits [-2.694, 3.0] rad exceed the model's"),
     ("a task that breaks a limit", _set("tasks.open_door.speed", 2.0),
      "tasks.open_door: "),
+    ("joints in another order than the model's", _swap_joints(5, 6),
+     "robot.joints: joints ['wheel_l', 'wheel_r', 'arm_1', 'arm_2', 'arm_3', 'arm_5', "
+     "'arm_4', 'arm_6'], but wmm.xml's actuated joints are ['wheel_l', 'wheel_r', 'arm_1', "),
 ]
 
 

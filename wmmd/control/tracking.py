@@ -50,11 +50,7 @@ from drivers.base import (
     wheel_indices,
 )
 from wmmd.control.base import ControlOutput, JointLayout
-from wmmd.control.options import (
-    Kind,
-    TrackingOptions,
-    drive_gains,
-)
+from wmmd.control.options import Kind, TrackingOptions
 from wmmd.fnn import Fnn
 from wmmd.plan.base_path import wheel_rates
 from wmmd.plan.moves import BaseRef, Sample
@@ -70,12 +66,9 @@ __all__ = [
     "ModelTerms",
     "Pd",
     "PdGravity",
-    "drive_gains",
     "make_controller",
     "sat",
 ]
-"""``drive_gains`` lives in :mod:`wmmd.control.options` (the emulator's layer needs it); it
-is re-exported here while wmmd.build imports it from here."""
 
 logger = logging.getLogger(__name__)
 
