@@ -69,8 +69,8 @@ def driver_options(channel: str) -> SocketCanOptions:
     if not UML:
         return opts
     return replace(opts, heartbeat_producer_time=0.1, heartbeat_loss_periods=10.0,
-                   sync_timeout_factor=60, master_heartbeat_timeout=3.0, sdo_timeout=10.0,
-                   boot_timeout=30.0, state_timeout=30.0, stall_cycles=40)
+                   sync_timeout_factor=60, master_heartbeat_timeout=3.0, rpdo_deadline=3.0,
+                   sdo_timeout=10.0, boot_timeout=30.0, state_timeout=30.0, stall_cycles=40)
 
 
 @pytest.fixture
@@ -226,16 +226,18 @@ def test_fault_detected_quick_stop_and_reset(
 def test_a_stalled_emulator_counts_silence_on_the_bus_not_its_own(
         emulator_factory: Callable[..., EmulatorProcess], recorder: BusRecorder,
         driver: SocketCanDriver) -> None:
-    """The emulator is stopped (SIGSTOP) for 1.5x its drives' sync timeout and master
-    heartbeat timeout while the driver keeps the bus running, as a loaded machine stalls a
-    process. SYNC and heartbeats wait in its socket: after SIGCONT no drive quick-stops or
-    faults (a real drive's timers count silence on the wire, not in a stalled process)."""
+    """The emulator is stopped (SIGSTOP) for 1.5x its drives' sync timeout, master
+    heartbeat timeout and RPDO deadline while the driver keeps the bus running, as a loaded
+    machine stalls a process. SYNC and heartbeats wait in its socket: after SIGCONT no drive
+    quick-stops or faults (a real drive's timers count silence on the wire, not in a
+    stalled process)."""
     emu = emulator_factory(plant="ideal")
     driver.configure()
     driver.activate()
     run(driver, 10)
     opts = driver.options
-    stall = 1.5 * max(opts.sync_timeout_factor * PERIOD, opts.master_heartbeat_timeout)
+    stall = 1.5 * max(opts.sync_timeout_factor * PERIOD, opts.master_heartbeat_timeout,
+                      opts.rpdo_deadline)
     t_stop = time.time()
     os.kill(emu.proc.pid, signal.SIGSTOP)
     try:
