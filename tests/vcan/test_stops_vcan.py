@@ -13,6 +13,7 @@ the bench's configured timeouts.
 
 from __future__ import annotations
 
+import json
 import signal
 import sys
 import time
@@ -37,7 +38,7 @@ from tests.vcan.procs import (
     command,
     figure,
 )
-from tests.vcan.record import BusRecorder, frames_of, quick_stop_window
+from tests.vcan.record import SYNC_ID, BusRecorder, frames_of, quick_stop_window
 
 pytestmark = pytest.mark.vcan
 
@@ -71,6 +72,10 @@ class Bench:
     def __init__(self, emu: EmulatorProcess, daemon: DaemonProcess, cfg: Path) -> None:
         self.emu, self.daemon, self.cfg = emu, daemon, cfg
 
+    def state(self) -> str:
+        """The daemon's state, from ``wmmd status``."""
+        return str(json.loads(command(self.cfg, "status"))["state"])
+
     def reset(self) -> None:
         """``wmmd cmd reset`` until it is taken (a heartbeat comes back within a producer
         period or two), then HOLD."""
@@ -79,7 +84,7 @@ class Bench:
 
 
 @pytest.fixture(scope="module")
-def bench(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Bench]:
+def shared(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Bench]:
     tmp = tmp_path_factory.mktemp("stops")
     emu = EmulatorProcess(CHANNEL, RECORD_DIR / "stops.emulator.log", plant=PLANT)
     cfg = daemon_config(tmp, "stops", 7565)
@@ -93,6 +98,17 @@ def bench(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Bench]:
         emu.stop()
 
 
+@pytest.fixture
+def bench(shared: Bench) -> Bench:
+    """The shared daemon in HOLD with every injected fault cleared, whatever the test
+    before it left."""
+    for node in NODES:
+        shared.emu.inject(f"clear {node}")
+    if shared.daemon.proc.poll() is None and shared.state() != "hold":
+        shared.reset()
+    return shared
+
+
 def first_tpdo_leaving_operation(frames: list[can.Message], node: int, t0: float) -> float:
     """Receive time of the node's first TPDO1 after ``t0`` whose statusword is not
     Operation Enabled."""
@@ -104,16 +120,21 @@ def first_tpdo_leaving_operation(frames: list[can.Message], node: int, t0: float
 
 
 def assert_all_quick_stopped(frames: list[can.Message], t0: float, what: str,
-                             t_frame: float) -> float:
-    """Every node's quick-stop RPDO before the next SYNC, after ``t0``; returns and records
-    the time from ``t_frame`` (the frame that shows the fault) to the first of them."""
+                             t_frame: float) -> None:
+    """Every node's quick-stop RPDO before the next SYNC, after ``t0``, within one cycle of
+    ``t_frame`` (the frame that shows the fault: at most one SYNC between them, the one whose
+    TPDOs came after its deadline); the time between them recorded, and on a host vcan
+    within one period (in UML it is the guest's share of a shared host: a figure)."""
     t_qs, _t_sync, nodes = quick_stop_window([m for m in frames if m.timestamp >= t0], NODES)
     assert nodes == set(NODES), f"{what}: no quick stop for nodes {set(NODES) - nodes}"
+    syncs = sum(1 for m in frames if m.arbitration_id == SYNC_ID and t_frame < m.timestamp
+                < t_qs)
     latency = t_qs - t_frame
     figure(f"{what}: quick stop on all 8 nodes (before the next SYNC) {latency * 1e3:.1f} ms "
-           "after the frame that showed it")
-    assert latency <= (PERIOD if TARGETS else UML_SLACK), f"{what}: {latency * 1e3:.0f} ms"
-    return latency
+           f"and {syncs} SYNC(s) after the frame that showed it")
+    assert syncs <= 1, f"{what}: {syncs} cycles between the frame and the quick stop"
+    if TARGETS:
+        assert latency <= PERIOD, f"{what}: {latency * 1e3:.0f} ms"
 
 
 @pytest.mark.parametrize("kind, named", [("disable", "left Operation Enabled"),
@@ -179,7 +200,7 @@ def assert_stopped_after_last_cycle(frames: list[can.Message], t_stop: float,
                                     what: str) -> None:
     """Every node's own EMCY (its stop on master loss) after the last SYNC before it,
     within the targets; the times recorded."""
-    last_sync = max(m.timestamp for m in frames if m.arbitration_id == 0x080
+    last_sync = max(m.timestamp for m in frames if m.arbitration_id == SYNC_ID
                     and m.timestamp <= t_stop + PERIOD)
     latencies = {}
     for node in NODES:
