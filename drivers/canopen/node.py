@@ -11,7 +11,9 @@ import logging
 import math
 import struct
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TypeVar
 
 import canopen
 from canopen.sdo.client import SdoClient
@@ -41,6 +43,10 @@ from drivers.canopen.profiles import (
 )
 
 logger = logging.getLogger(__name__)
+
+T = TypeVar("T")
+LATE_ANSWER = "instead"
+"""In the canopen SDO client's error for an answer about another object than asked."""
 
 
 class NodeError(DriverError):
@@ -177,8 +183,9 @@ class DriveNode:
 
     def read(self, index: int, subindex: int = 0) -> int:
         """Upload an integer object by SDO (any size the drive sends, little-endian)."""
+        sdo = self._sdo()
         try:
-            data = self._sdo().upload(index, subindex)
+            data = self._exchange(lambda: sdo.upload(index, subindex))
         except (SdoAbortedError, SdoCommunicationError) as exc:
             raise self.error(f"reading {od.describe(index, subindex)} failed: {exc}") from exc
         signed = index in (od.MODES_DISPLAY, od.MODES_OF_OPERATION)
@@ -187,7 +194,7 @@ class DriveNode:
     def write(self, index: int, subindex: int, value: int) -> None:
         """Download an integer object by SDO, sized by the dictionary."""
         try:
-            self._download(index, subindex, value)
+            self._exchange(lambda: self._download(index, subindex, value))
         except (SdoAbortedError, SdoCommunicationError) as exc:
             raise self.error(f"writing {od.describe(index, subindex)} = {value} failed: "
                              f"{exc}") from exc
@@ -196,7 +203,7 @@ class DriveNode:
         """Download an object the drive may lack: False (logged) when it refuses with an
         SDO abort, a NodeError when it does not answer."""
         try:
-            self._download(index, subindex, value)
+            self._exchange(lambda: self._download(index, subindex, value))
         except SdoAbortedError as exc:
             logger.info("node %d (%s): %s not offered (%s)", self.id, self.name,
                         od.describe(index, subindex), exc)
@@ -205,6 +212,19 @@ class DriveNode:
             raise self.error(f"writing {od.describe(index, subindex)} = {value} failed: "
                              f"{exc}") from exc
         return True
+
+    def _exchange(self, request: Callable[[], T]) -> T:
+        """One SDO exchange, asked once more when the answer was a late one to an earlier
+        request (the client's retry got the first answer; the second, arriving after the
+        next request went out, is taken for that one's). The canopen client has no
+        exception type of its own for it: its message says ``instead``."""
+        try:
+            return request()
+        except SdoCommunicationError as exc:
+            if LATE_ANSWER not in str(exc):
+                raise
+            logger.warning("node %d (%s): %s; asking again", self.id, self.name, exc)
+            return request()
 
     def _download(self, index: int, subindex: int, value: int) -> None:
         sdo = self._sdo()
