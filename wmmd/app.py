@@ -102,5 +102,24 @@ class Application:
         apply_interpreter_settings(cfg.loop)
 
     def status(self) -> dict[str, object]:
-        """The daemon's status with the loop's timing summary; any thread."""
-        return self.daemon.status(loop=self.loop.summary())
+        """Plain data about the daemon now, with the loop's timing summary; safe to call
+        from any thread (it only reads)."""
+        d = self.daemon
+        fault = d.driver.last_fault
+        traj, t = d.timeline.trajectory, d.timeline.time
+        progress = 0.0
+        if d.state is S.RUNNING and traj.duration > 0 and d.last_snapshot is not None:
+            progress = min(1.0, t / traj.duration)
+        return {
+            "state": d.state.value,
+            "reason": d.sm.reason,
+            "driver": d.driver.state.value,
+            "task": d.task_name if d.state in (S.RUNNING, S.STOPPING) else "",
+            "progress": progress,
+            "elapsed_s": d.elapsed,
+            "fault": None if fault is None else {
+                "joint": fault.joint, "cause": fault.cause, "code": fault.code},
+            "last_violation": str(d.last_violation) if d.last_violation else None,
+            "loop": self.loop.summary(),
+            "tasks": sorted(d.tasks),
+        }

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import logging
 import queue
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -47,6 +47,7 @@ from wmmd.safety import Supervisor, Violation
 from wmmd.signals import Flag
 from wmmd.sinks import Cycle
 from wmmd.states import DaemonState, StateMachine, TransitionError
+from wmmd.timeline import Timeline
 
 if TYPE_CHECKING:
     from wmmd.options import WmmdConfig
@@ -70,9 +71,11 @@ class Daemon:
     of ``read`` / ``update`` / ``write`` (the application's loop runs them: wmmd/app.py).
     ``events`` takes every event (state changes, faults, refused requests).
 
-    About 330 lines, over the ~300 of the rest: the state machine's actions (hold, stop,
-    fault, reset) and the requests' motions all change the cycle's own state (snapshot,
-    trajectory, reference), so they stay with the cycle; half the lines are docstrings."""
+    About 350 lines, over the ~300 of the rest: the state machine's actions (hold, stop,
+    fault, reset, contain) and the requests' motions all change the cycle's own state
+    (snapshot, reference, output), so they stay with the cycle; what has a job of its own
+    is apart (the timeline: wmmd/timeline.py; the requests: wmmd/requests.py; the status:
+    wmmd/app.py); half the lines are docstrings."""
 
     def __init__(self, driver: Driver, controller: Controller, supervisor: Supervisor,
                  limits: KinematicLimits, tasks: dict[str, TaskPlan], *, period_s: float,
@@ -88,7 +91,6 @@ class Daemon:
         self.layout = JointLayout(driver.joints)
         self.teleop_timeout = teleop_timeout_s
         self.wheels = driver.wheels
-        self._teleop_until: float | None = None
         self.sm = StateMachine()
         self.laps_left = 0
         """Further runs of the task after the current one (autostart's repetitions)."""
@@ -98,9 +100,7 @@ class Daemon:
         self._requests: queue.SimpleQueue[Request] = queue.SimpleQueue()
         self._shutdown = Flag()  # set by request_shutdown (any thread, signal handlers)
         self._n = len(driver.joints)
-        self._traj: Trajectory = Hold(np.zeros(self._n))
-        self._traj_t0 = 0.0
-        self._paused = 0.0
+        self.timeline = Timeline(self._n, period_s)
         self._snap: Snapshot | None = None
         self._ref = Sample(np.zeros(self._n), np.zeros(self._n), np.zeros(self._n))
         self._out: ControlOutput | None = None
@@ -121,13 +121,12 @@ class Daemon:
     @property
     def trajectory(self) -> Trajectory:
         """The reference being followed (a Hold when holding)."""
-        return self._traj
+        return self.timeline.trajectory
 
     @property
     def trajectory_time(self) -> float:
-        """Reference time since the current reference started (s): driver time less the
-        periods late cycles skipped (see :meth:`_note_gap`)."""
-        return self._reference_now() - self._traj_t0
+        """Reference time since the current reference started (s; wmmd/timeline.py)."""
+        return self.timeline.time
 
     @property
     def last_snapshot(self) -> Snapshot | None:
@@ -191,33 +190,11 @@ class Daemon:
         request.check(self)
         self._requests.put(request)
 
-    def status(self, loop: Mapping[str, object]) -> dict[str, object]:
-        """Plain data about the daemon now, with the loop's timing summary ``loop``; safe
-        to call from any thread (it only reads)."""
-        fault = self.driver.last_fault
-        traj, t0 = self._traj, self._traj_t0
-        progress = 0.0
-        if self.state is S.RUNNING and traj.duration > 0 and self._snap is not None:
-            progress = min(1.0, (self._reference_now() - t0) / traj.duration)
-        return {
-            "state": self.state.value,
-            "reason": self.sm.reason,
-            "driver": self.driver.state.value,
-            "task": self.task_name if self.state in (S.RUNNING, S.STOPPING) else "",
-            "progress": progress,
-            "elapsed_s": self.elapsed,
-            "fault": None if fault is None else {
-                "joint": fault.joint, "cause": fault.cause, "code": fault.code},
-            "last_violation": str(self.last_violation) if self.last_violation else None,
-            "loop": loop,
-            "tasks": sorted(self.tasks),
-        }
-
     # -- the cycle -------------------------------------------------------------------
     def read(self) -> None:
         """Phase 1: take the snapshot, apply pending requests."""
         snap = self.driver.read()
-        self._note_gap(snap)
+        self.timeline.tick(snap.t)
         self._snap = snap
         self._tracked, self._lap_started, self._lap_ended = None, False, False
         if self._t_start is None:
@@ -251,15 +228,15 @@ class Daemon:
             self._violated(v, snap)
             if self.state not in (S.HOLD, S.RUNNING, S.STOPPING):
                 return
-        self._ref = self._reference(snap.t)
+        self._ref = self._reference()
         if self.state is S.RUNNING:
-            self._in_lap = self.trajectory_time >= getattr(self._traj, "task_start", 0.0)
+            self._in_lap = self.timeline.time >= getattr(self.trajectory, "task_start", 0.0)
             self._tracked = self._ref.q - snap.position
         if (v := self.supervisor.check_following(snap.position, self._ref.q)) is not None:
             self._violated(v, snap)
             if self.state not in (S.HOLD, S.RUNNING, S.STOPPING):
                 return
-            self._ref = self._reference(snap.t)
+            self._ref = self._reference()
         out = self.controller.update(snap, self._ref, self.period)
         v = self.supervisor.check_command(self.layout.commanded_effort(out), out.setpoint)
         if v is None:
@@ -284,33 +261,16 @@ class Daemon:
                      self._in_lap, self._lap_started, self._lap_ended)
 
     # -- internals -------------------------------------------------------------------
-    def _note_gap(self, snap: Snapshot) -> None:
-        """Pause the reference over the periods a late cycle skipped. The bus's own clock
-        repeated the last setpoint meanwhile, so the drives stood; sampling the reference
-        at driver time would then send two or more periods' step in one (a velocity spike
-        and a following error a drive would take as a jolt). Gaps up to 1.5 periods are
-        jitter and count in full."""
-        if self._snap is None:
-            return
-        gap = snap.t - self._snap.t
-        if gap > 1.5 * self.period:
-            self._paused += gap - self.period
-
-    def _reference_now(self) -> float:
-        """Reference time (s): driver time less the paused periods."""
-        return (self._snap.t if self._snap else 0.0) - self._paused
-
-    def _reference(self, t: float) -> Sample:
-        """The reference at this cycle; ``t`` (driver time, s) times the teleop dead-man."""
-        if self._teleop_until is not None and t > self._teleop_until:
-            self._teleop_until = None
-            if self.state is S.RUNNING:
-                self.set_trajectory(RuckigMove(self._ref, self.limits))
-                self.enter(S.STOPPING, "base_velocity not refreshed (dead-man time-out)")
-        t_traj = self.trajectory_time
-        sample = self._traj.sample(t_traj)
-        ended = t_traj >= self._traj.duration
-        if self.state in (S.RUNNING, S.STOPPING) and self._teleop_until is None and ended:
+    def _reference(self) -> Sample:
+        """The reference at this cycle (the teleoperation dead-man checked first)."""
+        line = self.timeline
+        if line.dead_man_expired() and self.state is S.RUNNING:
+            self.set_trajectory(RuckigMove(self._ref, self.limits))
+            self.enter(S.STOPPING, "base_velocity not refreshed (dead-man time-out)")
+        t_traj = line.time
+        sample = line.trajectory.sample(t_traj)
+        ended = t_traj >= line.trajectory.duration
+        if self.state in (S.RUNNING, S.STOPPING) and line.teleop_until is None and ended:
             if self.state is S.STOPPING:
                 self.laps_left = 0
                 self._hold(sample.q, "stopped")
@@ -347,10 +307,7 @@ class Daemon:
     def set_trajectory(self, traj: Trajectory, teleop_s: float | None = None) -> None:
         """Follow ``traj`` from now on (control thread); ``teleop_s``: a teleoperation
         move, which the dead-man time-out ends unless refreshed within that many s."""
-        self._traj = traj
-        self._traj_t0 = self._reference_now()
-        self._teleop_until = None if teleop_s is None else \
-            (self._snap.t if self._snap else 0.0) + teleop_s
+        self.timeline.follow(traj, teleop_s)
 
     def start_motion(self, traj: Trajectory, task: str, reason: str,
                      teleop_s: float | None = None, *, lap: bool = False,
@@ -372,7 +329,7 @@ class Daemon:
     @property
     def teleoperating(self) -> bool:
         """True while a base_velocity move follows its dead-man time-out."""
-        return self._teleop_until is not None
+        return self.timeline.teleop_until is not None
 
     def enter(self, target: DaemonState, reason: str, kind: str = "state", *,
               joint: str = "", code: int = 0) -> None:
@@ -398,9 +355,10 @@ class Daemon:
             self.driver.activate()
         snap = self.driver.read()
         self._snap = snap
+        self.timeline.tick(snap.t, count_gap=False)
         self.supervisor.reset()
         self.set_trajectory(Hold(snap.position))
-        self._ref = self._traj.sample(0.0)
+        self._ref = self.trajectory.sample(0.0)
         self.enter(S.HOLD, reason)
 
     def _deactivate(self) -> None:
