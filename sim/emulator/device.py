@@ -1,13 +1,16 @@
-"""One emulated drive: object dictionary, NMT, CiA 402 state machine, PDOs, reactions.
+"""One emulated drive: object dictionary, NMT, CiA 402 state machine, process values.
 
 The canopen library's ``LocalNode`` serves SDO from the drive's dictionary
 (:mod:`sim.emulator.dictionary`) and its NMT slave keeps the NMT state and the heartbeat;
 this class adds what a drive does beyond that: live objects (statusword, actual values,
-0x2050), the controlword acting on the state machine (:mod:`sim.emulator.ds402`), the PDO
-mappings the master wrote, the quick stop option 0x605A, and its own stops: SYNC timeout
-(LWA4 0x200E), master-heartbeat consumer (0x1016, reaction 0x6007 on wheel drives, FAULT on
-LWA4 modules), RPDO1 deadline (0x1400 sub5, wheel drives), each sending its EMCY before its
-state changes. Every time is monotonic (s, :mod:`sim.emulator.clock`).
+0x2050), the controlword acting on the state machine (:mod:`sim.emulator.ds402`), the quick
+stop option 0x605A, faults with their EMCY first, the reboot, and the plant's command and
+actual values. Its PDOs are :mod:`sim.emulator.pdo`, its own timers (SYNC timeout,
+master-heartbeat consumer, RPDO deadline, end of a ramp) :mod:`sim.emulator.watchdog`.
+Threads: SDO callbacks, RPDO, SYNC reception and TPDOs in the notifier thread, :meth:`on_sync`
+and the plant in the SYNC worker, :meth:`poll` in the watchdog thread, injections in the
+caller's; state changes hold the drive's lock. Every time is monotonic (s,
+:mod:`sim.emulator.clock`).
 """
 
 from __future__ import annotations
@@ -36,7 +39,9 @@ from sim.emulator.ds402 import (
     next_state,
     statusword,
 )
-from sim.emulator.frames import EMCY_BASE, PdoLayout, emcy_payload, mappable
+from sim.emulator.frames import EMCY_BASE, PdoLayout, emcy_payload
+from sim.emulator.pdo import Pdos, is_pdo_object
+from sim.emulator.watchdog import DriveTimers
 
 logger = logging.getLogger(__name__)
 
@@ -44,18 +49,12 @@ EMCY_RESET = 0x0000
 EMCY_GENERIC = 0x1000
 EMCY_BRAKE = 0x5441
 """The error of a drive that comes up in FAULT (brake / safety input)."""
-EMCY_SYNC_TIMEOUT = 0x8100
-EMCY_HEARTBEAT = 0x8130
-EMCY_RPDO_TIMEOUT = 0x8250
 REGISTER_GENERIC = 0x01
-REGISTER_COMMUNICATION = 0x10
 REGISTER_MANUFACTURER = 0x80
 REGISTER_FAULT = REGISTER_GENERIC | REGISTER_MANUFACTURER
-REGISTER_COMM_ERROR = REGISTER_GENERIC | REGISTER_COMMUNICATION
 SCHUNK_ERROR = 0x88
 """SCHUNK error class, manufacturer byte 0 of an LWA4 EMCY."""
 
-ABORT_NOT_MAPPABLE = 0x06040041
 ABORT_VALUE_RANGE = 0x06090030
 ABORT_DEVICE_STATE = 0x08000022
 """SDO abort codes (CiA 301)."""
@@ -64,19 +63,7 @@ NMT_RESET_NODE = 0x81
 NMT_RESET_COMMUNICATION = 0x82
 NMT_ENTER_PRE_OPERATIONAL = 0x80
 NMT_START = 0x01
-SYNCHRONOUS_MAX = 240
-"""Transmission types 1...240: a TPDO sent every n-th SYNC (here: every SYNC)."""
-HEARTBEAT_TIME_MASK = 0xFFFF
-HEARTBEAT_NODE_SHIFT = 16
-NODE_MASK = 0x7F
-COB_ID_MASK = 0x7FF
 INT16_MIN, INT16_MAX = -(1 << 15), (1 << 15) - 1
-MS, US = 1e-3, 1e-6
-
-
-SUPERVISED = frozenset((State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE))
-"""States in which the drive watches SYNC, the master's heartbeat and its RPDO (an
-assumption: a drive whose power stage is off has nothing to stop)."""
 
 
 @dataclass
@@ -93,10 +80,6 @@ class EmulatedDrive:
     """A drive of ``opts.profile`` on node ``opts.node_id``; joint ``index`` of the plant;
     ``period`` (s) is the SYNC period assumed while 0x1006 is 0."""
 
-    QUICK_STOP_TIME = 0.1
-    """s from quick stop to standstill (the ramp of a real drive)."""
-    FAULT_REACTION_TIME = 0.02
-    """s in Fault Reaction Active before Fault."""
     COMMUTATION_CYCLES = 10
     """SYNC cycles enabled in mode 7 until the commutation search is done."""
 
@@ -107,7 +90,6 @@ class EmulatedDrive:
         self.index = index
         self.id = opts.node_id
         self.profile = odx.PROFILES[opts.profile]
-        self.period = period
         self.clock = clock or Clock()
         self.local = canopen.LocalNode(self.id, odx.build(opts.profile, self.id, opts.name))
         self.send: Callable[[int, bytes], None] | None = None
@@ -128,20 +110,8 @@ class EmulatedDrive:
         self.offset_raw = 0
         self.latched_q = 0.0
         """rad: where the joint stopped when its drive left Operation Enabled."""
-        self._rpdo: bytes | None = None
-        self._rpdo_layout: PdoLayout | None = None
-        self._tpdo_layouts: list[tuple[int, PdoLayout]] | None = None
-        self._stop_since: float | None = None
-        """When the quick stop or fault reaction began."""
-        self.last_sync: float | None = None
-        """Receive time of the last SYNC (None before the first)."""
-        self.master_seen: float | None = None
-        """Receive time of the master's last heartbeat since 0x1016 was written (None: not
-        supervising)."""
-        self.rpdo_seen: float | None = None
-        """Receive time of the last RPDO1 while operational (None: no deadline running)."""
-        self.rpdo_count = 0
-        self.sync_count = 0
+        self.pdos = Pdos(self.local, self.value)
+        self.timers = DriveTimers(self, period)
         self._lock = threading.RLock()
         self.local.add_read_callback(self._on_read)  # type: ignore[no-untyped-call]
         self.local.add_write_callback(self._on_write)  # type: ignore[no-untyped-call]
@@ -172,13 +142,8 @@ class EmulatedDrive:
         return v
 
     def _on_read(self, index: int, subindex: int, **_: object) -> int | None:
-        live = {
-            odx.STATUSWORD: self.statusword, odx.POSITION_ACTUAL: self.position_raw,
-            odx.VELOCITY_ACTUAL: self.velocity_raw, odx.VELOCITY_DEMAND: self.velocity_raw,
-            odx.TORQUE_ACTUAL: self.torque_raw, odx.CURRENT_ACTUAL: self.torque_raw,
-            odx.MODES_DISPLAY: self.mode, odx.CONTROLWORD: self.controlword,
-            odx.ERROR_CODE: self.error_code, odx.ERROR_REGISTER: self.register,
-        }
+        live = {**self.process_values(), odx.CONTROLWORD: self.controlword,
+                odx.ERROR_CODE: self.error_code, odx.ERROR_REGISTER: self.register}
         if index == odx.EXTENDED_STATUS and self.profile.lwa4:
             return self.ext_status
         if index in live and subindex == 0:
@@ -194,10 +159,12 @@ class EmulatedDrive:
             self.apply_controlword(value)
         elif not self._in_range(index, value):
             raise SdoAbortedError(ABORT_VALUE_RANGE)
-        elif odx.RPDO_COMM <= index < odx.TPDO_MAP + odx.N_TPDO:
-            self._on_pdo_write(index, subindex, value)
+        elif is_pdo_object(index):
+            self.pdos.on_write(index, subindex, value)
+            if index == odx.RPDO_COMM and subindex == odx.COMM_EVENT_TIMER:
+                self.timers.rpdo_seen = None
         elif index == odx.CONSUMER_HEARTBEAT:
-            self.master_seen = None  # monitoring starts at the next heartbeat
+            self.timers.master_seen = None  # monitoring starts at the next heartbeat
 
     @staticmethod
     def _in_range(index: int, value: int) -> bool:
@@ -207,17 +174,6 @@ class EmulatedDrive:
         if index == odx.ABORT_CONNECTION:
             return value in set(AbortConnection)
         return True
-
-    def _on_pdo_write(self, index: int, subindex: int, value: int) -> None:
-        is_map = (odx.RPDO_MAP <= index < odx.RPDO_MAP + odx.N_RPDO
-                  or odx.TPDO_MAP <= index < odx.TPDO_MAP + odx.N_TPDO)
-        if is_map and subindex and value and mappable(self.local.object_dictionary,
-                                                      value) is None:
-            raise SdoAbortedError(ABORT_NOT_MAPPABLE)
-        if index == odx.RPDO_COMM and subindex == odx.COMM_EVENT_TIMER:
-            self.rpdo_seen = None
-        self._rpdo_layout = None
-        self._tpdo_layouts = None
 
     @property
     def mode(self) -> int:
@@ -258,15 +214,15 @@ class EmulatedDrive:
         """The drive function is on: the joint follows its setpoint or stops under control."""
         return self.state in TORQUE_ON
 
-    def _enter(self, after: State, why: str) -> None:
+    def enter(self, after: State, why: str) -> None:
         """Change state (lock held); the quick stop or fault reaction starts its ramp."""
         before, self.state = self.state, after
         if after in (State.QUICK_STOP_ACTIVE, State.FAULT_REACTION_ACTIVE):
-            self._stop_since = self.clock.monotonic()
+            self.timers.stop_since = self.clock.monotonic()
         logger.debug("node %d: %s -> %s (%s)", self.id, before.value, after.value, why)
         if after is State.QUICK_STOP_ACTIVE and \
                 QUICK_STOP_OPTIONS[self.quick_stop_option].ramp is None:
-            self._enter(State.SWITCH_ON_DISABLED, "0x605A 0: drive function disabled")
+            self.enter(State.SWITCH_ON_DISABLED, "0x605A 0: drive function disabled")
 
     def apply_controlword(self, cw: int) -> None:
         """A new controlword (from an RPDO at SYNC or by SDO)."""
@@ -283,14 +239,14 @@ class EmulatedDrive:
                 self.error_code = EMCY_RESET
                 self.error_register = 0
                 self.send_emcy(EMCY_RESET, 0)
-            self._enter(after, f"controlword 0x{cw:04X}")
+            self.enter(after, f"controlword 0x{cw:04X}")
 
     def local_command(self, command: Command, why: str) -> None:
         """A command from the drive itself (an input, a reaction), through the same table."""
         with self._lock:
             after = next_state(self.state, command, self.quick_stop_option)
             if after is not self.state:
-                self._enter(after, why)
+                self.enter(after, why)
 
     def fall_into_fault(self, code: int = EMCY_GENERIC, schunk_code: int = 0,
                         persistent: bool = False, register: int = REGISTER_FAULT) -> None:
@@ -304,7 +260,7 @@ class EmulatedDrive:
             self.error_register = register
             self.injected.fault_cause = persistent
             if self.state is not State.FAULT:
-                self._enter(State.FAULT_REACTION_ACTIVE, f"error 0x{code:04X}")
+                self.enter(State.FAULT_REACTION_ACTIVE, f"error 0x{code:04X}")
 
     def send_emcy(self, code: int, register: int, manufacturer: bytes = b"") -> None:
         """Send an EMCY (not while silent)."""
@@ -313,78 +269,49 @@ class EmulatedDrive:
         self.send(EMCY_BASE + self.id, emcy_payload(code, register, manufacturer))
 
     # -- PDOs ------------------------------------------------------------------------------
-    def _layout(self, map_index: int) -> PdoLayout | None:
-        count = self.value(map_index, 0)
-        words = [self.value(map_index, sub) for sub in range(1, count + 1)]
-        return PdoLayout.of(self.local.object_dictionary, words)
-
     def rpdo_cob_id(self) -> int | None:
         """The COB-ID of RPDO1 if valid."""
-        cob = self.value(odx.RPDO_COMM, odx.COMM_COB_ID)
-        return None if cob & odx.INVALID else cob & COB_ID_MASK
-
-    def rpdo_layout(self) -> PdoLayout | None:
-        """RPDO1's layout as the master mapped it."""
-        if self._rpdo_layout is None:
-            self._rpdo_layout = self._layout(odx.RPDO_MAP)
-        return self._rpdo_layout
-
-    def tpdo_layouts(self) -> list[tuple[int, PdoLayout]]:
-        """(COB-ID, layout) of every valid SYNC-triggered TPDO."""
-        if self._tpdo_layouts is None:
-            out = []
-            for n in range(odx.N_TPDO):
-                cob = self.value(odx.TPDO_COMM + n, odx.COMM_COB_ID)
-                kind = self.value(odx.TPDO_COMM + n, odx.COMM_TRANSMISSION_TYPE)
-                if cob & odx.INVALID or kind > SYNCHRONOUS_MAX:
-                    continue
-                layout = self._layout(odx.TPDO_MAP + n)
-                if layout is not None:
-                    out.append((cob & COB_ID_MASK, layout))
-            self._tpdo_layouts = out
-        return self._tpdo_layouts
+        return self.pdos.rpdo_cob_id()
 
     def on_rpdo(self, data: bytes, t: float) -> None:
         """Notifier thread: latch the RPDO (received at ``t``) for the next SYNC."""
-        self._rpdo = bytes(data)
-        self.rpdo_count += 1
+        self.pdos.latch(data)
         if self.operational:
-            self.rpdo_seen = t
+            self.timers.rpdo_seen = t
 
     def on_sync_received(self, t: float) -> None:
         """Notifier thread: a SYNC received at ``t`` (the sync timeout watches reception)."""
-        self.last_sync = t
+        self.timers.on_sync_received(t)
 
     def on_master_heartbeat(self, t: float) -> None:
         """Notifier thread: the master's heartbeat received at ``t``."""
-        if self.value(odx.CONSUMER_HEARTBEAT, 1) & HEARTBEAT_TIME_MASK:
-            self.master_seen = t
+        self.timers.on_master_heartbeat(t)
 
     @property
     def operational(self) -> bool:
         """NMT operational (PDOs are processed)."""
         return self.local.nmt.state == "OPERATIONAL" and not self.injected.silent
 
+    def process_values(self) -> dict[int, int]:
+        """The live objects a TPDO may carry (index -> value in device units)."""
+        return {odx.STATUSWORD: self.statusword, odx.POSITION_ACTUAL: self.position_raw,
+                odx.VELOCITY_ACTUAL: self.velocity_raw, odx.VELOCITY_DEMAND: self.velocity_raw,
+                odx.TORQUE_ACTUAL: self.torque_raw, odx.CURRENT_ACTUAL: self.torque_raw,
+                odx.MODES_DISPLAY: self.mode}
+
     def tpdo_frames(self) -> list[tuple[int, bytes]]:
         """The TPDOs to send at this SYNC (the state as it is now)."""
         if not self.operational:
             return []
-        live = {odx.STATUSWORD: self.statusword, odx.POSITION_ACTUAL: self.position_raw,
-                odx.VELOCITY_ACTUAL: self.velocity_raw, odx.VELOCITY_DEMAND: self.velocity_raw,
-                odx.TORQUE_ACTUAL: self.torque_raw, odx.CURRENT_ACTUAL: self.torque_raw,
-                odx.MODES_DISPLAY: self.mode}
-        return [(cob, layout.pack([live.get(i, 0) for i, _s in layout.objects]))
-                for cob, layout in self.tpdo_layouts()]
+        return self.pdos.tpdo_frames(self.process_values())
 
     def on_sync(self) -> None:
         """Worker thread: apply the RPDO latched since the last SYNC, then commutation."""
-        self.sync_count += 1
         if not self.operational:
             return
-        data, self._rpdo = self._rpdo, None
-        layout = self.rpdo_layout()
-        if data is not None and layout is not None:
-            self._apply_rpdo(layout, data)
+        rpdo = self.pdos.take()
+        if rpdo is not None:
+            self._apply_rpdo(*rpdo)
         self._commutate()
 
     def _apply_rpdo(self, layout: PdoLayout, data: bytes) -> None:
@@ -410,90 +337,12 @@ class EmulatedDrive:
                 self.ext_status |= odx.EXT_COMMUTATION_DONE | odx.EXT_POSITION_VERIFIED
                 logger.info("node %d: commutation search done", self.id)
 
-    # -- the drive's own timers --------------------------------------------------------
+    # -- the drive's own timers -----------------------------------------------------------
     def poll(self, now: float) -> None:
-        """Watchdog thread, every few ms: the end of a quick stop or fault reaction, the
-        SYNC timeout, the master-heartbeat consumer and the RPDO deadline; ``now`` is
-        monotonic, on the frames' time (see :meth:`Emulator.bus_time`)."""
+        """Watchdog thread, every few ms: :meth:`DriveTimers.poll` at ``now`` (monotonic, on
+        the frames' time, see :meth:`Emulator.bus_time`) under the drive's lock."""
         with self._lock:
-            self._finish_stop(now)
-            if not self.operational:
-                self.rpdo_seen = None  # the deadline runs again from the next RPDO
-                return
-            if self.state not in SUPERVISED:
-                return
-            self._watch_sync(now)
-            self._watch_master(now)
-            self._watch_rpdo(now)
-
-    def _finish_stop(self, now: float) -> None:
-        since = self._stop_since
-        if since is None:
-            return
-        if self.state is State.QUICK_STOP_ACTIVE and now - since >= self.QUICK_STOP_TIME:
-            self._stop_since = None
-            if not QUICK_STOP_OPTIONS[self.quick_stop_option].stays:
-                self._enter(State.SWITCH_ON_DISABLED, "quick stop done (transition 12)")
-        elif self.state is State.FAULT_REACTION_ACTIVE and \
-                now - since >= self.FAULT_REACTION_TIME:
-            self._stop_since = None
-            self._enter(State.FAULT, "fault reaction done (transition 14)")
-
-    def _sync_period(self) -> float:
-        """s: 0x1006, else the emulator's period."""
-        return self.value(odx.COMMUNICATION_CYCLE) * US or self.period
-
-    def _watch_sync(self, now: float) -> None:
-        if not self.profile.lwa4 or self.last_sync is None or \
-                self.state is not State.OPERATION_ENABLED:
-            return
-        limit = self.value(odx.SYNC_TIMEOUT_FACTOR) * self._sync_period()
-        if limit and now - self.last_sync > limit:
-            logger.warning("node %d: no SYNC for %.0f ms: quick stop", self.id,
-                           (now - self.last_sync) / MS)
-            self.send_emcy(EMCY_SYNC_TIMEOUT, REGISTER_COMM_ERROR)
-            self.local_command(Command.QUICK_STOP, "SYNC timeout (0x200E)")
-
-    def _watch_master(self, now: float) -> None:
-        word = self.value(odx.CONSUMER_HEARTBEAT, 1)
-        timeout = (word & HEARTBEAT_TIME_MASK) * MS
-        if not timeout or self.master_seen is None or now - self.master_seen <= timeout:
-            return
-        logger.warning("node %d: heartbeat of node %d lost (none for %.0f ms)", self.id,
-                       word >> HEARTBEAT_NODE_SHIFT & NODE_MASK, (now - self.master_seen) / MS)
-        self.master_seen = None
-        self.send_emcy(EMCY_HEARTBEAT, REGISTER_COMM_ERROR)
-        if self.profile.lwa4:
-            self._fault_reaction(EMCY_HEARTBEAT, "master heartbeat lost")
-        else:
-            self._abort_connection(EMCY_HEARTBEAT, "master heartbeat lost")
-
-    def _watch_rpdo(self, now: float) -> None:
-        if not self.offers(odx.RPDO_COMM, odx.COMM_EVENT_TIMER) or self.rpdo_seen is None:
-            return
-        deadline = self.value(odx.RPDO_COMM, odx.COMM_EVENT_TIMER) * MS
-        if not deadline or now - self.rpdo_seen <= deadline:
-            return
-        logger.warning("node %d: no RPDO1 for %.0f ms", self.id, (now - self.rpdo_seen) / MS)
-        self.rpdo_seen = None
-        self.send_emcy(EMCY_RPDO_TIMEOUT, REGISTER_COMM_ERROR)
-        self._abort_connection(EMCY_RPDO_TIMEOUT, "RPDO1 deadline (0x1400 sub5)")
-
-    def _fault_reaction(self, code: int, why: str) -> None:
-        """Transition 13 for error ``code`` (its EMCY already sent)."""
-        self.error_code = code
-        self.error_register = REGISTER_COMM_ERROR
-        self._enter(State.FAULT_REACTION_ACTIVE, why)
-
-    def _abort_connection(self, code: int, why: str) -> None:
-        """The 0x6007 reaction to error ``code`` (its EMCY already sent)."""
-        option = AbortConnection(self.value(odx.ABORT_CONNECTION))
-        if option is AbortConnection.FAULT:
-            self._fault_reaction(code, why)
-        elif option is AbortConnection.DISABLE_VOLTAGE:
-            self.local_command(Command.DISABLE_VOLTAGE, why)
-        elif option is AbortConnection.QUICK_STOP:
-            self.local_command(Command.QUICK_STOP, why)
+            self.timers.poll(now)
 
     # -- reboot ----------------------------------------------------------------------------
     def reboot(self, operational: bool = False, application: bool = True) -> None:
@@ -512,9 +361,8 @@ class EmulatedDrive:
             store.update(kept)
             if application:
                 self._reset_application()
-            self._rpdo = None
-            self._rpdo_layout = self._tpdo_layouts = None
-            self._stop_since = self.last_sync = self.master_seen = self.rpdo_seen = None
+            self.pdos.reset()
+            self.timers.reset()
             nmt.send_command(NMT_RESET_NODE)  # INITIALISING: the boot-up frame
             nmt.send_command(NMT_START if operational else NMT_ENTER_PRE_OPERATIONAL)
             if not (self.injected.heartbeat_stopped or self.injected.silent):

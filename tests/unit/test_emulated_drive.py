@@ -26,6 +26,7 @@ from sim.emulator.device import EmulatedDrive
 from sim.emulator.ds402 import Command, State
 from sim.emulator.emulator import Emulator, EmulatorOptions
 from sim.emulator.plant import MujocoPlant
+from sim.emulator.watchdog import DriveTimers
 from tests.unit.test_canopen_backend import WAIT, bench_options, wait_for
 from wmmd.signals import Wakeup
 
@@ -196,10 +197,10 @@ def test_quick_stop_option_2_ramps_then_switch_on_disabled() -> None:
     assert d.value(0x605A) == 2
     d.apply_controlword(0x0002)
     assert d.statusword == SW[State.QUICK_STOP_ACTIVE]
-    fake.t += EmulatedDrive.QUICK_STOP_TIME / 2
+    fake.t += DriveTimers.QUICK_STOP_TIME / 2
     d.poll(fake.t)
     assert d.state is State.QUICK_STOP_ACTIVE
-    fake.t += EmulatedDrive.QUICK_STOP_TIME
+    fake.t += DriveTimers.QUICK_STOP_TIME
     d.poll(fake.t)
     assert d.statusword == SW[State.SWITCH_ON_DISABLED]
     assert sent.frames == []
@@ -210,7 +211,7 @@ def test_quick_stop_option_6_stays_and_may_return_to_operation_enabled() -> None
     d, _ = enabled(WHEEL, fake)
     write(d, 0x605A, 0, "<h", 6)
     d.apply_controlword(0x0002)
-    fake.t += 10 * EmulatedDrive.QUICK_STOP_TIME
+    fake.t += 10 * DriveTimers.QUICK_STOP_TIME
     d.poll(fake.t)
     assert d.state is State.QUICK_STOP_ACTIVE
     d.apply_controlword(0x000F)  # transition 16
@@ -268,7 +269,7 @@ def test_fault_reaction_ends_in_fault() -> None:
     fake.t += 0.1
     d.poll(fake.t)
     assert d.state is State.FAULT_REACTION_ACTIVE
-    fake.t += EmulatedDrive.FAULT_REACTION_TIME + EPS
+    fake.t += DriveTimers.FAULT_REACTION_TIME + EPS
     d.poll(fake.t)
     assert d.statusword == SW[State.FAULT]
     assert d.local.get_data(0x603F, 0) == b"\x30\x81"  # error code: heartbeat error
