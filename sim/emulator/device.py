@@ -40,6 +40,7 @@ from sim.emulator.ds402 import (
     statusword,
 )
 from sim.emulator.frames import EMCY_BASE, PdoLayout, emcy_payload
+from sim.emulator.objects import DriveObjects
 from sim.emulator.pdo import Pdos, is_pdo_object
 from sim.emulator.watchdog import DriveTimers
 
@@ -64,6 +65,15 @@ NMT_RESET_COMMUNICATION = 0x82
 NMT_ENTER_PRE_OPERATIONAL = 0x80
 NMT_START = 0x01
 INT16_MIN, INT16_MAX = -(1 << 15), (1 << 15) - 1
+
+
+def _in_range(index: int, value: int) -> bool:
+    """Whether an option code is one the drive offers (0x605A, 0x6007)."""
+    if index == odx.QUICK_STOP_OPTION:
+        return value in QUICK_STOP_OPTIONS
+    if index == odx.ABORT_CONNECTION:
+        return value in set(AbortConnection)
+    return True
 
 
 @dataclass
@@ -110,36 +120,21 @@ class EmulatedDrive:
         self.offset_raw = 0
         self.latched_q = 0.0
         """rad: where the joint stopped when its drive left Operation Enabled."""
-        self.pdos = Pdos(self.local, self.value)
+        self.objects = DriveObjects(self.local, self.profile)
+        self.pdos = Pdos(self.local, self.objects.value)
         self.timers = DriveTimers(self, period)
         self._lock = threading.RLock()
         self.local.add_read_callback(self._on_read)  # type: ignore[no-untyped-call]
         self.local.add_write_callback(self._on_write)  # type: ignore[no-untyped-call]
 
     # -- dictionary ----------------------------------------------------------------------
-    def _obj(self, index: int, sub: int) -> canopen.objectdictionary.ODVariable:
-        obj = self.local.object_dictionary[index]
-        if not isinstance(obj, canopen.objectdictionary.ODVariable):
-            obj = obj[sub]
-        return obj
-
     def offers(self, index: int, sub: int = 0) -> bool:
         """Whether the dictionary has the object."""
-        od = self.local.object_dictionary
-        if index not in od:
-            return False
-        obj = od[index]
-        return isinstance(obj, canopen.objectdictionary.ODVariable) or sub in obj
+        return self.objects.offers(index, sub)
 
     def value(self, index: int, sub: int = 0) -> int:
         """The dictionary's value of an integer object (written or factory default)."""
-        obj = self._obj(index, sub)
-        raw = self.local.data_store.get(index, {}).get(sub)
-        if raw is None:
-            return int(obj.default or 0)
-        v = obj.decode_raw(raw)
-        assert isinstance(v, int)
-        return v
+        return self.objects.value(index, sub)
 
     def _on_read(self, index: int, subindex: int, **_: object) -> int | None:
         live = {**self.process_values(), odx.CONTROLWORD: self.controlword,
@@ -153,11 +148,11 @@ class EmulatedDrive:
     def _on_write(self, index: int, subindex: int, data: bytes, **_: object) -> None:
         if self.injected.silent:
             raise SdoAbortedError(ABORT_DEVICE_STATE)
-        value = self._obj(index, subindex).decode_raw(data)
+        value = self.objects.variable(index, subindex).decode_raw(data)
         assert isinstance(value, int)
         if index == odx.CONTROLWORD:
             self.apply_controlword(value)
-        elif not self._in_range(index, value):
+        elif not _in_range(index, value):
             raise SdoAbortedError(ABORT_VALUE_RANGE)
         elif is_pdo_object(index):
             self.pdos.on_write(index, subindex, value)
@@ -165,15 +160,6 @@ class EmulatedDrive:
                 self.timers.rpdo_seen = None
         elif index == odx.CONSUMER_HEARTBEAT:
             self.timers.master_seen = None  # monitoring starts at the next heartbeat
-
-    @staticmethod
-    def _in_range(index: int, value: int) -> bool:
-        """Whether an option code is one the drive offers (0x605A, 0x6007)."""
-        if index == odx.QUICK_STOP_OPTION:
-            return value in QUICK_STOP_OPTIONS
-        if index == odx.ABORT_CONNECTION:
-            return value in set(AbortConnection)
-        return True
 
     @property
     def mode(self) -> int:
@@ -193,14 +179,7 @@ class EmulatedDrive:
 
     def gains(self) -> DriveGains | None:
         """The loop gains in the dictionary, SI (None: the drive has no gains record)."""
-        index = self.profile.gains
-        if index is None:
-            return None
-        first = self.value(index, odx.GAIN_FIRST) / odx.GAIN_UNIT
-        second = self.value(index, odx.GAIN_SECOND) / odx.GAIN_UNIT
-        if index == odx.POSITION_GAINS:
-            return DriveGains(kp=first, kd=second)
-        return DriveGains(kv=first, ki=second)
+        return self.objects.gains()
 
     # -- state machine -------------------------------------------------------------------
     @property
