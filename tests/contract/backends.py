@@ -17,7 +17,9 @@ from typing import ClassVar, Protocol
 
 import pytest
 
-from drivers.base import Driver, JointSpec, JointStatus, LifecycleState
+from drivers.base import DriveMode, Driver, JointSpec, JointStatus, LifecycleState
+from drivers.canopen.options import SocketCanOptions
+from drivers.canopen.profiles import PROFILES
 from drivers.mujoco import MujocoDriver
 from drivers.mujoco_options import MujocoOptions
 from tests.vcan.procs import RECORD_DIR, EmulatorProcess, bus_options
@@ -80,6 +82,15 @@ OFFSET_SHIFT = 0.25
 (as it does on MuJoCo's servos and a real drive)."""
 
 
+def with_velocity_integral(options: SocketCanOptions) -> SocketCanOptions:
+    """``options`` with the velocity drives' loop integrating the rate error
+    (:data:`VELOCITY_INTEGRAL`, written by the master as on the MuJoCo backend's drives)."""
+    joints = tuple(
+        dataclasses.replace(j, gains=(j.gains[0], VELOCITY_INTEGRAL))
+        if PROFILES[j.profile].drive_mode is DriveMode.VELOCITY else j for j in options.joints)
+    return dataclasses.replace(options, joints=joints)
+
+
 class SocketCanBackend:
     """The SocketCAN backend against one emulator process on the vcan, shared by the suite;
     the fault is a persistent drive FAULT (EMCY + statusword) of the joint's node."""
@@ -90,7 +101,7 @@ class SocketCanBackend:
     run meanwhile; ~0.1 s normally, seconds in a guest of a loaded host)."""
 
     def __init__(self) -> None:
-        self.options = bus_options(os.environ.get("WMMD_VCAN", "vcan0"))
+        self.options = with_velocity_integral(bus_options(os.environ.get("WMMD_VCAN", "vcan0")))
         for joint in self.options.joints:  # a fresh bench: no fault left from a test
             self._emulator().inject(f"clear {joint.node_id}")
 

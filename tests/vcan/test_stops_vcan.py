@@ -285,8 +285,13 @@ def test_a_rebooted_node_is_named_within_a_cycle_of_its_boot_up(
 
 
 def test_a_sigkilled_daemon_leaves_every_drive_stopped(
-        emulator_factory: object, recorder: BusRecorder, tmp_path: Path) -> None:
-    emu = emulator_factory(plant=PLANT)  # type: ignore[operator]
+        shared: Bench, recorder: BusRecorder, tmp_path: Path) -> None:
+    """A daemon of its own (the shared one has ended), on the shared emulator: one set of
+    drives on the bus (a second emulator would answer every SDO request twice)."""
+    shared.daemon.stop(timeout=60)  # one master on the bus (idempotent)
+    emu = shared.emu
+    for node in NODES:
+        emu.inject(f"clear {node}")
     cfg = daemon_config(tmp_path, "kill", 7566)
     daemon = DaemonProcess(cfg, RECORD_DIR / "daemon-kill.log")
     try:
