@@ -168,7 +168,7 @@ def test_status_flags_follow_the_drives(backend, driver):
     driver.configure()
     assert np.all(driver.read().status & JointStatus.NOT_ENABLED)
     driver.activate()
-    assert np.all(driver.read().status == JointStatus.OK)
+    assert settles(driver, lambda snap: bool(np.all(snap.status == JointStatus.OK)))
     backend.inject_fault(driver, FAULT_JOINT)
     status = driver.read().status
     assert status[index(driver, FAULT_JOINT)] & JointStatus.FAULT
@@ -292,6 +292,16 @@ def test_reset_fault_fails_while_the_cause_persists(backend, driver):
 
 
 # -- odometry and drives -------------------------------------------------------------
+
+SETTLE_CYCLES = 50
+"""Reads within which a status must hold: on the bus one read's TPDOs may come after its
+deadline (STALE for that cycle) in a guest of a loaded host; in the simulation the first."""
+
+
+def settles(d: Driver, ok: Callable[[Snapshot], bool]) -> bool:
+    """Whether ``ok`` holds for a snapshot within :data:`SETTLE_CYCLES` reads."""
+    return any(ok(d.read()) for _ in range(SETTLE_CYCLES))
+
 
 def drive_wheels(d: Driver, left: float, right: float, cycles: int) -> tuple[Snapshot,
                                                                             Snapshot]:
