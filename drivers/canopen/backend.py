@@ -446,7 +446,14 @@ def ramp_to_rest(cycle: BusCycle, o: SocketCanOptions) -> None:
 
 def make_driver(options: SocketCanOptions, joints: Sequence[JointSpec],
                 geometry: BaseGeometry) -> SocketCanDriver:
-    """The daemon's factory: a SocketCanDriver for ``joints`` (not yet configured)."""
+    """The daemon's factory: a SocketCanDriver for ``joints`` (not yet configured); every
+    joint needs its entry in ``options.joints`` (ValueError naming the ones without)."""
+    on_bus = {bus.name for bus in options.joints}
+    missing = [joint.name for joint in joints if joint.name not in on_bus]
+    if missing:
+        raise ValueError(f"socketcan.joints: no drive for robot joint(s) {', '.join(missing)}: "
+                         "list each with its node_id and profile (config/wmmd-vcan.yaml has "
+                         "the bench's)")
     if options.tpdo_deadline >= options.sync_period:
         raise ValueError(f"socketcan.tpdo_deadline ({options.tpdo_deadline * 1e3:g} ms) must "
                          f"be shorter than the SYNC period ({options.sync_period * 1e3:g} ms, "

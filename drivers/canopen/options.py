@@ -68,16 +68,6 @@ class JointBusOptions:
             raise ValueError(f"joint {self.name}: sign must be +1 or -1, not {self.sign}")
 
 
-DEFAULT_JOINTS: tuple[JointBusOptions, ...] = (
-    JointBusOptions("wheel_l", 1, "cia402_csv", position_scale=1000.0, velocity_scale=1000.0),
-    JointBusOptions("wheel_r", 2, "cia402_csv", position_scale=1000.0, velocity_scale=1000.0,
-                    sign=-1),
-    *(JointBusOptions(f"arm_{i}", 2 + i, "schunk_lwa4p") for i in range(1, 7)),
-)
-"""The bench: wheels on nodes 1 and 2 (CiA 402 CSV, 0.001 rad and 0.001 rad/s units, the
-right one mounted mirrored), the LWA4P's six modules on nodes 3…8."""
-
-
 @dataclass(frozen=True, slots=True)
 class SocketCanOptions:
     """The SocketCAN backend: bus, timing, start-up and per-joint drives."""
@@ -147,8 +137,9 @@ class SocketCanOptions:
     stop_timeout: float = field(default=2.0, metadata={
         "doc": "longest controlled stop at shutdown before the drives are disabled",
         "unit": "s", "min": 0.0, "max": 30.0})
-    joints: tuple[JointBusOptions, ...] = field(default=DEFAULT_JOINTS, metadata={
-        "doc": "the drive of every joint"})
+    joints: tuple[JointBusOptions, ...] = field(default=(), metadata={
+        "doc": "the drive of every robot joint (the bench's: config/wmmd-vcan.yaml); a "
+               "robot joint without an entry is refused"})
 
     def __post_init__(self) -> None:
         ids = [j.node_id for j in self.joints]

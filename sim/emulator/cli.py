@@ -25,7 +25,7 @@ from typing import Any
 from drivers.base import BaseGeometry, JointSpec
 from drivers.canopen.options import SocketCanOptions
 from drivers.mujoco_options import MujocoOptions
-from sim.emulator.emulator import FAULT_KINDS, Emulator, EmulatorOptions
+from sim.emulator.emulator import BENCH_CONFIG, FAULT_KINDS, Emulator, EmulatorOptions, bus_options
 from wmmd.options import load_config
 from wmmd.signals import TOOL_FORCE_EXIT_AFTER, SignalFlags, Wakeup
 
@@ -34,7 +34,6 @@ logger = logging.getLogger(__name__)
 SWITCH_INTERVAL = 2e-4
 """s: how long a thread may hold the interpreter lock before the SYNC handler gets it (the
 default 5 ms would delay the TPDOs by up to that)."""
-DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "config" / "wmmd-vcan.yaml"
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -48,11 +47,10 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 
 def _arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--channel", default=None, help="CAN interface (default: the config's, "
-                   "else vcan0)")
+    p.add_argument("--channel", default=None, help="CAN interface (default: the config's)")
     p.add_argument("--config", type=Path, default=None,
                    help="daemon configuration whose socketcan, robot and mujoco sections the "
-                        f"emulator mirrors (default: {DEFAULT_CONFIG.name} if present)")
+                        f"emulator mirrors (default: {BENCH_CONFIG.name})")
     p.add_argument("--plant", choices=("mujoco", "ideal"), default="mujoco",
                    help="physics: the MuJoCo model, or ideal first-order joints")
     p.add_argument("--offset-shift", type=float, default=0.0, metavar="RAD",
@@ -68,18 +66,13 @@ def _arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--log-level", default="INFO")
 
 
-def _load(path: Path | None) -> tuple[SocketCanOptions, list[JointSpec] | None,
-                                      BaseGeometry | None, MujocoOptions | None]:
-    """Bus options, joints, geometry and MuJoCo options from a daemon configuration, loaded
-    and validated as the daemon loads it (raises ConfigError)."""
-    if path is None:
-        if not DEFAULT_CONFIG.exists():
-            return SocketCanOptions(channel="vcan0"), None, None, None
-        path = DEFAULT_CONFIG
-    cfg = load_config(path)
-    bus = dataclasses.replace(cfg.socketcan, sync_period=cfg.loop.period_s)  # as the daemon
+def _load(path: Path | None) -> tuple[SocketCanOptions, list[JointSpec], BaseGeometry,
+                                      MujocoOptions]:
+    """Bus options, joints, geometry and MuJoCo options from a daemon configuration (the
+    bench's by default), loaded and validated as the daemon loads it (raises ConfigError)."""
+    cfg = load_config(path or BENCH_CONFIG)
     mujoco = dataclasses.replace(cfg.mujoco, model=str(cfg.robot.model_path()))
-    return bus, [j.spec() for j in cfg.robot.joints], cfg.robot.geometry(), mujoco
+    return bus_options(cfg), [j.spec() for j in cfg.robot.joints], cfg.robot.geometry(), mujoco
 
 
 def run(args: argparse.Namespace) -> int:
@@ -95,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     if args.channel:
         bus = dataclasses.replace(bus, channel=args.channel)
-    if args.plant == "mujoco" and mujoco is not None:
+    if args.plant == "mujoco":
         mujoco = dataclasses.replace(mujoco, period=bus.sync_period)
     options = EmulatorOptions(bus=bus, plant=args.plant,
                               start_in_fault=tuple(args.start_in_fault),

@@ -45,7 +45,7 @@ from sim.emulator.device import (
 from sim.emulator.dictionary import PRODUCER_HEARTBEAT, PROFILES
 from sim.emulator.ds402 import Command
 from sim.emulator.plant import IdealPlant, MujocoPlant, Plant, gains_by_joint
-from wmmd.options import DEFAULT_CONFIG, RobotOptions, load_config
+from wmmd.options import DEFAULT_CONFIG, RobotOptions, WmmdConfig, load_config
 
 logger = logging.getLogger(__name__)
 
@@ -65,11 +65,26 @@ NMT_COMMAND_BYTES = 2
 NMT_RESETS = frozenset((NMT_RESET_NODE, NMT_RESET_COMMUNICATION))
 
 
+BENCH_CONFIG = DEFAULT_CONFIG.parent / "wmmd-vcan.yaml"
+"""The SocketCAN bench's daemon configuration: the bus the emulator plays by default."""
+
+
+def bus_options(cfg: WmmdConfig) -> SocketCanOptions:
+    """``cfg``'s bus options, the SYNC period its loop's (as the daemon runs them)."""
+    return replace(cfg.socketcan, sync_period=cfg.loop.period_s)
+
+
+@functools.cache
+def bench_bus() -> SocketCanOptions:
+    """The bench's bus options (:data:`BENCH_CONFIG`, read once): channel, drives."""
+    return bus_options(load_config(BENCH_CONFIG))
+
+
 @dataclass(frozen=True)
 class EmulatorOptions:
     """How the emulator starts: the bus options it mirrors, the plant, initial faults."""
 
-    bus: SocketCanOptions = field(default_factory=lambda: SocketCanOptions(channel="vcan0"))
+    bus: SocketCanOptions = field(default_factory=bench_bus)
     plant: str = "mujoco"  # mujoco | ideal
     start_in_fault: tuple[int, ...] = ()
     """Node IDs that come up in FAULT (a fault reset clears it)."""

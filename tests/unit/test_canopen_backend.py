@@ -27,7 +27,7 @@ from drivers.base import (
 )
 from drivers.canopen import SocketCanDriver, SocketCanOptions, make_driver
 from sim.emulator.ds402 import State
-from sim.emulator.emulator import Emulator, EmulatorOptions, default_joints
+from sim.emulator.emulator import Emulator, EmulatorOptions, bench_bus, default_joints
 
 logger = logging.getLogger(__name__)
 _channels = itertools.count()
@@ -47,9 +47,10 @@ def bench_options(channel: str, sync_period: float = 0.02) -> SocketCanOptions:
     driver's SYNC and the test's reads alike: the production times (0.12 s, 0.08 s,
     3 cycles, 0.08 s, 0.1 s, 0.3 s) would turn it into a real fault, and a late SDO answer
     taken for the next request's. These tests check the protocol; the times are measured on
-    vcan (tests/vcan)."""
+    vcan (tests/vcan). The drives are the bench's (config/wmmd-vcan.yaml)."""
     cycles_per_s = round(1.0 / sync_period)
     return SocketCanOptions(channel=channel, interface="virtual", sync_period=sync_period,
+                            joints=bench_bus().joints,
                             heartbeat_producer_time=0.1, heartbeat_loss_periods=10.0,
                             master_heartbeat_timeout=2.0, rpdo_deadline=1.0,
                             sync_timeout_factor=cycles_per_s,
@@ -348,9 +349,17 @@ def test_profile_with_unsupported_mode_refuses_to_start() -> None:
 
 def test_profile_must_match_the_joint_mode() -> None:
     with pytest.raises(ValueError, match="arm_1"):
-        make_driver(SocketCanOptions(channel="x", interface="virtual"),
+        make_driver(SocketCanOptions(channel="x", interface="virtual", joints=bench_bus().joints),
                     [replace(s, mode=DriveMode.VELOCITY) if s.name == "arm_1" else s
                      for s in default_joints()], GEOMETRY)
+
+
+def test_every_joint_needs_a_drive_on_the_bus() -> None:
+    with pytest.raises(ValueError, match=r"^socketcan.joints: no drive for robot joint\(s\) "
+                                         r"wheel_r, arm_6:"):
+        make_driver(SocketCanOptions(channel="x", interface="virtual", joints=tuple(
+            j for j in bench_bus().joints if j.name not in ("wheel_r", "arm_6"))),
+            default_joints(), GEOMETRY)
 
 
 def test_a_deactivation_is_no_stalled_loop() -> None:

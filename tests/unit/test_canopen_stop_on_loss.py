@@ -18,7 +18,7 @@ from canopen.sdo.exceptions import SdoAbortedError
 from drivers.base import DriverError, LifecycleState
 from drivers.canopen import SocketCanDriver, SocketCanOptions, make_driver, od
 from sim.emulator.ds402 import State
-from sim.emulator.emulator import default_joints
+from sim.emulator.emulator import bench_bus, default_joints
 from tests.unit.test_canopen_backend import GEOMETRY, Bench, wait_for
 
 MASTER_HEARTBEAT = 0x700 + 127
@@ -226,7 +226,7 @@ def test_a_loss_timeout_within_one_cycle_is_refused(name: str) -> None:
     period would stop the drives every cycle."""
     def options(value: float) -> SocketCanOptions:
         return SocketCanOptions(channel="x", interface="virtual", sync_period=0.05,
-                                **{name: value})  # type: ignore[arg-type]
+                                joints=bench_bus().joints, **{name: value})  # type: ignore[arg-type]
 
     make_driver(options(0.0), default_joints(), GEOMETRY)  # off
     make_driver(options(0.06), default_joints(), GEOMETRY)

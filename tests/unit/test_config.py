@@ -276,6 +276,20 @@ def test_vcan_configuration_drives_the_socketcan_backend() -> None:
         daemon.close()
 
 
+def test_a_robot_joint_without_a_drive_on_the_bus_is_refused(tmp_path: Path) -> None:
+    """The bus layout is configuration only: check-config names the joint and the key."""
+    vcan = DEFAULT_CONFIG.parent / "wmmd-vcan.yaml"
+    drives = yaml.safe_load(vcan.read_text())["socketcan"]["joints"]
+    path = tmp_path / "no-arm_4.yaml"
+    path.write_text(yaml.safe_dump({"base": str(vcan), "socketcan": {
+        "joints": [d for d in drives if d["name"] != "arm_4"]}}))
+    out = subprocess.run([sys.executable, "-m", "wmmd.cli", "check-config", str(path)],
+                         capture_output=True, text=True, check=False)
+    assert out.returncode == 2, out.stderr
+    assert "socketcan.joints: no drive for robot joint(s) arm_4:" in out.stderr, out.stderr
+    assert "Traceback" not in out.stderr
+
+
 def test_the_vcan_tests_drivers_use_the_benchs_bus_options() -> None:
     from tests.vcan.procs import PERIOD, ROOT, UML, bus_options
     from wmmd.build import configured_driver

@@ -18,20 +18,20 @@ import can
 import pytest
 from canopen.sdo.exceptions import SdoAbortedError
 
-from drivers.canopen.options import DEFAULT_JOINTS, JointBusOptions
+from drivers.canopen.options import JointBusOptions
 from drivers.mujoco_options import DriveGains
 from sim.emulator import cli
 from sim.emulator.clock import Clock, StampConverter
 from sim.emulator.device import EmulatedDrive
 from sim.emulator.ds402 import Command, State
-from sim.emulator.emulator import Emulator, EmulatorOptions
+from sim.emulator.emulator import Emulator, EmulatorOptions, bench_bus
 from sim.emulator.plant import MujocoPlant
 from sim.emulator.watchdog import DriveTimers
 from tests.unit.test_canopen_backend import WAIT, bench_options, wait_for
 from wmmd.signals import Wakeup
 
-WHEEL = next(j for j in DEFAULT_JOINTS if j.node_id == 1)  # cia402_csv
-ARM = next(j for j in DEFAULT_JOINTS if j.node_id == 3)  # schunk_lwa4p
+WHEEL = next(j for j in bench_bus().joints if j.node_id == 1)  # cia402_csv
+ARM = next(j for j in bench_bus().joints if j.node_id == 3)  # schunk_lwa4p
 MASTER = 127
 EPS = 0.001
 """s either side of a deadline (the deadline itself is a float sum)."""
