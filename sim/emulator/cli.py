@@ -25,7 +25,7 @@ from typing import Any
 from drivers.base import BaseGeometry, JointSpec
 from drivers.canopen.options import SocketCanOptions
 from drivers.mujoco_options import MujocoOptions
-from sim.emulator.emulator import BENCH_CONFIG, FAULT_KINDS, Emulator, EmulatorOptions, bus_options
+from sim.emulator.emulator import BENCH_CONFIG, FAULT_KINDS, Emulator, EmulatorOptions, mirrored_bus
 from wmmd.options import load_config
 from wmmd.signals import TOOL_FORCE_EXIT_AFTER, SignalFlags, Wakeup
 
@@ -72,7 +72,7 @@ def _load(path: Path | None) -> tuple[SocketCanOptions, list[JointSpec], BaseGeo
     bench's by default), loaded and validated as the daemon loads it (raises ConfigError)."""
     cfg = load_config(path or BENCH_CONFIG)
     mujoco = dataclasses.replace(cfg.mujoco, model=str(cfg.robot.model_path()))
-    return bus_options(cfg), [j.spec() for j in cfg.robot.joints], cfg.robot.geometry(), mujoco
+    return mirrored_bus(cfg), [j.spec() for j in cfg.robot.joints], cfg.robot.geometry(), mujoco
 
 
 def run(args: argparse.Namespace) -> int:

@@ -69,7 +69,7 @@ BENCH_CONFIG = DEFAULT_CONFIG.parent / "wmmd-vcan.yaml"
 """The SocketCAN bench's daemon configuration: the bus the emulator plays by default."""
 
 
-def bus_options(cfg: WmmdConfig) -> SocketCanOptions:
+def mirrored_bus(cfg: WmmdConfig) -> SocketCanOptions:
     """``cfg``'s bus options, the SYNC period its loop's (as the daemon runs them)."""
     return replace(cfg.socketcan, sync_period=cfg.loop.period_s)
 
@@ -77,7 +77,7 @@ def bus_options(cfg: WmmdConfig) -> SocketCanOptions:
 @functools.cache
 def bench_bus() -> SocketCanOptions:
     """The bench's bus options (:data:`BENCH_CONFIG`, read once): channel, drives."""
-    return bus_options(load_config(BENCH_CONFIG))
+    return mirrored_bus(load_config(BENCH_CONFIG))
 
 
 @dataclass(frozen=True)
