@@ -257,6 +257,9 @@ class Daemon:
                 self._follow_driver_fault()  # the bus's thread faulted it since the check:
                 if self.state is not S.FAULT:  # its cause names the FAULT, not the refusal
                     self.enter(S.FAULT, f"write refused: {exc}", "fault")
+            except Exception as exc:  # a bug in building the command
+                out = self._out = None
+                self.contain("the command's assembly", exc)
         return Cycle(snap, self.state, self._ref, out, self.task_name, self._tracked,
                      self._in_lap, self._lap_started, self._lap_ended)
 

@@ -9,6 +9,7 @@ tracking error. Both run on the control thread and only add numbers or hand reco
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -19,6 +20,8 @@ from wmmd.control.base import ControlOutput
 from wmmd.plan.moves import Sample
 from wmmd.records import CycleRecord, Event
 from wmmd.states import DaemonState
+
+logger = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True, slots=True)
@@ -118,8 +121,17 @@ class RecordAssembler:
 
 class EventSinks(list[Callable[[Event], None]]):
     """The consumers of the daemon's events, in the order they attached; calling the list
-    hands an event to each (control thread)."""
+    hands an event to each (control thread). One that raises is logged (its traceback once)
+    and skipped: the others, and the daemon's state change, go on."""
 
     def __call__(self, event: Event) -> None:
         for sink in self:
-            sink(event)
+            try:
+                sink(event)
+            except Exception:  # a bug in a consumer must not end the loop
+                self.failures += 1
+                if self.failures == 1:
+                    logger.exception("event sink %r failed (further failures counted)", sink)
+
+    failures = 0
+    """Events a sink failed to take."""

@@ -122,6 +122,7 @@ class SocketCanDriver(Driver):
         self.clock = clock or StampClock()
         """Monotonic time and kernel-stamp conversion (injectable for tests)."""
         self._names = {n.id: n.name for n in self.nodes}
+        self._schunk = frozenset(n.id for n in self.nodes if n.profile.lwa4)
         self._hb = HeartbeatConsumer(self._names, self.clock)
         self._hb_timeout = options.heartbeat_producer_time * options.heartbeat_loss_periods
         self._emcy: collections.deque[emcy.Emcy] = collections.deque(maxlen=256)
@@ -385,8 +386,9 @@ class SocketCanDriver(Driver):
     # -- notifier-thread callback (store only) --------------------------------------------
     def _on_emcy(self, can_id: int, data: bytearray, timestamp: float) -> None:
         try:
-            self._emcy.append(emcy.decode(can_id - EMCY_BASE, bytes(data),
-                                          self.clock.convert(timestamp)))
+            node_id = can_id - EMCY_BASE
+            self._emcy.append(emcy.decode(node_id, bytes(data), self.clock.convert(timestamp),
+                                          schunk=node_id in self._schunk))
             self.counters.emcy += 1
         except ValueError:
             self.counters.malformed += 1

@@ -60,11 +60,14 @@ class Emcy:
     register: int
     manufacturer: bytes
     t: float = 0.0
+    schunk: bool = True
+    """The node is a SCHUNK module: its manufacturer bytes are a SCHUNK class and code
+    (another vendor's bytes mean something else and are never read as a class)."""
 
     @property
     def schunk_class(self) -> int:
         """SCHUNK error class byte (0x88/0x89/0x8A), or 0 when none."""
-        return self.manufacturer[0] if self.manufacturer[:1] and \
+        return self.manufacturer[0] if self.schunk and self.manufacturer[:1] and \
             self.manufacturer[0] in SCHUNK_CLASSES else 0
 
     @property
@@ -98,12 +101,13 @@ class Emcy:
         return text
 
 
-def decode(node_id: int, data: bytes, t: float = 0.0) -> Emcy:
-    """Decode an EMCY payload; raise ValueError unless it is 8 bytes long."""
+def decode(node_id: int, data: bytes, t: float = 0.0, *, schunk: bool = True) -> Emcy:
+    """Decode an EMCY payload (``schunk``: of a SCHUNK module); raise ValueError unless it
+    is 8 bytes long."""
     if len(data) != 8:
         raise ValueError(f"node {node_id}: EMCY of {len(data)} bytes (8 expected)")
     code, register = struct.unpack_from("<HB", data)
-    return Emcy(node_id, code, register, bytes(data[3:8]), t)
+    return Emcy(node_id, code, register, bytes(data[3:8]), t, schunk)
 
 
 def encode(code: int, register: int, manufacturer: bytes = b"") -> bytes:

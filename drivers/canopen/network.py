@@ -76,14 +76,22 @@ class BusMonitor(can.Listener):
         self.unexpected = 0
         self.error_frames = 0
         self.bus_off = False
-        self.latest = clock.now()
-        """Receive time (monotonic s) of the newest frame processed (start: creation)."""
+        self._since = clock.now()
+        self._stamp: float | None = None  # kernel stamp of the newest frame (wall clock, s)
         self.on_bus_off: Callable[[], None] | None = None
+
+    @property
+    def latest(self) -> float:
+        """Receive time (monotonic s) of the newest frame processed (before any: when the
+        monitor was made), converted when asked: a frame costs the receiving thread no
+        clock read (each is a system call in User-Mode-Linux)."""
+        stamp = self._stamp
+        return self._since if stamp is None else self.clock.at(stamp)
 
     def on_message_received(self, msg: can.Message) -> None:
         """Count one frame; flag bus-off from an error frame."""
         self.received += 1
-        self.latest = self.clock.convert(msg.timestamp)
+        self._stamp = msg.timestamp
         if msg.is_error_frame:
             self.error_frames += 1
             if msg.arbitration_id & CAN_ERR_BUSOFF:

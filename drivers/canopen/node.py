@@ -308,6 +308,11 @@ class DriveNode:
         self.write(od.INTERPOLATION_PERIOD, 2, -3)  # 10^-3 s
         self.write(od.PRODUCER_HEARTBEAT, 0, round(b.heartbeat_producer_time * 1000))
         stops = self._configure_stop_on_loss(master_id)
+        if not self.offer(od.QUICK_STOP_OPTION, 0, od.QUICK_STOP_THEN_DISABLED):
+            logger.warning("node %d (%s): %s not writable: after a quick stop the drive "
+                           "follows its own option (it may stay in Quick Stop Active, "
+                           "powered, until a reset)", self.id, self.name,
+                           od.describe(od.QUICK_STOP_OPTION))
         self.write(od.MODES_OF_OPERATION, 0, self.profile.op_mode)
         if self.opts.write_gains and self.opts.gains and self.profile.gains is not None:
             for sub, gain in enumerate(self.opts.gains[:2], start=1):

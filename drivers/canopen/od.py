@@ -35,6 +35,9 @@ PDO_COB_INVALID = 0x80000000
 PDO_COB_NO_RTR = 0x40000000
 # CiA 402 drive objects
 ABORT_CONNECTION_OPTION = 0x6007
+QUICK_STOP_THEN_DISABLED = 2
+"""0x605A value: a quick stop ramps down on the quick-stop deceleration, then Switch On
+Disabled (power stage off, brakes on): a latched fault never leaves a drive powered."""
 ABORT_QUICK_STOP = 3
 """0x6007 value: a lost connection (heartbeat, RPDO deadline) quick-stops the drive."""
 ERROR_CODE = 0x603F

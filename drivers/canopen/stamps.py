@@ -31,6 +31,12 @@ class StampClock:
         """Monotonic time, s."""
         return self.monotonic()
 
+    def at(self, stamp: float) -> float:
+        """The monotonic time (s) of a wall-clock ``stamp`` by today's offset, never in the
+        future; stateless, any thread (a step since the stamp shifts it by the step)."""
+        now = self.monotonic()
+        return min(stamp - (self.wall() - now), now)
+
     def convert(self, stamp: float) -> float:
         """The monotonic receive time (s) of a frame stamped ``stamp`` (wall clock, s)."""
         now = self.monotonic()

@@ -97,14 +97,22 @@ def supervise(frames: CycleFrames, expect: Expectations,
     return Verdict(tuple(first.values()), tuple(warnings))
 
 
+BEHIND_LIMIT = 10.0
+"""Timeouts the receiving thread may be behind the bus before its lateness counts as
+silence: a receiver that is stuck, or never catches up, loses every node."""
+
+
 def reference_time(now: float, latest: float, timeout: float,
                    backlog: Callable[[], bool]) -> float:
     """The time silences are measured to (monotonic s): ``latest``, the newest frame the
     receiving thread processed, while frames arrive; ``now`` once nothing arrived for
     ``timeout``, unless ``backlog()`` says frames still wait in the socket (the receiving
-    thread is behind on a loaded machine: the bus is not silent)."""
-    if now - latest <= timeout or backlog():
+    thread is behind on a loaded machine: the bus is not silent), and then at most
+    :data:`BEHIND_LIMIT` timeouts behind ``now``."""
+    if now - latest <= timeout:
         return latest
+    if backlog():
+        return max(latest, now - BEHIND_LIMIT * timeout)
     return now
 
 

@@ -71,6 +71,13 @@ def test_emcy_decodes_schunk_class_and_code() -> None:
         emcy.decode(4, b"\x00\x10")
 
 
+def test_another_vendors_manufacturer_bytes_are_never_a_schunk_class() -> None:
+    """A wheel drive's EMCY whose first manufacturer byte happens to be 0x89 is an error,
+    not a SCHUNK warning that would only be logged."""
+    e = emcy.decode(1, emcy.encode(0x2310, 0x03, bytes((0x89, 0x01))), schunk=False)
+    assert e.is_fault and e.schunk_class == 0 and "SCHUNK" not in e.describe()
+
+
 def test_pdo_codec_packs_clamps_and_rejects_wrong_lengths() -> None:
     codec = PdoCodec(PROFILES["schunk_lwa4p"].rpdo)
     data = codec.pack([0x1F, -123456, 40000])

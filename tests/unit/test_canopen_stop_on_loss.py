@@ -132,6 +132,7 @@ def test_startup_writes_the_stop_on_loss_objects_and_logs_what_each_drive_accept
         assert asked[(node, od.ABORT_CONNECTION_OPTION, 0)] == od.ABORT_QUICK_STOP
         assert asked[(node, od.RPDO_COMM, od.RPDO_EVENT_TIMER)] == round(o.rpdo_deadline * 1e3)
         assert ((node, od.SYNC_TIMEOUT_FACTOR, 0) in asked) is (node >= 3)
+        assert asked[(node, od.QUICK_STOP_OPTION, 0)] == od.QUICK_STOP_THEN_DISABLED
     assert asked[(3, od.SYNC_TIMEOUT_FACTOR, 0)] == o.sync_timeout_factor
     drive = bench.emulator.drive(1)  # a wheel drive offers everything, keeps what was written
     assert drive.value(od.ABORT_CONNECTION_OPTION) == od.ABORT_QUICK_STOP
@@ -232,3 +233,32 @@ def test_a_loss_timeout_within_one_cycle_is_refused(name: str) -> None:
     make_driver(options(0.06), default_joints(), GEOMETRY)
     with pytest.raises(ValueError, match=rf"socketcan.{name} \(50 ms\) must be longer"):
         make_driver(options(0.05), default_joints(), GEOMETRY)
+
+
+def test_the_drives_loop_gains_are_written_where_they_may_be(bench: Bench) -> None:
+    """The master writes each drive's gains (thousandths) unless they are fixed; the
+    emulated drive's servo then runs on them."""
+    joints = tuple(replace(j, gains=(1500.0, 45.0)) if j.node_id == 3
+                   else replace(j, gains=(900.0, 20.0), write_gains=False) if j.node_id == 4
+                   else j for j in bench.options.joints)
+    d = driver(bench, joints=joints)
+    drain(bench)
+    d.configure()
+    asked = downloads(drain(bench))
+    assert asked[(3, od.POSITION_GAINS, 1)] == 1_500_000
+    assert asked[(3, od.POSITION_GAINS, 2)] == 45_000
+    assert (4, od.POSITION_GAINS, 1) not in asked and (4, od.POSITION_GAINS, 2) not in asked
+    assert bench.emulator.drive(3).value(od.POSITION_GAINS, 1) == 1_500_000
+
+
+def test_an_error_emcy_of_a_wheel_drive_faults_whatever_its_vendor_bytes(bench: Bench) -> None:
+    """0x89 is a SCHUNK warning class only on a SCHUNK module: on the wheel drive it is that
+    vendor's byte, and the EMCY an error."""
+    d = bench.driver
+    d.configure()
+    d.activate()
+    bench.cycles(3)
+    bench.tap.send(can.Message(arbitration_id=0x81, data=bytes((0x10, 0x23, 0x03, 0x89, 1, 0,
+                                                                0, 0)), is_extended_id=False))
+    assert bench.cycles_until(lambda _: d.state is LifecycleState.FAULT)
+    assert d.last_fault is not None and d.last_fault.cause.startswith("node 1 EMCY 0x2310")

@@ -3,12 +3,15 @@ monotonic receive times, with hand-written frames and a hand-driven clock (no bu
 
 from __future__ import annotations
 
+import can
 import pytest
 
 from drivers.canopen import emcy
 from drivers.canopen.heartbeat import HeartbeatConsumer, HeartbeatFrame, NodeHeartbeat
+from drivers.canopen.network import BusMonitor
 from drivers.canopen.stamps import StampClock
 from drivers.canopen.supervision import (
+    BEHIND_LIMIT,
     HEARTBEAT_ERROR,
     CycleFrames,
     Expectations,
@@ -159,6 +162,12 @@ def test_silences_are_measured_to_the_newest_frame_while_the_receiver_is_behind(
     assert reference_time(10.3, 10.1, TIMEOUT, backlog) == 10.1
     assert silent({3: 10.0}, reference_time(10.3, 10.1, TIMEOUT, backlog), TIMEOUT,
                   NAMES) == []
+    # ... but a receiver stuck for more than BEHIND_LIMIT timeouts loses the nodes
+    late = 10.1 + (BEHIND_LIMIT + 2) * TIMEOUT
+    assert reference_time(late, 10.1, TIMEOUT, backlog) == pytest.approx(
+        late - BEHIND_LIMIT * TIMEOUT)
+    assert [f.node_id for f in silent({3: 10.1}, reference_time(late, 10.1, TIMEOUT, backlog),
+                                      TIMEOUT, NAMES)] == [3]
 
 
 # -- the consumer ---------------------------------------------------------------------
@@ -224,3 +233,15 @@ def test_a_wall_clock_step_changes_nothing(step: float) -> None:
     assert last_of_6 is not None
     assert last_of_6 == pytest.approx(silent_since - 0.01, abs=1e-5)  # its last beat
     assert lost_at == [pytest.approx(last_of_6 + TIMEOUT + 0.001, abs=1e-5)]
+
+
+def test_the_bus_monitor_dates_its_newest_frame_on_the_monotonic_clock() -> None:
+    """Converted when asked (no clock read per frame), never in the future."""
+    c = Clocks()
+    monitor = BusMonitor(c.stamp_clock())
+    assert monitor.latest == c.mono_t  # nothing yet: since it was made
+    c.advance(1.0)
+    monitor.on_message_received(can.Message(arbitration_id=0x181, timestamp=c.wall_t - 0.05))
+    assert monitor.latest == pytest.approx(c.mono_t - 0.05)
+    c.wall_t -= 10.0  # a step back: the stamp would lie 10 s ahead
+    assert monitor.latest == c.mono_t

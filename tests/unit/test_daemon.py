@@ -455,3 +455,27 @@ def test_a_hook_that_raises_every_cycle_is_logged_once_and_faults_once(
     assert [e.state for e in events].count("fault") == 1
     assert "cycle hook" in daemon.sm.reason and "broken_hook" in daemon.sm.reason
     assert len(records) == n + 5  # the record sinks ran in every cycle
+
+
+def test_an_exception_building_the_command_faults_and_reset_recovers(daemon_parts) -> None:
+    app, _events, _ = daemon_parts
+    daemon = app.daemon
+    inner = daemon.controller
+
+    class BadOutput:
+        """A controller whose output cannot be turned into a drive command."""
+
+        name = inner.name
+
+        def update(self, snap: Any, ref: Any, dt: float) -> Any:
+            out = inner.update(snap, ref, dt)
+            return dataclasses.replace(out, setpoint=out.setpoint[:1])
+
+    daemon.controller = BadOutput()
+    cycles(app, 2)
+    assert daemon.state is S.FAULT and daemon.driver.state is LifecycleState.FAULT
+    assert "exception in the command's assembly" in daemon.sm.reason
+    daemon.controller = inner
+    daemon.submit(Reset())
+    cycles(app, 1)
+    assert daemon.state is S.HOLD

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from drivers.base import Pose2D, Snapshot
 from wmmd.plan.moves import Sample
@@ -52,3 +53,19 @@ def test_event_sinks_hand_each_event_to_every_consumer_in_order() -> None:
     sinks.append(lambda e: seen.append(("b", e.reason)))
     sinks(Event(0.0, "state", "hold", "start-up"))
     assert seen == [("a", "start-up"), ("b", "start-up")]
+
+
+def test_an_event_sink_that_raises_is_logged_once_and_the_others_still_take_it(
+        caplog: pytest.LogCaptureFixture) -> None:
+    got: list[Event] = []
+
+    def broken(event: Event) -> None:
+        raise RuntimeError("subscriber bug")
+
+    sinks = EventSinks([broken, got.append])
+    events = [Event(float(t), "state", "hold", "why") for t in range(3)]
+    with caplog.at_level("ERROR", logger="wmmd.sinks"):
+        for e in events:
+            sinks(e)
+    assert got == events and sinks.failures == 3
+    assert len([r for r in caplog.records if r.exc_info]) == 1

@@ -243,26 +243,29 @@ def test_a_sigstopped_daemon_leaves_every_drive_stopped_and_reset_recovers(
 
 @pytest.mark.skipif(not UML, reason="steps the wall clock: only inside User-Mode-Linux")
 def test_wall_clock_steps_change_nothing(bench: Bench) -> None:
-    """+2 s, then -10 s: no false loss, and a silent node is still reported in time (the
-    guest's monotonic clock is untouched by ``clock_settime``; the net step is undone)."""
+    """+2 s: no false loss over 2 s of cycles; then a node falls silent and the clock steps
+    -10 s at once: its loss is still named on time (a wall-clock deadline would wait 10 s
+    more). The guest's monotonic clock is untouched by ``clock_settime``; the net step is
+    undone at the end."""
     stepped = 0.0
     try:
-        for step in (2.0, -10.0):
-            before = bench.emu.syncs()
-            time.clock_settime(time.CLOCK_REALTIME, time.time() + step)
-            stepped += step
-            while bench.emu.syncs() < before + 2.0 / PERIOD:  # 2 s of cycles
-                assert bench.daemon.proc.poll() is None
-            assert not bench.daemon.seen("-> FAULT"), f"a {step:+g} s step faulted the daemon"
+        before = bench.emu.syncs()
+        time.clock_settime(time.CLOCK_REALTIME, time.time() + 2.0)
+        stepped += 2.0
+        while bench.emu.syncs() < before + 2.0 / PERIOD:  # 2 s of cycles
+            assert bench.daemon.proc.poll() is None
+        assert not bench.daemon.seen("-> FAULT"), "a +2 s step faulted the daemon"
         t0 = time.monotonic()
         bench.emu.inject("heartbeat-stop 5")
+        time.clock_settime(time.CLOCK_REALTIME, time.time() - 10.0)
+        stepped -= 10.0
         line = bench.daemon.expect("-> FAULT", HEARTBEAT_LOSS + 10)
         detected = time.monotonic() - t0
     finally:
         time.clock_settime(time.CLOCK_REALTIME, time.time() - stepped)
     assert "node 5" in line and "heartbeat lost" in line, line
-    figure(f"after clock steps of +2 s and -10 s: heartbeat loss named {detected * 1e3:.0f} ms "
-           f"after the injection (lost after {HEARTBEAT_LOSS * 1e3:.0f} ms)")
+    figure(f"clock steps of +2 s, then -10 s as node 5 fell silent: its heartbeat loss named "
+           f"{detected * 1e3:.0f} ms after (lost after {HEARTBEAT_LOSS * 1e3:.0f} ms)")
     assert detected <= HEARTBEAT_LOSS + UML_SLACK, f"{detected * 1e3:.0f} ms"
     bench.emu.inject("clear 5")
     bench.reset()
@@ -271,7 +274,10 @@ def test_wall_clock_steps_change_nothing(bench: Bench) -> None:
 def test_a_rebooted_node_is_named_within_a_cycle_of_its_boot_up(
         bench: Bench, recorder: BusRecorder) -> None:
     """Last of the shared daemon: the rebooted node lost its configuration, which a reset
-    does not restore (a new start-up does); SIGTERM still ends the run cleanly."""
+    does not restore (a new start-up does); SIGTERM still ends the run cleanly. Mid-task:
+    the node's drive stops following while the others move."""
+    command(bench.cfg, "start", "demo")
+    bench.daemon.expect("state HOLD -> RUNNING", 30)
     t0 = time.time()
     bench.emu.inject("reboot 5 operational")
     line = bench.daemon.expect("-> FAULT", 10)
