@@ -411,7 +411,8 @@ class Daemon:
         self.enter(S.FAULT, cause, "fault")
 
     def reset(self) -> None:
-        """Clear the driver's fault and re-activate into HOLD (a Reset request)."""
+        """Clear the driver's fault and re-activate into HOLD (a Reset request); a reset
+        that fails leaves FAULT and raises RequestError saying why (the command's reply)."""
         try:
             if self.driver.state is LifecycleState.FAULT:
                 self.driver.reset_fault()
@@ -421,6 +422,7 @@ class Daemon:
             logger.error("reset failed: %s", exc)
             if self.state is S.IDLE:
                 self.enter(S.FAULT, f"reset failed: {exc}", "fault")
+            raise RequestError(f"reset failed: {exc}") from exc
 
 
 def waypoint_task(name: str, goals: list[dict[str, float]], names: tuple[str, ...],

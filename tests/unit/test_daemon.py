@@ -205,9 +205,12 @@ def test_driver_fault_and_reset_while_it_persists(daemon_parts) -> None:
     assert daemon.state is S.FAULT
     assert app.status()["fault"] == {"joint": "arm_3", "cause": "over-temperature",
                                         "code": 0x4310}
-    daemon.submit(Reset())
+    failed = Reset()
+    daemon.submit(failed)
     cycles(app, 1)
-    assert daemon.state is S.FAULT  # the cause is still there
+    assert daemon.state is S.FAULT  # the cause is still there: the reply says why
+    assert failed.done.state is S.FAULT
+    assert failed.done.error.startswith("reset failed: fault still present on ['arm_3']")
     driver.clear_injected_fault()
     daemon.submit(Reset())
     cycles(app, 1)

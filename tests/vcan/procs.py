@@ -4,6 +4,7 @@ protocol on stdin/stdout and a log file each."""
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import queue
 import signal
@@ -87,14 +88,16 @@ class LineProcess:
                 self._log.flush()
             self.lines.put(line.rstrip("\n"))
 
-    def expect(self, prefix: str, timeout: float) -> str:
-        """Wait up to ``timeout`` s in all for a stdout line starting with ``prefix``;
-        AssertionError on timeout (other lines arriving meanwhile do not extend it)."""
+    def expect(self, prefix: str | tuple[str, ...], timeout: float) -> str:
+        """Wait up to ``timeout`` s in all for a stdout line starting with ``prefix`` (or
+        one of several); AssertionError on timeout (other lines arriving meanwhile do not
+        extend it)."""
+        prefixes = (prefix,) if isinstance(prefix, str) else prefix
         deadline = time.monotonic() + timeout
         try:
             while True:
                 line = self.lines.get(timeout=max(0.0, deadline - time.monotonic()))
-                if line.startswith(prefix) or (self._tee and prefix in line):
+                if line.startswith(prefixes) or (self._tee and any(p in line for p in prefixes)):
                     return line
                 if line.startswith("error"):
                     raise AssertionError(f"{line} (log {self.log})")
@@ -178,14 +181,36 @@ class DaemonProcess(LineProcess):
                          merge_stderr=True)
 
 
+REPLY_TIMEOUT = 30.0
+"""s a command's or status query's reply is awaited (the tools' default is 2 s)."""
+
+
+def reset_until_hold(config: Path, deadline: float) -> None:
+    """``wmmd cmd reset`` until ``wmmd status`` says HOLD, within ``deadline`` s: a reset
+    refused or failed (a heartbeat still lost: on a loaded guest the daemon's receiving
+    thread lags the bus by a second at times) is asked again."""
+    wmmd = str(Path(sys.executable).with_name("wmmd"))
+    end = time.monotonic() + deadline
+    while True:
+        reply = subprocess.run([wmmd, "cmd", "reset", "--config", str(config), "--timeout",
+                                str(REPLY_TIMEOUT)], check=False, capture_output=True,
+                               text=True, timeout=120)
+        state = json.loads(command(config, "status"))["state"]
+        if state == "hold":
+            return
+        assert time.monotonic() < end, f"no reset took within {deadline} s (state {state}): " \
+                                       f"{reply.stdout}{reply.stderr}"
+
+
 def command(config: Path, *words: str, deadline: float | None = None) -> str:
     """``wmmd cmd WORDS --config CONFIG`` (``status`` is ``wmmd status``); its stdout.
     Exit 0 is asserted; with ``deadline`` (s) it is retried until then."""
     wmmd = str(Path(sys.executable).with_name("wmmd"))
     argv = [wmmd, "status"] if words == ("status",) else [wmmd, "cmd", *words]
     end = time.monotonic() + (deadline or 0.0)
-    while True:
-        reply = subprocess.run([*argv, "--config", str(config)], check=False,
+    while True:  # a reply may take seconds in a loaded guest (the default waits 2 s)
+        reply = subprocess.run([*argv, "--config", str(config), "--timeout",
+                                str(REPLY_TIMEOUT)], check=False,
                                capture_output=True, text=True, timeout=120)
         if reply.returncode == 0:
             return reply.stdout

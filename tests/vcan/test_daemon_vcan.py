@@ -33,6 +33,7 @@ from tests.vcan.procs import (
     bus_options,
     command,
     figure,
+    reset_until_hold,
 )
 from tests.vcan.record import (
     BusRecorder,
@@ -162,8 +163,7 @@ def test_daemon_faults_quick_stop_every_drive_and_reset_recovers(
             line = daemon.expect("-> FAULT", 10)
             assert "node 5" in line and cause in line, line
             emu.inject("clear 5")
-            command(cfg, "reset", deadline=20)  # the heartbeat is back within a period or two
-            daemon.expect("state IDLE -> HOLD", 30)
+            reset_until_hold(cfg, 120)  # the heartbeat is back within a period or two
             injected.append((kind, t_inject, time.time()))
         # the end: an e-stop command (every drive quick-stopped, ESTOP), then SIGTERM
         command(cfg, "estop")

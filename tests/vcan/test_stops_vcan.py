@@ -37,6 +37,7 @@ from tests.vcan.procs import (
     bus_options,
     command,
     figure,
+    reset_until_hold,
 )
 from tests.vcan.record import SYNC_ID, BusRecorder, frames_of, quick_stop_window
 
@@ -81,10 +82,9 @@ class Bench:
         return str(json.loads(command(self.cfg, "status"))["state"])
 
     def reset(self) -> None:
-        """``wmmd cmd reset`` until it is taken (a heartbeat comes back within a producer
-        period or two), then HOLD."""
-        command(self.cfg, "reset", deadline=30.0)
-        self.daemon.expect("state IDLE -> HOLD", 30)
+        """``wmmd cmd reset`` until the daemon is back in HOLD (a heartbeat comes back
+        within a producer period or two)."""
+        reset_until_hold(self.cfg, 120.0)
 
 
 @pytest.fixture(scope="module")
