@@ -32,6 +32,11 @@ CANDUMP = "candump"
 
 RCVBUF = 8 << 20
 """bytes: candump's socket receive buffer (seconds of the bench's ~1600 frames/s)."""
+MARKER_ID = 0x1FFFFFFF
+"""Extended CAN ID of the end-of-record marker (no drive, no daemon uses extended IDs)."""
+MARKER = b"wmmd-end"
+MARKER_TIMEOUT = 10.0
+"""s for candump to write the marker."""
 READY_TIMEOUT = 5.0
 """s for candump to bind its socket."""
 RCVLIST = Path("/proc/net/can/rcvlist_all")
@@ -56,9 +61,11 @@ class BusRecorder:
         before = _receivers(channel)
         # -L: log format on stdout; -d: report frames the socket dropped (on stderr); -r: a
         # receive buffer for seconds of traffic (a loaded host stalls the guest that long)
-        self._proc = subprocess.Popen([CANDUMP, "-L", "-d", "-r", str(RCVBUF), channel],
-                                      stdout=self._out,
+        # stdbuf -oL: each frame reaches the file as candump takes it (see stop())
+        self._proc = subprocess.Popen(["stdbuf", "-oL", CANDUMP, "-L", "-d", "-r",
+                                       str(RCVBUF), channel], stdout=self._out,
                                       stderr=subprocess.PIPE)
+        self.channel = channel
         self._stopped = False
         self._errors = ""
         deadline = time.monotonic() + READY_TIMEOUT
@@ -69,12 +76,30 @@ class BusRecorder:
             time.sleep(0.01)
 
     def stop(self) -> list[can.Message]:
-        """Stop recording, close the file and return its frames (read back from the file).
-        AssertionError when candump dropped frames or failed."""
+        """Stop recording once every frame sent before this call is on file, close the
+        file and return its frames (read back from the file). AssertionError when candump
+        dropped frames or failed."""
+        if not self._stopped:
+            self._wait_for_marker()
         self._terminate()
         if self._errors:
             raise AssertionError(f"candump: {self._errors}")
         return read_record(self.path)
+
+    def _wait_for_marker(self) -> None:
+        """Send a marker frame and wait until candump has written it: the frames sent
+        before it (by any process: the interface delivers in order) are on file then; a
+        stop right after an event would otherwise lose those still in candump's socket
+        queue (a loaded guest is that slow)."""
+        with can.Bus(interface="socketcan", channel=self.channel,
+                     receive_own_messages=False) as bus:
+            bus.send(can.Message(arbitration_id=MARKER_ID, data=MARKER, is_extended_id=True))
+        line = f"{MARKER_ID:08X}#{MARKER.hex().upper()}".encode()
+        deadline = time.monotonic() + MARKER_TIMEOUT
+        while line not in self.path.read_bytes():
+            if self._proc.poll() is not None or time.monotonic() > deadline:
+                return  # stopped, or too slow: what is on file is the record
+            time.sleep(0.01)
 
     def _terminate(self) -> None:
         if self._stopped:
@@ -97,8 +122,9 @@ class BusRecorder:
 
 
 def read_record(path: Path) -> list[can.Message]:
-    """All frames of a recorded log file, in order."""
-    return list(can.LogReader(str(path)))
+    """All frames of a recorded log file, in order (without the end marker)."""
+    return [m for m in can.LogReader(str(path))
+            if not (m.is_extended_id and m.arbitration_id == MARKER_ID)]
 
 
 def sync_times(frames: Iterable[can.Message]) -> np.ndarray:
