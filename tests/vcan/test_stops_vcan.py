@@ -48,10 +48,11 @@ START_TIMEOUT = 180.0
 BUS = bus_options(CHANNEL)
 UML_SLACK = 0.4
 """s: what User-Mode-Linux may add to a drive's own timeout (the issue's bound)."""
-UML_DETECTION = 1.0
+UML_DETECTION = 5.0
 """s: the bound of a fault's detection under User-Mode-Linux, where the daemon's receiving
-thread falls behind the bus by up to a few hundred ms on a shared host (measured 17-438 ms,
-docs/can.md): a bound that only a hang breaks; the time itself is the figure."""
+thread falls behind the bus on a shared host (measured 17-472 ms with one guest, up to
+2.2 s with two guests side by side; docs/can.md): a bound that only a hang breaks; the time
+itself is the figure."""
 MASTER_LOSS = max(BUS.master_heartbeat_timeout, BUS.sync_timeout_factor * PERIOD)
 """s: the drives' own time to notice that the master is gone (0x1016, 0x200E)."""
 HEARTBEAT_LOSS = BUS.heartbeat_producer_time * BUS.heartbeat_loss_periods
