@@ -14,9 +14,11 @@ model built from the same file differs from the truth by exactly them.
 
 from __future__ import annotations
 
+import ctypes
 import logging
 import math
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 import mujoco
@@ -93,6 +95,7 @@ class MujocoDriver(Driver):
 
     # -- lifecycle hooks -------------------------------------------------------------
     def _configure(self) -> None:
+        stop_engine_timers()
         model = _build_model(self.options, self.joint_names)
         steps = self.options.period / model.opt.timestep
         self.substeps = round(steps)
@@ -377,6 +380,25 @@ def _check_options(joints: Sequence[JointSpec], options: MujocoOptions) -> None:
             raise ValueError(f"joint {j.name!r}: a position drive needs kp > 0")
         if j.mode is DriveMode.VELOCITY and g.kv <= 0:
             raise ValueError(f"joint {j.name!r}: a velocity drive needs kv > 0")
+
+
+def stop_engine_timers() -> bool:
+    """Clear MuJoCo's timer callback ``mjcb_time`` (idempotent); True once it is clear.
+
+    MuJoCo 4 installs a default timer that reads the clock about 80 times per physics step
+    for the ``mjData.timer`` profile, which nothing here reads. Where a clock read is a
+    system call (a User-Mode-Linux guest has no vDSO: ~45 us each) it made 50 steps take
+    61 ms instead of 1.8 ms. The Python bindings cannot clear a callback they did not set,
+    so the library's global is written through ctypes; a library without the symbol keeps
+    its timer (logged)."""
+    try:
+        library = next(Path(mujoco.__file__).parent.glob("libmujoco.so*"))
+        callback = ctypes.c_void_p.in_dll(ctypes.CDLL(str(library)), "mjcb_time")
+    except (StopIteration, OSError, ValueError) as exc:
+        logger.info("MuJoCo's engine timers stay on (%s)", exc)
+        return False
+    callback.value = None
+    return True
 
 
 def _build_model(options: MujocoOptions, joints: Sequence[str]) -> mujoco.MjModel:

@@ -31,11 +31,6 @@ from wmmd.signals import TOOL_FORCE_EXIT_AFTER, SignalFlags, Wakeup
 
 logger = logging.getLogger(__name__)
 
-SWITCH_INTERVAL = 2e-4
-"""s: how long a thread may hold the interpreter lock before the SYNC handler gets it (the
-default 5 ms would delay the TPDOs by up to that)."""
-
-
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Register the ``emulate`` subcommand (``func=run``)."""
     p: argparse.ArgumentParser = subparsers.add_parser(
@@ -67,12 +62,14 @@ def _arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _load(path: Path | None) -> tuple[SocketCanOptions, list[JointSpec], BaseGeometry,
-                                      MujocoOptions]:
-    """Bus options, joints, geometry and MuJoCo options from a daemon configuration (the
-    bench's by default), loaded and validated as the daemon loads it (raises ConfigError)."""
+                                      MujocoOptions, float]:
+    """Bus options, joints, geometry, MuJoCo options and the loop's interpreter switch
+    interval (s) from a daemon configuration (the bench's by default), loaded and validated
+    as the daemon loads it (raises ConfigError)."""
     cfg = load_config(path or BENCH_CONFIG)
     mujoco = dataclasses.replace(cfg.mujoco, model=str(cfg.robot.model_path()))
-    return mirrored_bus(cfg), [j.spec() for j in cfg.robot.joints], cfg.robot.geometry(), mujoco
+    return (mirrored_bus(cfg), [j.spec() for j in cfg.robot.joints], cfg.robot.geometry(),
+            mujoco, cfg.loop.switch_interval_s)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -80,12 +77,12 @@ def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=args.log_level, stream=sys.stderr,
                         format="%(asctime)s emulator %(levelname)s %(name)s: %(message)s")
     logging.getLogger("canopen").setLevel(logging.WARNING)
-    sys.setswitchinterval(SWITCH_INTERVAL)
     try:
-        bus, joints, geometry, mujoco = _load(args.config)
+        bus, joints, geometry, mujoco, switch_interval = _load(args.config)
     except ValueError as exc:
         print(f"wmmd emulate: configuration error: {exc}", file=sys.stderr)
         return 2
+    sys.setswitchinterval(switch_interval)  # the daemon's: the SYNC handler is not delayed
     if args.channel:
         bus = dataclasses.replace(bus, channel=args.channel)
     if args.plant == "mujoco":

@@ -232,3 +232,19 @@ def test_render_produces_an_image():
     shape, dtype, std = out.stdout.strip().rsplit(" ", 2)
     assert shape == "(240, 320, 3)" and dtype == "uint8"
     assert float(std) > 5.0  # not a blank frame
+
+
+def test_the_engine_timers_are_off_once_a_driver_is_configured() -> None:
+    """MuJoCo's default profiling timer reads the clock ~80 times a physics step (a system
+    call each under User-Mode-Linux): configuring a driver clears it, so a period leaves
+    the step timer at zero while the step counter still counts."""
+    driver = MujocoDriver(wmm_joints(), GEOMETRY, MujocoOptions(model=str(MODEL), gains=GAINS))
+    driver.configure()
+    try:
+        driver.activate()
+        driver.read()
+        timer = driver.data.timer[mujoco.mjtTimer.mjTIMER_STEP]
+        assert timer.number == driver.substeps
+        assert timer.duration == 0.0
+    finally:
+        driver.shutdown()
