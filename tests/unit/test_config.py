@@ -308,8 +308,9 @@ def test_the_emulator_mirrors_the_daemons_validated_configuration() -> None:
 
     path = DEFAULT_CONFIG.parent / "wmmd-vcan.yaml"
     cfg = load_config(path)
-    bus, joints, geometry, mujoco = _load(path)
+    bus, joints, geometry, mujoco, switch_interval = _load(path)
     assert bus.sync_period == cfg.loop.period_s  # the SYNC period is the loop's
+    assert switch_interval == cfg.loop.switch_interval_s
     master = configured_driver(cfg).options  # type: ignore[attr-defined]
     unwritten = tuple(dataclasses.replace(j, gains=()) for j in master.joints)
     assert bus == dataclasses.replace(master, joints=unwritten)  # gains: the master's SDO
