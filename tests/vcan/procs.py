@@ -76,7 +76,7 @@ class LineProcess:
                                      stderr=subprocess.STDOUT if merge_stderr else self._log,
                                      text=True, bufsize=1,
                                      env={**os.environ, **(env or {})}, cwd=cwd)
-        self.lines: queue.Queue[str] = queue.Queue()
+        self.lines: queue.Queue[str | None] = queue.Queue()  # None: the output ended
         self._pumping = threading.Thread(target=self._pump, daemon=True)
         self._pumping.start()
 
@@ -87,16 +87,22 @@ class LineProcess:
                 self._log.write(line)
                 self._log.flush()
             self.lines.put(line.rstrip("\n"))
+        self.lines.put(None)
 
     def expect(self, prefix: str | tuple[str, ...], timeout: float) -> str:
         """Wait up to ``timeout`` s in all for a stdout line starting with ``prefix`` (or
         one of several); AssertionError on timeout (other lines arriving meanwhile do not
-        extend it)."""
+        extend it) or, at once, when the process's output ends without it."""
         prefixes = (prefix,) if isinstance(prefix, str) else prefix
         deadline = time.monotonic() + timeout
         try:
             while True:
                 line = self.lines.get(timeout=max(0.0, deadline - time.monotonic()))
+                if line is None:
+                    self.lines.put(None)  # for the next caller
+                    raise AssertionError(f"no {prefix!r}: {self.proc.args!r} ended (exit "
+                                         f"{self.proc.wait(10)}); log {self.log}:\n"
+                                         f"{self.log.read_text()[-3000:]}")
                 if line.startswith(prefixes) or (self._tee and any(p in line for p in prefixes)):
                     return line
                 if line.startswith("error"):
@@ -112,9 +118,13 @@ class LineProcess:
         found = False
         while True:
             try:
-                found |= text in self.lines.get_nowait()
+                line = self.lines.get_nowait()
             except queue.Empty:
                 return found
+            if line is None:
+                self.lines.put(None)
+                return found
+            found |= text in line
 
     def send(self, line: str) -> None:
         """One line to stdin."""
