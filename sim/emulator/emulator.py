@@ -58,8 +58,10 @@ RPDO1_BASE = 0x200
 SDO_REQUEST_BASE = 0x600
 HEARTBEAT_BASE = 0x700
 BOOT_UP = bytes((0,))
-WATCHDOG_PERIOD = 0.01
-"""s between two runs of the drives' timers."""
+WATCHDOG_SHARE = 0.5
+"""Of the SYNC period between two runs of the drives' timers (10 ms at the 20 ms bench): a
+timeout is acted on within half a period of its expiry. Each run costs ~1 ms of CPU under
+User-Mode-Linux (8 drives, a clock read and a ``select`` per run)."""
 STANDARD_ID_MASK = 0x7FF
 NMT_COMMAND_BYTES = 2
 NMT_RESETS = frozenset((NMT_RESET_NODE, NMT_RESET_COMMUNICATION))
@@ -302,7 +304,8 @@ class Emulator:
             d.update_actuals(float(p[i]), float(v[i]), float(e[i]))
 
     def _watchdog(self) -> None:
-        while not self._stop.wait(WATCHDOG_PERIOD):
+        period = WATCHDOG_SHARE * self.options.bus.sync_period
+        while not self._stop.wait(period):
             now = self.bus_time()
             for d in self.drives:
                 d.poll(now)
