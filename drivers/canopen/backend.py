@@ -160,6 +160,8 @@ class SocketCanDriver(Driver):
         startup.subscribe(net, self.nodes, self._hb, self.cycle, self._on_emcy)
         net.monitor.on_bus_off = lambda: self.detected(FaultEvent("", "bus off", 0,
                                                                   self._now()))
+        net.monitor.on_receive_error = lambda exc: self.detected(FaultEvent(
+            "", f"CAN receive failed: {exc}", 0, self._now()))
         # 1. every node to pre-operational; 2. per node by SDO, in parallel
         net.nmt(NMT_PRE_OPERATIONAL)
         found = startup.configure_nodes(self.nodes, o)
@@ -207,6 +209,9 @@ class SocketCanDriver(Driver):
             raise DriverError("cannot reset: " + ", ".join(
                 f"node {n} ({self._names[n]})" for n in rebooted) + " rebooted since the "
                 "start-up (its configuration is lost): shut down and configure again")
+        net = self.cycle.net
+        if net is not None and net.monitor.failing is not None:
+            raise DriverError(f"cannot reset: CAN receive failing: {net.monitor.failing}")
         lost = self._lost()
         if lost:
             raise DriverError("cannot reset: heartbeat still lost from " + ", ".join(
@@ -214,7 +219,6 @@ class SocketCanDriver(Driver):
         bad = [n for n in self.nodes if self._hb.state(n.id) != NMT_OPERATIONAL]
         if bad:
             raise DriverError("cannot reset: " + "; ".join(self._describe_not_operational()))
-        net = self.cycle.net
         if self.options.interface != "virtual" and net is not None and net.monitor.bus_off:
             raise DriverError(f"cannot reset: {self.options.channel} is bus-off")
         self._emcy.clear()

@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 import select
 import threading
+import time
 from collections.abc import Callable
 
 import can
@@ -66,8 +67,14 @@ def frame_sender(bus: can.BusABC) -> FrameSender:
     return send_bus
 
 
+RECEIVE_RETRY = 0.01
+"""s between two receive attempts while receiving fails (an interface gone down)."""
+
+
 class BusMonitor(can.Listener):
-    """Counts received frames by kind; runs in the notifier thread (counting only)."""
+    """Counts received frames by kind; runs in the notifier thread (counting only). Takes
+    the notifier thread's errors, so that python-can keeps that thread (and with it all
+    reception) alive: it ends the thread at the first error no listener takes."""
 
     def __init__(self, clock: StampClock) -> None:
         self.clock = clock
@@ -79,6 +86,11 @@ class BusMonitor(can.Listener):
         self._since = clock.now()
         self._stamp: float | None = None  # kernel stamp of the newest frame (wall clock, s)
         self.on_bus_off: Callable[[], None] | None = None
+        self.receive_errors = 0
+        """Receive attempts (or listeners) that raised, in all."""
+        self.failing: Exception | None = None
+        """The error of the receive attempts failing since the last frame (None: receiving)."""
+        self.on_receive_error: Callable[[Exception], None] | None = None
 
     @property
     def latest(self) -> float:
@@ -92,6 +104,9 @@ class BusMonitor(can.Listener):
         """Count one frame; flag bus-off from an error frame."""
         self.received += 1
         self._stamp = msg.timestamp
+        if self.failing is not None:
+            logger.warning("CAN receiving again (%d receive errors in all)", self.receive_errors)
+            self.failing = None
         if msg.is_error_frame:
             self.error_frames += 1
             if msg.arbitration_id & CAN_ERR_BUSOFF:
@@ -103,6 +118,18 @@ class BusMonitor(can.Listener):
             return
         if msg.arbitration_id not in self.known:
             self.unexpected += 1
+
+    def on_error(self, exc: Exception) -> None:
+        """The notifier thread's error (receiving, or a listener): counted, logged when a
+        run of errors starts, passed to ``on_receive_error``; the next attempt waits
+        :data:`RECEIVE_RETRY` s."""
+        self.receive_errors += 1
+        if self.failing is None:
+            logger.error("CAN receive failed: %s (retrying every %g s)", exc, RECEIVE_RETRY)
+        self.failing = exc
+        if self.on_receive_error is not None:
+            self.on_receive_error(exc)
+        time.sleep(RECEIVE_RETRY)
 
     def stop(self) -> None:
         """Nothing to release."""

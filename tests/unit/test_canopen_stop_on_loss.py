@@ -262,3 +262,33 @@ def test_an_error_emcy_of_a_wheel_drive_faults_whatever_its_vendor_bytes(bench: 
                                                                 0, 0)), is_extended_id=False))
     assert bench.cycles_until(lambda _: d.state is LifecycleState.FAULT)
     assert d.last_fault is not None and d.last_fault.cause.startswith("node 1 EMCY 0x2310")
+
+
+def test_a_failing_receive_is_a_named_fault_and_reception_goes_on(bench: Bench) -> None:
+    """python-can ends its receiving thread at the first error no listener takes: every
+    frame after it would be lost for good, and each reset refused for eight heartbeat
+    losses. The monitor takes the error: one named fault, reception goes on, reset works."""
+    d = bench.driver
+    d.configure()
+    d.activate()
+    bench.cycles(3)
+    net = d.cycle.net
+    assert net is not None
+    receive = net.bus._recv_internal
+    errors = [can.CanOperationError("network is down")] * 3
+
+    def failing(timeout: float | None) -> tuple[can.Message | None, bool]:
+        if errors:
+            raise errors.pop()
+        return receive(timeout)  # type: ignore[no-any-return]
+
+    net.bus._recv_internal = failing  # type: ignore[method-assign]
+    assert bench.cycles_until(lambda _: d.state is LifecycleState.FAULT)
+    assert d.last_fault is not None
+    assert d.last_fault.cause == "CAN receive failed: network is down"
+    assert wait_for(lambda: not errors and net.monitor.failing is None), "no frame since"
+    assert net.monitor.receive_errors == 3
+    d.reset_fault()
+    assert d.state is LifecycleState.INACTIVE
+    d.activate()
+    assert bench.cycles(3).status is not None
