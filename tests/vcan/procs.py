@@ -195,10 +195,16 @@ REPLY_TIMEOUT = 30.0
 """s a command's or status query's reply is awaited (the tools' default is 2 s)."""
 
 
+RESET_RETRY = 1.0
+"""s between two refused resets: each attempt starts two Python processes (``wmmd cmd``,
+``wmmd status``: about a second of CPU each in the UML guest), which back to back would
+starve the daemon they ask."""
+
+
 def reset_until_hold(config: Path, deadline: float) -> None:
     """``wmmd cmd reset`` until ``wmmd status`` says HOLD, within ``deadline`` s: a reset
     refused or failed (a heartbeat still lost: on a loaded guest the daemon's receiving
-    thread lags the bus by a second at times) is asked again."""
+    thread lags the bus by a second at times) is asked again after :data:`RESET_RETRY`."""
     wmmd = str(Path(sys.executable).with_name("wmmd"))
     end = time.monotonic() + deadline
     while True:
@@ -210,6 +216,7 @@ def reset_until_hold(config: Path, deadline: float) -> None:
             return
         assert time.monotonic() < end, f"no reset took within {deadline} s (state {state}): " \
                                        f"{reply.stdout}{reply.stderr}"
+        time.sleep(RESET_RETRY)  # a polling interval, not a wait for an event
 
 
 def command(config: Path, *words: str, deadline: float | None = None) -> str:
