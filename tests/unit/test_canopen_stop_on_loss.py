@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import logging
 import struct
+import threading
 import time
 from collections.abc import Iterator
 from dataclasses import replace
@@ -267,7 +268,8 @@ def test_an_error_emcy_of_a_wheel_drive_faults_whatever_its_vendor_bytes(bench: 
 def test_a_failing_receive_is_a_named_fault_and_reception_goes_on(bench: Bench) -> None:
     """python-can ends its receiving thread at the first error no listener takes: every
     frame after it would be lost for good, and each reset refused for eight heartbeat
-    losses. The monitor takes the error: one named fault, reception goes on, reset works."""
+    losses. The monitor takes the error: one named fault, reset refused while receiving
+    fails, reception goes on once it works again, and reset recovers."""
     d = bench.driver
     d.configure()
     d.activate()
@@ -275,20 +277,27 @@ def test_a_failing_receive_is_a_named_fault_and_reception_goes_on(bench: Bench) 
     net = d.cycle.net
     assert net is not None
     receive = net.bus._recv_internal
-    errors = [can.CanOperationError("network is down")] * 3
+    down = threading.Event()
+    down.set()
 
     def failing(timeout: float | None) -> tuple[can.Message | None, bool]:
-        if errors:
-            raise errors.pop()
+        if down.is_set():
+            raise can.CanOperationError("network is down")
         return receive(timeout)  # type: ignore[no-any-return]
 
     net.bus._recv_internal = failing  # type: ignore[method-assign]
     assert bench.cycles_until(lambda _: d.state is LifecycleState.FAULT)
     assert d.last_fault is not None
     assert d.last_fault.cause == "CAN receive failed: network is down"
-    assert wait_for(lambda: not errors and net.monitor.failing is None), "no frame since"
-    assert net.monitor.receive_errors == 3
+    with pytest.raises(DriverError, match=r"^cannot reset: CAN receive failing: network is "
+                                          r"down$"):
+        d.reset_fault()
+    errors = net.monitor.receive_errors
+    down.clear()
+    assert wait_for(lambda: net.monitor.failing is None), "no frame received since"
+    assert net.monitor.receive_errors >= errors > 0
     d.reset_fault()
     assert d.state is LifecycleState.INACTIVE
     d.activate()
-    assert bench.cycles(3).status is not None
+    bench.cycles(3)
+    assert d.state is LifecycleState.ACTIVE
