@@ -283,7 +283,7 @@ def test_a_failing_receive_is_a_named_fault_and_reception_goes_on(bench: Bench) 
     def failing(timeout: float | None) -> tuple[can.Message | None, bool]:
         if down.is_set():
             raise can.CanOperationError("network is down")
-        return receive(timeout)  # type: ignore[no-any-return]
+        return receive(timeout)
 
     net.bus._recv_internal = failing  # type: ignore[method-assign]
     assert bench.cycles_until(lambda _: d.state is LifecycleState.FAULT)
