@@ -219,7 +219,7 @@ class SocketCanDriver(Driver):
         bad = [n for n in self.nodes if self._hb.state(n.id) != NMT_OPERATIONAL]
         if bad:
             raise DriverError("cannot reset: " + "; ".join(self._describe_not_operational()))
-        if self.options.interface != "virtual" and net is not None and net.monitor.bus_off:
+        if net is not None and net.monitor.bus_off:
             raise DriverError(f"cannot reset: {self.options.channel} is bus-off")
         self._emcy.clear()
         self._pending.clear()

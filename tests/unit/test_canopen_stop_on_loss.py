@@ -301,3 +301,57 @@ def test_a_failing_receive_is_a_named_fault_and_reception_goes_on(bench: Bench) 
     d.activate()
     bench.cycles(3)
     assert d.state is LifecycleState.ACTIVE
+
+
+def test_consecutive_send_errors_fault_and_reset_recovers_once_sending_works(
+        bench: Bench) -> None:
+    d = bench.driver
+    d.configure()
+    d.activate()
+    bench.cycles(3)
+    net = d.cycle.net
+    assert net is not None and net._send is not None
+    send = net._send
+    full = threading.Event()
+    full.set()
+
+    def failing(can_id: int, data: bytes) -> None:
+        if full.is_set():
+            raise can.CanOperationError("No buffer space available")
+        send(can_id, data)
+
+    net._send = failing
+    assert bench.cycles_until(lambda _: d.state is LifecycleState.FAULT)
+    assert d.last_fault is not None
+    limit = bench.options.send_error_limit
+    assert d.last_fault.cause.startswith(f"{limit} consecutive send errors on "
+                                         f"{bench.channel} (last: COB-ID 0x")
+    assert d.last_fault.cause.endswith(": No buffer space available)")
+    full.clear()
+    bench.cycles(3)
+    d.reset_fault()
+    assert d.state is LifecycleState.INACTIVE
+
+
+def error_frame(error_class: int) -> can.Message:
+    """A SocketCAN error frame of ``error_class`` (linux/can/error.h)."""
+    return can.Message(arbitration_id=error_class, is_error_frame=True, is_extended_id=False,
+                       data=bytes(8))
+
+
+def test_bus_off_faults_and_reset_waits_for_the_controller_to_restart(bench: Bench) -> None:
+    d = bench.driver
+    d.configure()
+    d.activate()
+    bench.cycles(3)
+    bench.tap.send(error_frame(0x40))  # CAN_ERR_BUSOFF
+    assert bench.cycles_until(lambda _: d.state is LifecycleState.FAULT)
+    assert d.last_fault is not None and d.last_fault.cause == "bus off"
+    with pytest.raises(DriverError, match=rf"^cannot reset: {bench.channel} is bus-off$"):
+        d.reset_fault()
+    net = d.cycle.net
+    assert net is not None
+    bench.tap.send(error_frame(0x100))  # CAN_ERR_RESTARTED
+    assert wait_for(lambda: not net.monitor.bus_off)
+    d.reset_fault()
+    assert d.state is LifecycleState.INACTIVE
