@@ -262,9 +262,9 @@ class EmulatedDrive:
         """Notifier thread: a SYNC received at ``t`` (the sync timeout watches reception)."""
         self.timers.on_sync_received(t)
 
-    def on_master_heartbeat(self, t: float) -> None:
-        """Notifier thread: the master's heartbeat received at ``t``."""
-        self.timers.on_master_heartbeat(t)
+    def on_master_heartbeat(self, t: float, node_id: int) -> None:
+        """Notifier thread: a heartbeat of ``node_id`` (the master's) received at ``t``."""
+        self.timers.on_master_heartbeat(t, node_id)
 
     @property
     def operational(self) -> bool:

@@ -275,7 +275,7 @@ class Emulator:
     def _on_master_heartbeat(self, can_id: int, data: bytearray, timestamp: float) -> None:
         t = self.stamps.convert(timestamp)
         for d in self.drives:
-            d.on_master_heartbeat(t)
+            d.on_master_heartbeat(t, can_id - HEARTBEAT_BASE)
 
     def _worker(self) -> None:
         while True:

@@ -65,9 +65,11 @@ class DriveTimers:
         """A SYNC received at ``t`` (the sync timeout watches reception)."""
         self.last_sync = t
 
-    def on_master_heartbeat(self, t: float) -> None:
-        """The master's heartbeat received at ``t`` (noted while 0x1016 has a time)."""
-        if self.drive.value(odx.CONSUMER_HEARTBEAT, 1) & HEARTBEAT_TIME_MASK:
+    def on_master_heartbeat(self, t: float, node_id: int) -> None:
+        """A heartbeat of ``node_id`` received at ``t``: noted while 0x1016 sub1 has a time
+        and names that node (a heartbeat of another node feeds no consumer)."""
+        word = self.drive.value(odx.CONSUMER_HEARTBEAT, 1)
+        if word & HEARTBEAT_TIME_MASK and word >> HEARTBEAT_NODE_SHIFT & NODE_MASK == node_id:
             self.master_seen = t
 
     def poll(self, now: float) -> None:

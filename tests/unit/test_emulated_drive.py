@@ -241,7 +241,7 @@ def supervised(opts: JointBusOptions, fake: FakeClock, abort: int | None = None
     write(d, 0x1016, 1, "<I", (MASTER << 16) | 80)
     if abort is not None:
         write(d, 0x6007, 0, "<h", abort)
-    d.on_master_heartbeat(fake.t)
+    d.on_master_heartbeat(fake.t, MASTER)
     return d, sent
 
 
@@ -287,14 +287,26 @@ def test_lwa4_heartbeat_timeout_faults_and_has_no_0x6007() -> None:
     assert d.state is State.FAULT_REACTION_ACTIVE
 
 
+def test_only_the_heartbeat_of_the_node_in_0x1016_feeds_the_consumer() -> None:
+    """0x1016 sub1 = node 126, 80 ms: the heartbeats of node 127 keep nothing alive."""
+    fake = FakeClock()
+    d, sent = enabled(WHEEL, fake)
+    write(d, 0x1016, 1, "<I", (126 << 16) | 80)
+    d.on_master_heartbeat(fake.t, 126)  # monitoring starts
+    for k in range(1, 5):
+        d.on_master_heartbeat(fake.t + 0.05 * k, MASTER)
+    d.poll(fake.t + 0.2)
+    assert [f[1] for f in sent.frames] == [EMCY_HEARTBEAT]
+
+
 def test_heartbeat_monitoring_starts_at_the_first_heartbeat_after_the_write() -> None:
     fake = FakeClock()
     d, sent = enabled(WHEEL, fake)
-    d.on_master_heartbeat(fake.t)  # before 0x1016 is written: not supervised
+    d.on_master_heartbeat(fake.t, MASTER)  # before 0x1016 is written: not supervised
     write(d, 0x1016, 1, "<I", (MASTER << 16) | 80)
     d.poll(fake.t + 10.0)
     assert d.state is State.OPERATION_ENABLED and sent.frames == []
-    d.on_master_heartbeat(fake.t + 10.0)
+    d.on_master_heartbeat(fake.t + 10.0, MASTER)
     d.poll(fake.t + 10.1)
     assert [f[1] for f in sent.frames] == [EMCY_HEARTBEAT]
 
@@ -392,7 +404,7 @@ def test_a_wall_clock_step_changes_no_timer(step: float) -> None:
         t = stamps.convert(stamp)
         converted.append(t)
         d.on_sync_received(t)
-        d.on_master_heartbeat(t)
+        d.on_master_heartbeat(t, MASTER)
         d.poll(fake.t)
         assert t <= fake.t
         fake.t += 0.0195
@@ -413,7 +425,7 @@ def test_frames_handled_late_count_from_their_arrival() -> None:
         t = stamps.convert(a + fake.offset)
         assert t == pytest.approx(a)
         d.on_sync_received(t)
-        d.on_master_heartbeat(t)
+        d.on_master_heartbeat(t, MASTER)
         d.poll(stamps.latest)  # the emulator's bus time while frames wait
     assert d.state is State.OPERATION_ENABLED and sent.frames == []
 
