@@ -156,14 +156,27 @@ class SocketCanDriver(Driver):
                     self.startup_time)
 
     def _startup(self, net: CanNetwork) -> None:
-        o = self.options
         startup.subscribe(net, self.nodes, self._hb, self.cycle, self._on_emcy)
         net.monitor.on_bus_off = lambda: self.detected(FaultEvent("", "bus off", 0,
                                                                   self._now()))
         net.monitor.on_receive_error = lambda exc: self.detected(FaultEvent(
             "", f"CAN receive failed: {exc}", 0, self._now()))
-        # 1. every node to pre-operational; 2. per node by SDO, in parallel
+        # 1. every node to pre-operational
         net.nmt(NMT_PRE_OPERATIONAL)
+        boots = self._boot_counts()
+        try:
+            self._start_nodes(net)
+        except DriverError as exc:  # a reboot meanwhile is the cause to name
+            self._refuse_rebooted(boots, exc)
+            raise
+        self._refuse_rebooted(boots)
+        self._boots = self._boot_counts()
+        self._supervise = True
+
+    def _start_nodes(self, net: CanNetwork) -> None:
+        """Start-up steps 2-6 (docs/can.md)."""
+        o = self.options
+        # 2. per node by SDO, in parallel
         found = startup.configure_nodes(self.nodes, o)
         # 3. what each drive accepted of the stop-on-master-loss objects
         startup.check_stop_on_loss(self.nodes, found, o.allow_unsupervised_drives)
@@ -182,8 +195,15 @@ class SocketCanDriver(Driver):
                           self.cycle, o, self._walk, self._check_pending)
         # 6. every drive shut down (ready to switch on): INACTIVE
         self._walk(State.READY_TO_SWITCH_ON)
-        self._boots = self._boot_counts()
-        self._supervise = True
+
+    def _refuse_rebooted(self, boots: dict[int, int], cause: Exception | None = None) -> None:
+        """DriverError naming the nodes that booted since ``boots`` (counts taken before
+        their configuration: a reboot lost it)."""
+        rebooted = [n for n, count in self._boot_counts().items() if count > boots[n]]
+        if rebooted:
+            raise DriverError(", ".join(f"node {n} ({self._names[n]})" for n in rebooted)
+                              + " rebooted during the start-up (its configuration is lost): "
+                              "configure again") from cause
 
     def _activate(self) -> None:
         self._check_pending()

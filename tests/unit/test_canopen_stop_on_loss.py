@@ -355,3 +355,23 @@ def test_bus_off_faults_and_reset_waits_for_the_controller_to_restart(bench: Ben
     assert wait_for(lambda: not net.monitor.bus_off)
     d.reset_fault()
     assert d.state is LifecycleState.INACTIVE
+
+
+def test_a_node_rebooting_during_the_start_up_is_refused(
+        bench: Bench, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A node that reboots once its objects are written loses them (0x1016, 0x6007, ...):
+    the start-up names it instead of going on with a drive that does not stop by itself."""
+    from drivers.canopen import startup
+
+    configure_nodes = startup.configure_nodes
+
+    def then_reboot(*args: object, **kwargs: object) -> object:
+        found = configure_nodes(*args, **kwargs)  # type: ignore[arg-type]
+        bench.emulator.inject("reboot", 5, operational=True)
+        return found
+
+    monkeypatch.setattr(startup, "configure_nodes", then_reboot)
+    with pytest.raises(DriverError, match=r"^node 5 \(arm_3\) rebooted during the start-up "
+                                          r"\(its configuration is lost\): configure again$"):
+        bench.driver.configure()
+    assert bench.driver.state is LifecycleState.UNCONFIGURED
