@@ -33,6 +33,11 @@ from drivers.canopen.profiles import MODE_INTERPOLATED_POSITION
 
 logger = logging.getLogger(__name__)
 
+FIRST_READ_GRACE = 5.0
+"""s the control loop may take after activation before its first read() (the daemon's
+set-up in between, mlockall among it, took 6 cycles once); a loop that never reads is then
+a stall (the background clock would keep the drives enabled for ever)."""
+
 
 @dataclass
 class Counters:
@@ -100,6 +105,7 @@ class BusCycle:
         self._consecutive_send_errors = 0
         self._stalled = 0
         self._loop_reading = False
+        self._unread = 0  # background cycles since activation before the loop's first read
         self._clock: threading.Thread | None = None
         self._clock_stop = threading.Event()
 
@@ -113,8 +119,10 @@ class BusCycle:
 
     # -- the cycle ---------------------------------------------------------------------
     def loop_started(self) -> None:
-        """The stall count starts with the control loop's next read()."""
+        """The stall count starts with the control loop's next read(), which must come
+        within :data:`FIRST_READ_GRACE` s."""
         self._stalled = 0
+        self._unread = 0
         self._loop_reading = False
 
     def took_over_recently(self) -> bool:
@@ -171,7 +179,14 @@ class BusCycle:
         """A cycle the control loop did not run: while it is supervised (ACTIVE, reading,
         not walking), a stall; more than ``stall_cycles`` in a row fault."""
         self.counters.background_cycles += 1
-        if not (self.owner.loop_supervised() and self._loop_reading and not self.walking):
+        if not self.owner.loop_supervised() or self.walking:
+            return
+        if not self._loop_reading:
+            self._unread += 1
+            if self._unread * self.period > FIRST_READ_GRACE:
+                self.owner.detected(FaultEvent(
+                    "", f"control loop stalled: no read() for {self._unread} cycles since "
+                    "the activation", 0, self.owner.event_time()))
             return
         self._stalled += 1
         for node in self.nodes:

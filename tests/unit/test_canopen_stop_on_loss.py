@@ -17,7 +17,7 @@ import pytest
 from canopen.sdo.exceptions import SdoAbortedError
 
 from drivers.base import DriverError, LifecycleState
-from drivers.canopen import SocketCanDriver, SocketCanOptions, make_driver, od
+from drivers.canopen import SocketCanDriver, SocketCanOptions, cycle, make_driver, od
 from sim.emulator.ds402 import State
 from sim.emulator.emulator import bench_bus, default_joints
 from tests.unit.test_canopen_backend import GEOMETRY, Bench, wait_for
@@ -375,3 +375,17 @@ def test_a_node_rebooting_during_the_start_up_is_refused(
                                           r"\(its configuration is lost\): configure again$"):
         bench.driver.configure()
     assert bench.driver.state is LifecycleState.UNCONFIGURED
+
+
+def test_a_loop_that_never_reads_after_activation_is_a_stall(
+        bench: Bench, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Activated, then no read(): the drives would hold enabled for ever on the background
+    clock's cycles; after the first read's grace (0.3 s here) the driver faults."""
+    monkeypatch.setattr(cycle, "FIRST_READ_GRACE", 0.3)
+    d = bench.driver
+    d.configure()
+    d.activate()
+    assert wait_for(lambda: d.state is LifecycleState.FAULT)
+    assert d.last_fault is not None
+    assert d.last_fault.cause.startswith("control loop stalled: no read() for ")
+    assert d.last_fault.cause.endswith(" cycles since the activation")
