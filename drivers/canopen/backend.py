@@ -207,8 +207,9 @@ class SocketCanDriver(Driver):
 
     def _activate(self) -> None:
         self._check_pending()
-        for node in self.nodes:
-            node.hold(node.controlword)
+        with self.cycle.lock:
+            for node in self.nodes:
+                node.hold(node.controlword)
         self._walk(State.OPERATION_ENABLED)
         self.cycle.wait_cycles(self.options.hold_cycles)
         self.cycle.loop_started()
@@ -429,12 +430,14 @@ class SocketCanDriver(Driver):
         return time.monotonic() - self._t0
 
     def _snapshot(self) -> Snapshot:
-        fb = [n.feedback for n in self.nodes]
-        pos = np.array([f.position for f in fb])
+        with self.cycle.lock:  # one cycle's values: not torn by a background cycle
+            fb = [(n.feedback.position, n.feedback.velocity, n.feedback.effort)
+                  for n in self.nodes]
+            status = self.cycle.status()
+        pos, vel, eff = (np.array(column) for column in zip(*fb, strict=True))
         left, right = self.wheels
         odometry = self._odometry.update(float(pos[left]), float(pos[right]))
-        return Snapshot(t=self._now(), position=pos, velocity=np.array([f.velocity for f in fb]),
-                        effort=np.array([f.effort for f in fb]), status=self.cycle.status(),
+        return Snapshot(t=self._now(), position=pos, velocity=vel, effort=eff, status=status,
                         odometry=odometry)
 
 
