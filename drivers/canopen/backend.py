@@ -180,6 +180,8 @@ class SocketCanDriver(Driver):
         found = startup.configure_nodes(self.nodes, o)
         # 3. what each drive accepted of the stop-on-master-loss objects
         startup.check_stop_on_loss(self.nodes, found, o.allow_unsupervised_drives)
+        for slow in startup.slow_stops(o):
+            logger.warning("start-up: %s", slow)
         # 4. NMT start, then the cycle (SYNC + the master's heartbeat)
         for node in self.nodes:
             node.hold(cia402.CW_SHUTDOWN if node.state is not State.FAULT

@@ -155,6 +155,21 @@ def check_stop_on_loss(nodes: Sequence[DriveNode], found: Sequence[NodeStartup],
         raise refused[0]
 
 
+STOP_GOAL = 0.1
+"""s: how soon after the master's last cycle a drive should stop by itself (issue 13)."""
+
+
+def slow_stops(o: SocketCanOptions) -> list[str]:
+    """The configured stop-on-master-loss times above :data:`STOP_GOAL`, each named with
+    its option (the RPDO deadline, a second layer, is not held to it)."""
+    times = (("0x1016 master heartbeat consumer (socketcan.master_heartbeat_timeout)",
+              o.master_heartbeat_timeout),
+             (f"LWA4 0x200E SYNC timeout (socketcan.sync_timeout_factor {o.sync_timeout_factor}"
+              f" x {o.sync_period * 1e3:g} ms)", o.sync_timeout_factor * o.sync_period))
+    return [f"{what}: {t * 1e3:.0f} ms, above the {STOP_GOAL * 1e3:.0f} ms goal for a drive's "
+            "own stop when the master is gone" for what, t in times if t > STOP_GOAL + 1e-9]
+
+
 def commutate(todo: list[DriveNode], cycle: BusCycle, options: SocketCanOptions,
               walk: Callable[[State, list[DriveNode]], None],
               check_pending: Callable[[], None]) -> None:

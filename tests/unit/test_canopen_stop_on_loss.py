@@ -389,3 +389,17 @@ def test_a_loop_that_never_reads_after_activation_is_a_stall(
     assert d.last_fault is not None
     assert d.last_fault.cause.startswith("control loop stalled: no read() for ")
     assert d.last_fault.cause.endswith(" cycles since the activation")
+
+
+def test_stop_times_above_the_goal_are_named_with_their_options() -> None:
+    from drivers.canopen.startup import slow_stops
+
+    bench_defaults = bench_bus()
+    assert slow_stops(bench_defaults) == []  # 80 ms and 4 x 20 ms
+    slow = replace(bench_defaults, master_heartbeat_timeout=1.0, sync_timeout_factor=20,
+                   sync_period=0.05)
+    assert slow_stops(slow) == [
+        "0x1016 master heartbeat consumer (socketcan.master_heartbeat_timeout): 1000 ms, "
+        "above the 100 ms goal for a drive's own stop when the master is gone",
+        "LWA4 0x200E SYNC timeout (socketcan.sync_timeout_factor 20 x 50 ms): 1000 ms, "
+        "above the 100 ms goal for a drive's own stop when the master is gone"]
