@@ -101,7 +101,8 @@ class EmulatedDrive:
         self.id = opts.node_id
         self.profile = odx.PROFILES[opts.profile]
         self.clock = clock or Clock()
-        self.local = canopen.LocalNode(self.id, odx.build(opts.profile, self.id, opts.name))
+        self.local = canopen.LocalNode(self.id, odx.build(opts.profile, self.id, opts.name,
+                                                        () if opts.write_gains else opts.gains))
         self.send: Callable[[int, bytes], None] | None = None
         """Sends a frame (COB-ID, data) on the bus; set by the emulator."""
         self.state = State.FAULT if start_in_fault else State.SWITCH_ON_DISABLED

@@ -291,9 +291,12 @@ def _wheel(od: cod.ObjectDictionary) -> None:
     _add(od, "rated torque (mN·m)", RATED_TORQUE, dt.UNSIGNED32, "ro", RATED_TORQUE_MNM)
 
 
-def build(profile_name: str, node_id: int, joint: str) -> cod.ObjectDictionary:
+def build(profile_name: str, node_id: int, joint: str,
+          fixed_gains: tuple[float, ...] = ()) -> cod.ObjectDictionary:
     """The dictionary of a drive of ``profile_name`` on ``node_id`` driving ``joint``,
-    every object at its factory default."""
+    every object at its factory default; ``fixed_gains`` (SI, the gains record's order) are
+    the factory gains of a drive whose gains the configuration states as fixed (it
+    describes that real drive), else :func:`factory_gains`."""
     profile = PROFILES[profile_name]
     od = cod.ObjectDictionary()  # type: ignore[no-untyped-call]
     _communication(od, profile, node_id)
@@ -302,7 +305,8 @@ def build(profile_name: str, node_id: int, joint: str) -> cod.ObjectDictionary:
         _manufacturer_lwa4(od)
     else:
         _wheel(od)
-    gains = factory_gains(profile_name, joint)
+    gains = (tuple(round(g * GAIN_UNIT) for g in fixed_gains) if fixed_gains
+             else factory_gains(profile_name, joint))
     if profile.gains is not None and gains is not None:
         names = (("kp", "kd") if profile.gains == POSITION_GAINS else ("kv", "ki"))
         _record(od, "loop gains (thousandths)", profile.gains, [

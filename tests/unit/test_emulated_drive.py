@@ -12,7 +12,7 @@ import itertools
 import struct
 import threading
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import can
 import pytest
@@ -627,3 +627,12 @@ def test_heartbeat_loss_on_the_bus_emcy_before_any_tpdo_shows_the_stop(
     emcy = record.index((0x081, EMCY_HEARTBEAT))
     assert {data for _cob, data in record[:emcy]} <= {bytes.fromhex("3702")}
     assert record[-1] == (0x181, bytes.fromhex("1702"))
+
+
+def test_a_drive_whose_gains_are_fixed_has_the_stated_ones_from_the_factory() -> None:
+    """``write_gains: false`` describes a real drive whose loop the master cannot set: the
+    emulated one has the gains the configuration states, not the emulator's table."""
+    fixed = replace(ARM, write_gains=False, gains=(1500.0, 40.0))
+    d, _ = make(fixed, FakeClock())
+    assert d.gains() == DriveGains(kp=1500.0, kd=40.0)
+    assert make(ARM, FakeClock())[0].gains() != d.gains()  # the table's for arm_1
