@@ -235,6 +235,29 @@ def test_a_wall_clock_step_changes_nothing(step: float) -> None:
     assert lost_at == [pytest.approx(last_of_6 + TIMEOUT + 0.001, abs=1e-5)]
 
 
+@pytest.mark.parametrize("step", [2.0, -10.0])
+def test_a_step_while_the_receiver_is_behind_keeps_every_receive_time(step: float) -> None:
+    """Frames every 20 ms, handled 1.5 s late (more than a heartbeat timeout of frames
+    queued in the socket); the wall clock steps with that backlog in flight. Every frame
+    still gets its receive time: converting the queued ones to the moment of conversion
+    made every node look silent for as long as the receiver was behind."""
+    c = Clocks()
+    clock = c.stamp_clock()
+    queue: list[tuple[float, float]] = []  # (stamp, true monotonic receive time)
+    converted: list[tuple[float, float]] = []
+    for k in range(1, 301):  # 6 s
+        c.advance(0.020)
+        if k == 150:
+            c.wall_t += step
+        queue.append((c.wall_t, c.mono_t))
+        while queue and queue[0][1] <= c.mono_t - 1.5:
+            stamp, received = queue.pop(0)
+            converted.append((clock.convert(stamp), received))
+    assert len(converted) > 200
+    assert all(t == pytest.approx(received, abs=1e-4) for t, received in converted)
+    assert clock.at(queue[0][0]) == pytest.approx(queue[0][1], abs=1e-4)
+
+
 def test_the_bus_monitor_dates_its_newest_frame_on_the_monotonic_clock() -> None:
     """Converted when asked (no clock read per frame), never in the future."""
     c = Clocks()

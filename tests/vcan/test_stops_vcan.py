@@ -248,6 +248,9 @@ def test_wall_clock_steps_change_nothing(bench: Bench) -> None:
         stepped += 2.0
         while bench.emu.syncs() < before + 2.0 / PERIOD:  # 2 s of cycles
             assert bench.daemon.proc.poll() is None
+            time.sleep(PERIOD)  # a polling interval: asked back to back, the emulator's
+            # status answers took the guest's CPU from the daemon, whose receiving thread
+            # fell seconds behind the bus
         assert not bench.daemon.seen("-> FAULT"), "a +2 s step faulted the daemon"
         t0 = time.monotonic()
         bench.emu.inject("heartbeat-stop 5")
