@@ -128,6 +128,7 @@ def cmd_run(args: argparse.Namespace) -> int:
                       "[its endpoint]) or listen elsewhere (--listen)", file=sys.stderr)
                 return EXIT_CONFIG
         realtime.lock_memory(cfg.realtime)  # before the drives are enabled: it takes a while
+        app.loop.settle_heap()  # so is the collection of the start-up's garbage
         daemon.start()
         if cfg.autostart:
             from wmmd.requests import StartTask

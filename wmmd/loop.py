@@ -177,13 +177,25 @@ class Loop:
             self._summary = cached
         return cached[1]
 
+    def settle_heap(self) -> None:
+        """Collect, then freeze every object made so far, so that :meth:`run`'s own
+        collection at the start scans only what came after. The full collection took half a
+        second of the UML guest's CPU; call this before the drives are enabled (a pause
+        after it stalls the bus cycle). Nothing when the loop does not manage the collector."""
+        if self.manage_gc:
+            t0 = perf_counter_ns()
+            gc.collect()
+            gc.freeze()
+            logger.info("heap settled: %d objects collected and frozen in "
+                        "%.0f ms", gc.get_freeze_count(), (perf_counter_ns() - t0) / 1e6)
+
     def run(self, max_cycles: int | None = None,
             until: Callable[[], bool] | None = None) -> LoopStats:
         """Run cycles until ``stop()``, ``until()`` is true or ``max_cycles`` ran."""
         if not self.manage_gc:  # benchmarks only: the interpreter's own collection
             self._run(max_cycles, until)
             return self.stats
-        gc.collect()
+        gc.collect()  # after settle_heap(): what came since
         gc.freeze()
         was_enabled = gc.isenabled()
         gc.disable()

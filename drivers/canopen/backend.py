@@ -143,8 +143,10 @@ class SocketCanDriver(Driver):
         """The start-up sequence (see docs/can.md); raises NodeError naming node + object."""
         o = self.options
         t0 = time.monotonic()
-        net = CanNetwork(o.channel, o.interface, self.clock)
+        net = CanNetwork(o.channel, o.interface, self.clock, o.receive_buffer)
         net.connect()
+        if o.interface == "socketcan":
+            logger.log(*startup.receive_buffer_note(net.receive_buffer, o, len(self.nodes)))
         self.cycle.net = net
         try:
             self._startup(net)

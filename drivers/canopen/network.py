@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import select
+import socket
 import threading
 import time
 from collections.abc import Callable
@@ -65,6 +66,25 @@ def frame_sender(bus: can.BusABC) -> FrameSender:
         bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False),
                  timeout=0.0)
     return send_bus
+
+
+SO_RCVBUFFORCE = 33
+"""Linux: SO_RCVBUF past net.core.rmem_max with CAP_NET_ADMIN (not in Python 3.11's
+:mod:`socket`)."""
+FRAME_BUFFER_BYTES = 750
+"""bytes of socket receive buffer one queued CAN frame takes (the kernel's accounting: a
+default 208 KiB buffer held 285 frames in User-Mode-Linux 6.1)."""
+
+
+def enlarge_receive_buffer(sock: socket.socket, size: int) -> int:
+    """Ask for a receive buffer of ``size`` bytes on ``sock``: SO_RCVBUFFORCE where the
+    process may (CAP_NET_ADMIN), else SO_RCVBUF, which the kernel caps at
+    ``net.core.rmem_max``. Returns the buffer granted (bytes, as the kernel reports it)."""
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, SO_RCVBUFFORCE, size // 2)  # it doubles
+    except PermissionError:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, size // 2)
+    return int(sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
 
 
 RECEIVE_RETRY = 0.01
@@ -139,9 +159,11 @@ class CanNetwork:
     """One CAN bus with the canopen library's network on it."""
 
     def __init__(self, channel: str, interface: str = "socketcan",
-                 clock: StampClock | None = None) -> None:
+                 clock: StampClock | None = None, receive_buffer: int = 0) -> None:
         self.channel = channel
         self.interface = interface
+        self.receive_buffer = receive_buffer
+        """Bytes: asked for at connect(); after it, what the kernel granted (SocketCAN)."""
         self.network = canopen.Network()
         self.monitor = BusMonitor(clock or StampClock())
         self.network.listeners.append(self.monitor)  # type: ignore[arg-type]
@@ -160,6 +182,8 @@ class CanNetwork:
             raise ConnectionError(f"cannot open CAN interface {self.channel!r} "
                                   f"({self.interface}): {exc}") from exc
         self._send = frame_sender(self.bus)
+        if isinstance(self.bus, SocketcanBus) and self.receive_buffer:
+            self.receive_buffer = enlarge_receive_buffer(self.bus.socket, self.receive_buffer)
 
     @property
     def bus(self) -> can.BusABC:

@@ -79,6 +79,12 @@ class SocketCanOptions:
         "doc": "bus bitrate, for documentation and the bus-load estimate: it is set by the "
                "system (ip link / systemd-networkd), not by the daemon", "unit": "bit/s",
         "min": 10_000, "max": 1_000_000})
+    receive_buffer: int = field(default=4 << 20, metadata={
+        "doc": "socket receive buffer asked of the kernel (SO_RCVBUFFORCE with "
+               "CAP_NET_ADMIN, else SO_RCVBUF up to net.core.rmem_max): how far the "
+               "receiving thread may fall behind the bus before the kernel drops frames "
+               "(~750 bytes a frame; the kernel's default 208 KiB held 0.4 s of the bench's "
+               "traffic)", "unit": "B", "min": 65_536, "max": 1 << 30})
     master_node_id: int = field(default=127, metadata={
         "doc": "node ID of the master's heartbeat (0x700 + id), consumed by the drives",
         "min": 1, "max": 127})

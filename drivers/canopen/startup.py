@@ -23,7 +23,13 @@ from drivers.canopen.heartbeat import (
     NMT_STATE_NAMES,
     HeartbeatConsumer,
 )
-from drivers.canopen.network import SDO_RX_BASE, SDO_TX_BASE, SYNC_ID, CanNetwork
+from drivers.canopen.network import (
+    FRAME_BUFFER_BYTES,
+    SDO_RX_BASE,
+    SDO_TX_BASE,
+    SYNC_ID,
+    CanNetwork,
+)
 from drivers.canopen.node import DriveNode, NodeError, StopOnLoss
 from drivers.canopen.options import SocketCanOptions
 
@@ -168,6 +174,29 @@ def slow_stops(o: SocketCanOptions) -> list[str]:
               f" x {o.sync_period * 1e3:g} ms)", o.sync_timeout_factor * o.sync_period))
     return [f"{what}: {t * 1e3:.0f} ms, above the {STOP_GOAL * 1e3:.0f} ms goal for a drive's "
             "own stop when the master is gone" for what, t in times if t > STOP_GOAL + 1e-9]
+
+
+RECEIVE_GOAL = 1.0
+"""s of the bus's frames the receive buffer should hold: a receiving thread that far
+behind loses nothing."""
+
+
+def receive_buffer_note(granted: int, o: SocketCanOptions, nodes: int) -> tuple[int, str]:
+    """The log level and line saying how many seconds of the frames the master receives
+    (each node's two TPDOs a period and its heartbeats) the ``granted`` receive buffer
+    (bytes) holds: WARNING below :data:`RECEIVE_GOAL` or the ``receive_buffer`` asked."""
+    rate = nodes * (2.0 / o.sync_period + 1.0 / o.heartbeat_producer_time)
+    held = granted / FRAME_BUFFER_BYTES / rate
+    line = (f"CAN receive buffer {granted >> 10} KiB: {held:.1f} s of the "
+            f"{rate:.0f} frames/s the master receives")
+    if granted < o.receive_buffer:
+        return logging.WARNING, (f"{line}, not the {o.receive_buffer >> 10} KiB asked "
+                                 "(socketcan.receive_buffer): raise net.core.rmem_max or give "
+                                 "the daemon CAP_NET_ADMIN")
+    if held < RECEIVE_GOAL:
+        return logging.WARNING, (f"{line}, below {RECEIVE_GOAL:g} s: a receiving thread "
+                                 "further behind loses frames (socketcan.receive_buffer)")
+    return logging.INFO, line
 
 
 def commutate(todo: list[DriveNode], cycle: BusCycle, options: SocketCanOptions,

@@ -30,7 +30,7 @@ import canopen
 from can.interfaces.socketcan.socketcan import SocketcanBus
 
 from drivers.base import BaseGeometry, JointSpec
-from drivers.canopen.network import FrameSender, frame_sender
+from drivers.canopen.network import FrameSender, enlarge_receive_buffer, frame_sender
 from drivers.canopen.options import SocketCanOptions
 from drivers.mujoco_options import MujocoOptions
 from sim.emulator.clock import Clock, StampConverter
@@ -190,6 +190,10 @@ class Emulator:
             self.network.connect(interface=o.interface, channel=o.channel,
                                  receive_own_messages=False, can_filters=self._filters())
         assert self.network.bus is not None
+        if isinstance(self.network.bus, SocketcanBus):  # a drive loses no frame either
+            granted = enlarge_receive_buffer(self.network.bus.socket, o.receive_buffer)
+            logger.info("CAN receive buffer %d KiB (%d asked)", granted >> 10,
+                        o.receive_buffer >> 10)
         self._send = frame_sender(self.network.bus)
         for d in self.drives:
             self.network.add_node(d.local)

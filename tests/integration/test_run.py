@@ -44,6 +44,9 @@ def test_lockstep_run_reaches_the_goal(tmp_path: Path) -> None:
     assert s["odometry"]["y"] == pytest.approx(0.0, abs=0.005)
     for joint, rms in s["tracking_rms_rad"].items():
         assert 0.0 <= rms < 0.1, joint
+    # the full collection of the start-up's garbage comes before the drives are enabled
+    log = out.stderr
+    assert 0 <= log.index("heap settled:") < log.index("driver activate: now ACTIVE")
 
 
 def test_sigterm_stops_in_a_controlled_way(tmp_path: Path) -> None:

@@ -69,6 +69,7 @@ def vcan_scenario(r: dict[str, Any]) -> None:
     VCAN_DROP_IN.parent.mkdir(parents=True, exist_ok=True)
     VCAN_DROP_IN.write_text(f"[Service]\nEnvironment=WMMD_CONFIG={VCAN_CONFIG}\n")
     r["vcan_reload"] = sh("systemctl", "daemon-reload")
+    r["vcan_sysctl"] = sh("sysctl", "-p", f"{GUEST_SRC}/systemd/60-wmmd-can.conf")
     r["emulator_start"] = sh("systemctl", "start", "wmmd-emulator.service")
     t = time.monotonic()
     r["vcan_unit_start"] = sh("systemctl", "start", UNIT)

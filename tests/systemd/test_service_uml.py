@@ -128,6 +128,10 @@ def test_runs_the_drives_of_the_emulator_on_vcan0(guest: dict[str, Any]) -> None
     assert started["StatusText"].startswith("HOLD"), started  # READY=1 once the drives are on
     journal = guest["vcan_journal"]
     assert "start-up of 8 nodes on vcan0" in journal
+    # the shipped sysctl.d file lets the unit (no CAP_NET_ADMIN) have the buffer it asks
+    assert guest["vcan_sysctl"]["rc"] == 0, guest["vcan_sysctl"]
+    assert "CAN receive buffer 4096 KiB:" in journal, journal[-3000:]
+    assert "not the 4096 KiB asked" not in journal
     assert "emulating nodes [1, 2, 3, 4, 5, 6, 7, 8] on vcan0" in guest["emulator_journal"]
     assert guest["vcan_unit_stop"]["rc"] == 0
     stopped = guest["vcan_stopped"]

@@ -37,6 +37,11 @@ NODES = tuple(range(1, 9))
 RECORD_DIR = Path(os.environ.get("WMMD_CAN_RECORD_DIR", "out/can"))
 """Where the tests' bus records, process logs and figures go."""
 FIGURES = RECORD_DIR / "figures.txt"
+UML_DETECTION = 5.0
+"""s: the bound of a fault's detection under User-Mode-Linux, where the daemon's receiving
+thread falls behind the bus on a shared host (measured 17-472 ms with one guest, up to
+2.2 s with two guests side by side; docs/can.md): a bound that only a hang breaks; the time
+itself is the figure."""
 TPDO_DEADLINE = 0.03 if UML else 0.008
 """s: the emulator's 16 TPDOs arrive 4-10 ms after SYNC in UML (on a host, under 2 ms)."""
 
@@ -197,19 +202,22 @@ REPLY_TIMEOUT = 30.0
 
 RESET_RETRY = 1.0
 """s between two refused resets: each attempt starts two Python processes (``wmmd cmd``,
-``wmmd status``: about a second of CPU each in the UML guest), which back to back would
-starve the daemon they ask."""
+``wmmd status``: 2.5 s of CPU each in the UML guest)."""
+
+
+def tool(*argv: str) -> list[str]:
+    """The argv of ``wmmd ARGV`` (this interpreter's)."""
+    return [str(Path(sys.executable).with_name("wmmd")), *argv]
 
 
 def reset_until_hold(config: Path, deadline: float) -> None:
     """``wmmd cmd reset`` until ``wmmd status`` says HOLD, within ``deadline`` s: a reset
     refused or failed (a heartbeat still lost: on a loaded guest the daemon's receiving
     thread lags the bus by a second at times) is asked again after :data:`RESET_RETRY`."""
-    wmmd = str(Path(sys.executable).with_name("wmmd"))
     end = time.monotonic() + deadline
     while True:
-        reply = subprocess.run([wmmd, "cmd", "reset", "--config", str(config), "--timeout",
-                                str(REPLY_TIMEOUT)], check=False, capture_output=True,
+        reply = subprocess.run(tool("cmd", "reset", "--config", str(config), "--timeout",
+                                    str(REPLY_TIMEOUT)), check=False, capture_output=True,
                                text=True, timeout=120)
         state = json.loads(command(config, "status"))["state"]
         if state == "hold":
@@ -222,12 +230,11 @@ def reset_until_hold(config: Path, deadline: float) -> None:
 def command(config: Path, *words: str, deadline: float | None = None) -> str:
     """``wmmd cmd WORDS --config CONFIG`` (``status`` is ``wmmd status``); its stdout.
     Exit 0 is asserted; with ``deadline`` (s) it is retried until then."""
-    wmmd = str(Path(sys.executable).with_name("wmmd"))
-    argv = [wmmd, "status"] if words == ("status",) else [wmmd, "cmd", *words]
+    argv = ("status",) if words == ("status",) else ("cmd", *words)
     end = time.monotonic() + (deadline or 0.0)
     while True:  # a reply may take seconds in a loaded guest (the default waits 2 s)
-        reply = subprocess.run([*argv, "--config", str(config), "--timeout",
-                                str(REPLY_TIMEOUT)], check=False,
+        reply = subprocess.run(tool(*argv, "--config", str(config), "--timeout",
+                                    str(REPLY_TIMEOUT)), check=False,
                                capture_output=True, text=True, timeout=120)
         if reply.returncode == 0:
             return reply.stdout

@@ -10,12 +10,14 @@ from __future__ import annotations
 import math
 import os
 import signal
+import socket
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import replace
 
 import numpy as np
 import pytest
+from can.interfaces.socketcan.socketcan import SocketcanBus
 
 from drivers.base import (
     BaseGeometry,
@@ -123,6 +125,12 @@ def test_startup_cycle_and_shutdown(emulator_factory: Callable[..., EmulatorProc
     driver.activate()
     startup = time.monotonic() - t0
     assert startup < HANG, f"start-up took {startup:.2f} s"
+    # the receive buffer asked for (root may pass net.core.rmem_max): seconds of frames
+    net = driver.cycle.net
+    assert net is not None and isinstance(net.bus, SocketcanBus)
+    granted = net.bus.socket.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+    assert granted == net.receive_buffer
+    assert granted >= driver.options.receive_buffer or os.geteuid() != 0
     t_run = time.time()
     snaps = run(driver, 250)
     t_end = time.time()

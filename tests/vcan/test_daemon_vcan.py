@@ -28,6 +28,7 @@ from tests.vcan.procs import (
     PLANT,
     RECORD_DIR,
     TARGETS,
+    UML_DETECTION,
     DaemonProcess,
     EmulatorProcess,
     bus_options,
@@ -193,7 +194,7 @@ def test_daemon_faults_quick_stop_every_drive_and_reset_recovers(
             latency = t_qs - emcys[0]
             figure(f"{kind}: quick stop on all 8 nodes (before the next SYNC) "
                    f"{latency * 1e3:.1f} ms after the EMCY")
-            assert latency <= (PERIOD if TARGETS else 20 * PERIOD), \
+            assert latency <= (PERIOD if TARGETS else UML_DETECTION), \
                 f"{kind}: quick stop {latency * 1e3:.0f} ms after the EMCY"
     assert_shutdown(frames, NODES, path=DISABLE_FROM_QUICK_STOP)
 

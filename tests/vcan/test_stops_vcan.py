@@ -32,6 +32,7 @@ from tests.vcan.procs import (
     RECORD_DIR,
     TARGETS,
     UML,
+    UML_DETECTION,
     DaemonProcess,
     EmulatorProcess,
     bus_options,
@@ -49,11 +50,6 @@ BUS = bus_options(CHANNEL)
 UML_SLACK = 0.4
 """s: what User-Mode-Linux may add to a timeout: a drive's own, or the heartbeat's before a
 loss is named."""
-UML_DETECTION = 5.0
-"""s: the bound of a fault's detection under User-Mode-Linux, where the daemon's receiving
-thread falls behind the bus on a shared host (measured 17-472 ms with one guest, up to
-2.2 s with two guests side by side; docs/can.md): a bound that only a hang breaks; the time
-itself is the figure."""
 MASTER_LOSS = max(BUS.master_heartbeat_timeout, BUS.sync_timeout_factor * PERIOD)
 """s: the drives' own time to notice that the master is gone (0x1016, 0x200E). Under
 User-Mode-Linux the bench's 1 s: with 300 ms a daemon that had just reached HOLD faulted
