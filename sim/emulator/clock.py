@@ -5,8 +5,10 @@ SocketCAN stamps a frame on the kernel's wall clock (python-can's virtual bus us
 count silence on the bus, not this process's lateness (a SIGSTOPped emulator that resumes
 finds its frames waiting, stamped when they arrived). :class:`StampConverter` maps each stamp
 to the monotonic clock as clamp(stamp - (wall - monotonic), previous result, monotonic now):
-never decreasing, never in the future, and a wall-clock step only shifts the frames in
-flight at that moment (clamped between their neighbours).
+never decreasing, never in the future. A frame stamped before a wall-clock step and
+converted after it (the receiving thread behind the bus) is converted by the offset from
+before the step where today's would put it outside that range: its true arrival time, not
+the moment of conversion, which made every frame queued across a step look late.
 """
 
 from __future__ import annotations
@@ -28,6 +30,10 @@ class Clock:
     wall: Callable[[], float] = time.time
 
 
+STEP = 1e-3
+"""s: a change of the wall - monotonic offset taken for a step of the wall clock."""
+
+
 @dataclass
 class StampConverter:
     """Frames' wall-clock stamps to monotonic time (s), in receive order."""
@@ -36,6 +42,8 @@ class StampConverter:
     latest: float = 0.0
     """The newest converted stamp (monotonic s); 0 before the first frame."""
     _stamp: float | None = field(default=None, init=False)
+    _offset: float | None = field(default=None, init=False)  # wall - monotonic, last frame
+    _before: float | None = field(default=None, init=False)  # the offset before a step
     _lock: threading.Lock = field(default_factory=threading.Lock, init=False)
 
     def convert(self, stamp: float) -> float:
@@ -45,7 +53,14 @@ class StampConverter:
             if stamp == self._stamp:
                 return self.latest
             now = self.clock.monotonic()
-            t = stamp - (self.clock.wall() - now)
+            offset = self.clock.wall() - now
+            if self._offset is not None and abs(offset - self._offset) > STEP:
+                self._before = self._offset
+            self._offset = offset
+            t = stamp - offset
+            if self._before is not None and not self.latest <= t <= now \
+                    and self.latest <= stamp - self._before <= now:
+                t = stamp - self._before  # stamped before the step
             self.latest = min(max(t, self.latest), now)
             self._stamp = stamp
             return self.latest

@@ -430,6 +430,29 @@ def test_frames_handled_late_count_from_their_arrival() -> None:
     assert d.state is State.OPERATION_ENABLED and sent.frames == []
 
 
+@pytest.mark.parametrize("step", [10.0, -10.0])
+def test_frames_queued_across_a_wall_clock_step_keep_their_arrival_times(step: float) -> None:
+    """The receiving thread 1 s behind the bus when the wall clock steps: the frames stamped
+    before the step convert to their arrival (not all to the moment of conversion), and a
+    drive fed them does not time out."""
+    fake = FakeClock()
+    stamps = StampConverter(fake.clock())
+    d, sent = supervised(ARM, fake)
+    write(d, 0x200E, 0, "B", 4)
+    stamps.convert(fake.t + fake.offset)  # a frame before: today's offset known
+    queued = [(fake.t + 0.02 * k, fake.t + 0.02 * k + fake.offset) for k in range(1, 51)]
+    fake.t += 1.0
+    fake.offset += step  # stepped while the 50 frames wait
+    for arrived, stamp in queued:
+        fake.t += 0.0005
+        t = stamps.convert(stamp)
+        assert t == pytest.approx(arrived)
+        d.on_sync_received(t)
+        d.on_master_heartbeat(t, MASTER)
+        d.poll(stamps.latest)
+    assert d.state is State.OPERATION_ENABLED and sent.frames == []
+
+
 def test_a_stamp_never_converts_into_the_future() -> None:
     fake = FakeClock()
     stamps = StampConverter(fake.clock())
