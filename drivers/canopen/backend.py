@@ -89,6 +89,7 @@ from drivers.canopen.supervision import (
     Expectations,
     fault_event,
     reference_time,
+    sample,
     silences,
     silent,
     supervise,
@@ -345,8 +346,8 @@ class SocketCanDriver(Driver):
         heartbeats = self._hb.drain()
         # EMCYs wait for supervision (one sent during start-up faults once it is done)
         emcys = [self._emcy.popleft() for _ in range(len(self._emcy))] if supervising else []
-        frames = CycleFrames(self._reference_time(), self._hb.last_heard(), heartbeats, emcys,
-                             self.cycle.statuswords)
+        now, heard = sample(self._reference_time, self._hb.last_heard)
+        frames = CycleFrames(now, heard, heartbeats, emcys, self.cycle.statuswords)
         verdict = supervise(frames, Expectations(supervising, self._enabled_expected,
                                                  self._hb_timeout), self._names)
         for warning in verdict.warnings:
@@ -358,8 +359,8 @@ class SocketCanDriver(Driver):
         """Heartbeat loss between cycles (the clock checks at least every quarter period)."""
         if not self._supervise:
             return
-        found = silent(self._hb.last_heard(), self._reference_time(), self._hb_timeout,
-                       self._names)
+        now, heard = sample(self._reference_time, self._hb.last_heard)
+        found = silent(heard, now, self._hb_timeout, self._names)
         if found:
             self.detected(fault_event(found, self._names, self._now()))
 
@@ -384,8 +385,8 @@ class SocketCanDriver(Driver):
     # -- faults --------------------------------------------------------------------------
     def _lost(self) -> list[tuple[int, float]]:
         """Nodes whose heartbeat is lost, with their silence in s."""
-        return list(silences(self._hb.last_heard(), self._reference_time(),
-                             self._hb_timeout).items())
+        now, heard = sample(self._reference_time, self._hb.last_heard)
+        return list(silences(heard, now, self._hb_timeout).items())
 
     def _reference_time(self) -> float:
         """See :func:`~drivers.canopen.supervision.reference_time`."""

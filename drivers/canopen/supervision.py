@@ -116,6 +116,17 @@ def reference_time(now: float, latest: float, timeout: float,
     return now
 
 
+def sample(reference: Callable[[], float],
+           last_heard: Callable[[], Mapping[int, float]]) -> tuple[float, Mapping[int, float]]:
+    """The reference time (s), then the nodes' last heartbeats (s), read in that order: a
+    thread preempted between the two reads then sees heartbeats newer than the reference,
+    never a reference newer than the heartbeats it holds. The other order named every node
+    lost after a preemption longer than the heartbeat timeout (5 of 8 in a loaded UML guest,
+    "none for 1008 ms", their heartbeats on the wire every 100 ms)."""
+    now = reference()
+    return now, last_heard()
+
+
 def silences(last_heard: Mapping[int, float], now: float, timeout: float) -> dict[int, float]:
     """Per node whose last heartbeat is more than ``timeout`` s before ``now``, its
     silence in s."""

@@ -17,6 +17,7 @@ from drivers.canopen.supervision import (
     Expectations,
     fault_event,
     reference_time,
+    sample,
     silences,
     silent,
     supervise,
@@ -133,6 +134,37 @@ def test_a_silent_node_is_a_fault_after_the_timeout() -> None:
     assert [(x.node_id, x.code, x.cause) for x in found] == [
         (6, HEARTBEAT_ERROR, "node 6 (arm_4): heartbeat lost (none for 123 ms)")]
     assert silences(heard, NOW, TIMEOUT) == {6: pytest.approx(0.123)}
+
+
+class Preempted:
+    """A world where the checking thread loses the CPU for 1.5 timeouts after each of its
+    reads, while the receiving thread takes a heartbeat of every node (one every 10 ms)."""
+
+    def __init__(self) -> None:
+        self.t = NOW
+        self.heard = dict(HEARD)
+
+    def _preempted(self) -> None:
+        self.t += 1.5 * TIMEOUT
+        self.heard = {n: self.t - 0.01 for n in HEARD}
+
+    def reference(self) -> float:
+        t = self.t
+        self._preempted()
+        return t
+
+    def last_heard(self) -> dict[int, float]:
+        heard = dict(self.heard)
+        self._preempted()
+        return heard
+
+
+def test_a_thread_preempted_between_its_two_reads_sees_no_silence() -> None:
+    world = Preempted()
+    now, heard = sample(world.reference, world.last_heard)
+    assert now == NOW and silences(heard, now, TIMEOUT) == {}
+    # the other order: the heartbeats from before the preemption, the time from after it
+    assert len(silences(world.last_heard(), world.reference(), TIMEOUT)) == len(NAMES)
 
 
 def test_two_nodes_failing_in_one_cycle_make_one_event_naming_both() -> None:

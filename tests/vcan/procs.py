@@ -15,9 +15,14 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
+import zenoh
+
 from drivers.canopen import SocketCanOptions
 from wmmd.build import socketcan_options
 from wmmd.options import load_config
+from wmmd.telemetry import keys
+from wmmd.telemetry.cli import command_payload
+from wmmd.telemetry.session import close, open_session
 
 ROOT = Path(__file__).resolve().parents[2]
 UML = bool(os.environ.get("WMMD_UML"))
@@ -201,41 +206,58 @@ REPLY_TIMEOUT = 30.0
 
 
 RESET_RETRY = 1.0
-"""s between two refused resets: each attempt starts two Python processes (``wmmd cmd``,
-``wmmd status``: 2.5 s of CPU each in the UML guest)."""
+"""s between two refused resets (a polling interval)."""
 
 
-def tool(*argv: str) -> list[str]:
-    """The argv of ``wmmd ARGV`` (this interpreter's)."""
-    return [str(Path(sys.executable).with_name("wmmd")), *argv]
+def ask(config: Path, *words: str) -> list[tuple[bool, str]]:
+    """The daemon's replies (ok, JSON text) to what ``wmmd cmd WORDS --config CONFIG``
+    sends (``wmmd status`` for ``("status",)``), from a Zenoh session of this process, as
+    the tools open theirs: connected to the daemon's listeners, scouting off. A ``wmmd``
+    process per query took 2.5 s of the UML guest's one CPU (numpy and Zenoh imported),
+    which the daemon and the emulator lacked meanwhile: the daemon's receiving thread fell
+    11 s behind the bus in the fault scenarios, which call a dozen of them. The tools
+    themselves are tested on the host (tests/integration)."""
+    base = load_config(config).telemetry
+    opts = dataclasses.replace(
+        base, mode="peer", listen=(), connect=base.listen,
+        access_control=dataclasses.replace(base.access_control, enabled=False))
+    if words == ("status",):
+        selector, payload = keys.key(opts.robot, keys.STATUS), None
+    else:
+        selector, payload = keys.cmd(opts.robot, words[0]), command_payload(
+            words[0], words[1:], None)
+    session = open_session(opts)
+    try:
+        replies = session.get(selector, payload=payload, timeout=REPLY_TIMEOUT,
+                              encoding=zenoh.Encoding.APPLICATION_JSON)
+        return [(True, r.ok.payload.to_string()) if r.ok is not None
+                else (False, r.err.payload.to_string() if r.err is not None else "")
+                for r in replies]
+    finally:
+        close(session)
 
 
 def reset_until_hold(config: Path, deadline: float) -> None:
-    """``wmmd cmd reset`` until ``wmmd status`` says HOLD, within ``deadline`` s: a reset
-    refused or failed (a heartbeat still lost: on a loaded guest the daemon's receiving
-    thread lags the bus by a second at times) is asked again after :data:`RESET_RETRY`."""
+    """``reset`` until ``status`` says HOLD, within ``deadline`` s: a reset refused or
+    failed (a heartbeat still lost: on a loaded guest the daemon's receiving thread lags
+    the bus by a second at times) is asked again after :data:`RESET_RETRY`."""
     end = time.monotonic() + deadline
     while True:
-        reply = subprocess.run(tool("cmd", "reset", "--config", str(config), "--timeout",
-                                    str(REPLY_TIMEOUT)), check=False, capture_output=True,
-                               text=True, timeout=120)
+        replies = ask(config, "reset")
         state = json.loads(command(config, "status"))["state"]
         if state == "hold":
             return
-        assert time.monotonic() < end, f"no reset took within {deadline} s (state {state}): " \
-                                       f"{reply.stdout}{reply.stderr}"
+        assert time.monotonic() < end, \
+            f"no reset took within {deadline} s (state {state}): {replies}"
         time.sleep(RESET_RETRY)  # a polling interval, not a wait for an event
 
 
 def command(config: Path, *words: str, deadline: float | None = None) -> str:
-    """``wmmd cmd WORDS --config CONFIG`` (``status`` is ``wmmd status``); its stdout.
-    Exit 0 is asserted; with ``deadline`` (s) it is retried until then."""
-    argv = ("status",) if words == ("status",) else ("cmd", *words)
+    """The reply (JSON text) to ``wmmd cmd WORDS`` (``wmmd status`` for ``("status",)``),
+    asserted accepted (as the tools' exit 0); with ``deadline`` (s) retried until then."""
     end = time.monotonic() + (deadline or 0.0)
-    while True:  # a reply may take seconds in a loaded guest (the default waits 2 s)
-        reply = subprocess.run(tool(*argv, "--config", str(config), "--timeout",
-                                    str(REPLY_TIMEOUT)), check=False,
-                               capture_output=True, text=True, timeout=120)
-        if reply.returncode == 0:
-            return reply.stdout
-        assert time.monotonic() < end, f"{' '.join(words)}: {reply.stdout}{reply.stderr}"
+    while True:  # a reply may take seconds in a loaded guest (the tools wait 2 s)
+        replies = ask(config, *words)
+        if replies and all(ok for ok, _ in replies):
+            return replies[0][1]
+        assert time.monotonic() < end, f"{' '.join(words)}: {replies or 'no reply'}"
