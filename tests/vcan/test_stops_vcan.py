@@ -52,9 +52,9 @@ UML_SLACK = 0.4
 loss is named."""
 MASTER_LOSS = max(BUS.master_heartbeat_timeout, BUS.sync_timeout_factor * PERIOD)
 """s: the drives' own time to notice that the master is gone (0x1016, 0x200E). Under
-User-Mode-Linux the bench's 1 s: with 300 ms a daemon that had just reached HOLD faulted
-(every drive timed out: the loop and the bus clock stall up to 1.2 s in the guest once the
-drives are enabled), so the issue's 400 ms bound there is a figure, not an assertion."""
+User-Mode-Linux the bench's 2 s (the guest's bus stalls for up to a second on a slow host;
+with 300 ms a daemon that had just reached HOLD faulted, every drive timed out), so the
+issue's 400 ms bound there is a figure, not an assertion."""
 HEARTBEAT_LOSS = BUS.heartbeat_producer_time * BUS.heartbeat_loss_periods
 OPERATION_ENABLED = 0x27
 STATE_BITS = 0x6F

@@ -16,15 +16,16 @@ socketcan:
   tpdo_deadline: 0.03      # the emulator's 16 TPDOs take 4-10 ms to arrive here
   sdo_timeout: 5.0         # a shared host stalls this guest for seconds at times (4 s seen)
   boot_timeout: 10.0
-  state_timeout: 10.0
-  master_heartbeat_timeout: 1.0
-  rpdo_deadline: 1.0       # the wheel drives' RPDO deadline (0x1400 sub5), as generous
-  heartbeat_producer_time: 0.1   # lost after 1 s, like the SYNC and master timeouts: this
-  heartbeat_loss_periods: 10.0   # guest stalls on a loaded host (1.2 s seen, a 358 ms
-                                 # heartbeat gap on the bus faulted a run)
-  sync_timeout_factor: 20  # 1 s without SYNC quick-stops an LWA4 module
-  stall_cycles: 20         # 1 s without the loop's read() faults it as stalled (a loaded
-                           # host stalled this guest's loop for 300 ms: 6 cycles)
+  state_timeout: 30.0      # a walk took over 10 s on a slow host (SYNC at 89 ms mean)
+  # Every supervision time 2 s: the guest's speed follows the host's, which varied 2x within
+  # minutes (session 7: SYNC gaps of 0.5-0.9 s, the daemon's receiving thread seconds behind;
+  # with 1 s the drives timed out on a live master and healthy nodes were named lost).
+  master_heartbeat_timeout: 2.0
+  rpdo_deadline: 2.0       # the wheel drives' RPDO deadline (0x1400 sub5), as generous
+  heartbeat_producer_time: 0.2   # lost after 2 s, like the SYNC and master timeouts
+  heartbeat_loss_periods: 10.0
+  sync_timeout_factor: 40  # 2 s without SYNC quick-stops an LWA4 module
+  stall_cycles: 40         # 2 s without the loop's read() faults it as stalled
 
 safety:
   # Between a setpoint and the position that answers it lie two to three SYNCs here (the
@@ -35,7 +36,7 @@ safety:
   # doubles for a cycle. Twice the margins: a hang still trips them.
   following_error_arm: 0.4
   velocity_factor: 2.5
-  stale_cycles: 20         # TPDOs missing 1 s (a stalled guest), as stall_cycles
+  stale_cycles: 40         # TPDOs missing 2 s (a stalled guest), as stall_cycles
 
 telemetry:
   enabled: false
