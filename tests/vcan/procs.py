@@ -15,12 +15,11 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-import zenoh
-
 from drivers.canopen import SocketCanOptions
 from wmmd.build import socketcan_options
 from wmmd.options import load_config
 from wmmd.telemetry import keys
+from wmmd.telemetry.cli import ask as replies
 from wmmd.telemetry.cli import command_payload
 from wmmd.telemetry.session import close, open_session
 
@@ -228,11 +227,7 @@ def ask(config: Path, *words: str) -> list[tuple[bool, str]]:
             words[0], words[1:], None)
     session = open_session(opts)
     try:
-        replies = session.get(selector, payload=payload, timeout=REPLY_TIMEOUT,
-                              encoding=zenoh.Encoding.APPLICATION_JSON)
-        return [(True, r.ok.payload.to_string()) if r.ok is not None
-                else (False, r.err.payload.to_string() if r.err is not None else "")
-                for r in replies]
+        return replies(session, selector, payload, REPLY_TIMEOUT)
     finally:
         close(session)
 

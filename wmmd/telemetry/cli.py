@@ -166,8 +166,9 @@ def run_echo(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def _get(session: zenoh.Session, selector: str, payload: bytes | None,
-         timeout: float) -> list[tuple[bool, str]]:
+def ask(session: zenoh.Session, selector: str, payload: bytes | None,
+        timeout: float) -> list[tuple[bool, str]]:
+    """Every reply (ok, text) to a query of ``selector`` within ``timeout`` s."""
     replies: list[tuple[bool, str]] = []
     for reply in session.get(selector, payload=payload, timeout=timeout,
                              encoding=zenoh.Encoding.APPLICATION_JSON):
@@ -182,7 +183,7 @@ def run_status(args: argparse.Namespace) -> int:
     """Query ``wmm/<robot>/status`` and print the reply (pretty JSON)."""
     session, opts = _open(args)
     try:
-        replies = _get(session, keys.key(opts.robot, keys.STATUS), None, args.timeout)
+        replies = ask(session, keys.key(opts.robot, keys.STATUS), None, args.timeout)
     finally:
         close(session)
     if not replies:
@@ -239,7 +240,7 @@ def run_cmd(args: argparse.Namespace) -> int:
     end = time.monotonic() + (args.for_s or 0.0)
     try:
         while True:
-            replies = _get(session, selector, payload, args.timeout)
+            replies = ask(session, selector, payload, args.timeout)
             if not replies:
                 print(f"wmmd cmd: no reply on {selector} within {args.timeout} s (daemon "
                       "not reachable, command plane off, or access denied)", file=sys.stderr)
