@@ -19,6 +19,8 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+from drivers.canopen.stamps import StampClock
+
 logger = logging.getLogger(__name__)
 
 
@@ -30,21 +32,21 @@ class Clock:
     wall: Callable[[], float] = time.time
 
 
-STEP = 1e-3
-"""s: a change of the wall - monotonic offset taken for a step of the wall clock."""
-
-
 @dataclass
 class StampConverter:
-    """Frames' wall-clock stamps to monotonic time (s), in receive order."""
+    """Frames' wall-clock stamps to monotonic time (s), in receive order: the master's
+    conversion (:class:`drivers.canopen.stamps.StampClock`: a time utility, not protocol
+    behaviour), shared by the emulator's receiving threads."""
 
     clock: Clock = field(default_factory=Clock)
     latest: float = 0.0
     """The newest converted stamp (monotonic s); 0 before the first frame."""
     _stamp: float | None = field(default=None, init=False)
-    _offset: float | None = field(default=None, init=False)  # wall - monotonic, last frame
-    _before: float | None = field(default=None, init=False)  # the offset before a step
+    _stamps: StampClock = field(init=False)
     _lock: threading.Lock = field(default_factory=threading.Lock, init=False)
+
+    def __post_init__(self) -> None:
+        self._stamps = StampClock(self.clock.wall, self.clock.monotonic)
 
     def convert(self, stamp: float) -> float:
         """The monotonic receive time of a frame stamped ``stamp`` (wall s); the same stamp
@@ -52,15 +54,6 @@ class StampConverter:
         with self._lock:
             if stamp == self._stamp:
                 return self.latest
-            now = self.clock.monotonic()
-            offset = self.clock.wall() - now
-            if self._offset is not None and abs(offset - self._offset) > STEP:
-                self._before = self._offset
-            self._offset = offset
-            t = stamp - offset
-            if self._before is not None and not self.latest <= t <= now \
-                    and self.latest <= stamp - self._before <= now:
-                t = stamp - self._before  # stamped before the step
-            self.latest = min(max(t, self.latest), now)
+            self.latest = max(self._stamps.convert(stamp), self.latest)
             self._stamp = stamp
             return self.latest
