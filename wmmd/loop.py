@@ -179,8 +179,8 @@ class Loop:
 
     def settle_heap(self) -> None:
         """Collect, then freeze every object made so far, so that :meth:`run`'s own
-        collection at the start scans only what came after. The full collection took half a
-        second of the UML guest's CPU; call this before the drives are enabled (a pause
+        collection at the start scans only what came after. The full collection took 170 ms
+        in the UML guest (70 ms on the host); call this before the drives are enabled (a pause
         after it stalls the bus cycle). Nothing when the loop does not manage the collector."""
         if self.manage_gc:
             t0 = perf_counter_ns()
