@@ -199,7 +199,7 @@ class EmulatedDrive:
         before, self.state = self.state, after
         if after in (State.QUICK_STOP_ACTIVE, State.FAULT_REACTION_ACTIVE):
             self.timers.stop_since = self.clock.monotonic()
-        logger.debug("node %d: %s -> %s (%s)", self.id, before.value, after.value, why)
+        logger.debug("node %d: %s -> %s (%s)", self.id, before, after, why)
         if after is State.QUICK_STOP_ACTIVE and \
                 QUICK_STOP_OPTIONS[self.quick_stop_option].ramp is None:
             self.enter(State.SWITCH_ON_DISABLED, "0x605A 0: drive function disabled")

@@ -16,19 +16,6 @@ from dataclasses import dataclass
 logger = logging.getLogger(__name__)
 
 
-class State(enum.Enum):
-    """The power drive system states."""
-
-    NOT_READY_TO_SWITCH_ON = "not ready to switch on"
-    SWITCH_ON_DISABLED = "switch on disabled"
-    READY_TO_SWITCH_ON = "ready to switch on"
-    SWITCHED_ON = "switched on"
-    OPERATION_ENABLED = "operation enabled"
-    QUICK_STOP_ACTIVE = "quick stop active"
-    FAULT_REACTION_ACTIVE = "fault reaction active"
-    FAULT = "fault"
-
-
 # statusword bits (0x6041)
 SW_READY_TO_SWITCH_ON = 1 << 0
 SW_SWITCHED_ON = 1 << 1
@@ -42,19 +29,26 @@ SW_REMOTE = 1 << 9
 SW_OPERATION_MODE_SPECIFIC = 1 << 12
 """Interpolated position mode: "ip mode active"."""
 
-STATE_BITS: dict[State, int] = {
-    State.NOT_READY_TO_SWITCH_ON: 0,
-    State.SWITCH_ON_DISABLED: SW_SWITCH_ON_DISABLED,
-    State.READY_TO_SWITCH_ON: SW_QUICK_STOP | SW_READY_TO_SWITCH_ON,
-    State.SWITCHED_ON: SW_QUICK_STOP | SW_SWITCHED_ON | SW_READY_TO_SWITCH_ON,
-    State.OPERATION_ENABLED: SW_QUICK_STOP | SW_OPERATION_ENABLED | SW_SWITCHED_ON
-    | SW_READY_TO_SWITCH_ON,
-    State.QUICK_STOP_ACTIVE: SW_OPERATION_ENABLED | SW_SWITCHED_ON | SW_READY_TO_SWITCH_ON,
-    State.FAULT_REACTION_ACTIVE: SW_FAULT | SW_OPERATION_ENABLED | SW_SWITCHED_ON
-    | SW_READY_TO_SWITCH_ON,
-    State.FAULT: SW_FAULT,
-}
-"""The state bits (0, 1, 2, 3, 5, 6) of the statusword in each state ("x" bits clear)."""
+
+class State(enum.Enum):
+    """The power drive system states, each valued by its state bits (0, 1, 2, 3, 5, 6) of
+    the statusword, as the standard's table gives them ("x" bits clear)."""
+
+    NOT_READY_TO_SWITCH_ON = 0
+    SWITCH_ON_DISABLED = SW_SWITCH_ON_DISABLED
+    READY_TO_SWITCH_ON = SW_QUICK_STOP | SW_READY_TO_SWITCH_ON
+    SWITCHED_ON = SW_QUICK_STOP | SW_SWITCHED_ON | SW_READY_TO_SWITCH_ON
+    OPERATION_ENABLED = SW_QUICK_STOP | SW_OPERATION_ENABLED | SW_SWITCHED_ON \
+        | SW_READY_TO_SWITCH_ON
+    QUICK_STOP_ACTIVE = SW_OPERATION_ENABLED | SW_SWITCHED_ON | SW_READY_TO_SWITCH_ON
+    FAULT_REACTION_ACTIVE = SW_FAULT | SW_OPERATION_ENABLED | SW_SWITCHED_ON \
+        | SW_READY_TO_SWITCH_ON
+    FAULT = SW_FAULT
+
+    def __str__(self) -> str:
+        """The state's name as the standard writes it (e.g. "switch on disabled")."""
+        return self.name.lower().replace("_", " ")
+
 
 POWERED = frozenset((State.READY_TO_SWITCH_ON, State.SWITCHED_ON, State.OPERATION_ENABLED,
                      State.QUICK_STOP_ACTIVE, State.FAULT_REACTION_ACTIVE))
@@ -66,7 +60,7 @@ TORQUE_ON = frozenset((State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE,
 
 def statusword(state: State, *, mode_specific: bool = False) -> int:
     """0x6041 of a drive in ``state`` (remote bit set: it takes the controlword)."""
-    sw = STATE_BITS[state] | SW_REMOTE
+    sw = state.value | SW_REMOTE
     if state in POWERED:
         sw |= SW_VOLTAGE_ENABLED
     if mode_specific:
