@@ -95,13 +95,13 @@ def command_of(controlword: int, previous: int = 0) -> Command | None:
     cw = controlword & 0x0F
     if cw & 0x02 == 0:
         return Command.DISABLE_VOLTAGE
-    if cw & 0x06 == 0x02:
+    if cw & 0x06 == CW_QUICK_STOP:
         return Command.QUICK_STOP
-    if cw & 0x07 == 0x06:
+    if cw & 0x07 == CW_SHUTDOWN:
         return Command.SHUTDOWN
-    if cw == 0x07:
+    if cw == CW_SWITCH_ON:
         return Command.SWITCH_ON  # also "disable operation" from OPERATION_ENABLED
-    if cw == 0x0F:
+    if cw == CW_ENABLE_OPERATION:
         return Command.ENABLE_OPERATION
     return None
 

@@ -14,6 +14,9 @@ from dataclasses import dataclass
 
 EMCY_BASE = 0x080
 """COB-ID of a node's EMCY: this + node ID."""
+CAN_DATA_BYTES = 8
+"""bytes of a classic CAN frame's data field (ISO 11898-1): an EMCY fills it (CiA 301), a
+PDO fits in it."""
 
 ERROR_CODES: dict[int, str] = {
     0x0000: "error reset / no error",
@@ -104,8 +107,8 @@ class Emcy:
 def decode(node_id: int, data: bytes, t: float = 0.0, *, schunk: bool = True) -> Emcy:
     """Decode an EMCY payload (``schunk``: of a SCHUNK module); raise ValueError unless it
     is 8 bytes long."""
-    if len(data) != 8:
-        raise ValueError(f"node {node_id}: EMCY of {len(data)} bytes (8 expected)")
+    if len(data) != CAN_DATA_BYTES:
+        raise ValueError(f"node {node_id}: EMCY of {len(data)} bytes ({CAN_DATA_BYTES} expected)")
     code, register = struct.unpack_from("<HB", data)
     return Emcy(node_id, code, register, bytes(data[3:8]), t, schunk)
 

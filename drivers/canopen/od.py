@@ -76,6 +76,8 @@ OPTIONAL_OBJECTS: dict[tuple[int, int], str] = {
 
 N_RPDO = 2
 N_TPDO = 4
+SYNCHRONOUS_TPDOS = 3
+"""TPDO1...3 default to SYNC-triggered (transmission type 1), TPDO4 to event-driven (254)."""
 
 
 def _var(name: str, index: int, subindex: int, data_type: int, access: str = "rw",
@@ -114,7 +116,7 @@ def _pdo_objects(od: cod.ObjectDictionary) -> None:
     for n in range(N_TPDO):
         _record(od, f"TPDO{n + 1} communication", TPDO_COMM + n, [
             ("COB-ID", 1, dt.UNSIGNED32, "rw", PDO_COB_INVALID | (0x180 + 0x100 * n)),
-            ("transmission type", 2, dt.UNSIGNED8, "rw", 1 if n < 3 else 254),
+            ("transmission type", 2, dt.UNSIGNED8, "rw", 1 if n < SYNCHRONOUS_TPDOS else 254),
             ("inhibit time", 3, dt.UNSIGNED16, "rw", 0),
             ("event timer", 5, dt.UNSIGNED16, "rw", 0)])
         _record(od, f"TPDO{n + 1} mapping", TPDO_MAP + n, [

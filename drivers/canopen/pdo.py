@@ -13,6 +13,7 @@ import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
+from drivers.canopen.emcy import CAN_DATA_BYTES
 from drivers.canopen.profiles import PdoEntry
 
 _FORMATS = {(8, False): "B", (8, True): "b", (16, False): "H", (16, True): "h",
@@ -38,8 +39,8 @@ class PdoCodec:
             raise ValueError(f"unsupported PDO entry sizes in {entries}") from None
         self.entries = tuple(entries)
         self._struct = struct.Struct(fmt)
-        if self._struct.size > 8:
-            raise ValueError(f"PDO layout of {self._struct.size} bytes exceeds 8")
+        if self._struct.size > CAN_DATA_BYTES:
+            raise ValueError(f"PDO layout of {self._struct.size} bytes exceeds {CAN_DATA_BYTES}")
         self.size = self._struct.size
         self._limits = [_limits(bits, signed) for _, _, bits, signed in entries]
         self.position = {(i, s): k for k, (i, s, _, _) in enumerate(entries)}
