@@ -28,6 +28,11 @@ logger = logging.getLogger(__name__)
 Vec2 = tuple[float, float]
 Reference = Callable[[float], tuple[Vec2, Vec2, Vec2]]
 """t (s) → (q_r, q̇_r, q̈_r), each a pair (rad, rad/s, rad/s²)."""
+JOINTS = 2
+"""Joints of the arm: the length of every Vec2."""
+MIN_SUBSTEPS = 2
+"""RK4 steps per control period at least (an even number: the cycle's middle falls on a
+step boundary)."""
 
 
 @dataclass(frozen=True)
@@ -126,8 +131,8 @@ class TwoLinkArm:
     def cycle(self, period: float, tau_ff: Vec2, reference: Reference,
               substeps: int = 10) -> CycleResult:
         """Advance one control period (s) holding τ_ff (N·m); ``substeps`` must be even."""
-        if substeps < 2 or substeps % 2:
-            raise ValueError(f"substeps must be even and ≥ 2, got {substeps}")
+        if substeps < MIN_SUBSTEPS or substeps % 2:
+            raise ValueError(f"substeps must be even and ≥ {MIN_SUBSTEPS}, got {substeps}")
         h = period / substeps
         y = [self.q[0], self.q[1], self.qd[0], self.qd[1], 0.0, 0.0]
         t = self.t

@@ -133,12 +133,19 @@ def task_plan(name: str, task: TaskOptions, joints: Sequence[JointSpec], model: 
     return waypoint_task(name, list(task.waypoints), names, limits, task.dwell_s, wheels)
 
 
+MODEL_TOLERANCE = 1e-9
+"""m and rad: how far the configured wheel radius and track (m) and arm position limits (rad)
+may differ from the robot description's."""
+PERIOD_TOLERANCE = 1e-6
+"""physics steps: how far loop.period_s may be from a whole number of the model's steps."""
+
+
 def check_against_model(cfg: WmmdConfig, model: RobotModel) -> None:
     """One source of truth: the configuration's geometry, arm limits and period must agree
     with the robot description (ConfigError naming the key otherwise)."""
     for key, mine, theirs in (("robot.wheel_radius", cfg.robot.wheel_radius, model.wheel_radius),
                               ("robot.track", cfg.robot.track, model.track)):
-        if abs(mine - theirs) > 1e-9:
+        if abs(mine - theirs) > MODEL_TOLERANCE:
             raise ConfigError(cfg.source, key, f"got {mine} m, but {model.path.name} has "
                               f"{theirs:.6g} m")
     names = tuple(j.name for j in cfg.robot.joints)
@@ -150,12 +157,12 @@ def check_against_model(cfg: WmmdConfig, model: RobotModel) -> None:
     arm = [(k, j) for k, j in enumerate(cfg.robot.joints) if j.role is JointRole.ARM]
     for i, (k, j) in enumerate(arm):
         lo, hi = float(lim.position_min[i]), float(lim.position_max[i])
-        if j.position_min < lo - 1e-9 or j.position_max > hi + 1e-9:
+        if j.position_min < lo - MODEL_TOLERANCE or j.position_max > hi + MODEL_TOLERANCE:
             raise ConfigError(cfg.source, f"robot.joints[{k}]",
                               f"{j.name}: limits [{j.position_min}, {j.position_max}] rad "
                               f"exceed the model's [{lo:.4g}, {hi:.4g}]")
     step = mujoco_timestep(model.path)
-    if abs(cfg.loop.period_s / step - round(cfg.loop.period_s / step)) > 1e-6:
+    if abs(cfg.loop.period_s / step - round(cfg.loop.period_s / step)) > PERIOD_TOLERANCE:
         raise ConfigError(cfg.source, "loop.period_s", f"got {cfg.loop.period_s} s, expected a "
                           f"multiple of the model's physics step {step} s")
 

@@ -185,7 +185,7 @@ def _convert_tuple(tp: Any, value: Any, file: str, path: str) -> tuple[Any, ...]
     if not isinstance(value, list | tuple):
         _fail(file, path, value, tp)
     args = get_args(tp)
-    if len(args) == 2 and args[1] is Ellipsis:
+    if args[1:] == (Ellipsis,):  # tuple[X, ...]: any number of X
         return tuple(_convert(args[0], v, file, f"{path}[{i}]") for i, v in enumerate(value))
     if len(value) != len(args):
         raise ConfigError(file, path, f"got {len(value)} items, expected {len(args)}")

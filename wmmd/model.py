@@ -32,9 +32,11 @@ logger = logging.getLogger(__name__)
 
 FloatArray = npt.NDArray[np.float64]
 
+WHEEL_DOF = 2
+"""Drive wheels of the differential drive, one hinge each."""
 ARM_DOF = 6
 """Joints of the arm (the LWA4)."""
-ACTUATED_DOF = 2 + ARM_DOF
+ACTUATED_DOF = WHEEL_DOF + ARM_DOF
 """Actuated joints: the two drive wheels and the arm; the length of q8, v8, a8 and τ."""
 _ROOT = 1
 """Pinocchio's index of the root joint (the base's free joint; 0 is the universe)."""
@@ -292,7 +294,7 @@ def actuated_joints(model: pin.Model, path: Path) -> tuple[str, ...]:
                      and model.joints[j].shortname() == "JointModelRY"),
                     key=lambda j: -model.jointPlacements[j].translation[1])
     arm = [j for j in below if j not in wheels]
-    if len(wheels) != 2 or len(arm) != ARM_DOF:
+    if len(wheels) != WHEEL_DOF or len(arm) != ARM_DOF:
         raise ValueError(f"{path}: expected two wheel hinges about the base's y axis and "
                          f"{ARM_DOF} arm joints, found {len(wheels)} and {len(arm)}")
     return tuple(model.names[j] for j in (*wheels, *arm))

@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from sim.two_link import (
+    JOINTS,
     InnerLoop,
     Reference,
     TwoLinkArm,
@@ -287,14 +288,14 @@ def write_plots(ex: Experiment, out: Path) -> list[str]:
     ]
     names = []
     for name, title, draw in figures:
-        rows = 1 if name.startswith("fig5") else 2
+        rows = 1 if name.startswith("fig5") else JOINTS
         fig, axes = plt.subplots(rows, 1, figsize=(8, 3 * rows), squeeze=False)
         for j in range(rows):
             ax = axes[j, 0]
             draw(ax, j)
             ax.set_xlabel("sample (20 ms)")
             ax.set_ylabel("rules" if rows == 1 else f"joint {j + 1}")
-            if rows == 2:
+            if rows == JOINTS:
                 ax.legend(loc="upper right")
         fig.suptitle(title)
         fig.tight_layout()

@@ -21,6 +21,8 @@ MAX_RULES_LIMIT = 4096
 """The largest rule cap (max_rules) a configuration may set."""
 MAX_GF_CYCLES = 65536
 """The largest growth-test window and interval (gf_window, gf_interval), in cycles."""
+MIN_GF_WINDOW = 2
+"""The smallest growth-test window (gf_window), in cycles: a window spans two samples."""
 PARAMETER_LEARNING = ("ekf", "weights_kf", "gradient")
 PREMISE_MODES = ("decoupled", "global")
 
@@ -182,8 +184,8 @@ def _check_range(name: str, value: Any, where: str) -> None:
         expected = "a number > 1"
     elif name == "max_rules" and not 1 <= value <= MAX_RULES_LIMIT:
         expected = f"an integer in [1, {MAX_RULES_LIMIT}]"
-    elif name == "gf_window" and not 2 <= value <= MAX_GF_CYCLES:  # a window spans two samples
-        expected = f"an integer in [2, {MAX_GF_CYCLES}]"
+    elif name == "gf_window" and not MIN_GF_WINDOW <= value <= MAX_GF_CYCLES:
+        expected = f"an integer in [{MIN_GF_WINDOW}, {MAX_GF_CYCLES}]"
     elif name == "gf_interval" and not 1 <= value <= MAX_GF_CYCLES:
         expected = f"an integer in [1, {MAX_GF_CYCLES}]"
     elif name == "cap_policy" and value not in CAP_POLICIES:

@@ -385,7 +385,11 @@ def _check_state(net: Fnn, header: dict[str, Any], arrays: dict[str, Array]) -> 
         raise persist.FnnStateError(
             f"state file holds arrays {sorted(arrays)}, expected {sorted(net._arrays())}"
         )
-    u = arrays["centres"].shape[0] if arrays["centres"].ndim == 2 else -1
+    match arrays["centres"].shape:
+        case (rules, _inputs):
+            u = rules
+        case _:
+            u = -1  # not a matrix: refused as a rule count below
     r, m, n = net.n_inputs, net.n_outputs, net.config.gf_window
     if not 0 <= u <= net.config.max_rules:
         raise persist.FnnStateError(

@@ -17,6 +17,8 @@ import numpy as np
 from drivers.base import BaseGeometry, JointRole
 from wmmd.plan.moves import PlanningError
 from wmmd.plan.splines import (
+    MATRIX_NDIM,
+    MIN_KEYS,
     FloatArray,
     Piece,
     PiecewisePolynomial,
@@ -88,7 +90,7 @@ def primitives(poses: FloatArray) -> list[Primitive]:
     Raises :class:`PlanningError` naming the points of a segment a differential drive
     cannot follow."""
     poses = np.asarray(poses, dtype=np.float64)
-    if poses.ndim != 2 or poses.shape[1] != POSE_COLUMNS or poses.shape[0] < 2:
+    if poses.ndim != MATRIX_NDIM or poses.shape[1] != POSE_COLUMNS or poses.shape[0] < MIN_KEYS:
         raise PlanningError(f"base: need at least two poses (x, y, θ), got {poses.shape}")
     runs: list[Primitive] = []
     for k in range(poses.shape[0] - 1):

@@ -37,6 +37,7 @@ from wmmd.plan.base_path import BASE_COLUMNS, POSE_COLUMNS, base_pieces
 from wmmd.plan.ik import ArmIk, IkOptions
 from wmmd.plan.moves import BaseRef, KinematicLimits, PlanningError, RuckigMove, Sample
 from wmmd.plan.splines import (
+    MIN_KEYS,
     FloatArray,
     Piece,
     PiecewisePolynomial,
@@ -57,6 +58,13 @@ SAME_POSE = 1e-7
 """m and rad: consecutive tool poses closer than this are a rest of the arm."""
 MIN_SAMPLES = 16
 """IK samples per segment at least, however short the segment."""
+EULER_AXES = 3
+"""Letters of an Euler sequence (``euler``): one per rotation."""
+BACKWARD_RATE_TOL = 1e-9
+"""1/s: how far below zero the arm's timing law (path segments per second) may dip by
+rounding before the tool is said to go back along its path."""
+AT_START_TOL = 1e-9
+"""rad: an arm this close to the task's first key pose starts without an approach move."""
 
 
 # --- the task file (paper units) ------------------------------------------------------------
@@ -91,7 +99,7 @@ class ConventionOptions:
 
     def __post_init__(self) -> None:
         seq = self.euler
-        valid = (len(seq) == 3 and (seq.isupper() or seq.islower())
+        valid = (len(seq) == EULER_AXES and (seq.isupper() or seq.islower())
                  and set(seq.lower()) <= set("xyz") and seq[0] != seq[1] != seq[2])
         if not valid:
             raise ValueError(f"euler {seq!r}: expected three axes like 'ZYZ' or 'xyz' with no "
@@ -198,7 +206,7 @@ def _homogeneous(rotation: Rotation, position: FloatArray) -> FloatArray:
 def _spec(raw: OpenDoorFile, path: Path) -> OpenDoorSpec:
     file = str(path)
     numbers = sorted(raw.points)
-    if numbers != list(range(1, len(numbers) + 1)) or len(numbers) < 2:
+    if numbers != list(range(1, len(numbers) + 1)) or len(numbers) < MIN_KEYS:
         raise ConfigError(file, "points", f"numbered {numbers}: expected 1 … n, n ≥ 2")
     rows = [raw.points[k] for k in numbers]
     for k, row in zip(numbers, rows, strict=True):
@@ -292,7 +300,7 @@ def _make_run(spec: OpenDoorSpec, first: int, last: int) -> ArmRun:
     t = spec.times[first:last + 1]
     timing = rest_to_rest(t, np.arange(last - first + 1, dtype=np.float64), spec.degree)
     rate = timing(np.linspace(t[0], t[-1], 64 * t.size), 1)
-    if np.min(rate) < -1e-9:
+    if np.min(rate) < -BACKWARD_RATE_TOL:
         raise PlanningError(f"{spec.path}: arm, points {first + 1}→{last + 1}: the segment "
                             f"times {np.diff(t).tolist()} s make the tool go back along its "
                             "path; make the durations more even")
@@ -612,7 +620,7 @@ class OpenDoorTask:
         arm = slice(2, None)
         goal = self.plan.arm.key_q[0]
         approach = None
-        if np.max(np.abs(start_q[arm] - goal)) > 1e-9:
+        if np.max(np.abs(start_q[arm] - goal)) > AT_START_TOL:
             lim = self._limits
             z = np.zeros(ARM_DOF)
             approach = RuckigMove(Sample(start_q[arm].copy(), z, z.copy()),

@@ -24,6 +24,15 @@ logger = logging.getLogger(__name__)
 
 FloatArray = npt.NDArray[np.float64]
 
+MATRIX_NDIM = 2
+"""Dimensions of an array of row vectors (n × d): key points, key poses."""
+MIN_KEYS = 2
+"""Key points an interpolant needs at least: one segment."""
+SMALL_ARC = 1e-12
+"""rad: quaternion log and exp of arcs (half-angles) below this take their limit, scale 1."""
+BREAK_TOL = 1e-12
+"""s: break points of a table closer than this are one."""
+
 
 def hermite_path(points: FloatArray) -> CubicHermiteSpline:
     """Hermite cubic through ``points`` (n × d) at ``u = 0 … n-1``, C¹.
@@ -31,7 +40,7 @@ def hermite_path(points: FloatArray) -> CubicHermiteSpline:
     Tangents are finite differences of the neighbours (central inside, one-sided at the
     ends), the uniform Catmull-Rom choice."""
     points = np.asarray(points, dtype=np.float64)
-    if points.ndim != 2 or points.shape[0] < 2:
+    if points.ndim != MATRIX_NDIM or points.shape[0] < MIN_KEYS:
         raise ValueError(f"need at least two points of shape (n, d), not {points.shape}")
     u = np.arange(points.shape[0], dtype=np.float64)
     return CubicHermiteSpline(u, points, np.gradient(points, axis=0))
@@ -63,14 +72,14 @@ def _qlog(q: FloatArray) -> FloatArray:
     vec = q[..., :3]
     s = np.linalg.norm(vec, axis=-1, keepdims=True)
     half = np.arctan2(s, q[..., 3:])
-    scale = np.where(s > 1e-12, half / np.maximum(s, 1e-300), 1.0)
+    scale = np.where(s > SMALL_ARC, half / np.maximum(s, 1e-300), 1.0)
     return np.asarray(vec * scale, dtype=np.float64)
 
 
 def _qexp(v: FloatArray) -> FloatArray:
     """Exponential of pure quaternions ``v`` (the inverse of :func:`_qlog`)."""
     n = np.linalg.norm(v, axis=-1, keepdims=True)
-    sinc = np.where(n > 1e-12, np.sin(n) / np.maximum(n, 1e-300), 1.0)
+    sinc = np.where(n > SMALL_ARC, np.sin(n) / np.maximum(n, 1e-300), 1.0)
     return np.concatenate([v * sinc, np.cos(n)], axis=-1)
 
 
@@ -88,7 +97,7 @@ class Squad:
 
     def __init__(self, keys: Rotation) -> None:
         q = np.array(keys.as_quat(), dtype=np.float64).reshape(-1, 4)
-        if q.shape[0] < 2:
+        if q.shape[0] < MIN_KEYS:
             raise ValueError("SQUAD needs at least two key orientations")
         for k in range(1, q.shape[0]):  # one hemisphere: the shortest arc between keys
             if np.dot(q[k], q[k - 1]) < 0.0:
@@ -144,7 +153,7 @@ def rest_to_rest(t: FloatArray, y: FloatArray, degree: int = 7) -> BSpline:
         raise ValueError(f"degree must be odd and at least 5, not {degree}")
     t = np.asarray(t, dtype=np.float64)
     y = np.asarray(y, dtype=np.float64)
-    if t.ndim != 1 or t.size < 2 or np.any(np.diff(t) <= 0.0):
+    if t.ndim != 1 or t.size < MIN_KEYS or np.any(np.diff(t) <= 0.0):
         raise ValueError("times must be strictly increasing, at least two")
     zero = np.zeros(y.shape[1:])
     bc = [(order, zero) for order in range(1, (degree - 1) // 2 + 1)]
@@ -248,7 +257,7 @@ def tabulate(groups: Sequence[Sequence[Piece]], degree: int) -> PiecewisePolynom
     points = {p.t0 for g in groups for p in g} | {g[-1].t1 for g in groups}
     points |= {b for g in groups for p in g for b in p.breaks}
     breaks = np.array(sorted(points))
-    breaks = breaks[np.concatenate([[True], np.diff(breaks) > 1e-12])]
+    breaks = breaks[np.concatenate([[True], np.diff(breaks) > BREAK_TOL])]
     factorial = np.array([math.factorial(m) for m in range(degree + 1)], dtype=np.float64)
     blocks = []
     for group in groups:

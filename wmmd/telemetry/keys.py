@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 ROOT = "wmm"
+KEY_PARTS = 3
+"""Chunks of a concrete key split at its first two slashes: root, robot, rest."""
 
 STATE = "state"
 """One sample per control cycle (see ``schema.state_payload``)."""
@@ -48,7 +50,7 @@ def everything(robot: str) -> str:
 
 def split(key_expr: str) -> tuple[str, str]:
     """(robot, rest) of a concrete key ``wmm/<robot>/<rest>``; raises ValueError otherwise."""
-    parts = key_expr.split("/", 2)
-    if len(parts) != 3 or parts[0] != ROOT:
+    parts = key_expr.split("/", KEY_PARTS - 1)
+    if len(parts) != KEY_PARTS or parts[0] != ROOT:
         raise ValueError(f"not a wmm key: {key_expr!r}")
     return parts[1], parts[2]
