@@ -1,7 +1,9 @@
-"""The CiA 402 drive state machine: statusword decoding and controlword commands.
+"""The master's side of the CiA 402 drive state machine: decoding a statusword, and the
+controlword that walks a drive one step towards a state.
 
-Pure functions shared by the master (walking a drive to a state) and the emulator (being
-walked). States and the masks that identify them follow CiA 402 / IEC 61800-7-201.
+States and the masks that identify them follow CiA 402 / IEC 61800-7-201. The device's side
+(controlword decoding, the transitions) is the emulator's own (:mod:`sim.emulator.ds402`),
+written from the standard's tables apart from this module.
 """
 
 from __future__ import annotations
@@ -72,70 +74,6 @@ def decode(statusword: int) -> State:
         if statusword & mask == value:
             return state
     return State.NOT_READY_TO_SWITCH_ON  # unreachable: the patterns cover every value
-
-
-class Command(enum.Enum):
-    """Device control commands (decoded from a controlword)."""
-
-    SHUTDOWN = "shutdown"
-    SWITCH_ON = "switch on"
-    ENABLE_OPERATION = "enable operation"
-    DISABLE_VOLTAGE = "disable voltage"
-    QUICK_STOP = "quick stop"
-    DISABLE_OPERATION = "disable operation"
-    FAULT_RESET = "fault reset"
-
-
-def command_of(controlword: int, previous: int = 0) -> Command | None:
-    """The command a controlword gives (fault reset on the rising edge of bit 7)."""
-    if controlword & CW_FAULT_RESET and not previous & CW_FAULT_RESET:
-        return Command.FAULT_RESET
-    if controlword & CW_FAULT_RESET:
-        return None
-    cw = controlword & 0x0F
-    if cw & 0x02 == 0:
-        return Command.DISABLE_VOLTAGE
-    if cw & 0x06 == CW_QUICK_STOP:
-        return Command.QUICK_STOP
-    if cw & 0x07 == CW_SHUTDOWN:
-        return Command.SHUTDOWN
-    if cw == CW_SWITCH_ON:
-        return Command.SWITCH_ON  # also "disable operation" from OPERATION_ENABLED
-    if cw == CW_ENABLE_OPERATION:
-        return Command.ENABLE_OPERATION
-    return None
-
-
-def transition(state: State, command: Command | None) -> State:
-    """The drive's next state on ``command`` (device side of the state machine)."""
-    s, c = state, command
-    if c is None:
-        return s
-    if s is State.FAULT:
-        return State.SWITCH_ON_DISABLED if c is Command.FAULT_RESET else s
-    if s in (State.FAULT_REACTION_ACTIVE, State.NOT_READY_TO_SWITCH_ON):
-        return s
-    if c is Command.DISABLE_VOLTAGE:
-        return State.SWITCH_ON_DISABLED
-    if s is State.SWITCH_ON_DISABLED:
-        return State.READY_TO_SWITCH_ON if c is Command.SHUTDOWN else s
-    if s is State.READY_TO_SWITCH_ON:
-        if c is Command.QUICK_STOP:
-            return State.SWITCH_ON_DISABLED
-        return {Command.SWITCH_ON: State.SWITCHED_ON,
-                Command.ENABLE_OPERATION: State.SWITCHED_ON}.get(c, s)
-    if s is State.SWITCHED_ON:
-        if c is Command.QUICK_STOP:
-            return State.SWITCH_ON_DISABLED
-        return {Command.SHUTDOWN: State.READY_TO_SWITCH_ON,
-                Command.ENABLE_OPERATION: State.OPERATION_ENABLED}.get(c, s)
-    if s is State.OPERATION_ENABLED:
-        return {Command.SHUTDOWN: State.READY_TO_SWITCH_ON,
-                Command.SWITCH_ON: State.SWITCHED_ON,
-                Command.QUICK_STOP: State.QUICK_STOP_ACTIVE}.get(c, s)
-    if s is State.QUICK_STOP_ACTIVE:
-        return State.OPERATION_ENABLED if c is Command.ENABLE_OPERATION else s
-    return s
 
 
 def step_towards(state: State, target: State, enable_bits: int = 0) -> int:

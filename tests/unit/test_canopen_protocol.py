@@ -8,7 +8,8 @@ import struct
 import pytest
 
 from drivers.canopen import cia402, emcy, od
-from drivers.canopen.cia402 import Command, State
+from drivers.canopen.cia402 import State
+from drivers.canopen.od import QUICK_STOP_THEN_DISABLED
 from drivers.canopen.pdo import PdoCodec, TpdoCollector
 from drivers.canopen.profiles import (
     PROFILES,
@@ -18,6 +19,7 @@ from drivers.canopen.profiles import (
     parse_entry,
     supports,
 )
+from sim.emulator import ds402
 
 
 @pytest.mark.parametrize("state", list(State))
@@ -33,29 +35,25 @@ def test_statusword_round_trip(state: State) -> None:
                                    State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE,
                                    State.READY_TO_SWITCH_ON])
 def test_walk_reaches_every_target(start: State, target: State) -> None:
-    state, previous = start, 0
+    """The master's walk against the emulator's state machine, written apart from it from
+    the standard's tables (a mistake shared by the two would pass the vcan tests)."""
+    state, previous = ds402.State[start.name], 0
     for _ in range(8):
-        if state is target:
+        if state.name == target.name:
             break
-        cw = cia402.step_towards(state, target, 0x10)
-        if cw & 0x80 and previous & 0x80:
-            cw = 0
-        state = cia402.transition(state, cia402.command_of(cw, previous))
+        cw = cia402.step_towards(State[state.name], target, cia402.CW_ENABLE_IP_MODE)
+        if cw & cia402.CW_FAULT_RESET and previous & cia402.CW_FAULT_RESET:
+            cw = cia402.CW_DISABLE_VOLTAGE  # as the bus cycle does: a new rising edge
+        state = ds402.next_state(state, ds402.command_of(cw, previous), QUICK_STOP_THEN_DISABLED)
         previous = cw
-    assert state is target
+    assert state.name == target.name
 
 
-def test_fault_reset_needs_a_rising_edge() -> None:
-    assert cia402.command_of(0x80, 0x00) is Command.FAULT_RESET
-    assert cia402.command_of(0x80, 0x80) is None
-    assert cia402.transition(State.FAULT, Command.SHUTDOWN) is State.FAULT
-
-
-def test_quick_stop_from_operation_enabled() -> None:
-    cmd = cia402.command_of(cia402.CW_QUICK_STOP)
-    assert cmd is Command.QUICK_STOP
-    assert cia402.transition(State.OPERATION_ENABLED, cmd) is State.QUICK_STOP_ACTIVE
-    assert cia402.transition(State.READY_TO_SWITCH_ON, cmd) is State.SWITCH_ON_DISABLED
+def test_every_statusword_the_emulator_sends_decodes_to_its_state() -> None:
+    for state in ds402.State:
+        for mode_specific in (False, True):
+            assert cia402.decode(ds402.statusword(state, mode_specific=mode_specific)).name \
+                == state.name
 
 
 def test_emcy_decodes_schunk_class_and_code() -> None:
