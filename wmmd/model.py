@@ -23,14 +23,12 @@ from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
-import numpy.typing as npt
 import pinocchio as pin
 
-from drivers.base import Pose2D
+from drivers.base import FloatArray, Pose2D
 
 logger = logging.getLogger(__name__)
 
-FloatArray = npt.NDArray[np.float64]
 
 WHEEL_DOF = 2
 """Drive wheels of the differential drive, one hinge each."""
@@ -89,7 +87,7 @@ class RobotModel:
         self.joint_names = actuated_joints(model, path)
         """The actuated joints' names in driver order (wheels left, right, then the arm
         base to flange): the order of q8, v8, a8 and τ."""
-        self.arm_joints = self.joint_names[2:]
+        self.arm_joints = self.joint_names[WHEEL_DOF:]
         """The arm joints' names, base to flange."""
         joint_ids = [model.getJointId(name) for name in self.arm_joints]
         self.arm_q_index = np.array([model.joints[j].idx_q for j in joint_ids])
@@ -101,7 +99,7 @@ class RobotModel:
         self._v8_index = np.array([model.joints[j].idx_v for j in actuated])
         self.wheel_radius = wheel_radius
         """Drive wheel radius in m (also the height of the base frame above the ground)."""
-        self.track = _track(model, self.joint_names[:2])
+        self.track = _track(model, self.joint_names[:WHEEL_DOF])
         """Distance between the drive wheels' centres in m."""
         self.S = self._constraint_map()
         """Constant nonholonomic map (nv×8) from v8 to the full velocity (LOCAL base twist)."""
@@ -135,7 +133,7 @@ class RobotModel:
         _add_payload(model, payload_mass)
         for name, value in _checked(armature, "armature", names).items():
             model.armature[model.joints[model.getJointId(name)].idx_v] += value
-        radius = _wheel_radius(model, path, names[:2])
+        radius = _wheel_radius(model, path, names[:WHEEL_DOF])
         logger.info("model %s (sha256 %s): nq=%d nv=%d, wheel radius %.4f m, payload %.3f kg",
                     path, digest[:12], model.nq, model.nv, radius, payload_mass)
         return cls(model, path, digest, radius,

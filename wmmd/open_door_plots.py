@@ -17,10 +17,10 @@ from typing import Any
 
 import numpy as np
 
+from drivers.base import FloatArray
 from wmmd.build import kinematic_limits
 from wmmd.options import DEFAULT_CONFIG, load_config
 from wmmd.plan.open_door import DEFAULT_TASK, OpenDoorTrajectory, open_door_task
-from wmmd.plan.splines import FloatArray
 
 logger = logging.getLogger(__name__)
 

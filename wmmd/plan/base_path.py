@@ -14,12 +14,11 @@ from typing import Literal
 
 import numpy as np
 
-from drivers.base import BaseGeometry, JointRole
+from drivers.base import BaseGeometry, FloatArray, JointRole
 from wmmd.plan.moves import PlanningError
 from wmmd.plan.splines import (
     MATRIX_NDIM,
     MIN_KEYS,
-    FloatArray,
     Piece,
     PiecewisePolynomial,
     constant_piece,

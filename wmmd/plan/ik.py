@@ -14,8 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
+from drivers.base import FloatArray
 from wmmd.model import ARM_DOF, RobotModel
-from wmmd.plan.splines import FloatArray
 
 logger = logging.getLogger(__name__)
 

@@ -30,15 +30,14 @@ import pinocchio as pin
 from scipy.interpolate import BSpline, CubicHermiteSpline
 from scipy.spatial.transform import Rotation
 
-from drivers.base import BaseGeometry, Pose2D
+from drivers.base import BaseGeometry, FloatArray, Pose2D
 from wmmd.config import ConfigError, build, load_yaml
-from wmmd.model import ACTUATED_DOF, ARM_DOF, RobotModel
+from wmmd.model import ACTUATED_DOF, ARM_DOF, WHEEL_DOF, RobotModel
 from wmmd.plan.base_path import BASE_COLUMNS, POSE_COLUMNS, base_pieces
 from wmmd.plan.ik import ArmIk, IkOptions
 from wmmd.plan.moves import BaseRef, KinematicLimits, PlanningError, RuckigMove, Sample
 from wmmd.plan.splines import (
     MIN_KEYS,
-    FloatArray,
     Piece,
     PiecewisePolynomial,
     Squad,
@@ -617,7 +616,7 @@ class OpenDoorTask:
                                 f"{start_q.shape}")
         table = place(self.plan.table, origin or Pose2D(),
                       (float(start_q[0]), float(start_q[1])))
-        arm = slice(2, None)
+        arm = slice(WHEEL_DOF, None)
         goal = self.plan.arm.key_q[0]
         approach = None
         if np.max(np.abs(start_q[arm] - goal)) > AT_START_TOL:

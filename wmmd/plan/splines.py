@@ -15,14 +15,14 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-import numpy.typing as npt
 import pinocchio as pin
 from scipy.interpolate import BSpline, CubicHermiteSpline, make_interp_spline
 from scipy.spatial.transform import Rotation
 
+from drivers.base import FloatArray
+
 logger = logging.getLogger(__name__)
 
-FloatArray = npt.NDArray[np.float64]
 
 MATRIX_NDIM = 2
 """Dimensions of an array of row vectors (n × d): key points, key poses."""
