@@ -30,7 +30,7 @@ from drivers.base import (
     Pose2D,
     Snapshot,
 )
-from wmmd.control.base import Controller, ControlOutput, JointLayout, Retunable
+from wmmd.control.base import Controller, ControlOutput, JointLayout, Learning, Retunable
 from wmmd.plan.moves import (
     Chain,
     Hold,
@@ -96,6 +96,8 @@ class Daemon:
         """Further runs of the task after the current one (autostart's repetitions)."""
         self._events = events
         self.last_violation: Violation | None = None
+        self._violation_hold = False
+        """In HOLD since a safety violation (until a motion or a reset): nothing is learned."""
         self.task_name = ""
         self._requests: queue.SimpleQueue[Request] = queue.SimpleQueue()
         self._shutdown = Flag()  # set by request_shutdown (any thread, signal handlers)
@@ -237,6 +239,9 @@ class Daemon:
             if self.state not in (S.HOLD, S.RUNNING, S.STOPPING):
                 return
             self._ref = self._reference()
+        if (self._violation_hold or snap.status.any()) and isinstance(self.controller,
+                                                                      Learning):
+            self.controller.pause_learning()  # a violation, or a joint's sample not OK
         out = self.controller.update(snap, self._ref, self.period)
         v = self.supervisor.check_command(self.layout.commanded_effort(out), out.setpoint)
         if v is None:
@@ -293,6 +298,7 @@ class Daemon:
         first = self.last_violation is None or (v.check, v.joint) != (
             self.last_violation.check, self.last_violation.joint)
         self.last_violation = v
+        self._violation_hold = self.on_violation == "hold"
         if self.on_violation == "fault":
             self.enter(S.FAULT, f"safety: {v}", "violation", joint=v.joint)
             self._deactivate()
@@ -320,6 +326,7 @@ class Daemon:
         the event's."""
         if lap:
             self._lap_started = True
+        self._violation_hold = False
         self.task_name = task
         self.set_trajectory(traj, teleop_s)
         self.enter(S.RUNNING, reason, kind)
@@ -360,6 +367,7 @@ class Daemon:
         self._snap = snap
         self.timeline.tick(snap.t, count_gap=False)
         self.supervisor.reset()
+        self._violation_hold = False
         self.set_trajectory(Hold(snap.position))
         self._ref = self.trajectory.sample(0.0)
         self.enter(S.HOLD, reason)

@@ -137,7 +137,8 @@ def format_summary(s: dict[str, Any]) -> str:
         f", {mem['end'] - first:+.1f} MB since the first minute" if first else ""))
     if learn:
         lines.append(f"  learning    {learn['rules']} rules, {learn['samples']} samples, "
-                     f"{learn['rejected']} rejected updates, {learn['fallbacks']} fallbacks")
+                     f"{learn['rejected']} rejected updates, {learn['fallbacks']} fallbacks, "
+                     f"{learn['paused']} cycles paused")
     if s["last_violation"]:
         lines.append(f"  safety      last violation: {s['last_violation']}")
     return "\n".join(lines)

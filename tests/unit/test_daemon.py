@@ -10,10 +10,11 @@ from typing import Any
 import numpy as np
 import pytest
 
-from drivers.base import FaultEvent, LifecycleState
+from drivers.base import FaultEvent, JointStatus, LifecycleState, Snapshot
 from drivers.mujoco import MujocoDriver
 from wmmd.app import Application
 from wmmd.build import build_app
+from wmmd.control.base import Learning
 from wmmd.daemon import Daemon
 from wmmd.options import WmmdConfig, load_config
 from wmmd.records import CycleRecord, Event
@@ -482,3 +483,82 @@ def test_an_exception_building_the_command_faults_and_reset_recovers(daemon_part
     daemon.submit(Reset())
     cycles(app, 1)
     assert daemon.state is S.HOLD
+
+
+def make_learning(**safety: Any) -> Application:
+    """The test daemon with ``fnn_ekf`` (bounded FNN terms) instead of ``pd_gravity``."""
+    cfg: WmmdConfig = load_config(CONFIG)
+    gains = {n: dataclasses.replace(g, fnn_limit=5.0) for n, g in cfg.controller.gains.items()}
+    cfg = dataclasses.replace(
+        cfg, autostart=False, controller=dataclasses.replace(
+            cfg.controller, kind="fnn_ekf", gains=gains),
+        safety=dataclasses.replace(cfg.safety, **safety))
+    app = build_app(cfg, lockstep=True)
+    app.daemon.start()
+    return app
+
+
+def stat(app: Application, key: str) -> int:
+    """The learning statistic ``key`` of the daemon's controller."""
+    controller = app.daemon.controller
+    assert isinstance(controller, Learning)
+    return int(controller.stats()[key])
+
+
+def samples(app: Application) -> int:
+    return stat(app, "samples")
+
+
+def test_learning_pauses_in_a_hold_after_a_violation_until_the_next_motion() -> None:
+    app = make_learning(following_error_arm=0.002)
+    daemon = app.daemon
+    try:
+        cycles(app, 5)
+        assert samples(app) > 0  # it learns in HOLD
+        daemon.submit(StartTask("reach"))
+        cycles(app, 100)
+        assert daemon.state is S.HOLD and daemon.last_violation is not None
+        held = samples(app)
+        cycles(app, 20)
+        assert samples(app) == held
+        assert stat(app, "paused") >= 20
+        daemon.supervisor.options = dataclasses.replace(daemon.supervisor.options,
+                                                        following_error_arm=0.5)
+        daemon.submit(StartTask("reach"))
+        cycles(app, 5)
+        assert daemon.state is S.RUNNING
+        assert samples(app) > held
+    finally:
+        daemon.close()
+
+
+def test_learning_pauses_while_a_joint_sample_is_not_ok(monkeypatch: pytest.MonkeyPatch) -> None:
+    app = make_learning()
+    daemon, driver = app.daemon, app.daemon.driver
+    stale = {"on": False}
+    real_read = driver._read
+
+    def read() -> Snapshot:  # the MuJoCo plant never misses a sample: a bus would
+        snap = real_read()
+        if stale["on"]:
+            status = snap.status.copy()
+            status[3] |= JointStatus.STALE
+            snap = dataclasses.replace(snap, status=status)
+        return snap
+
+    monkeypatch.setattr(driver, "_read", read)
+    try:
+        cycles(app, 5)
+        before = samples(app)
+        assert before > 0
+        stale["on"] = True
+        cycles(app, 2)  # fewer than safety.stale_cycles: no violation, still HOLD
+        assert daemon.state is S.HOLD and daemon.last_violation is None
+        assert samples(app) == before
+        stale["on"] = False
+        cycles(app, 1)  # the first good cycle has no pair: the one before was not trusted
+        assert samples(app) == before
+        cycles(app, 1)
+        assert samples(app) == before + 1
+    finally:
+        daemon.close()

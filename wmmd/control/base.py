@@ -71,6 +71,12 @@ class Learning(Protocol):
         """Learning statistics for telemetry and the exit summary."""
         ...
 
+    def pause_learning(self) -> None:
+        """This cycle's data cannot be trusted (a supervisor trip, a joint's sample not OK,
+        HOLD after a violation): the next :meth:`update` learns nothing, and no training pair
+        spans it."""
+        ...
+
 
 @runtime_checkable
 class Retunable(Protocol):

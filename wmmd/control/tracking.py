@@ -281,6 +281,9 @@ class FnnEkf(LawController):
         super().__init__(joints, options, model, geometry, inertia=inertia,
                          period_s=period_s)
         self.fallbacks = 0
+        self.paused = 0
+        """Cycles the daemon paused learning in (:meth:`pause_learning`)."""
+        self._pause = False
         self.fnn = self._make_fnn(joints, model_digest)
         self._last: tuple[FloatArray, FloatArray, FloatArray] | None = None  # θ, ff, effort
         self._last_t = -math.inf
@@ -312,7 +315,11 @@ class FnnEkf(LawController):
 
     def stats(self) -> dict[str, float | int]:
         """Learning statistics for telemetry and the exit summary."""
-        return {**self.fnn.stats(), "fallbacks": self.fallbacks}
+        return {**self.fnn.stats(), "fallbacks": self.fallbacks, "paused": self.paused}
+
+    def pause_learning(self) -> None:
+        """No learning in the next update, and no training pair spanning it."""
+        self._pause = True
 
     def _theta(self, snap: Snapshot, v_d: FloatArray, dv_d: FloatArray) -> FloatArray:
         parts = [v_d, dv_d, snap.velocity]
@@ -326,6 +333,10 @@ class FnnEkf(LawController):
         if self._last is not None and snap.t - self._last_t > 1.5 * dt:
             self._last = None  # a gap (hold, fault, reset): the pair would span it
         self._last_t = snap.t
+        paused, self._pause = self._pause, False
+        if paused:
+            self.paused += 1
+            self._last = None
         if self._last is not None and self.options.learn:
             theta_prev, other_prev, effort_prev = self._last
             target = 0.5 * (effort_prev + snap.effort) - other_prev
@@ -339,7 +350,7 @@ class FnnEkf(LawController):
             self.fallbacks += 1
             y = np.zeros_like(v_d)
         y = np.clip(y, -self.fnn_limit, self.fnn_limit)
-        self._last = (theta, other, snap.effort.copy())
+        self._last = None if paused else (theta, other, snap.effort.copy())
         return y
 
     def _bounds(self) -> dict[str, FloatArray]:
