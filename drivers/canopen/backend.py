@@ -84,6 +84,7 @@ from drivers.canopen.node import DriveNode
 from drivers.canopen.options import SocketCanOptions
 from drivers.canopen.profiles import MODE_CSV, PROFILES
 from drivers.canopen.stamps import StampClock
+from drivers.canopen.startup import NodeStartup
 from drivers.canopen.supervision import (
     CycleFrames,
     Expectations,
@@ -184,22 +185,15 @@ class SocketCanDriver(Driver):
     def _start_nodes(self, net: CanNetwork) -> None:
         """Start-up steps 2-6 (docs/can.md)."""
         o = self.options
-        # 2. per node by SDO, in parallel
-        found = startup.configure_nodes(self.nodes, o)
-        # 3. what each drive accepted of the stop-on-master-loss objects
-        startup.check_stop_on_loss(self.nodes, found, o.allow_unsupervised_drives)
+        # 2.-3. per node by SDO, in parallel; what each drive accepted of the stop-on-loss
+        found = self._set_up(self.nodes)
         for slow in startup.slow_stops(o):
             logger.warning("start-up: %s", slow)
         # 4. NMT start, then the cycle (SYNC + the master's heartbeat)
-        for node in self.nodes:
-            node.hold(cia402.CW_SHUTDOWN if node.state is not State.FAULT
-                      else cia402.CW_DISABLE_VOLTAGE)
         self._hb.arm()
         net.nmt(NMT_START)
         self.cycle.start_clock()
-        self.cycle.wait(lambda: all(self._hb.state(n.id) == NMT_OPERATIONAL for n in self.nodes)
-                        and bool(self.cycle.received_once.all()), o.state_timeout,
-                        lambda: "; ".join(self._describe_not_operational()))
+        self._wait_operational()
         # 5. LWA4 commutation where it is not done
         startup.commutate([n for n, f in zip(self.nodes, found, strict=True) if f.uncommutated],
                           self.cycle, o, self._walk, self._check_pending)
@@ -235,11 +229,8 @@ class SocketCanDriver(Driver):
         self._quick_stop_now()
 
     def _reset_fault(self) -> None:
-        rebooted = [n for n, count in self._boot_counts().items() if count > self._boots[n]]
-        if rebooted:
-            raise DriverError("cannot reset: " + ", ".join(
-                f"node {n} ({self._names[n]})" for n in rebooted) + " rebooted since the "
-                "start-up (its configuration is lost): shut down and configure again")
+        counts = self._boot_counts()
+        rebooted = [n for n in self.nodes if counts[n.id] > self._boots[n.id]]
         net = self.cycle.net
         if net is not None and net.monitor.failing is not None:
             raise DriverError(f"cannot reset: CAN receive failing: {net.monitor.failing}")
@@ -247,17 +238,55 @@ class SocketCanDriver(Driver):
         if lost:
             raise DriverError("cannot reset: heartbeat still lost from " + ", ".join(
                 f"node {n} ({self._names[n]}, {age * 1e3:.0f} ms)" for n, age in lost))
-        bad = [n for n in self.nodes if self._hb.state(n.id) != NMT_OPERATIONAL]
+        bad = [n for n in self.nodes
+               if n not in rebooted and self._hb.state(n.id) != NMT_OPERATIONAL]
         if bad:
             raise DriverError("cannot reset: " + "; ".join(self._describe_not_operational()))
         if net is not None and net.monitor.bus_off:
             raise DriverError(f"cannot reset: {self.options.channel} is bus-off")
+        found = self._reconfigure(net, rebooted) if net is not None and rebooted else []
         self._emcy.clear()
         self._pending.clear()
         self.cycle.clear_faults()
+        startup.commutate([n for n, f in zip(rebooted, found, strict=False) if f.uncommutated],
+                          self.cycle, self.options, self._walk, self._check_pending)
         self._walk(State.READY_TO_SWITCH_ON)
         self._check_pending()
         self._supervise = True
+
+    def _reconfigure(self, net: CanNetwork, nodes: list[DriveNode]) -> list[NodeStartup]:
+        """The start-up again of ``nodes``, which rebooted since theirs (their configuration
+        is lost): pre-operational, configured by SDO (the start-up's own steps), started;
+        the bus cycle runs on, every drive quick-stopped by the fault's latch. Their boot
+        count is the new baseline: a reboot from now on is a fault again."""
+        self._boots.update({n.id: self._hb.snapshot(n.id).boots for n in nodes})
+        for node in nodes:
+            logger.warning("reset: node %d (%s) rebooted since the start-up (its "
+                           "configuration is lost): configuring it again", node.id, node.name)
+            net.nmt(NMT_PRE_OPERATIONAL, node.id)
+        found = self._set_up(nodes)
+        for node in nodes:
+            self.cycle.received_once[self.nodes.index(node)] = False
+            net.nmt(NMT_START, node.id)
+        self._wait_operational()
+        logger.info("reset: nodes %s configured again", [n.id for n in nodes])
+        return found
+
+    def _set_up(self, nodes: Sequence[DriveNode]) -> list[NodeStartup]:
+        """``nodes``' start-up by SDO (in parallel), the check of what each accepted of the
+        stop-on-master-loss objects, then each held shut down (disabled where in FAULT)."""
+        found = startup.configure_nodes(nodes, self.options)
+        startup.check_stop_on_loss(nodes, found, self.options.allow_unsupervised_drives)
+        with self.cycle.lock:
+            for node in nodes:
+                node.hold(cia402.CW_SHUTDOWN if node.state is not State.FAULT
+                          else cia402.CW_DISABLE_VOLTAGE)
+        return found
+
+    def _wait_operational(self) -> None:
+        """Wait (``state_timeout``) until every node is NMT operational and its TPDOs come."""
+        self.cycle.wait(lambda: not self._describe_not_operational(), self.options.state_timeout,
+                        lambda: "; ".join(self._describe_not_operational()))
 
     def _shutdown(self) -> None:
         try:

@@ -20,7 +20,7 @@ from drivers.base import DriverError, LifecycleState
 from drivers.canopen import SocketCanDriver, SocketCanOptions, cycle, make_driver, od
 from sim.emulator.ds402 import State
 from sim.emulator.emulator import bench_bus, default_joints
-from tests.unit.test_canopen_backend import GEOMETRY, Bench, wait_for
+from tests.unit.test_canopen_backend import GEOMETRY, Bench, healthy, wait_for
 
 MASTER_HEARTBEAT = 0x700 + 127
 SYNC = 0x080
@@ -216,10 +216,30 @@ def test_a_node_that_rebooted_faults_though_it_is_operational_again(bench: Bench
     assert bench.cycles_until(lambda _: d.state is LifecycleState.FAULT)
     assert d.last_fault is not None and d.last_fault.joint == "arm_3"
     assert d.last_fault.cause.startswith("node 5 (arm_3): booted (boot-up heartbeat)")
-    with pytest.raises(DriverError, match=r"^cannot reset: node 5 \(arm_3\) rebooted since "
-                                          r"the start-up \(its configuration is lost\)"):
-        d.reset_fault()
-    assert d.state is LifecycleState.FAULT
+
+
+@pytest.mark.parametrize("operational", [False, True], ids=["pre-operational", "operational"])
+def test_one_reset_configures_a_rebooted_node_again(bench: Bench, operational: bool) -> None:
+    """The reboot lost the node's configuration (the emulator's dictionary back at its
+    defaults): the reset writes it again by SDO, to that node only, and the drives enable."""
+    d = bench.driver
+    d.configure()
+    d.activate()
+    bench.cycles(3)
+    bench.emulator.inject("reboot", 5, operational=operational)
+    assert bench.cycles_until(lambda _: d.state is LifecycleState.FAULT)
+    assert d.last_fault is not None and d.last_fault.cause.startswith("node 5 (arm_3): booted")
+    drain(bench)
+    d.reset_fault()
+    assert d.state is LifecycleState.INACTIVE
+    asked = downloads(drain(bench))
+    assert asked[(5, od.CONSUMER_HEARTBEAT, 1)] == (
+        d.options.master_node_id << 16 | round(d.options.master_heartbeat_timeout * 1e3))
+    assert {node for node, _, _ in asked} == {5}
+    d.activate()
+    assert bench.cycles_until(lambda snap: healthy(snap) and d.state is LifecycleState.ACTIVE)
+    bench.emulator.inject("reboot", 5, operational=True)  # the new baseline: a fault again
+    assert bench.cycles_until(lambda _: d.state is LifecycleState.FAULT)
 
 
 @pytest.mark.parametrize("name", ["master_heartbeat_timeout", "rpdo_deadline"])

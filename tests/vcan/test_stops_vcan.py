@@ -2,9 +2,9 @@
 processes on a vcan; every time below is read from the candump record).
 
 One daemon serves the scenarios that a ``reset`` recovers from (a drive leaving operation
-by itself, two nodes failing in one cycle, an exception in the controller, the daemon
-stopped by SIGSTOP, clock steps), in the order written; a rebooted node (its configuration
-lost: recovery is a re-configuration) ends that daemon, SIGKILL gets a daemon of its own.
+by itself, two nodes failing in one cycle, an exception in the controller, clock steps, a
+rebooted node: its configuration lost, the reset writes it again), in the order written;
+SIGSTOP and SIGKILL get a daemon each of their own.
 On a host vcan the issue's targets are asserted (a fault named within one cycle of its
 frame, every drive stopped within 100 ms of the last cycle); under User-Mode-Linux the same
 order of events, the times recorded in ``out/can/figures.txt``, a drive's own stop bounded
@@ -57,6 +57,8 @@ with 300 ms a daemon that had just reached HOLD faulted, every drive timed out),
 issue's 400 ms bound there is a figure, not an assertion."""
 HEARTBEAT_LOSS = BUS.heartbeat_producer_time * BUS.heartbeat_loss_periods
 OPERATION_ENABLED = 0x27
+CONSUMER_HEARTBEAT_SUB1 = b"\x16\x10\x01"
+"""An SDO request's multiplexer for 0x1016 sub1 (index little-endian, then subindex)."""
 STATE_BITS = 0x6F
 """The statusword bits that tell the CiA 402 state (with quick stop, bit 5)."""
 BUGGY = Path(__file__).with_name("buggy_run.py")
@@ -255,22 +257,28 @@ def test_wall_clock_steps_change_nothing(bench: Bench) -> None:
     bench.reset()
 
 
-def test_a_rebooted_node_is_named_within_a_cycle_of_its_boot_up(
+def test_a_rebooted_node_is_named_within_a_cycle_of_its_boot_up_and_reset_recovers(
         bench: Bench, recorder: BusRecorder) -> None:
-    """Last of the shared daemon: the rebooted node lost its configuration, which a reset
-    does not restore (a new start-up does); SIGTERM still ends the run cleanly. Mid-task:
-    the node's drive stops following while the others move."""
+    """Last of the shared daemon: mid-task, the node's drive stops following while the
+    others move. It lost its configuration: the reset writes it again (the consumer
+    heartbeat 0x1016 among it, by SDO to that node) and the daemon is back in HOLD; SIGTERM
+    still ends the run cleanly."""
     command(bench.cfg, "start", "demo")
     bench.daemon.expect("state HOLD -> RUNNING", 30)
     t0 = time.time()
     bench.emu.inject("reboot 5 operational")
     line = bench.daemon.expect("-> FAULT", 10)
     assert "node 5" in line and "boot-up" in line, line
+    t_reset = time.time()
+    bench.reset()
     frames = recorder.stop()
     boot = [m.timestamp for m in frames_of(frames, 0x705) if m.timestamp >= t0
             and bytes(m.data[:1]) == b"\x00"]
     assert boot, "no boot-up frame of node 5 in the record"
     assert_all_quick_stopped(frames, t0, "node rebooted (boot-up, then operational)", boot[0])
+    written = [m for m in frames_of(frames, 0x605) if m.timestamp >= t_reset
+               and bytes(m.data[1:4]) == CONSUMER_HEARTBEAT_SUB1]
+    assert written, "the reset wrote no 0x1016 to node 5"
     assert bench.daemon.stop(timeout=60) == 0
 
 
