@@ -200,13 +200,14 @@ class SocketCanDriver(Driver):
         # 6. every drive shut down (ready to switch on): INACTIVE
         self._walk(State.READY_TO_SWITCH_ON)
 
-    def _refuse_rebooted(self, boots: dict[int, int], cause: Exception | None = None) -> None:
+    def _refuse_rebooted(self, boots: dict[int, int], cause: Exception | None = None, *,
+                         during: str = "the start-up") -> None:
         """DriverError naming the nodes that booted since ``boots`` (counts taken before
         their configuration: a reboot lost it)."""
         rebooted = [n for n, count in self._boot_counts().items() if count > boots[n]]
         if rebooted:
             raise DriverError(", ".join(f"node {n} ({self._names[n]})" for n in rebooted)
-                              + " rebooted during the start-up (its configuration is lost): "
+                              + f" rebooted during {during} (its configuration is lost): "
                               "configure again") from cause
 
     def _activate(self) -> None:
@@ -258,8 +259,9 @@ class SocketCanDriver(Driver):
         """The start-up again of ``nodes``, which rebooted since theirs (their configuration
         is lost): pre-operational, configured by SDO (the start-up's own steps), started;
         the bus cycle runs on, every drive quick-stopped by the fault's latch. Their boot
-        count is the new baseline: a reboot from now on is a fault again."""
-        self._boots.update({n.id: self._hb.snapshot(n.id).boots for n in nodes})
+        count is the new baseline once they are up: a reboot from now on is a fault again,
+        one meanwhile fails the reset (and the next reset configures them again)."""
+        boots = {**self._boots, **{n.id: self._hb.snapshot(n.id).boots for n in nodes}}
         for node in nodes:
             logger.warning("reset: node %d (%s) rebooted since the start-up (its "
                            "configuration is lost): configuring it again", node.id, node.name)
@@ -269,6 +271,8 @@ class SocketCanDriver(Driver):
             self.cycle.received_once[self.nodes.index(node)] = False
             net.nmt(NMT_START, node.id)
         self._wait_operational()
+        self._refuse_rebooted(boots, during="the reset")
+        self._boots = boots
         logger.info("reset: nodes %s configured again", [n.id for n in nodes])
         return found
 
