@@ -101,7 +101,7 @@ class EmulatedDrive:
         self.id = opts.node_id
         self.profile = odx.PROFILES[opts.profile]
         self.clock = clock or Clock()
-        self.local = canopen.LocalNode(self.id, odx.build(opts.profile, self.id, opts.name,
+        self.local = canopen.LocalNode(self.id, odx.build(opts.profile, self.id,
                                                         () if opts.write_gains else opts.gains))
         self.send: Callable[[int, bytes], None] | None = None
         """Sends a frame (COB-ID, data) on the bus; set by the emulator."""

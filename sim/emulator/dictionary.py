@@ -161,24 +161,25 @@ PROFILES: dict[str, DriveProfile] = {
         (TARGET_TORQUE, 0), None, None, False),
 }
 
-FACTORY_GAINS: dict[str, tuple[int, int]] = {
-    "wheel_l": (6_000, 30_000), "wheel_r": (6_000, 30_000),
-    "arm_1": (2_000_000, 60_000), "arm_2": (2_000_000, 60_000),
-    "arm_3": (1_000_000, 30_000), "arm_4": (500_000, 15_000),
-    "arm_5": (100_000, 3_500), "arm_6": (80_000, 3_000),
+FACTORY_GAINS: dict[int, tuple[int, int]] = {
+    1: (6_000, 30_000), 2: (6_000, 30_000),  # the wheel drives
+    3: (2_000_000, 60_000), 4: (2_000_000, 60_000),  # the LWA4P's first Powerball pair
+    5: (1_000_000, 30_000), 6: (500_000, 15_000),  # the second
+    7: (100_000, 3_500), 8: (80_000, 3_000),  # the wrist
 }
-"""Factory loop gains (thousandths) of the emulated drives per joint: the module sizes of
-the LWA4P's three Powerball pairs and the wheel drives (assumed figures: not published)."""
+"""Factory loop gains (thousandths) of the emulated drives per node ID of the bench
+(config/wmmd-vcan.yaml): the module sizes of the LWA4P's three Powerball pairs and the
+wheel drives (assumed figures: not published)."""
 FALLBACK_GAINS: dict[str, tuple[int, int]] = {
     "schunk_lwa4p": (500_000, 15_000), "cia402_csv": (6_000, 30_000)}
-"""Factory gains of a drive on a joint not named in :data:`FACTORY_GAINS`."""
+"""Factory gains of a drive on a node not in :data:`FACTORY_GAINS`."""
 
 
-def factory_gains(profile: str, joint: str) -> tuple[int, int] | None:
+def factory_gains(profile: str, node_id: int) -> tuple[int, int] | None:
     """The factory values of a drive's gains record (None: it has none)."""
     if PROFILES[profile].gains is None:
         return None
-    return FACTORY_GAINS.get(joint, FALLBACK_GAINS[profile])
+    return FACTORY_GAINS.get(node_id, FALLBACK_GAINS[profile])
 
 
 def _var(name: str, index: int, subindex: int, data_type: int, access: str,
@@ -291,9 +292,9 @@ def _wheel(od: cod.ObjectDictionary) -> None:
     _add(od, "rated torque (mN·m)", RATED_TORQUE, dt.UNSIGNED32, "ro", RATED_TORQUE_MNM)
 
 
-def build(profile_name: str, node_id: int, joint: str,
+def build(profile_name: str, node_id: int,
           fixed_gains: tuple[float, ...] = ()) -> cod.ObjectDictionary:
-    """The dictionary of a drive of ``profile_name`` on ``node_id`` driving ``joint``,
+    """The dictionary of a drive of ``profile_name`` on ``node_id``,
     every object at its factory default; ``fixed_gains`` (SI, the gains record's order) are
     the factory gains of a drive whose gains the configuration states as fixed (it
     describes that real drive), else :func:`factory_gains`."""
@@ -306,7 +307,7 @@ def build(profile_name: str, node_id: int, joint: str,
     else:
         _wheel(od)
     gains = (tuple(round(g * GAIN_UNIT) for g in fixed_gains) if fixed_gains
-             else factory_gains(profile_name, joint))
+             else factory_gains(profile_name, node_id))
     if profile.gains is not None and gains is not None:
         names = (("kp", "kd") if profile.gains == POSITION_GAINS else ("kv", "ki"))
         _record(od, "loop gains (thousandths)", profile.gains, [

@@ -39,6 +39,11 @@ class IkOptions:
     max_step: float = 0.3
 
 
+SHOULDER_ELBOW_WRIST = (1, 2, 4)
+"""The arm's joints (0-based, base to flange) whose axes meet at the shoulder, the elbow and
+the wrist centre of the LWA4's 6-DOF chain: its 2nd, 3rd and 5th."""
+
+
 @dataclass(frozen=True, slots=True)
 class IkResult:
     """Joint positions (rad) reached, residual errors (m, rad), and why when not converged."""
@@ -82,11 +87,11 @@ class ArmIk:
         """Shoulder centre (arm-base frame, m), inner and outer reach of the wrist centre from
         it (m), and the flange in the wrist frame, from the zero pose."""
         pin.framesForwardKinematics(self._m, self._d, self._q)
-        centre = [(self._base_inv * self._d.oMi[self._m.getJointId(n)]).translation
-                  for n in ("arm_2", "arm_3", "arm_5")]
+        joints = [self._m.getJointId(self._names[i]) for i in SHOULDER_ELBOW_WRIST]
+        centre = [(self._base_inv * self._d.oMi[j]).translation for j in joints]
         upper = float(np.linalg.norm(centre[1] - centre[0]))
         fore = float(np.linalg.norm(centre[2] - centre[1]))
-        wrist = self._d.oMi[self._m.getJointId("arm_5")]
+        wrist = self._d.oMi[joints[2]]
         to_flange = wrist.actInv(self._d.oMf[self._flange])
         return np.asarray(centre[0]), (abs(upper - fore), upper + fore), to_flange
 
