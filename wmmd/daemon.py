@@ -71,7 +71,7 @@ class Daemon:
     of ``read`` / ``update`` / ``write`` (the application's loop runs them: wmmd/app.py).
     ``events`` takes every event (state changes, faults, refused requests).
 
-    About 350 lines, over the ~300 of the rest: the state machine's actions (hold, stop,
+    About 360 lines, over the ~300 of the rest: the state machine's actions (hold, stop,
     fault, reset, contain) and the requests' motions all change the cycle's own state
     (snapshot, reference, output), so they stay with the cycle; what has a job of its own
     is apart (the timeline: wmmd/timeline.py; the requests: wmmd/requests.py; the status:

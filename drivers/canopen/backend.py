@@ -107,10 +107,11 @@ RAMP_DONE_VELOCITY = 1e-4
 class SocketCanDriver(Driver):
     """CiA 402 drives on a CAN bus; see the module docstring.
 
-    About 340 lines, over the ~300 of the rest: the fault latch (``detected``, ``_pending``,
+    About 380 lines, over the ~300 of the rest: the fault latch (``detected``, ``_pending``,
     the quick stop) is written by three threads and read by the lifecycle hooks, the reset's
-    checks and the snapshot, so they share this one object's state; what has a job of its
-    own is apart (start-up, the bus cycle, supervision, the nodes, the ramp)."""
+    checks and re-configuration and the snapshot, so they share this one object's state;
+    what has a job of its own is apart (start-up steps, the bus cycle, supervision, the
+    nodes, the ramp). The reset's policy is to become a part of its own (issue 15)."""
 
     INACTIVE_BEHAVIOUR = (
         "every drive is shut down (CiA 402 'ready to switch on'): power stage off, brakes "
