@@ -14,6 +14,7 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
+from drivers.base import DriverError
 from drivers.canopen import cia402, od
 from drivers.canopen.cia402 import State
 from drivers.canopen.cycle import BusCycle
@@ -85,17 +86,18 @@ def not_operational(nodes: Sequence[DriveNode], hb: HeartbeatConsumer,
 
 def configure_nodes(nodes: Sequence[DriveNode], options: SocketCanOptions
                     ) -> list[NodeStartup]:
-    """Every node's start-up by SDO, in parallel; the first error is raised, the others
-    logged."""
+    """Every node's start-up by SDO, in parallel. A node's error is raised as it is; the
+    errors of several nodes as one DriverError naming each (in node order)."""
     with ThreadPoolExecutor(max_workers=len(nodes),
                             thread_name_prefix="canopen-startup") as pool:
         futures = [pool.submit(configure_node, n, options) for n in nodes]
         errors = [f.exception() for f in futures]
     failed = [e for e in errors if e is not None]
-    if failed:
-        for e in failed[1:]:
-            logger.error("start-up: %s", e)
+    if len(failed) == 1:
         raise failed[0]
+    if failed:
+        raise DriverError(f"start-up failed on {len(failed)} nodes: "
+                          + "; ".join(str(e) for e in failed)) from failed[0]
     return [f.result() for f in futures]
 
 

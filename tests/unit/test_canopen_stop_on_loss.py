@@ -423,3 +423,15 @@ def test_stop_times_above_the_goal_are_named_with_their_options() -> None:
         "above the 100 ms goal for a drive's own stop when the master is gone",
         "LWA4 0x200E SYNC timeout (socketcan.sync_timeout_factor 20 x 50 ms): 1000 ms, "
         "above the 100 ms goal for a drive's own stop when the master is gone"]
+
+
+def test_nodes_that_never_answer_fail_the_start_up_each_named(bench: Bench) -> None:
+    for node in (4, 6):
+        bench.emulator.inject("silence", node)
+    d = driver(bench, boot_timeout=0.5, sdo_timeout=0.3)
+    with pytest.raises(DriverError) as raised:
+        d.configure()
+    message = str(raised.value)
+    assert message.startswith("start-up failed on 2 nodes: node 4 (arm_2): no SDO answer "
+                              "within 0.5 s"), message
+    assert "; node 6 (arm_4): no SDO answer within 0.5 s" in message
