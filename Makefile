@@ -45,11 +45,11 @@ test: lint unit vcan systemd
 # checks, the CAN backend's supervision and the FNN's training path, against a fast subset of
 # the host tests; not part of `make test` (its duration: docs/mutation.md). Starts afresh;
 # mutants/ (gitignored) is left for `mutmut results` and `mutmut show NAME`.
-MUTANTS := 'wmmd.safety.*' 'drivers.canopen.heartbeat.*' \
-	$(foreach f,_supervise_cycle _lost _heartbeat_event _detected _quick_stop_now \
-	  _describe_not_operational _reset_fault,'drivers.canopen.backend.*$(f)__mutmut_*') \
+MUTANTS := 'wmmd.safety.*' 'drivers.canopen.heartbeat.*' 'drivers.canopen.supervision.*' \
+	$(foreach f,supervise_cycle check_silence detected _lost _quick_stop_now \
+	  _describe_not_operational _reset_fault _reconfigure,'drivers.canopen.backend.*$(f)__mutmut_*') \
 	'wmmd.fnn.ekf.*' 'wmmd.fnn.model.*learn__mutmut_*' 'wmmd.fnn.model.*_filter_step__mutmut_*' \
-	'wmmd.control.tracking.*_fnn_term__mutmut_*'
+	'wmmd.control.tracking.*_fnn_term__mutmut_*' 'wmmd.daemon.*_update__mutmut_*'
 mutate: setup
 	rm -rf mutants
 	$(BIN)/mutmut run --max-children 2 $(MUTANTS)
