@@ -246,22 +246,23 @@ class SocketCanDriver(Driver):
             raise DriverError("cannot reset: " + "; ".join(self._describe_not_operational()))
         if net is not None and net.monitor.bus_off:
             raise DriverError(f"cannot reset: {self.options.channel} is bus-off")
-        found = self._reconfigure(net, rebooted) if net is not None and rebooted else []
+        uncommutated = self._reconfigure(net, rebooted) if net is not None and rebooted else []
         self._emcy.clear()
         self._pending.clear()
         self.cycle.clear_faults()
-        startup.commutate([n for n, f in zip(rebooted, found, strict=False) if f.uncommutated],
-                          self.cycle, self.options, self._walk, self._check_pending)
+        startup.commutate(uncommutated, self.cycle, self.options, self._walk,
+                          self._check_pending)
         self._walk(State.READY_TO_SWITCH_ON)
         self._check_pending()
         self._supervise = True
 
-    def _reconfigure(self, net: CanNetwork, nodes: list[DriveNode]) -> list[NodeStartup]:
+    def _reconfigure(self, net: CanNetwork, nodes: list[DriveNode]) -> list[DriveNode]:
         """The start-up again of ``nodes``, which rebooted since theirs (their configuration
         is lost): pre-operational, configured by SDO (the start-up's own steps), started;
         the bus cycle runs on, every drive quick-stopped by the fault's latch. Their boot
         count is the new baseline once they are up: a reboot from now on is a fault again,
-        one meanwhile fails the reset (and the next reset configures them again)."""
+        one meanwhile fails the reset (and the next reset configures them again). Returns
+        the LWA4 modules among them whose commutation is not done."""
         boots = {**self._boots, **{n.id: self._hb.snapshot(n.id).boots for n in nodes}}
         for node in nodes:
             logger.warning("reset: node %d (%s) rebooted since the start-up (its "
@@ -275,7 +276,7 @@ class SocketCanDriver(Driver):
         self._refuse_rebooted(boots, during="the reset")
         self._boots = boots
         logger.info("reset: nodes %s configured again", [n.id for n in nodes])
-        return found
+        return [n for n, f in zip(nodes, found, strict=True) if f.uncommutated]
 
     def _set_up(self, nodes: Sequence[DriveNode]) -> list[NodeStartup]:
         """``nodes``' start-up by SDO (in parallel), the check of what each accepted of the

@@ -110,8 +110,11 @@ class EmulatedDrive:
         self.injected = Injected()
         self.error_code = EMCY_BRAKE if start_in_fault else EMCY_RESET
         self.error_register = REGISTER_FAULT if start_in_fault else 0
-        self.ext_status = (odx.EXT_COMMUTATION_DONE | odx.EXT_POSITION_VERIFIED
-                           if commutated or not self.profile.lwa4 else 0)
+        self._ext_at_boot = (odx.EXT_COMMUTATION_DONE | odx.EXT_POSITION_VERIFIED
+                             if commutated or not self.profile.lwa4 else 0)
+        """0x2050 as the drive comes up (power-on, reboot): an LWA4 module searches its
+        commutation again after each unless the emulator was told it has done it."""
+        self.ext_status = self._ext_at_boot
         self._commutation_cycles = 0
         # live values in device units
         self.position_raw = 0
@@ -351,6 +354,8 @@ class EmulatedDrive:
 
     def _reset_application(self) -> None:
         self.state = State.SWITCH_ON_DISABLED
+        self.ext_status = self._ext_at_boot
+        self._commutation_cycles = 0
         self.controlword = 0
         self.error_code = EMCY_RESET
         self.error_register = 0

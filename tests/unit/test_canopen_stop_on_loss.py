@@ -18,6 +18,7 @@ from canopen.sdo.exceptions import SdoAbortedError
 
 from drivers.base import DriverError, LifecycleState
 from drivers.canopen import SocketCanDriver, SocketCanOptions, cycle, make_driver, od
+from sim.emulator.dictionary import EXT_COMMUTATION_DONE
 from sim.emulator.ds402 import State
 from sim.emulator.emulator import bench_bus, default_joints
 from tests.unit.test_canopen_backend import GEOMETRY, Bench, healthy, wait_for
@@ -435,3 +436,23 @@ def test_nodes_that_never_answer_fail_the_start_up_each_named(bench: Bench) -> N
     assert message.startswith("start-up failed on 2 nodes: node 4 (arm_2): no SDO answer "
                               "within 0.5 s"), message
     assert "; node 6 (arm_4): no SDO answer within 0.5 s" in message
+
+
+def test_a_reset_commutates_a_rebooted_lwa4_module_again() -> None:
+    """After a reboot an LWA4 module searches its commutation again (0x2050 bit 0 clear,
+    as at power-on): the reset runs the search for that module, then the drives enable."""
+    b = Bench()  # uncommutated modules: the start-up searches on every LWA4
+    try:
+        d = b.driver
+        d.configure()
+        d.activate()
+        b.cycles(3)
+        b.emulator.inject("reboot", 5)
+        assert b.cycles_until(lambda _: d.state is LifecycleState.FAULT)
+        assert not b.emulator.drive(5).ext_status & EXT_COMMUTATION_DONE
+        d.reset_fault()
+        assert b.emulator.drive(5).ext_status & EXT_COMMUTATION_DONE
+        d.activate()
+        assert b.cycles_until(lambda snap: healthy(snap) and d.state is LifecycleState.ACTIVE)
+    finally:
+        b.close()
