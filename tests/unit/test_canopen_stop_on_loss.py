@@ -18,6 +18,7 @@ from canopen.sdo.exceptions import SdoAbortedError
 
 from drivers.base import DriverError, LifecycleState
 from drivers.canopen import SocketCanDriver, SocketCanOptions, cycle, make_driver, od
+from drivers.canopen.network import NMT_PRE_OPERATIONAL, NMT_START
 from sim.emulator.dictionary import EXT_COMMUTATION_DONE
 from sim.emulator.ds402 import State
 from sim.emulator.emulator import bench_bus, default_joints
@@ -219,28 +220,45 @@ def test_a_node_that_rebooted_faults_though_it_is_operational_again(bench: Bench
     assert d.last_fault.cause.startswith("node 5 (arm_3): booted (boot-up heartbeat)")
 
 
+def reboot_and_reset(b: Bench, operational: bool) -> list[can.Message]:
+    """Node 5 rebooted while the drives follow: FAULT, then one reset; the tap's frames of
+    the reset."""
+    d = b.driver
+    b.emulator.inject("reboot", 5, operational=operational)
+    assert b.cycles_until(lambda _: d.state is LifecycleState.FAULT)
+    assert d.last_fault is not None and d.last_fault.cause.startswith("node 5 (arm_3): booted")
+    drain(b)
+    d.reset_fault()
+    assert d.state is LifecycleState.INACTIVE
+    return drain(b)
+
+
 @pytest.mark.parametrize("operational", [False, True], ids=["pre-operational", "operational"])
-def test_one_reset_configures_a_rebooted_node_again(bench: Bench, operational: bool) -> None:
+def test_one_reset_configures_a_rebooted_node_again(bench: Bench, operational: bool,
+                                                    caplog: pytest.LogCaptureFixture) -> None:
     """The reboot lost the node's configuration (the emulator's dictionary back at its
-    defaults): the reset writes it again by SDO, to that node only, and the drives enable."""
+    defaults): the reset writes it again by SDO, to that node only (held pre-operational
+    meanwhile), and the drives enable; after a second reboot a second reset does it again."""
     d = bench.driver
     d.configure()
     d.activate()
     bench.cycles(3)
-    bench.emulator.inject("reboot", 5, operational=operational)
-    assert bench.cycles_until(lambda _: d.state is LifecycleState.FAULT)
-    assert d.last_fault is not None and d.last_fault.cause.startswith("node 5 (arm_3): booted")
-    drain(bench)
-    d.reset_fault()
-    assert d.state is LifecycleState.INACTIVE
-    asked = downloads(drain(bench))
-    assert asked[(5, od.CONSUMER_HEARTBEAT, 1)] == (
-        d.options.master_node_id << 16 | round(d.options.master_heartbeat_timeout * 1e3))
-    assert {node for node, _, _ in asked} == {5}
-    d.activate()
-    assert bench.cycles_until(lambda snap: healthy(snap) and d.state is LifecycleState.ACTIVE)
-    bench.emulator.inject("reboot", 5, operational=True)  # the new baseline: a fault again
-    assert bench.cycles_until(lambda _: d.state is LifecycleState.FAULT)
+    for _ in range(2):
+        caplog.clear()
+        with caplog.at_level(logging.INFO, logger="drivers.canopen.backend"):
+            frames = reboot_and_reset(bench, operational)
+        asked = downloads(frames)
+        assert asked[(5, od.CONSUMER_HEARTBEAT, 1)] == (
+            d.options.master_node_id << 16 | round(d.options.master_heartbeat_timeout * 1e3))
+        assert {node for node, _, _ in asked} == {5}
+        assert [tuple(m.data) for m in frames if m.arbitration_id == 0] == [
+            (NMT_PRE_OPERATIONAL, 5), (NMT_START, 5)]
+        assert "reset: node 5 (arm_3) rebooted since the start-up (its configuration is " \
+               "lost): configuring it again" in caplog.messages
+        assert "reset: nodes [5] configured again" in caplog.messages
+        d.activate()
+        assert bench.cycles_until(lambda snap: healthy(snap)
+                                  and d.state is LifecycleState.ACTIVE)
 
 
 @pytest.mark.parametrize("name", ["master_heartbeat_timeout", "rpdo_deadline"])

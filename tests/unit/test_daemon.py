@@ -518,10 +518,10 @@ def test_learning_pauses_in_a_hold_after_a_violation_until_the_next_motion() -> 
         daemon.submit(StartTask("reach"))
         cycles(app, 100)
         assert daemon.state is S.HOLD and daemon.last_violation is not None
-        held = samples(app)
+        held, paused = samples(app), stat(app, "paused")
         cycles(app, 20)
         assert samples(app) == held
-        assert stat(app, "paused") >= 20
+        assert stat(app, "paused") == paused + 20
         daemon.supervisor.options = dataclasses.replace(daemon.supervisor.options,
                                                         following_error_arm=0.5)
         daemon.submit(StartTask("reach"))
