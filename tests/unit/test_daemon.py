@@ -532,13 +532,14 @@ def test_learning_pauses_in_a_hold_after_a_violation_until_the_next_motion() -> 
         daemon.close()
 
 
-def test_learning_pauses_while_a_joint_sample_is_not_ok(monkeypatch: pytest.MonkeyPatch) -> None:
-    app = make_learning()
-    daemon, driver = app.daemon, app.daemon.driver
+def stale_arm_2(app: Application, monkeypatch: pytest.MonkeyPatch) -> dict[str, bool]:
+    """A switch (``["on"]``) that marks arm_2's samples STALE: the MuJoCo plant never misses
+    a sample, a bus would."""
+    driver = app.daemon.driver
     stale = {"on": False}
     real_read = driver._read
 
-    def read() -> Snapshot:  # the MuJoCo plant never misses a sample: a bus would
+    def read() -> Snapshot:
         snap = real_read()
         if stale["on"]:
             status = snap.status.copy()
@@ -547,6 +548,31 @@ def test_learning_pauses_while_a_joint_sample_is_not_ok(monkeypatch: pytest.Monk
         return snap
 
     monkeypatch.setattr(driver, "_read", read)
+    return stale
+
+
+def test_a_state_violation_in_hold_still_commands_the_hold(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    app, events, records = make()
+    daemon = app.daemon
+    stale = stale_arm_2(app, monkeypatch)
+    try:
+        cycles(app, 3)
+        stale["on"] = True
+        cycles(app, daemon.supervisor.options.stale_cycles + 3)
+        assert daemon.state is S.HOLD
+        assert daemon.last_violation is not None
+        assert daemon.last_violation.check == "stale data"
+        assert [e.kind for e in events].count("violation") == 1  # named once while it lasts
+        assert records[-1].terms, "the held cycle commanded nothing"
+    finally:
+        daemon.close()
+
+
+def test_learning_pauses_while_a_joint_sample_is_not_ok(monkeypatch: pytest.MonkeyPatch) -> None:
+    app = make_learning()
+    daemon = app.daemon
+    stale = stale_arm_2(app, monkeypatch)
     try:
         cycles(app, 5)
         before = samples(app)
