@@ -30,8 +30,10 @@ Threads, and what each may touch:
   this thread converts kernel stamps (``StampClock``, unlocked for that reason). A bus-off
   error frame quick-stops from here through ``detected`` (which may wait for a cycle to
   finish: ``BusCycle.lock``).
-- **start-up pool** (``canopen-startup``, one thread per node, before SYNC): the SDO steps
-  of its own node only (``startup.configure_node``; its own SDO client).
+- **start-up pool** (``canopen-startup``, one thread per node; before SYNC, or beside the
+  cycle when a reset configures a rebooted node again): the SDO steps of its own node only
+  (``startup.configure_node``; its own SDO client; the node's feedback position and state
+  are single assignments).
 
 A fault seen by any thread goes through :meth:`SocketCanDriver.detected`: the quick stop
 under ``BusCycle.lock`` at once, the event into ``_pending`` (a deque), the lifecycle's FAULT
@@ -236,8 +238,8 @@ class SocketCanDriver(Driver):
         net = self.cycle.net
         if net is not None and net.monitor.failing is not None:
             raise DriverError(f"cannot reset: CAN receive failing: {net.monitor.failing}")
-        lost = self._lost()
-        if lost:
+        lost = [(n, age) for n, age in self._lost() if n not in {r.id for r in rebooted}]
+        if lost:  # a rebooted node's heartbeat may be off until 0x1017 is written again
             raise DriverError("cannot reset: heartbeat still lost from " + ", ".join(
                 f"node {n} ({self._names[n]}, {age * 1e3:.0f} ms)" for n, age in lost))
         bad = [n for n in self.nodes
@@ -250,31 +252,34 @@ class SocketCanDriver(Driver):
         self._emcy.clear()
         self._pending.clear()
         self.cycle.clear_faults()
-        startup.commutate(uncommutated, self.cycle, self.options, self._walk,
-                          self._check_pending)
-        self._walk(State.READY_TO_SWITCH_ON)
-        self._check_pending()
+        try:  # the latch is lifted: whatever fails from here quick-stops every drive again
+            startup.commutate(uncommutated, self.cycle, self.options, self._walk,
+                              lambda: self._check_pending(walking=True))
+            self._walk(State.READY_TO_SWITCH_ON)
+            self._check_pending()
+            self._refuse_rebooted(counts, during="the reset")
+        except BaseException:
+            self._quick_stop_now()
+            raise
+        self._boots = counts
         self._supervise = True
 
     def _reconfigure(self, net: CanNetwork, nodes: list[DriveNode]) -> list[DriveNode]:
         """The start-up again of ``nodes``, which rebooted since theirs (their configuration
-        is lost): pre-operational, configured by SDO (the start-up's own steps), started;
-        the bus cycle runs on, every drive quick-stopped by the fault's latch. Their boot
-        count is the new baseline once they are up: a reboot from now on is a fault again,
-        one meanwhile fails the reset (and the next reset configures them again). Returns
-        the LWA4 modules among them whose commutation is not done."""
-        boots = {**self._boots, **{n.id: self._hb.snapshot(n.id).boots for n in nodes}}
+        is lost): pre-operational, configured by SDO (the start-up's own steps), started,
+        operational with new TPDOs; the bus cycle runs on, every drive quick-stopped by the
+        fault's latch. Returns the LWA4 modules among them whose commutation is not done.
+        Their boot counts become the baseline only when the whole reset succeeded (a reboot
+        meanwhile fails it, and the next reset configures them again)."""
         for node in nodes:
             logger.warning("reset: node %d (%s) rebooted since the start-up (its "
                            "configuration is lost): configuring it again", node.id, node.name)
             net.nmt(NMT_PRE_OPERATIONAL, node.id)
         found = self._set_up(nodes)
+        self.cycle.forget(nodes)
         for node in nodes:
-            self.cycle.received_once[self.nodes.index(node)] = False
             net.nmt(NMT_START, node.id)
         self._wait_operational()
-        self._refuse_rebooted(boots, during="the reset")
-        self._boots = boots
         logger.info("reset: nodes %s configured again", [n.id for n in nodes])
         return [n for n, f in zip(nodes, found, strict=True) if f.uncommutated]
 

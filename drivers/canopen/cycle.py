@@ -273,6 +273,16 @@ class BusCycle:
                                  node.name, exc)
         return True
 
+    def forget(self, nodes: Sequence[DriveNode]) -> None:
+        """Forget the TPDOs ``nodes`` sent so far (a rebooted node's: its next ones answer
+        its new configuration); until new ones come, each is MISSING."""
+        with self.lock:
+            for node in nodes:
+                self.received_once[self.nodes.index(node)] = False
+                for cob in (node.tpdo1_id, node.tpdo2_id):
+                    self._decoded.pop(cob, None)
+                    self.collector.forget(cob)
+
     def clear_faults(self) -> None:
         """Lift the quick-stop latch and the send-error count (a fault reset)."""
         self._consecutive_send_errors = 0

@@ -119,3 +119,8 @@ class TpdoCollector:
         """The latest frame of ``cob_id`` (any cycle)."""
         with self._lock:
             return self.latest.get(cob_id)
+
+    def forget(self, cob_id: int) -> None:
+        """Drop the stored frame of ``cob_id`` (as if none had come)."""
+        with self._lock:
+            self.latest.pop(cob_id, None)

@@ -1,6 +1,7 @@
-"""Start-up: the nodes' notifier callbacks, the steps by SDO (before SYNC, in a pool of one
-thread per node), the check that every drive stops on its own when the master is gone, and
-the LWA4 commutation search.
+"""Start-up: the nodes' notifier callbacks, the steps by SDO (in a pool of one thread per
+node: before SYNC at the start-up; while the cycle runs for a node a reset configures again),
+the check that every drive stops on its own when the master is gone, and the LWA4
+commutation search.
 
 The sequence itself (docs/can.md "Start-up") is :meth:`SocketCanDriver._startup`; every
 step here raises :class:`NodeError` naming the node, the joint and the object.
@@ -86,25 +87,30 @@ def not_operational(nodes: Sequence[DriveNode], hb: HeartbeatConsumer,
 
 def configure_nodes(nodes: Sequence[DriveNode], options: SocketCanOptions
                     ) -> list[NodeStartup]:
-    """Every node's start-up by SDO, in parallel. A node's error is raised as it is; the
-    errors of several nodes as one DriverError naming each (in node order)."""
+    """Every node's start-up by SDO, in parallel; their errors as :func:`raise_each`."""
     with ThreadPoolExecutor(max_workers=len(nodes),
                             thread_name_prefix="canopen-startup") as pool:
         futures = [pool.submit(configure_node, n, options) for n in nodes]
         errors = [f.exception() for f in futures]
-    failed = [e for e in errors if e is not None]
-    if len(failed) == 1:
-        raise failed[0]
-    if failed:
-        raise DriverError(f"start-up failed on {len(failed)} nodes: "
-                          + "; ".join(str(e) for e in failed)) from failed[0]
+    raise_each([e for e in errors if e is not None])
     return [f.result() for f in futures]
 
 
+def raise_each(errors: Sequence[BaseException]) -> None:
+    """Raise a node's error as it is, the errors of several nodes as one DriverError naming
+    each (in node order); nothing when there are none."""
+    if len(errors) == 1:
+        raise errors[0]
+    if errors:
+        raise DriverError(f"start-up failed on {len(errors)} nodes: "
+                          + "; ".join(str(e) for e in errors)) from errors[0]
+
+
 def configure_node(node: DriveNode, options: SocketCanOptions) -> NodeStartup:
-    """One node's start-up by SDO (a pool thread; touches this node only). 0x2050 is read
-    here, before SYNC: SDO answers get lost or late among the cycle's frames on a loaded
-    machine."""
+    """One node's start-up by SDO (a pool thread; touches this node only: its feedback
+    position and state are single assignments the cycle reads). 0x2050 is read here, before
+    SYNC at the start-up: SDO answers get lost or late among the cycle's frames on a loaded
+    machine (a reset's re-configuration runs beside the cycle, with the same timeouts)."""
     node.wait_present(options.boot_timeout)
     node.read_identity()
     node.check_modes()
@@ -141,7 +147,8 @@ def fault_reset_sdo(node: DriveNode, statusword: int, timeout: float) -> None:
 def check_stop_on_loss(nodes: Sequence[DriveNode], found: Sequence[NodeStartup],
                        allow_unsupervised: bool) -> None:
     """Log per node which stop-on-master-loss objects it accepted; a node that accepted
-    none fails the start-up (NodeError), or with ``allow_unsupervised`` gets a WARNING."""
+    none fails the start-up (:func:`raise_each`), or with ``allow_unsupervised`` gets a
+    WARNING."""
     refused: list[NodeError] = []
     for node, result in zip(nodes, found, strict=True):
         if result.stops.any:
@@ -157,10 +164,7 @@ def check_stop_on_loss(nodes: Sequence[DriveNode], found: Sequence[NodeStartup],
         else:
             refused.append(node.error(f"{text}; refusing to enable it (socketcan."
                                       "allow_unsupervised_drives: true runs it anyway)"))
-    for e in refused[1:]:
-        logger.error("start-up: %s", e)
-    if refused:
-        raise refused[0]
+    raise_each(refused)
 
 
 STOP_GOAL = 0.1

@@ -474,3 +474,49 @@ def test_a_reset_commutates_a_rebooted_lwa4_module_again() -> None:
         assert b.cycles_until(lambda snap: healthy(snap) and d.state is LifecycleState.ACTIVE)
     finally:
         b.close()
+
+
+def test_a_later_reset_leaves_a_reconfigured_node_alone(bench: Bench) -> None:
+    """The reset that configured the rebooted node made its boot count the baseline: the
+    next fault's reset sends it neither SDO nor NMT."""
+    d = bench.driver
+    d.configure()
+    d.activate()
+    bench.cycles(3)
+    reboot_and_reset(bench, operational=False)
+    d.activate()
+    bench.emulator.inject("disable", 4)
+    assert bench.cycles_until(lambda _: d.state is LifecycleState.FAULT)
+    bench.emulator.inject("clear", 4)
+    drain(bench)
+    d.reset_fault()
+    frames = drain(bench)
+    assert not [m for m in frames if m.arbitration_id in (0, SDO_REQUEST + 5)]
+
+
+def test_a_failed_commutation_in_a_reset_quick_stops_again_and_the_next_reset_retries(
+        ) -> None:
+    """After the latch is lifted the reset's commutation search enables the module: when it
+    fails, every drive is quick-stopped again, and the module is still the next reset's."""
+    b = Bench()
+    try:
+        d = b.driver
+        d.configure()
+        d.activate()
+        b.cycles(3)
+        b.emulator.inject("reboot", 5)
+        assert b.cycles_until(lambda _: d.state is LifecycleState.FAULT)
+        patient = d.options
+        d.options = replace(patient, commutation_timeout=0.0)
+        with pytest.raises(DriverError, match=r"commutation search not done after 0 s"):
+            d.reset_fault()
+        assert d.state is LifecycleState.FAULT
+        assert d.cycle.stop_latch.is_set()
+        assert wait_for(lambda: b.emulator.drive(5).state is not State.OPERATION_ENABLED)
+        d.options = patient
+        drain(b)
+        d.reset_fault()
+        assert (5, od.CONSUMER_HEARTBEAT, 1) in downloads(drain(b))
+        assert b.emulator.drive(5).ext_status & EXT_COMMUTATION_DONE
+    finally:
+        b.close()
