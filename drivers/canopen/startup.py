@@ -32,7 +32,7 @@ from drivers.canopen.network import (
     SYNC_ID,
     CanNetwork,
 )
-from drivers.canopen.node import DriveNode, NodeError, StopOnLoss
+from drivers.canopen.node import DriveNode, StopOnLoss
 from drivers.canopen.options import SocketCanOptions
 
 logger = logging.getLogger(__name__)
@@ -146,25 +146,33 @@ def fault_reset_sdo(node: DriveNode, statusword: int, timeout: float) -> None:
 
 def check_stop_on_loss(nodes: Sequence[DriveNode], found: Sequence[NodeStartup],
                        allow_unsupervised: bool) -> None:
-    """Log per node which stop-on-master-loss objects it accepted; a node that accepted
-    none fails the start-up (:func:`raise_each`), or with ``allow_unsupervised`` gets a
-    WARNING."""
-    refused: list[NodeError] = []
+    """Log per node which stop-on-master-loss objects it accepted; the nodes that accepted
+    none fail the start-up, named in one error, or with ``allow_unsupervised`` get a
+    WARNING each."""
+    refused: list[DriveNode] = []
     for node, result in zip(nodes, found, strict=True):
         if result.stops.any:
             logger.info("node %d (%s) stops on its own when the master is gone: %s",
                         node.id, node.name, result.stops.describe())
-            continue
-        text = ("accepted none of the objects that stop a drive on its own when the master "
+        elif allow_unsupervised:
+            logger.warning("node %d (%s) %s: running it anyway "
+                           "(socketcan.allow_unsupervised_drives)", node.id, node.name,
+                           UNSUPERVISED)
+        else:
+            refused.append(node)
+    if len(refused) == 1:
+        raise refused[0].error(f"{UNSUPERVISED}; refusing to enable it (socketcan."
+                               "allow_unsupervised_drives: true runs it anyway)")
+    if refused:
+        raise DriverError(", ".join(f"node {n.id} ({n.name})" for n in refused)
+                          + f": {UNSUPERVISED}; refusing to enable them (socketcan."
+                          "allow_unsupervised_drives: true runs them anyway)")
+
+
+UNSUPERVISED = ("accepted none of the objects that stop a drive on its own when the master "
                 "is gone (0x1016 consumer heartbeat time, 0x200E sync timeout factor, "
                 "0x1400 sub5 RPDO deadline)")
-        if allow_unsupervised:
-            logger.warning("node %d (%s) %s: running it anyway "
-                           "(socketcan.allow_unsupervised_drives)", node.id, node.name, text)
-        else:
-            refused.append(node.error(f"{text}; refusing to enable it (socketcan."
-                                      "allow_unsupervised_drives: true runs it anyway)"))
-    raise_each(refused)
+"""What a node that cannot stop on its own when the master is gone did at start-up."""
 
 
 STOP_GOAL = 0.1

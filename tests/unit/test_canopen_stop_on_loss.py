@@ -165,7 +165,9 @@ def test_unsupervised_drives_run_only_when_allowed_with_a_warning_each(
         bench: Bench, caplog: pytest.LogCaptureFixture) -> None:
     off = {"master_heartbeat_timeout": 0.0, "sync_timeout_factor": 0, "rpdo_deadline": 0.0}
     d = driver(bench, **off)
-    with pytest.raises(DriverError, match=r"^node 1 \(wheel_l\): accepted none"):
+    with pytest.raises(DriverError, match=r"^node 1 \(wheel_l\), node 2 \(wheel_r\), node 3 "
+                                          r"\(arm_1\), .*, node 8 \(arm_6\): accepted none.*"
+                                          r"refusing to enable them"):
         d.configure()
     d = driver(bench, allow_unsupervised_drives=True, **off)
     with caplog.at_level(logging.WARNING, logger="drivers.canopen"):
