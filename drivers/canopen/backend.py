@@ -245,7 +245,7 @@ class SocketCanDriver(Driver):
         bad = [n for n in self.nodes
                if n not in rebooted and self._hb.state(n.id) != NMT_OPERATIONAL]
         if bad:
-            raise DriverError("cannot reset: " + "; ".join(self._describe_not_operational()))
+            raise DriverError("cannot reset: " + "; ".join(self._describe_not_operational(bad)))
         if net is not None and net.monitor.bus_off:
             raise DriverError(f"cannot reset: {self.options.channel} is bus-off")
         uncommutated = self._reconfigure(net, rebooted) if net is not None and rebooted else []
@@ -472,9 +472,12 @@ class SocketCanDriver(Driver):
     def _boot_counts(self) -> dict[int, int]:
         return {n: self._hb.snapshot(n).boots for n in self._names}
 
-    def _describe_not_operational(self) -> list[str]:
-        return startup.not_operational(self.nodes, self._hb,
-                                       self.cycle.received_once.tolist())
+    def _describe_not_operational(self, nodes: Sequence[DriveNode] | None = None) -> list[str]:
+        """Why each of ``nodes`` (default: every node) is not NMT operational with TPDOs."""
+        todo = self.nodes if nodes is None else nodes
+        received = self.cycle.received_once.tolist()
+        return startup.not_operational(todo, self._hb,
+                                       [received[self.nodes.index(n)] for n in todo])
 
     def _now(self) -> float:
         return time.monotonic() - self._t0
