@@ -305,12 +305,22 @@ def settles(d: Driver, ok: Callable[[Snapshot], bool]) -> bool:
 
 def drive_wheels(d: Driver, left: float, right: float, cycles: int) -> tuple[Snapshot,
                                                                             Snapshot]:
+    """The snapshots before and after ``cycles`` cycles of the wheels at ``left``, ``right``
+    (rad/s); the last one read once both wheels' samples come from the same SYNC (on the bus
+    one wheel's TPDO may miss a cycle's deadline, its position then a cycle old)."""
     d.configure()
     d.activate()
     start = d.read()
     cmd = hold_command(d, start, wheel_l=JointCommand(velocity=left),
                        wheel_r=JointCommand(velocity=right))
-    return start, run(d, cycles, lambda s: cmd)
+    end = run(d, cycles, lambda s: cmd)
+    wheels = [index(d, w) for w in ("wheel_l", "wheel_r")]
+    for _ in range(SETTLE_CYCLES):
+        if not np.any(end.status[wheels] & JointStatus.STALE):
+            break
+        d.write(cmd)
+        end = d.read()
+    return start, end
 
 
 def test_odometry_forward_grows_x_by_r_dphi(driver):
