@@ -458,10 +458,11 @@ def test_nodes_that_never_answer_fail_the_start_up_each_named(bench: Bench) -> N
     assert "; node 6 (arm_4): no SDO answer within 0.5 s" in message
 
 
-def test_a_reset_commutates_a_rebooted_lwa4_module_again() -> None:
-    """After a reboot an LWA4 module searches its commutation again (0x2050 bit 0 clear,
-    as at power-on): the reset runs the search for that module, then the drives enable."""
-    b = Bench()  # uncommutated modules: the start-up searches on every LWA4
+@pytest.fixture
+def rebooted_uncommutated() -> Iterator[Bench]:
+    """A bench of uncommutated LWA4 modules (the start-up searches on each), the drives
+    following, then node 5 rebooted: FAULT, its commutation to be searched again."""
+    b = Bench()
     try:
         d = b.driver
         d.configure()
@@ -470,12 +471,20 @@ def test_a_reset_commutates_a_rebooted_lwa4_module_again() -> None:
         b.emulator.inject("reboot", 5)
         assert b.cycles_until(lambda _: d.state is LifecycleState.FAULT)
         assert not b.emulator.drive(5).ext_status & EXT_COMMUTATION_DONE
-        d.reset_fault()
-        assert b.emulator.drive(5).ext_status & EXT_COMMUTATION_DONE
-        d.activate()
-        assert b.cycles_until(lambda snap: healthy(snap) and d.state is LifecycleState.ACTIVE)
+        yield b
     finally:
         b.close()
+
+
+def test_a_reset_commutates_a_rebooted_lwa4_module_again(rebooted_uncommutated: Bench) -> None:
+    """After a reboot an LWA4 module searches its commutation again (0x2050 bit 0 clear,
+    as at power-on): the reset runs the search for that module, then the drives enable."""
+    b = rebooted_uncommutated
+    d = b.driver
+    d.reset_fault()
+    assert b.emulator.drive(5).ext_status & EXT_COMMUTATION_DONE
+    d.activate()
+    assert b.cycles_until(lambda snap: healthy(snap) and d.state is LifecycleState.ACTIVE)
 
 
 def test_a_later_reset_leaves_a_reconfigured_node_alone(bench: Bench) -> None:
@@ -497,28 +506,20 @@ def test_a_later_reset_leaves_a_reconfigured_node_alone(bench: Bench) -> None:
 
 
 def test_a_failed_commutation_in_a_reset_quick_stops_again_and_the_next_reset_retries(
-        ) -> None:
+        rebooted_uncommutated: Bench) -> None:
     """After the latch is lifted the reset's commutation search enables the module: when it
     fails, every drive is quick-stopped again, and the module is still the next reset's."""
-    b = Bench()
-    try:
-        d = b.driver
-        d.configure()
-        d.activate()
-        b.cycles(3)
-        b.emulator.inject("reboot", 5)
-        assert b.cycles_until(lambda _: d.state is LifecycleState.FAULT)
-        patient = d.options
-        d.options = replace(patient, commutation_timeout=0.0)
-        with pytest.raises(DriverError, match=r"commutation search not done after 0 s"):
-            d.reset_fault()
-        assert d.state is LifecycleState.FAULT
-        assert d.cycle.stop_latch.is_set()
-        assert wait_for(lambda: b.emulator.drive(5).state is not State.OPERATION_ENABLED)
-        d.options = patient
-        drain(b)
+    b = rebooted_uncommutated
+    d = b.driver
+    patient = d.options
+    d.options = replace(patient, commutation_timeout=0.0)
+    with pytest.raises(DriverError, match=r"commutation search not done after 0 s"):
         d.reset_fault()
-        assert (5, od.CONSUMER_HEARTBEAT, 1) in downloads(drain(b))
-        assert b.emulator.drive(5).ext_status & EXT_COMMUTATION_DONE
-    finally:
-        b.close()
+    assert d.state is LifecycleState.FAULT
+    assert d.cycle.stop_latch.is_set()
+    assert wait_for(lambda: b.emulator.drive(5).state is not State.OPERATION_ENABLED)
+    d.options = patient
+    drain(b)
+    d.reset_fault()
+    assert (5, od.CONSUMER_HEARTBEAT, 1) in downloads(drain(b))
+    assert b.emulator.drive(5).ext_status & EXT_COMMUTATION_DONE
