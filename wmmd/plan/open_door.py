@@ -583,7 +583,8 @@ class OpenDoorTrajectory:
         c, s = math.cos(th), math.sin(th)
         planar = np.array([[c, -s, 0.0, x], [s, c, 0.0, y], [0.0, 0.0, 1.0, 0.0],
                            [0.0, 0.0, 0.0, 1.0]])
-        return planar @ self._base_to_arm @ self.flange_reference(t)
+        pose: FloatArray = planar @ self._base_to_arm @ self.flange_reference(t)
+        return pose
 
 
 def _base_to_arm(model: RobotModel) -> FloatArray:
