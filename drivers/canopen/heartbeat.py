@@ -26,6 +26,16 @@ NMT_TOGGLE = 0x80
 """The toggle bit of a node-guarding answer, cleared from a heartbeat's state."""
 
 
+def state_name(state: int) -> str:
+    """An NMT state's name (its code for one CiA 301 does not define)."""
+    return NMT_STATE_NAMES.get(state, f"0x{state:02X}")
+
+
+def describe(state: int | None) -> str:
+    """A node's last NMT state as the errors name it ("no heartbeat" before any)."""
+    return "no heartbeat" if state is None else f"NMT {state_name(state)}"
+
+
 @dataclass(frozen=True, slots=True)
 class HeartbeatFrame:
     """One heartbeat: the node, its NMT state, its monotonic receive time (s)."""

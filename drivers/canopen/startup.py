@@ -22,8 +22,8 @@ from drivers.canopen.cycle import BusCycle
 from drivers.canopen.heartbeat import (
     HEARTBEAT_BASE,
     NMT_OPERATIONAL,
-    NMT_STATE_NAMES,
     HeartbeatConsumer,
+    describe,
 )
 from drivers.canopen.network import (
     FRAME_BUFFER_BYTES,
@@ -77,9 +77,7 @@ def not_operational(nodes: Sequence[DriveNode], hb: HeartbeatConsumer,
     for n, received in zip(nodes, received_once, strict=True):
         known = hb.snapshot(n.id)
         if known.state != NMT_OPERATIONAL:
-            state = "no heartbeat" if known.state is None else \
-                f"NMT {NMT_STATE_NAMES.get(known.state, hex(known.state))}"
-            out.append(f"node {n.id} ({n.name}): {state} (0x1017 heartbeat)")
+            out.append(f"node {n.id} ({n.name}): {describe(known.state)} (0x1017 heartbeat)")
         elif not received:
             out.append(f"node {n.id} ({n.name}): no TPDO (0x1800/0x1801) on SYNC")
     return out

@@ -19,8 +19,8 @@ from drivers.canopen.emcy import Emcy
 from drivers.canopen.heartbeat import (
     NMT_BOOTUP,
     NMT_OPERATIONAL,
-    NMT_STATE_NAMES,
     HeartbeatFrame,
+    state_name,
 )
 
 HEARTBEAT_ERROR = 0x8130
@@ -151,8 +151,8 @@ def _nmt(heartbeats: Sequence[HeartbeatFrame], names: Mapping[int, str]) -> list
             out.append(Finding(hb.node_id, f"{who}: booted (boot-up heartbeat): its "
                                            "configuration is lost", hb.state))
         elif hb.state != NMT_OPERATIONAL:
-            state = NMT_STATE_NAMES.get(hb.state, f"0x{hb.state:02X}")
-            out.append(Finding(hb.node_id, f"{who}: left NMT operational (now {state})",
+            out.append(Finding(hb.node_id, f"{who}: left NMT operational (now "
+                                           f"{state_name(hb.state)})",
                                hb.state))
     return out
 
