@@ -46,6 +46,7 @@ test: lint unit vcan systemd
 # the host tests; not part of `make test` (its duration: docs/mutation.md). Starts afresh;
 # mutants/ (gitignored) is left for `mutmut results` and `mutmut show NAME`.
 MUTANTS := 'wmmd.safety.*' 'drivers.canopen.heartbeat.*' 'drivers.canopen.supervision.*' \
+	'drivers.canopen.recovery.*' \
 	$(foreach f,supervise_cycle check_silence detected _lost _quick_stop_now \
 	  _describe_not_operational _reset_fault _reconfigure,'drivers.canopen.backend.*$(f)__mutmut_*') \
 	'wmmd.fnn.ekf.*' 'wmmd.fnn.model.*learn__mutmut_*' 'wmmd.fnn.model.*_filter_step__mutmut_*' \

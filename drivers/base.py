@@ -230,6 +230,16 @@ class FaultEvent:
 
 
 @dataclass(frozen=True, slots=True)
+class RecoveryStep:
+    """One step of a fault reset (:meth:`Driver.reset_fault`) for the operator: what was
+    done or found, to which joint ("" for the bus or every joint), when (s, driver clock)."""
+
+    t: float
+    what: str
+    joint: str = ""
+
+
+@dataclass(frozen=True, slots=True)
 class _Transition:
     allowed_from: frozenset[LifecycleState]
     target: LifecycleState
@@ -293,6 +303,10 @@ class Driver(ABC):
         self._state = LifecycleState.UNCONFIGURED
         self._lock = threading.RLock()
         self._fault: FaultEvent | None = None
+        self.recovery: tuple[RecoveryStep, ...] = ()
+        """The steps of the latest fault reset, in order (a failed one ends with its
+        error); replaced whole when the next reset starts (any thread may read it)."""
+        self._steps: list[RecoveryStep] = []
 
     # -- lifecycle -------------------------------------------------------------------
     @property
@@ -323,9 +337,22 @@ class Driver(ABC):
         self._transition("deactivate", self._deactivate)
 
     def reset_fault(self) -> None:
-        """Clear a fault whose cause is gone: FAULT → INACTIVE; raises if it persists."""
-        self._transition("reset_fault", self._reset_fault)
+        """Clear a fault whose cause is gone: FAULT → INACTIVE; raises if it persists. Its
+        steps end up in :attr:`recovery`."""
+        self._steps = []
+        try:
+            self._transition("reset_fault", self._reset_fault)
+        except DriverError as exc:
+            self.step(f"reset failed: {exc}")
+            raise
+        finally:
+            self.recovery = tuple(self._steps)
         self._fault = None
+
+    def step(self, what: str, joint: str = "") -> None:
+        """Note one step of the fault reset in progress (the backend's ``_reset_fault``)."""
+        logger.info("reset: %s%s", f"{joint}: " if joint else "", what)
+        self._steps.append(RecoveryStep(self._clock(), what, joint))
 
     def shutdown(self) -> None:
         """Release everything: any state → FINALIZED. Calling it again does nothing."""
@@ -389,7 +416,12 @@ class Driver(ABC):
 
     @abstractmethod
     def _reset_fault(self) -> None:
-        """Raise DriverError if the fault's cause is still present."""
+        """Raise DriverError if the fault's cause is still present; :meth:`step` notes
+        what it does."""
+
+    @abstractmethod
+    def _clock(self) -> float:
+        """The driver's clock (s, as a snapshot's ``t``) for the recovery steps."""
 
     @abstractmethod
     def _shutdown(self) -> None: ...

@@ -193,6 +193,10 @@ class MujocoDriver(Driver):
         if not (np.all(np.isfinite(data.qpos)) and np.all(np.isfinite(data.qvel))):
             raise DriverError("simulation state is not finite")
         self._brake_all()
+        self.step("brakes engaged, fault cleared")
+
+    def _clock(self) -> float:
+        return float(self._data.time) if self._data is not None else 0.0
 
     def _shutdown(self) -> None:
         for renderer in self._renderers.values():

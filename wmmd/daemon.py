@@ -423,7 +423,7 @@ class Daemon:
         that fails leaves FAULT and raises RequestError saying why (the command's reply)."""
         try:
             if self.driver.state is LifecycleState.FAULT:
-                self.driver.reset_fault()
+                self._reset_driver()
             self.enter(S.IDLE, "reset", "command")
             self._activate_into_hold("reset")
         except DriverError as exc:
@@ -431,6 +431,17 @@ class Daemon:
             if self.state is S.IDLE:
                 self.enter(S.FAULT, f"reset failed: {exc}", "fault")
             raise RequestError(f"reset failed: {exc}") from exc
+
+
+    def _reset_driver(self) -> None:
+        """The driver's fault reset, each of its steps an event of kind ``recovery`` (the
+        failed one's last)."""
+        try:
+            self.driver.reset_fault()
+        finally:
+            for step in self.driver.recovery:
+                self._events(Event(step.t, "recovery", self.state.value, step.what,
+                                   step.joint))
 
 
 def waypoint_task(name: str, goals: list[dict[str, float]], names: tuple[str, ...],

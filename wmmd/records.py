@@ -38,7 +38,7 @@ class Event:
     """A daemon state change or a fault: what happened, where, why."""
 
     t: float  # s, driver clock
-    kind: str  # "state", "fault", "violation", "command", "autostart", "config"
+    kind: str  # "state", "fault", "violation", "command", "autostart", "config", "recovery"
     state: str  # daemon state after the event
     reason: str
     joint: str = ""

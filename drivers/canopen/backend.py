@@ -4,7 +4,9 @@ The parts, one job each: :mod:`~drivers.canopen.startup` (the start-up steps by 
 stop-on-master-loss check, commutation), :mod:`~drivers.canopen.cycle` (the bus cycle:
 RPDOs, SYNC, the master's heartbeat, TPDOs, the background clock and stall detection,
 state walks), :mod:`~drivers.canopen.supervision` (a pure function from a cycle's frames to
-a fault) and this thin driver (lifecycle, fault latching, snapshots).
+a fault), :mod:`~drivers.canopen.recovery` (a pure function from what supervision left to a
+reset's plan) and this thin driver (lifecycle, fault latching, snapshots, the reset carried
+out).
 
 Each ``read()`` runs one cycle and returns the snapshot; when the control thread does not
 call it (start-up, idle INACTIVE, a stalled loop) the background clock runs the same cycle
@@ -68,14 +70,11 @@ from drivers.base import (
     LifecycleState,
     Snapshot,
 )
-from drivers.canopen import cia402, emcy, startup
+from drivers.canopen import cia402, emcy, recovery, startup
 from drivers.canopen.cia402 import State
 from drivers.canopen.cycle import BusCycle, Counters
 from drivers.canopen.emcy import EMCY_BASE
-from drivers.canopen.heartbeat import (
-    NMT_OPERATIONAL,
-    HeartbeatConsumer,
-)
+from drivers.canopen.heartbeat import HeartbeatConsumer, describe
 from drivers.canopen.network import (
     NMT_PRE_OPERATIONAL,
     NMT_START,
@@ -109,11 +108,11 @@ RAMP_DONE_VELOCITY = 1e-4
 class SocketCanDriver(Driver):
     """CiA 402 drives on a CAN bus; see the module docstring.
 
-    About 380 lines, over the ~300 of the rest: the fault latch (``detected``, ``_pending``,
+    About 400 lines, over the ~300 of the rest: the fault latch (``detected``, ``_pending``,
     the quick stop) is written by three threads and read by the lifecycle hooks, the reset's
     checks and re-configuration and the snapshot, so they share this one object's state;
     what has a job of its own is apart (start-up steps, the bus cycle, supervision, the
-    nodes, the ramp). The reset's policy is to become a part of its own (issue 15)."""
+    reset's plan, the nodes, the ramp)."""
 
     INACTIVE_BEHAVIOUR = (
         "every drive is shut down (CiA 402 'ready to switch on'): power stage off, brakes "
@@ -233,55 +232,67 @@ class SocketCanDriver(Driver):
         self._quick_stop_now()
 
     def _reset_fault(self) -> None:
+        """The reset's checks and :func:`~drivers.canopen.recovery.plan`, the nodes
+        configured again or started as it says, the latch lifted, then every drive
+        fault-reset and shut down (each checked by the walk) and the commutation where a
+        rebooted module lost it; each step noted (``recovery``)."""
         counts = self._boot_counts()
-        rebooted = [n for n in self.nodes if counts[n.id] > self._boots[n.id]]
         net = self.cycle.net
         if net is not None and net.monitor.failing is not None:
             raise DriverError(f"cannot reset: CAN receive failing: {net.monitor.failing}")
-        lost = [(n, age) for n, age in self._lost() if n not in {r.id for r in rebooted}]
-        if lost:  # a rebooted node's heartbeat may be off until 0x1017 is written again
-            raise DriverError("cannot reset: heartbeat still lost from " + ", ".join(
-                f"node {n} ({self._names[n]}, {age * 1e3:.0f} ms)" for n, age in lost))
-        bad = [n for n in self.nodes
-               if n not in rebooted and self._hb.state(n.id) != NMT_OPERATIONAL]
-        if bad:
-            raise DriverError("cannot reset: " + "; ".join(self._describe_not_operational(bad)))
+        todo = recovery.plan(counts, self._boots, {n: self._hb.state(n) for n in self._names},
+                             dict(self._lost()), self._names)
         if net is not None and net.monitor.bus_off:
             raise DriverError(f"cannot reset: {self.options.channel} is bus-off")
-        uncommutated = self._reconfigure(net, rebooted) if net is not None and rebooted else []
+        self.step("the cause is gone: every node's heartbeat heard, the bus receiving")
+        uncommutated = self._reconfigure(net, todo) if net is not None else []
         self._emcy.clear()
         self._pending.clear()
         self.cycle.clear_faults()
+        self.step("quick-stop latch lifted")
         try:  # the latch is lifted: whatever fails from here quick-stops every drive again
             startup.commutate(uncommutated, self.cycle, self.options, self._walk,
                               lambda: self._check_pending(walking=True))
+            for node in uncommutated:
+                self.step("commutation search done (0x2050 bit 0)", node.name)
             self._walk(State.READY_TO_SWITCH_ON)
             self._check_pending()
             self._refuse_rebooted(counts, during="the reset")
         except BaseException:
             self._quick_stop_now()
             raise
+        self.step("every drive fault-reset and shut down (ready to switch on)")
         self._boots = counts
         self._supervise = True
 
-    def _reconfigure(self, net: CanNetwork, nodes: list[DriveNode]) -> list[DriveNode]:
-        """The start-up again of ``nodes``, which rebooted since theirs (their configuration
-        is lost): pre-operational, configured by SDO (the start-up's own steps), started,
-        operational with new TPDOs; the bus cycle runs on, every drive quick-stopped by the
-        fault's latch. Returns the LWA4 modules among them whose commutation is not done.
-        Their boot counts become the baseline only when the whole reset succeeded (a reboot
-        meanwhile fails it, and the next reset configures them again)."""
-        for node in nodes:
+    def _reconfigure(self, net: CanNetwork, todo: recovery.ResetPlan) -> list[DriveNode]:
+        """The start-up again of the nodes that rebooted since theirs (their configuration
+        is lost): pre-operational, configured by SDO (the start-up's own steps), started;
+        an NMT start alone for the nodes stopped or pre-operational otherwise; then every
+        node operational with new TPDOs. The bus cycle runs on, every drive quick-stopped
+        by the fault's latch. Returns the LWA4 modules among the rebooted whose
+        commutation is not done. Their boot counts become the baseline only when the whole
+        reset succeeded (a reboot meanwhile fails it, and the next reset configures them
+        again)."""
+        rebooted = [n for n in self.nodes if n.id in todo.reconfigure]
+        for node in rebooted:
             logger.warning("reset: node %d (%s) rebooted since the start-up (its "
                            "configuration is lost): configuring it again", node.id, node.name)
             net.nmt(NMT_PRE_OPERATIONAL, node.id)
-        found = self._set_up(nodes)
-        self.cycle.forget(nodes)
-        for node in nodes:
+        found = self._set_up(rebooted) if rebooted else []
+        for node in rebooted:
+            self.step("rebooted: configured again by SDO", node.name)
+        self.cycle.forget(rebooted)
+        for node in [*rebooted, *(n for n in self.nodes if n.id in todo.restart)]:
+            if node.id in todo.restart:
+                self.step(f"{describe(self._hb.state(node.id))} without a reboot: NMT start "
+                          "(configuration kept)", node.name)
             net.nmt(NMT_START, node.id)
-        self._wait_operational()
-        logger.info("reset: nodes %s configured again", [n.id for n in nodes])
-        return [n for n, f in zip(nodes, found, strict=True) if f.uncommutated]
+        if rebooted or todo.restart:
+            self._wait_operational()
+            self.step(f"nodes {[*todo.reconfigure, *todo.restart]} NMT operational, "
+                      "TPDOs coming")
+        return [n for n, f in zip(rebooted, found, strict=True) if f.uncommutated]
 
     def _set_up(self, nodes: Sequence[DriveNode]) -> list[NodeStartup]:
         """``nodes``' start-up by SDO (in parallel), the check of what each accepted of the
@@ -472,15 +483,15 @@ class SocketCanDriver(Driver):
     def _boot_counts(self) -> dict[int, int]:
         return {n: self._hb.snapshot(n).boots for n in self._names}
 
-    def _describe_not_operational(self, nodes: Sequence[DriveNode] | None = None) -> list[str]:
-        """Why each of ``nodes`` (default: every node) is not NMT operational with TPDOs."""
-        todo = self.nodes if nodes is None else nodes
-        received = self.cycle.received_once.tolist()
-        return startup.not_operational(todo, self._hb,
-                                       [received[self.nodes.index(n)] for n in todo])
+    def _describe_not_operational(self) -> list[str]:
+        """Why each node that is not NMT operational with TPDOs is not."""
+        return startup.not_operational(self.nodes, self._hb, self.cycle.received_once.tolist())
 
     def _now(self) -> float:
         return time.monotonic() - self._t0
+
+    def _clock(self) -> float:
+        return self._now()
 
     def _snapshot(self) -> Snapshot:
         with self.cycle.lock:  # one cycle's values: not torn by a background cycle

@@ -5,6 +5,7 @@ in-process emulator on python-can's ``virtual`` bus (see test_canopen_backend.py
 
 from __future__ import annotations
 
+import itertools
 import logging
 import struct
 import threading
@@ -18,7 +19,7 @@ from canopen.sdo.exceptions import SdoAbortedError
 
 from drivers.base import DriverError, LifecycleState
 from drivers.canopen import SocketCanDriver, SocketCanOptions, cycle, make_driver, od
-from drivers.canopen.network import NMT_PRE_OPERATIONAL, NMT_START
+from drivers.canopen.network import NMT_PRE_OPERATIONAL, NMT_START, NMT_STOP
 from sim.emulator.dictionary import EXT_COMMUTATION_DONE
 from sim.emulator.ds402 import State
 from sim.emulator.emulator import bench_bus, default_joints
@@ -257,7 +258,13 @@ def test_one_reset_configures_a_rebooted_node_again(bench: Bench, operational: b
             (NMT_PRE_OPERATIONAL, 5), (NMT_START, 5)]
         assert "reset: node 5 (arm_3) rebooted since the start-up (its configuration is " \
                "lost): configuring it again" in caplog.messages
-        assert "reset: nodes [5] configured again" in caplog.messages
+        assert [(s.joint, s.what) for s in d.recovery] == [
+            ("", "the cause is gone: every node's heartbeat heard, the bus receiving"),
+            ("arm_3", "rebooted: configured again by SDO"),
+            ("", "nodes [5] NMT operational, TPDOs coming"),
+            ("", "quick-stop latch lifted"),
+            ("", "every drive fault-reset and shut down (ready to switch on)")]
+        assert all(a.t <= b.t for a, b in itertools.pairwise(d.recovery))
         d.activate()
         assert bench.cycles_until(lambda snap: healthy(snap)
                                   and d.state is LifecycleState.ACTIVE)
@@ -333,6 +340,8 @@ def test_a_failing_receive_is_a_named_fault_and_reception_goes_on(bench: Bench) 
     with pytest.raises(DriverError, match=r"^cannot reset: CAN receive failing: network is "
                                           r"down$"):
         d.reset_fault()
+    assert [s.what for s in d.recovery] == [
+        "reset failed: cannot reset: CAN receive failing: network is down"]
     errors = net.monitor.receive_errors
     down.clear()
     assert wait_for(lambda: net.monitor.failing is None), "no frame received since"
@@ -503,6 +512,33 @@ def test_a_later_reset_leaves_a_reconfigured_node_alone(bench: Bench) -> None:
     d.reset_fault()
     frames = drain(bench)
     assert not [m for m in frames if m.arbitration_id in (0, SDO_REQUEST + 5)]
+
+
+@pytest.mark.parametrize("command", [NMT_STOP, NMT_PRE_OPERATIONAL],
+                         ids=["stopped", "pre-operational"])
+def test_a_node_sent_out_of_operational_is_started_again_by_the_reset(bench: Bench,
+                                                                     command: int) -> None:
+    """An NMT command from elsewhere (the tap here) takes node 5 out of operational without a
+    reboot: FAULT naming it; its configuration is kept, so the reset sends it an NMT start
+    and no SDO, and the drives enable again."""
+    d = bench.driver
+    d.configure()
+    d.activate()
+    bench.cycles(3)
+    bench.tap.send(can.Message(arbitration_id=0, data=bytes((command, 5)),
+                               is_extended_id=False))
+    assert bench.cycles_until(lambda _: d.state is LifecycleState.FAULT)
+    assert d.last_fault is not None
+    assert d.last_fault.cause.startswith("node 5 (arm_3): left NMT operational"), d.last_fault
+    drain(bench)
+    d.reset_fault()
+    frames = drain(bench)
+    assert [tuple(m.data) for m in frames if m.arbitration_id == 0] == [(NMT_START, 5)]
+    assert not downloads(frames)
+    assert ("arm_3", f"NMT {'stopped' if command == NMT_STOP else 'pre-operational'} without "
+            "a reboot: NMT start (configuration kept)") in [(s.joint, s.what) for s in d.recovery]
+    d.activate()
+    assert bench.cycles_until(lambda snap: healthy(snap) and d.state is LifecycleState.ACTIVE)
 
 
 def test_a_failed_commutation_in_a_reset_quick_stops_again_and_the_next_reset_retries(

@@ -15,11 +15,11 @@ import can
 
 from drivers.base import DriverError, LifecycleState
 from drivers.canopen import SocketCanDriver
+from drivers.canopen.heartbeat import NMT_PRE_OPERATIONAL
 from tests.unit.test_canopen_backend import Bench, bench  # noqa: F401 (the fixture)
 
 NODE = 6  # arm_4
 NMT_ENTER_PRE_OPERATIONAL = 0x80
-NMT_START_REMOTE_NODE = 0x01
 DEADLINE = 5.0
 """s to wait for an event that normally takes a few 20 ms cycles."""
 
@@ -111,13 +111,11 @@ def test_a_node_leaving_nmt_operational_faults_within_a_cycle(bench: Bench) -> N
     # the driver's receiving thread hands it the heartbeat; a loaded machine delays that
     # by a cycle or two: 1 SYNC normally, a generous bound that only a hang breaks
     assert _syncs_between_heartbeat_and_quick_stop(frames) <= 10
-    pre_op = "NMT pre-operational (0x1017 heartbeat)"
-    assert _refusal(d) == f"cannot reset: node 6 (arm_4): {pre_op}"
     _nmt(bench, NMT_ENTER_PRE_OPERATIONAL, NODE + 1)  # a second node leaves too
-    assert _run_until(bench, lambda: "node 7" in _refusal(d))
-    assert _refusal(d) == f"cannot reset: node 6 (arm_4): {pre_op}; node 7 (arm_5): {pre_op}"
-    _nmt(bench, NMT_START_REMOTE_NODE, 0)  # every node
-    _reset_once_operational(bench)
+    assert _run_until(bench, lambda: d._hb.state(NODE + 1) == NMT_PRE_OPERATIONAL)  # heard
+    d.reset_fault()  # neither rebooted: their configuration is kept, an NMT start will do
+    started = "NMT pre-operational without a reboot: NMT start (configuration kept)"
+    assert [s.joint for s in d.recovery if s.what == started] == ["arm_4", "arm_5"]
     d.activate()
     assert d.state is LifecycleState.ACTIVE
     # every drive enabled and its data fresh (a loaded machine may make a cycle late)

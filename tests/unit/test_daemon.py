@@ -197,7 +197,7 @@ def test_estop_latches_and_reset_recovers(daemon_parts) -> None:
 
 
 def test_driver_fault_and_reset_while_it_persists(daemon_parts) -> None:
-    app, _, _ = daemon_parts
+    app, events, _ = daemon_parts
     daemon = app.daemon
     driver = daemon.driver
     assert isinstance(driver, MujocoDriver)
@@ -216,6 +216,10 @@ def test_driver_fault_and_reset_while_it_persists(daemon_parts) -> None:
     daemon.submit(Reset())
     cycles(app, 1)
     assert daemon.state is S.HOLD
+    # every step of each reset an event, the failed one's saying why
+    assert [(e.state, e.reason) for e in events if e.kind == "recovery"] == [
+        ("fault", "reset failed: fault still present on ['arm_3']"),
+        ("fault", "brakes engaged, fault cleared")]
 
 
 def test_base_velocity_dead_man(daemon_parts) -> None:

@@ -166,7 +166,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "properties": {
             **_HEAD,
             "kind": {"enum": ["state", "fault", "violation", "command", "autostart",
-                              "config"]},
+                              "config", "recovery"]},
             "state": {"type": "string", "description": "daemon state after the event"},
             "reason": {"type": "string"}, "node": {"type": "string",
                                                    "description": "joint or '' (bus)"},
