@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -44,7 +45,7 @@ def test_every_subcommand_is_still_registered() -> None:
         set(subcommands(top["bench"]))
 
 
-@pytest.mark.parametrize("robot", ["a/b", "*", "rc**"])
+@pytest.mark.parametrize("robot", ["a/b", "*", "rc**", ""])
 def test_run_refuses_a_robot_id_that_is_not_one_key_chunk(
         robot: str, capsys: pytest.CaptureFixture[str]) -> None:
     from wmmd.cli import EXIT_CONFIG, main
@@ -67,16 +68,58 @@ def test_log_levels_per_command() -> None:
     assert log_level("emulate", 0) == logging.INFO
 
 
+def nowhere() -> str:
+    """An endpoint on which nothing listens (no daemon)."""
+    from wmmd.telemetry.tools import free_port
+
+    return f"tcp/127.0.0.1:{free_port()}"
+
+
+def wmmd(*words: str) -> subprocess.CompletedProcess[str]:
+    """``wmmd WORDS`` in a process of its own (a tool installs signal handlers)."""
+    return subprocess.run([sys.executable, "-m", "wmmd.cli", *words], capture_output=True,
+                          text=True, timeout=120, check=False)
+
+
 @pytest.mark.parametrize(("flags", "info"), [([], False), (["-v"], True)])
 def test_a_tool_is_quiet_unless_verbose(flags: list[str], info: bool) -> None:
     """``wmmd echo`` with nothing to hear: its only line is the one saying so (-v: INFO)."""
-    from wmmd.telemetry.tools import free_port
-
-    out = subprocess.run([sys.executable, "-m", "wmmd.cli", *flags, "echo", "--wait", "0.5",
-                          "--connect", f"tcp/127.0.0.1:{free_port()}"],
-                         capture_output=True, text=True, timeout=120, check=False)
+    out = wmmd(*flags, "echo", "--wait", "0.5", "--connect", nowhere())
     assert out.returncode == 3
     assert ("INFO wmmd.telemetry.session: zenoh peer session" in out.stderr) is info
     lines = out.stderr.splitlines()
     assert lines[-1].startswith("wmmd echo: no sample on wmm/rcamc1/**")
     assert len(lines) == 1 + info, out.stderr
+
+
+@pytest.mark.parametrize("tool", ["echo", "status", "record"])
+@pytest.mark.parametrize("robot", ["a/b", "", "rc**"])
+def test_a_tool_refuses_a_robot_id_that_is_not_one_key_chunk(
+        tool: str, robot: str, tmp_path: Path) -> None:
+    out = wmmd(tool, "--robot", robot, "--connect", nowhere(),
+               *(["--out", str(tmp_path / "r.mcap")] if tool == "record" else []))
+    assert out.returncode == 2
+    assert out.stderr == f"wmmd {tool}: robot id {robot!r} must be one key chunk (letters, " \
+                         "digits, _ - ., or * for every robot)\n"
+    assert not (tmp_path / "r.mcap").exists()
+
+
+def test_cmd_refuses_every_robot_at_once() -> None:
+    """``--robot '*'`` reads every robot (echo, status); a command would reach them all."""
+    out = wmmd("cmd", "--robot", "*", "estop", "--connect", nowhere())
+    assert out.returncode == 2
+    assert out.stderr == "wmmd cmd: --robot '*': a command goes to one robot; give its id\n"
+
+
+@pytest.mark.parametrize(("words", "selector", "tail"), [
+    (["status"], "wmm/rcamc1/status", "?)"),
+    (["cmd", "stop"], "wmm/rcamc1/cmd/stop", ", its command plane on and access allowed?)"),
+])
+def test_no_reply_names_what_was_asked_and_where(words: list[str], selector: str,
+                                                 tail: str) -> None:
+    endpoint = nowhere()
+    out = wmmd(*words, "--timeout", "0.5", "--connect", endpoint)
+    assert out.returncode == 3
+    assert out.stderr == (f"wmmd {words[0]}: no reply on {selector} within 0.5 s (connecting "
+                          f"to {endpoint}; is a daemon with robot id 'rcamc1' running and "
+                          f"reachable{tail}\n")

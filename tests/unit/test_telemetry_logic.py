@@ -139,6 +139,16 @@ def test_cli_payloads() -> None:
         command_payload("stop", ["now"], None)
 
 
+@pytest.mark.parametrize(("verb", "items", "message"), [
+    ("move_joints", ["arm_1=0.1", "arm_1=0.2"], "move_joints: arm_1 given twice"),
+    ("base_velocity", ["0.1", "0", "v=0.2"], "base_velocity: v given twice"),
+])
+def test_cli_payload_refuses_a_name_given_twice(verb: str, items: list[str],
+                                                message: str) -> None:
+    with pytest.raises(UsageError, match=f"^{message}$"):
+        command_payload(verb, items, None)
+
+
 def _ns(**kw: object) -> argparse.Namespace:
     base = {"robot": None, "listen": None, "connect": None, "mode": None, "tls_ca": None,
             "tls_cert": None, "tls_key": None}

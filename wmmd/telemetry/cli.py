@@ -80,11 +80,16 @@ def _stop_on_signals() -> SignalFlags:
     return stop_signals(force_exit_after=TOOL_FORCE_EXIT_AFTER)
 
 
+def _where(opts: TelemetryOptions) -> str:
+    """Where a tool looked, and what it expected there (for its no-answer line)."""
+    where = ", ".join(opts.connect) or "no endpoint (--connect)"
+    return (f"connecting to {where}; is a daemon with robot id {opts.robot!r} running and "
+            "reachable")
+
+
 def _nothing_arrived(tool: str, selector: str, opts: TelemetryOptions, waited: float) -> None:
     """The stderr line of a tool that received no sample: what it awaited, where."""
-    where = ", ".join(opts.connect) or "no endpoint (--connect)"
-    print(f"wmmd {tool}: no sample on {selector} in {waited:.1f} s (connecting to {where}; "
-          f"is a daemon with robot id {opts.robot!r} running and reachable?)",
+    print(f"wmmd {tool}: no sample on {selector} in {waited:.1f} s ({_where(opts)}?)",
           file=sys.stderr)
 
 
@@ -182,13 +187,14 @@ def ask(session: zenoh.Session, selector: str, payload: bytes | None,
 def run_status(args: argparse.Namespace) -> int:
     """Query ``wmm/<robot>/status`` and print the reply (pretty JSON)."""
     session, opts = _open(args)
+    selector = keys.key(opts.robot, keys.STATUS)
     try:
-        replies = ask(session, keys.key(opts.robot, keys.STATUS), None, args.timeout)
+        replies = ask(session, selector, None, args.timeout)
     finally:
         close(session)
     if not replies:
-        print(f"wmmd status: no reply from wmm/{opts.robot}/status within "
-              f"{args.timeout} s (is the daemon running and reachable?)", file=sys.stderr)
+        print(f"wmmd status: no reply on {selector} within {args.timeout:g} s "
+              f"({_where(opts)}?)", file=sys.stderr)
         return EXIT_NO_REPLY
     for _, text in replies:
         print(json.dumps(json.loads(text), indent=None if args.compact else 2))
@@ -220,7 +226,10 @@ def command_payload(verb: str, items: Sequence[str], raw: str | None) -> bytes:
     for item in items:
         if "=" in item:
             k, _, v = item.partition("=")
-            (goal if verb == "move_joints" else body)[k] = _value(v)
+            fields = goal if verb == "move_joints" else body
+            if k in fields:  # as the daemon refuses a key given twice: no last-one-wins
+                raise UsageError(f"{verb}: {k} given twice")
+            fields[k] = _value(v)
     if verb == "move_joints":
         body["goal"] = goal
     return json.dumps(body).encode() if body else b""
@@ -233,6 +242,10 @@ def run_cmd(args: argparse.Namespace) -> int:
     except UsageError as exc:
         print(f"wmmd cmd: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    if args.robot == "*":  # reading every robot is fine; commanding them all at once is not
+        print("wmmd cmd: --robot '*': a command goes to one robot; give its id",
+              file=sys.stderr)
+        return EXIT_USAGE
     stop = _stop_on_signals()  # first: a signal while the session opens is noticed
     session, opts = _open(args)
     selector = keys.cmd(opts.robot, args.verb)
@@ -242,8 +255,9 @@ def run_cmd(args: argparse.Namespace) -> int:
         while True:
             replies = ask(session, selector, payload, args.timeout)
             if not replies:
-                print(f"wmmd cmd: no reply on {selector} within {args.timeout} s (daemon "
-                      "not reachable, command plane off, or access denied)", file=sys.stderr)
+                print(f"wmmd cmd: no reply on {selector} within {args.timeout:g} s "
+                      f"({_where(opts)}, its command plane on and access allowed?)",
+                      file=sys.stderr)
                 return EXIT_NO_REPLY
             for ok, text in replies:
                 print(text, flush=True)

@@ -132,9 +132,10 @@ def client_options(base: TelemetryOptions, args: argparse.Namespace) -> Telemetr
     """The options of a tool's session: it connects to where the daemon listens unless
     told otherwise (its tls/ listeners when given --tls-ca, else the others), listens
     nowhere, and never enforces access control itself."""
-    robot = args.robot or base.robot
+    robot = base.robot if args.robot is None else args.robot  # "" is refused, not ignored
     if not ROBOT_ID.match(robot) and robot != "*":
-        raise ValueError(f"robot id {robot!r} must be one key chunk")
+        raise ValueError(f"robot id {robot!r} must be one key chunk (letters, digits, _ - ., "
+                         "or * for every robot)")
     tls = TlsOptions()
     if args.tls_ca or args.tls_cert or args.tls_key:
         tls = TlsOptions(root_ca_certificate=args.tls_ca or "",
@@ -167,7 +168,7 @@ def daemon_options(options: TelemetryOptions, args: argparse.Namespace) -> Telem
     robot = getattr(args, "robot", None)
     listen = getattr(args, "listen", None)
     connect = getattr(args, "connect", None)
-    return dataclasses.replace(
-        options, robot=robot or options.robot,
+    return dataclasses.replace(  # an empty --robot is refused (TelemetryOptions), not ignored
+        options, robot=options.robot if robot is None else robot,
         listen=tuple(listen) if listen else options.listen,
         connect=tuple(connect) if connect else options.connect)
