@@ -157,7 +157,8 @@ def cmd_run(args: argparse.Namespace) -> int:
             closing.callback(service.close)
             closing.callback(daemon.close)  # second: the drives disabled, the driver shut down
             closing.callback(service.notifier.stopping)  # first (the stack unwinds backwards)
-    summary = summarize(app, memory, wall_s=wall_s, lockstep=args.lockstep)
+    summary = summarize(app, memory, wall_s=wall_s, lockstep=args.lockstep,
+                        duration_s=args.duration)
     if args.summary_json:
         Path(args.summary_json).write_text(json.dumps(summary, indent=2) + "\n")
     print(format_summary(summary))

@@ -43,24 +43,32 @@ class MemoryProbe:
 
 
 def time_note(*, simulated: bool, lockstep: bool, skipped: int, period_s: float,
-              elapsed_s: float, wall_s: float) -> str:
-    """Why the run's driver time (``elapsed_s``) and wall time (``wall_s``) differ (s)."""
+              elapsed_s: float, wall_s: float, duration_s: float | None = None) -> str:
+    """Why the run's driver time (``elapsed_s``) and wall time (``wall_s``) differ, and
+    why the driver time passed ``--duration`` (``duration_s``) by a period or more (s)."""
     if lockstep:
-        return ("lockstep: the simulation advanced one period per cycle as fast as the "
+        note = ("lockstep: the simulation advanced one period per cycle as fast as the "
                 "machine allowed, unpaced by the wall clock")
-    if simulated and skipped:
-        return (f"the loop skipped {skipped} periods it woke too late for "
+    elif simulated and skipped:
+        note = (f"the loop skipped {skipped} periods it woke too late for "
                 f"({skipped * period_s:.2f} s); the simulation advances one period per "
                 f"cycle, so it fell {wall_s - elapsed_s:.2f} s behind the wall clock")
-    if simulated:
-        return "one period per cycle, every period kept: the simulation kept to the wall clock"
-    return "driver time is the drives' clock: it runs with the wall clock"
+    elif simulated:
+        note = "one period per cycle, every period kept: the simulation kept to the wall clock"
+    else:
+        note = "driver time is the drives' clock: it runs with the wall clock"
+    if duration_s is not None and elapsed_s - duration_s >= period_s:
+        note += (f"; --duration {duration_s:g} s ended the run while it moved: the "
+                 f"controlled stop to rest took {elapsed_s - duration_s:.2f} s more")
+    return note
 
 
 def summarize(app: Application, memory: MemoryProbe | None = None, *,
-              wall_s: float | None = None, lockstep: bool = False) -> dict[str, Any]:
+              wall_s: float | None = None, lockstep: bool = False,
+              duration_s: float | None = None) -> dict[str, Any]:
     """Plain data describing a finished run (SI units; timing in µs); ``wall_s``: how
-    long the run took by the wall clock (s), ``lockstep``: whether it ran in lockstep."""
+    long the run took by the wall clock (s), ``lockstep``: whether it ran in lockstep,
+    ``duration_s``: its ``--duration`` (s; None: none given)."""
     daemon, tracking = app.daemon, app.tracking
     loop = app.loop.stats.summary()
     rms = tracking.rms()
@@ -89,7 +97,7 @@ def summarize(app: Application, memory: MemoryProbe | None = None, *,
         out["time_note"] = time_note(
             simulated=isinstance(daemon.driver, MujocoDriver), lockstep=lockstep,
             skipped=app.loop.stats.missed_cycles, period_s=daemon.period,
-            elapsed_s=daemon.elapsed, wall_s=wall_s)
+            elapsed_s=daemon.elapsed, wall_s=wall_s, duration_s=duration_s)
     if snap is not None:
         out["final_position_rad"] = dict(zip(names, snap.position.tolist(), strict=True))
         out["odometry"] = {"x": snap.odometry.x, "y": snap.odometry.y,

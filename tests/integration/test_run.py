@@ -49,6 +49,21 @@ def test_lockstep_run_reaches_the_goal(tmp_path: Path) -> None:
     assert 0 <= log.index("heap settled:") < log.index("driver activate: now ACTIVE")
 
 
+def test_a_duration_ending_a_task_says_what_the_stop_added(tmp_path: Path) -> None:
+    """--duration 1 comes while the 5 s task runs: the summary says why it ran longer."""
+    summary_file = tmp_path / "summary.json"
+    out = subprocess.run(
+        [*WMMD, "run", "--config", str(TEST_CONFIG), "--lockstep", "--duration", "1",
+         "--summary-json", str(summary_file)],
+        capture_output=True, text=True, timeout=120, check=False)
+    assert out.returncode == 0, out.stderr
+    s = json.loads(summary_file.read_text())
+    assert s["elapsed_s"] > 1.02, s["elapsed_s"]  # more than one 20 ms period past it
+    assert s["time_note"].endswith(
+        "; --duration 1 s ended the run while it moved: the controlled stop to rest took "
+        f"{s['elapsed_s'] - 1:.2f} s more")
+
+
 def test_sigterm_stops_in_a_controlled_way(tmp_path: Path) -> None:
     """A real-time daemon gets SIGTERM mid-task: it ramps to rest, deactivates, exits 0."""
     summary_file = tmp_path / "summary.json"

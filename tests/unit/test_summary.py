@@ -14,6 +14,17 @@ def test_skipped_periods_explain_the_simulation_falling_behind() -> None:
                     "the wall clock")
 
 
+def test_a_duration_reached_while_moving_is_followed_by_the_stop() -> None:
+    """The reported run again: --duration 30 came mid-task; the ramp to rest took 0.34 s."""
+    note = time_note(simulated=True, lockstep=False, skipped=236, period_s=0.02,
+                     elapsed_s=30.34, wall_s=35.06, duration_s=30.0)
+    assert note.endswith("behind the wall clock; --duration 30 s ended the run while it "
+                         "moved: the controlled stop to rest took 0.34 s more")
+    in_hold = time_note(simulated=True, lockstep=False, skipped=0, period_s=0.02,
+                        elapsed_s=30.019, wall_s=30.02, duration_s=30.0)
+    assert "--duration" not in in_hold  # ended at the first cycle past it
+
+
 def test_the_other_clocks() -> None:
     kept = time_note(simulated=True, lockstep=False, skipped=0, period_s=0.02,
                      elapsed_s=30.0, wall_s=30.02)
