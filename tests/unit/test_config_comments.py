@@ -9,8 +9,9 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
 CONFIGS = sorted((ROOT / "config").rglob("*.yaml"))
-POINTER = re.compile(r"((?:README|docs/[\w.-]+)\.md)(?: \(\"([^\"]+)\"\))?")
-"""``docs/X.md`` or ``README.md``, optionally followed by ``("Section title")``."""
+POINTER = re.compile(r"((?:README|docs/[\w.-]+)\.md)(?: \(\"([^\"]+)\"\)|, \"([^\"]+)\")?")
+"""``docs/X.md`` or ``README.md``, optionally followed by ``("Section title")`` or
+``, "Section title"``."""
 
 
 def headings(doc: Path) -> set[str]:
@@ -23,7 +24,8 @@ def headings(doc: Path) -> set[str]:
 def test_every_pointer_in_a_comment_resolves(config: Path) -> None:
     comments = [line.partition("#")[2] for line in config.read_text().splitlines()
                 if "#" in line]
-    for doc, section in (m.groups() for c in comments for m in POINTER.finditer(c)):
+    for doc, paren, comma in (m.groups() for c in comments for m in POINTER.finditer(c)):
+        section = paren or comma
         assert (ROOT / doc).is_file(), f"{config.name}: {doc} does not exist"
         if section:
             assert section in headings(ROOT / doc), \
@@ -31,6 +33,8 @@ def test_every_pointer_in_a_comment_resolves(config: Path) -> None:
 
 
 def test_the_pointer_pattern_catches_a_missing_section() -> None:
-    found = POINTER.findall('Keys: README.md ("Configuration reference"), docs/service.md.')
-    assert found == [("README.md", "Configuration reference"), ("docs/service.md", "")]
+    found = POINTER.findall('Keys: README.md ("Configuration reference"), docs/service.md, '
+                            '"Reload".')
+    assert found == [("README.md", "Configuration reference", ""),
+                     ("docs/service.md", "", "Reload")]
     assert "Configuration reference" not in headings(ROOT / "README.md")

@@ -37,9 +37,9 @@ from wmmd.telemetry.session import undeclare
 logger = logging.getLogger(__name__)
 
 MAX_PAYLOAD = 4096
+"""Largest command payload accepted (bytes)."""
 MAX_REASON_CHARS = 200
 """The longest e-stop reason a command may carry."""
-"""Largest command payload accepted (bytes)."""
 APPLY_TIMEOUT_S = 1.0
 """How long a command's reply waits for the control thread to apply it (s)."""
 
