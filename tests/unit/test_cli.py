@@ -123,3 +123,20 @@ def test_no_reply_names_what_was_asked_and_where(words: list[str], selector: str
     assert out.stderr == (f"wmmd {words[0]}: no reply on {selector} within 0.5 s (connecting "
                           f"to {endpoint}; is a daemon with robot id 'rcamc1' running and "
                           f"reachable{tail}\n")
+
+
+@pytest.mark.parametrize("tool", ["echo", "record"])
+def test_no_daemon_and_a_duration_shorter_than_the_wait(tool: str, tmp_path: Path) -> None:
+    """Nothing arrived before --duration ended the tool: said so, exit 3, no empty MCAP."""
+    out_file = tmp_path / "r.mcap"
+    endpoint = nowhere()
+    out = wmmd(tool, "--duration", "0.5", "--connect", endpoint,
+               *(["--out", str(out_file)] if tool == "record" else []))
+    assert out.returncode == 3 and out.stdout == ""
+    lines = out.stderr.splitlines()
+    assert lines[0].startswith(f"wmmd {tool}: no sample on wmm/rcamc1/** in ")
+    assert lines[0].endswith(f" s (connecting to {endpoint}; is a daemon with robot id "
+                             "'rcamc1' running and reachable?)")
+    assert lines[1:] == ([f"wmmd record: removed {out_file}: it would hold no message"]
+                         if tool == "record" else [])
+    assert not out_file.exists()
