@@ -96,7 +96,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     try:
         cfg = with_overrides(cfg)
     except ValueError as exc:  # a robot id or an endpoint the options refuse
-        print(f"wmmd run: --robot/--listen/--connect: {exc}", file=sys.stderr)
+        print(f"wmmd run: {exc}", file=sys.stderr)
         return EXIT_CONFIG
     app = _built_or_exit(cfg, lockstep=args.lockstep)
     daemon = app.daemon

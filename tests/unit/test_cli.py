@@ -52,9 +52,18 @@ def test_run_refuses_a_robot_id_that_is_not_one_key_chunk(
 
     assert main(["run", "--robot", robot, "--duration", "1"]) == EXIT_CONFIG
     err = capsys.readouterr().err
-    assert f"wmmd run: --robot/--listen/--connect: robot id {robot!r} must be one key " \
-           "chunk (letters, digits, _ - .)" in err
-    assert "Traceback" not in err
+    assert err == f"wmmd run: --robot: robot id {robot!r} must be one key chunk (letters, " \
+                  "digits, _ - .)\n"
+
+
+@pytest.mark.parametrize("option", ["--listen", "--connect"])
+def test_run_names_the_endpoint_option_it_refuses(
+        option: str, capsys: pytest.CaptureFixture[str]) -> None:
+    from wmmd.cli import EXIT_CONFIG, main
+
+    assert main(["run", option, "127.0.0.1:7447", "--duration", "1"]) == EXIT_CONFIG
+    assert capsys.readouterr().err == (f"wmmd run: {option}: endpoint '127.0.0.1:7447' must "
+                                       "look like tcp/HOST:PORT\n")
 
 
 def test_log_levels_per_command() -> None:

@@ -164,11 +164,17 @@ def add_daemon_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def daemon_options(options: TelemetryOptions, args: argparse.Namespace) -> TelemetryOptions:
-    """The daemon's telemetry options with ``wmmd run``'s overrides applied (validated)."""
-    robot = getattr(args, "robot", None)
-    listen = getattr(args, "listen", None)
-    connect = getattr(args, "connect", None)
-    return dataclasses.replace(  # an empty --robot is refused (TelemetryOptions), not ignored
-        options, robot=options.robot if robot is None else robot,
-        listen=tuple(listen) if listen else options.listen,
-        connect=tuple(connect) if connect else options.connect)
+    """The daemon's telemetry options with ``wmmd run``'s overrides applied, each validated
+    (ValueError naming the option: ``--robot: robot id 'a/b' must be ...``; an empty
+    ``--robot`` is refused, not ignored)."""
+    out = options
+    for name, conv in (("robot", str), ("listen", tuple), ("connect", tuple)):
+        value = getattr(args, name, None)
+        if value is None:
+            continue
+        change: dict[str, Any] = {name: conv(value)}
+        try:
+            out = dataclasses.replace(out, **change)
+        except ValueError as exc:
+            raise ValueError(f"--{name}: {exc}") from exc
+    return out
