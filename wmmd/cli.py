@@ -96,7 +96,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     try:
         cfg = with_overrides(cfg)
     except ValueError as exc:  # a robot id or an endpoint the options refuse
-        print(f"wmmd run: --robot/--listen/--connect: {exc}", file=sys.stderr)
+        print(f"wmmd run: {exc}", file=sys.stderr)
         return EXIT_CONFIG
     app = _built_or_exit(cfg, lockstep=args.lockstep)
     daemon = app.daemon
@@ -157,7 +157,8 @@ def cmd_run(args: argparse.Namespace) -> int:
             closing.callback(service.close)
             closing.callback(daemon.close)  # second: the drives disabled, the driver shut down
             closing.callback(service.notifier.stopping)  # first (the stack unwinds backwards)
-    summary = summarize(app, memory, wall_s=wall_s, lockstep=args.lockstep)
+    summary = summarize(app, memory, wall_s=wall_s, lockstep=args.lockstep,
+                        duration_s=args.duration)
     if args.summary_json:
         Path(args.summary_json).write_text(json.dumps(summary, indent=2) + "\n")
     print(format_summary(summary))

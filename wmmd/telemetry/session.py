@@ -132,9 +132,10 @@ def client_options(base: TelemetryOptions, args: argparse.Namespace) -> Telemetr
     """The options of a tool's session: it connects to where the daemon listens unless
     told otherwise (its tls/ listeners when given --tls-ca, else the others), listens
     nowhere, and never enforces access control itself."""
-    robot = args.robot or base.robot
+    robot = base.robot if args.robot is None else args.robot  # "" is refused, not ignored
     if not ROBOT_ID.match(robot) and robot != "*":
-        raise ValueError(f"robot id {robot!r} must be one key chunk")
+        raise ValueError(f"robot id {robot!r} must be one key chunk (letters, digits, _ - ., "
+                         "or * for every robot)")
     tls = TlsOptions()
     if args.tls_ca or args.tls_cert or args.tls_key:
         tls = TlsOptions(root_ca_certificate=args.tls_ca or "",
@@ -163,11 +164,17 @@ def add_daemon_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def daemon_options(options: TelemetryOptions, args: argparse.Namespace) -> TelemetryOptions:
-    """The daemon's telemetry options with ``wmmd run``'s overrides applied (validated)."""
-    robot = getattr(args, "robot", None)
-    listen = getattr(args, "listen", None)
-    connect = getattr(args, "connect", None)
-    return dataclasses.replace(
-        options, robot=robot or options.robot,
-        listen=tuple(listen) if listen else options.listen,
-        connect=tuple(connect) if connect else options.connect)
+    """The daemon's telemetry options with ``wmmd run``'s overrides applied, each validated
+    (ValueError naming the option: ``--robot: robot id 'a/b' must be ...``; an empty
+    ``--robot`` is refused, not ignored)."""
+    out = options
+    for name, conv in (("robot", str), ("listen", tuple), ("connect", tuple)):
+        value = getattr(args, name, None)
+        if value is None:
+            continue
+        change: dict[str, Any] = {name: conv(value)}
+        try:
+            out = dataclasses.replace(out, **change)
+        except ValueError as exc:
+            raise ValueError(f"--{name}: {exc}") from exc
+    return out
