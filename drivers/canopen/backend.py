@@ -26,14 +26,19 @@ Threads, and what each may touch:
   Supervision runs at the end of every cycle, in the thread that ran it, under that lock.
 - **python-can notifier** (one per bus): callbacks that only store: TPDOs
   (``TpdoCollector``, its own lock), heartbeats (``HeartbeatConsumer``, its own lock),
-  EMCYs (the ``_emcy`` deque), the bus monitor (counters, the newest receive time). Only
-  this thread converts kernel stamps (``StampClock``, unlocked for that reason). A bus-off
-  error frame quick-stops from here through ``detected`` (which may wait for a cycle to
-  finish: ``BusCycle.lock``).
+  EMCYs (the ``_emcy`` deque), the bus monitor (counters, the newest receive time, error
+  frames by class in ``errors.BusErrors``, its episodes' log lines: one when a run starts
+  and one when it ends, never one a frame). Only this thread converts kernel stamps
+  (``StampClock``, unlocked for that reason). A bus-off error frame, and error frames past
+  their limit (``bus_error_limit``, ``tx_timeout_limit``), quick-stop from here through
+  ``detected`` (which may wait for a cycle to finish: ``BusCycle.lock``).
 - **start-up pool** (``canopen-startup``, one thread per node; before SYNC, or beside the
   cycle when a reset configures a rebooted node again): the SDO steps of its own node only
   (``startup.configure_node``; its own SDO client; the node's feedback position and state
   are single assignments).
+
+``diagnostics()`` may be called from any thread: it reads plain ints and flags without a
+lock (a count may be one behind).
 
 A fault seen by any thread goes through :meth:`SocketCanDriver.detected`: the quick stop
 under ``BusCycle.lock`` at once, the event into ``_pending`` (a deque), the lifecycle's FAULT
@@ -72,6 +77,7 @@ from drivers.canopen import cia402, emcy, startup
 from drivers.canopen.cia402 import State
 from drivers.canopen.cycle import BusCycle, Counters
 from drivers.canopen.emcy import EMCY_BASE
+from drivers.canopen.errors import ErrorLimits
 from drivers.canopen.heartbeat import (
     NMT_OPERATIONAL,
     HeartbeatConsumer,
@@ -169,8 +175,11 @@ class SocketCanDriver(Driver):
 
     def _startup(self, net: CanNetwork) -> None:
         startup.subscribe(net, self.nodes, self._hb, self.cycle, self._on_emcy)
-        net.monitor.on_bus_off = lambda: self.detected(FaultEvent("", "bus off", 0,
-                                                                  self._now()))
+        o = self.options
+        net.monitor.errors.limit(ErrorLimits(o.bus_error_limit, o.tx_timeout_limit,
+                                             o.error_window))
+        net.monitor.on_fault = lambda cause: self.detected(FaultEvent("", cause, 0,
+                                                                      self._now()))
         net.monitor.on_receive_error = lambda exc: self.detected(FaultEvent(
             "", f"CAN receive failed: {exc}", 0, self._now()))
         # 1. every node to pre-operational
@@ -246,8 +255,8 @@ class SocketCanDriver(Driver):
                if n not in rebooted and self._hb.state(n.id) != NMT_OPERATIONAL]
         if bad:
             raise DriverError("cannot reset: " + "; ".join(self._describe_not_operational(bad)))
-        if net is not None and net.monitor.bus_off:
-            raise DriverError(f"cannot reset: {self.options.channel} is bus-off")
+        if net is not None and (busy := net.monitor.errors.refusal(self.clock.now())):
+            raise DriverError(f"cannot reset: {busy}")
         uncommutated = self._reconfigure(net, rebooted) if net is not None and rebooted else []
         self._emcy.clear()
         self._pending.clear()

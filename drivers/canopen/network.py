@@ -1,13 +1,15 @@
 """The bus: a canopen Network on a python-can SocketCAN bus, plus what the cycle needs.
 
 The canopen library handles SDO, NMT and PDO configuration for the nodes added here. This
-module adds what it lacks: a monitor of every received frame (error frames, bus-off,
-frames nobody expects, the newest frame's monotonic receive time), frames sent on demand by
-the cycle (RPDOs, SYNC, the master's heartbeat) and NMT broadcast.
+module adds what it lacks: a monitor of every received frame (error frames through
+:mod:`~drivers.canopen.errors`, frames nobody expects, the newest frame's monotonic receive
+time), frames sent on demand by the cycle (RPDOs, SYNC, the master's heartbeat) through a
+replaceable sender, and NMT broadcast.
 """
 
 from __future__ import annotations
 
+import errno
 import logging
 import select
 import socket
@@ -19,6 +21,7 @@ import can
 import canopen
 from can.interfaces.socketcan.socketcan import SocketcanBus, build_can_frame
 
+from drivers.canopen.errors import BusErrors, Episode
 from drivers.canopen.stamps import StampClock
 
 logger = logging.getLogger(__name__)
@@ -35,14 +38,16 @@ SDO_TX_BASE = 0x580
 SDO_RX_BASE = 0x600
 """COB-ID of the SDO requests to a node: this + node ID."""
 
-CAN_ERR_LOSTARB = 0x00000002
-CAN_ERR_CRTL = 0x00000004
-CAN_ERR_BUSOFF = 0x00000040
-CAN_ERR_RESTARTED = 0x00000100
-
-
 FrameSender = Callable[[int, bytes], None]
 """Sends one standard frame (COB-ID, payload) now; raises OSError or can.CanError."""
+
+
+def transmit_queue_full(exc: BaseException) -> bool:
+    """Whether a send failed on a full transmit queue (ENOBUFS: the socket's or the
+    interface's queue, ``txqueuelen``): from the raw socket an OSError, from python-can's
+    ``send`` a CanError carrying the errno."""
+    code = exc.errno if isinstance(exc, OSError) else getattr(exc, "error_code", None)
+    return code == errno.ENOBUFS
 
 
 def frame_sender(bus: can.BusABC) -> FrameSender:
@@ -92,20 +97,23 @@ RECEIVE_RETRY = 0.01
 
 
 class BusMonitor(can.Listener):
-    """Counts received frames by kind; runs in the notifier thread (counting only). Takes
-    the notifier thread's errors, so that python-can keeps that thread (and with it all
+    """Counts received frames by kind; runs in the notifier thread (counting only). Error
+    frames go to ``errors`` (:class:`~drivers.canopen.errors.BusErrors`): counted by class,
+    bus-off and the rates past their limits passed to ``on_fault`` as a cause. Takes the
+    notifier thread's errors, so that python-can keeps that thread (and with it all
     reception) alive: it ends the thread at the first error no listener takes."""
 
-    def __init__(self, clock: StampClock) -> None:
+    def __init__(self, clock: StampClock, channel: str = "") -> None:
         self.clock = clock
         self.known: frozenset[int] = frozenset()
         self.received = 0
         self.unexpected = 0
         self.error_frames = 0
-        self.bus_off = False
+        self.errors = BusErrors(channel)
         self._since = clock.now()
         self._stamp: float | None = None  # kernel stamp of the newest frame (wall clock, s)
-        self.on_bus_off: Callable[[], None] | None = None
+        self.on_fault: Callable[[str], None] | None = None
+        """Called (notifier thread) with the cause of a fault an error frame makes."""
         self.receive_errors = 0
         """Receive attempts (or listeners) that raised, in all."""
         self.failing: Exception | None = None
@@ -120,21 +128,28 @@ class BusMonitor(can.Listener):
         stamp = self._stamp
         return self._since if stamp is None else self.clock.at(stamp)
 
+    @property
+    def bus_off(self) -> bool:
+        """The controller reported bus-off and has not reported its restart since."""
+        return self.errors.bus_off
+
     def on_message_received(self, msg: can.Message) -> None:
-        """Count one frame; flag bus-off from an error frame."""
+        """Count one frame; an error frame to ``errors`` (its time converted: error frames
+        only)."""
         self.received += 1
-        self._stamp = msg.timestamp
+        stamp = self._stamp = msg.timestamp
+        errors = self.errors
+        if stamp > errors.quiet_after:
+            errors.tick(stamp)
         if self.failing is not None:
             logger.warning("CAN receiving again (%d receive errors in all)", self.receive_errors)
             self.failing = None
         if msg.is_error_frame:
             self.error_frames += 1
-            if msg.arbitration_id & CAN_ERR_BUSOFF:
-                self.bus_off = True
-                if self.on_bus_off is not None:
-                    self.on_bus_off()
-            elif msg.arbitration_id & CAN_ERR_RESTARTED:
-                self.bus_off = False
+            cause = errors.frame(msg.arbitration_id, bytes(msg.data), stamp,
+                                 self.clock.convert(stamp))
+            if cause is not None and self.on_fault is not None:
+                self.on_fault(cause)
             return
         if msg.arbitration_id not in self.known:
             self.unexpected += 1
@@ -165,10 +180,12 @@ class CanNetwork:
         self.receive_buffer = receive_buffer
         """Bytes: asked for at connect(); after it, what the kernel granted (SocketCAN)."""
         self.network = canopen.Network()
-        self.monitor = BusMonitor(clock or StampClock())
+        self.monitor = BusMonitor(clock or StampClock(), channel)
         self.network.listeners.append(self.monitor)  # type: ignore[arg-type]
         self._send: FrameSender | None = None
         self._send_lock = threading.Lock()
+        self.send_failures = Episode(f"CAN send failing on {channel}")
+        """The log of runs of failed sends (kept by the cycle, which counts them)."""
         self._closed = False
 
     def connect(self) -> None:
@@ -190,6 +207,18 @@ class CanNetwork:
         """The python-can bus (after connect)."""
         assert self.network.bus is not None, "not connected"
         return self.network.bus
+
+    @property
+    def sender(self) -> FrameSender:
+        """What sends every frame (after connect): :func:`frame_sender`'s; a test may
+        replace it (e.g. by one raising ``OSError(errno.ENOBUFS, ...)``, which vcan never
+        does)."""
+        assert self._send is not None, "not connected"
+        return self._send
+
+    @sender.setter
+    def sender(self, send: FrameSender) -> None:
+        self._send = send
 
     def send(self, can_id: int, data: bytes) -> None:
         """Send one frame now; raises can.CanError or OSError on failure (e.g. a full

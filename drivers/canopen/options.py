@@ -134,7 +134,22 @@ class SocketCanOptions:
         "doc": "while ACTIVE, once the control loop has read, cycles the bus may run "
                "without it (holding) before the backend faults", "min": 1, "max": 1000})
     send_error_limit: int = field(default=5, metadata={
-        "doc": "consecutive failed sends that fault the backend", "min": 1, "max": 1000})
+        "doc": "consecutive failed sends that fault the backend (a full transmit queue, "
+               "ENOBUFS, among them: counted, not fatal before this many in a row; half a "
+               "cycle's frames at the bench's 8 nodes)", "min": 1, "max": 1000})
+    bus_error_limit: int = field(default=20, metadata={
+        "doc": "more than this many bus errors (error frames of a protocol violation, bus "
+               "error or missing ACK) within error_window fault the backend; fewer are "
+               "counted and logged once per episode: docs/can.md (\"CAN errors\")",
+        "min": 0, "max": 100_000})
+    tx_timeout_limit: int = field(default=0, metadata={
+        "doc": "more than this many TX-timeout error frames within error_window fault the "
+               "backend (0: the first): a frame the controller could not send in time",
+        "min": 0, "max": 100_000})
+    error_window: float = field(default=1.0, metadata={
+        "doc": "the window of bus_error_limit and tx_timeout_limit; also how long an error "
+               "episode must be quiet to end (its summary logged) and a reset waits after a "
+               "rate past its limit", "unit": "s", "min": 0.01, "max": 60.0})
     stop_deceleration: float = field(default=2.0, metadata={
         "doc": "controlled stop at shutdown: deceleration limit", "unit": "rad/s²",
         "min": 0.01})
