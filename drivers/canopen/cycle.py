@@ -25,7 +25,7 @@ from drivers.base import DriverError, FaultEvent, JointStatus
 from drivers.canopen import cia402
 from drivers.canopen.cia402 import State
 from drivers.canopen.heartbeat import HEARTBEAT_BASE, NMT_OPERATIONAL
-from drivers.canopen.network import SYNC_ID, CanNetwork
+from drivers.canopen.network import SYNC_ID, CanNetwork, transmit_queue_full
 from drivers.canopen.node import DriveNode, NodeError
 from drivers.canopen.options import SocketCanOptions
 from drivers.canopen.pdo import Received, TpdoCollector
@@ -48,6 +48,9 @@ class Counters:
     late_tpdo: int = 0
     malformed: int = 0
     send_errors: int = 0
+    """failed sends in all (``tx_queue_full`` among them)"""
+    tx_queue_full: int = 0
+    """sends refused on a full transmit queue (ENOBUFS)"""
     emcy: int = 0
 
 
@@ -198,17 +201,27 @@ class BusCycle:
                 self.owner.event_time()))
 
     def _send(self, net: CanNetwork, can_id: int, data: bytes) -> None:
+        """Send one frame. A failure (a full transmit queue, ENOBUFS, among them) is
+        counted, its run logged once (``net.send_failures``), and not fatal: the
+        ``send_error_limit``-th in a row faults the backend; a frame sent ends the run."""
         try:
             net.send(can_id, data)
-            self._consecutive_send_errors = 0
         except (can.CanError, OSError) as exc:
+            full = transmit_queue_full(exc)
             self.counters.send_errors += 1
+            self.counters.tx_queue_full += full
             self._consecutive_send_errors += 1
+            last = (f"COB-ID 0x{can_id:03X}: {'transmit queue full (ENOBUFS): ' if full else ''}"
+                    f"{exc}")
+            net.send_failures.event(time.monotonic(), last)
             if self._consecutive_send_errors == self.options.send_error_limit:
                 self.owner.detected(FaultEvent(
                     "", f"{self._consecutive_send_errors} consecutive send errors on "
-                    f"{self.options.channel} (last: COB-ID 0x{can_id:03X}: {exc})", 0,
-                    self.owner.event_time()))
+                    f"{self.options.channel} (last: {last})", 0, self.owner.event_time()))
+            return
+        if net.send_failures.open:
+            net.send_failures.end(time.monotonic())
+        self._consecutive_send_errors = 0
 
     def _collect(self, cycle: int) -> None:
         """Decode every TPDO received since the last collection, a late one too (after an
