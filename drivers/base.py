@@ -377,6 +377,12 @@ class Driver(ABC):
         validate_command(self.joints, command)
         self._write(command)
 
+    def diagnostics(self) -> dict[str, object]:
+        """The backend's counters and flags now (a bus's: docs/telemetry.md) as plain
+        JSON-able data; empty where there are none. Safe to call from any thread: it only
+        reads."""
+        return {}
+
     # -- backend hooks ---------------------------------------------------------------
     @abstractmethod
     def _configure(self) -> None: ...

@@ -102,8 +102,8 @@ class Application:
         apply_interpreter_settings(cfg.loop)
 
     def status(self) -> dict[str, object]:
-        """Plain data about the daemon now, with the loop's timing summary; safe to call
-        from any thread (it only reads)."""
+        """Plain data about the daemon now, with the loop's timing summary and the driver's
+        diagnostics (``bus``); safe to call from any thread (it only reads)."""
         d = self.daemon
         fault = d.driver.last_fault
         traj, t = d.timeline.trajectory, d.timeline.time
@@ -122,4 +122,5 @@ class Application:
             "last_violation": str(d.last_violation) if d.last_violation else None,
             "loop": self.loop.summary(),
             "tasks": sorted(d.tasks),
+            "bus": d.driver.diagnostics(),
         }

@@ -502,6 +502,31 @@ class SocketCanDriver(Driver):
         return Snapshot(t=self._now(), position=pos, velocity=vel, effort=eff, status=status,
                         odometry=odometry)
 
+    # -- diagnostics (any thread: reads only) ----------------------------------------------
+    def diagnostics(self) -> dict[str, object]:
+        """The bus's counters (docs/telemetry.md, ``bus``): the cycle's since the driver
+        was made; the monitor's (frames received, error frames by class, the controller's
+        state) since the bus was opened, absent while it is not."""
+        c = self.counters
+        out: dict[str, object] = {
+            "channel": self.options.channel, "open": False, "cycles": c.cycles,
+            "background_cycles": c.background_cycles, "late_tpdo": c.late_tpdo,
+            "malformed": c.malformed, "emcy": c.emcy, "send_errors": c.send_errors,
+            "tx_queue_full": c.tx_queue_full}
+        net = self.cycle.net
+        if net is None:
+            return out
+        m = net.monitor
+        errors = m.errors
+        counters = errors.counters
+        return out | {
+            "open": True, "received": m.received, "unexpected": m.unexpected,
+            "receive_errors": m.receive_errors, "error_frames": m.error_frames,
+            "errors": errors.counts.as_dict(), "bus_off": errors.bus_off,
+            "error_passive": errors.error_passive,
+            "tx_error_counter": None if counters is None else counters[0],
+            "rx_error_counter": None if counters is None else counters[1]}
+
 
 def ramp_to_rest(cycle: BusCycle, o: SocketCanOptions) -> None:
     """Jerk-limited ramp of every joint to rest, then hold (shutdown while ACTIVE), one
