@@ -268,8 +268,10 @@ class Episode:
     start and its end); the others are summed into the next logged start. Times are in s
     of any clock the caller keeps to (only the log depends on them)."""
 
-    def __init__(self, what: str) -> None:
+    def __init__(self, what: str, unit: str = "error frames") -> None:
         self.what = what
+        self.unit = unit
+        """What is counted, for the summary."""
         self.open = False
         self.count = 0
         """Errors in the current (or last) run."""
@@ -301,8 +303,8 @@ class Episode:
             return
         self.open = False
         if self._logged:
-            logger.warning("%s ended after %.3g s: %d error frames", self.what,
-                           max(0.0, t - self._started), self.count)
+            logger.warning("%s ended after %.3g s: %d %s", self.what,
+                           max(0.0, t - self._started), self.count, self.unit)
         else:
             self._unlogged[0] += 1
             self._unlogged[1] += self.count

@@ -184,7 +184,7 @@ class CanNetwork:
         self.network.listeners.append(self.monitor)  # type: ignore[arg-type]
         self._send: FrameSender | None = None
         self._send_lock = threading.Lock()
-        self.send_failures = Episode(f"CAN send failing on {channel}")
+        self.send_failures = Episode(f"CAN send failing on {channel}", "failed sends")
         """The log of runs of failed sends (kept by the cycle, which counts them)."""
         self._closed = False
 

@@ -182,7 +182,7 @@ def test_a_full_transmit_queue_below_the_limit_is_counted_not_fatal(
     said = [r.getMessage() for r in caplog.records if "send failing" in r.getMessage()]
     assert len(said) == 2, said  # the run's start and its end, not one a frame
     assert "transmit queue full (ENOBUFS)" in said[0]
-    assert said[1].endswith(f"{limit - 1} error frames")
+    assert said[1].endswith(f"{limit - 1} failed sends")
 
 
 def test_a_full_transmit_queue_at_the_limit_faults_naming_enobufs(bench: Bench) -> None:
