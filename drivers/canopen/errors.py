@@ -290,7 +290,7 @@ class Episode:
             self._logged = t - self._logged_at >= LOG_INTERVAL
             if self._logged:
                 runs, errors = self._unlogged
-                also = (f" ({runs} shorter runs, {errors} errors, not logged since the last "
+                also = (f" ({runs} more runs, {errors} errors, not logged since the last "
                         "line)") if runs else ""
                 logger.warning("%s: %s%s; counting, a summary when it ends", self.what,
                                detail, also)
@@ -298,7 +298,8 @@ class Episode:
         self.count += 1
 
     def end(self, t: float) -> None:
-        """The run is over (at ``t``): its summary, if its start was logged."""
+        """The run is over at ``t`` (its newest error's time when it ended by going quiet):
+        its summary, if its start was logged."""
         if not self.open:
             return
         self.open = False
@@ -315,7 +316,8 @@ class ErrorLimits:
     """The rates of error frames that fault the backend (``SocketCanOptions``' fields)."""
 
     bus_errors: int = 20
-    """more than this many bus errors (protocol violation, bus error, no ACK) ..."""
+    """more than this many bus errors (protocol violation, bus error, no ACK) ... (the
+    defaults are ``SocketCanOptions``')"""
     tx_timeouts: int = 0
     """... or TX timeouts ..."""
     window: float = 1.0
@@ -411,7 +413,7 @@ class BusErrors:
         """Any frame received at ``stamp``: the episodes quiet for the window end."""
         for e in self._quiet:
             if e.open and stamp - e.last > self.limits.window:
-                e.end(stamp)
+                e.end(e.last)
         self._requiet()
 
     def _requiet(self) -> None:

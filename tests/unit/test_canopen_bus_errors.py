@@ -21,6 +21,7 @@ import pytest
 
 from drivers.base import DriverError, LifecycleState
 from drivers.canopen import SocketCanDriver, SocketCanOptions, make_driver
+from drivers.canopen.errors import ErrorLimits
 from drivers.canopen.network import CanNetwork
 from sim.emulator.emulator import default_joints
 from tests.unit.test_canopen_backend import GEOMETRY, Bench, wait_for
@@ -207,9 +208,9 @@ def test_the_error_limits_are_validated_naming_the_field() -> None:
         with pytest.raises(ConfigError, match=rf"^f.yaml: socketcan.{key}: got {value!r}, "
                                               rf"expected {expected}$"):
             build(SocketCanOptions, {key: value}, "f.yaml", "socketcan")
-    defaults = SocketCanOptions()
-    assert (defaults.bus_error_limit, defaults.tx_timeout_limit, defaults.error_window) == \
-        (20, 0, 1.0)
+    o = SocketCanOptions()
+    assert (o.bus_error_limit, o.tx_timeout_limit, o.error_window) == (20, 0, 1.0)
+    assert ErrorLimits() == ErrorLimits(o.bus_error_limit, o.tx_timeout_limit, o.error_window)
 
 
 def test_the_status_shows_the_bus(bench: Bench) -> None:

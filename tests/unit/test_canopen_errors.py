@@ -137,7 +137,7 @@ def test_a_flapping_error_is_logged_once_an_interval_the_rest_summed(
             t += 0.5
     lines = [r.getMessage() for r in caplog.records]
     assert len(lines) == 4, lines  # two runs logged (start and end), 38 summed
-    assert lines[2] == ("CAN TX timeouts on can0: TX timeout (19 shorter runs, 38 errors, "
+    assert lines[2] == ("CAN TX timeouts on can0: TX timeout (19 more runs, 38 errors, "
                         "not logged since the last line); counting, a summary when it ends")
 
 
@@ -205,7 +205,7 @@ def test_an_rx_overflow_says_frames_were_lost_and_ends_when_quiet(
     assert [r.getMessage() for r in caplog.records] == [
         "CAN controller RX overflow on can0 (received frames were lost): controller RX "
         "overflow; counting, a summary when it ends",
-        "CAN controller RX overflow on can0 (received frames were lost) ended after 0.7 s: "
+        "CAN controller RX overflow on can0 (received frames were lost) ended after 0.1 s: "
         "2 error frames"]
     assert bus.quiet_after == float("inf") and bus.counts.rx_overflow == 2
 
