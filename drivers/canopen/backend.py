@@ -28,14 +28,19 @@ Threads, and what each may touch:
   Supervision runs at the end of every cycle, in the thread that ran it, under that lock.
 - **python-can notifier** (one per bus): callbacks that only store: TPDOs
   (``TpdoCollector``, its own lock), heartbeats (``HeartbeatConsumer``, its own lock),
-  EMCYs (the ``_emcy`` deque), the bus monitor (counters, the newest receive time). Only
-  this thread converts kernel stamps (``StampClock``, unlocked for that reason). A bus-off
-  error frame quick-stops from here through ``detected`` (which may wait for a cycle to
-  finish: ``BusCycle.lock``).
+  EMCYs (the ``_emcy`` deque), the bus monitor (counters, the newest receive time, error
+  frames by class in ``errors.BusErrors``, its episodes' log lines: one when a run starts
+  and one when it ends, never one a frame). Only this thread converts kernel stamps
+  (``StampClock``, unlocked for that reason). A bus-off error frame, and error frames past
+  their limit (``bus_error_limit``, ``tx_timeout_limit``), quick-stop from here through
+  ``detected`` (which may wait for a cycle to finish: ``BusCycle.lock``).
 - **start-up pool** (``canopen-startup``, one thread per node; before SYNC, or beside the
   cycle when a reset configures a rebooted node again): the SDO steps of its own node only
   (``startup.configure_node``; its own SDO client; the node's feedback position and state
   are single assignments).
+
+``diagnostics()`` may be called from any thread: it reads plain ints and flags without a
+lock (a count may be one behind).
 
 A fault seen by any thread goes through :meth:`SocketCanDriver.detected`: the quick stop
 under ``BusCycle.lock`` at once, the event into ``_pending`` (a deque), the lifecycle's FAULT
@@ -74,6 +79,7 @@ from drivers.canopen import cia402, emcy, recovery, startup
 from drivers.canopen.cia402 import State
 from drivers.canopen.cycle import BusCycle, Counters
 from drivers.canopen.emcy import EMCY_BASE
+from drivers.canopen.errors import ErrorLimits
 from drivers.canopen.heartbeat import HeartbeatConsumer, describe
 from drivers.canopen.network import (
     NMT_PRE_OPERATIONAL,
@@ -168,8 +174,11 @@ class SocketCanDriver(Driver):
 
     def _startup(self, net: CanNetwork) -> None:
         startup.subscribe(net, self.nodes, self._hb, self.cycle, self._on_emcy)
-        net.monitor.on_bus_off = lambda: self.detected(FaultEvent("", "bus off", 0,
-                                                                  self._now()))
+        o = self.options
+        net.monitor.errors.limit(ErrorLimits(o.bus_error_limit, o.tx_timeout_limit,
+                                             o.error_window))
+        net.monitor.on_fault = lambda cause: self.detected(FaultEvent("", cause, 0,
+                                                                      self._now()))
         net.monitor.on_receive_error = lambda exc: self.detected(FaultEvent(
             "", f"CAN receive failed: {exc}", 0, self._now()))
         # 1. every node to pre-operational
@@ -242,8 +251,8 @@ class SocketCanDriver(Driver):
             raise DriverError(f"cannot reset: CAN receive failing: {net.monitor.failing}")
         todo = recovery.plan(counts, self._boots, {n: self._hb.state(n) for n in self._names},
                              dict(self._lost()), self._names)
-        if net is not None and net.monitor.bus_off:
-            raise DriverError(f"cannot reset: {self.options.channel} is bus-off")
+        if net is not None and (busy := net.monitor.errors.refusal(self.clock.now())):
+            raise DriverError(f"cannot reset: {busy}")
         self.step("the cause is gone: every node's heartbeat heard, the bus receiving")
         uncommutated = self._reconfigure(net, todo) if net is not None else []
         self._emcy.clear()
@@ -503,6 +512,31 @@ class SocketCanDriver(Driver):
         odometry = self._odometry.update(float(pos[left]), float(pos[right]))
         return Snapshot(t=self._now(), position=pos, velocity=vel, effort=eff, status=status,
                         odometry=odometry)
+
+    # -- diagnostics (any thread: reads only) ----------------------------------------------
+    def diagnostics(self) -> dict[str, object]:
+        """The bus's counters (docs/telemetry.md, ``bus``): the cycle's since the driver
+        was made; the monitor's (frames received, error frames by class, the controller's
+        state) since the bus was opened, absent while it is not."""
+        c = self.counters
+        out: dict[str, object] = {
+            "channel": self.options.channel, "open": False, "cycles": c.cycles,
+            "background_cycles": c.background_cycles, "late_tpdo": c.late_tpdo,
+            "malformed": c.malformed, "emcy": c.emcy, "send_errors": c.send_errors,
+            "tx_queue_full": c.tx_queue_full}
+        net = self.cycle.net
+        if net is None:
+            return out
+        m = net.monitor
+        errors = m.errors
+        counters = errors.counters
+        return out | {
+            "open": True, "received": m.received, "unexpected": m.unexpected,
+            "receive_errors": m.receive_errors, "error_frames": m.error_frames,
+            "errors": errors.counts.as_dict(), "bus_off": errors.bus_off,
+            "error_passive": errors.error_passive,
+            "tx_error_counter": None if counters is None else counters[0],
+            "rx_error_counter": None if counters is None else counters[1]}
 
 
 def ramp_to_rest(cycle: BusCycle, o: SocketCanOptions) -> None:
