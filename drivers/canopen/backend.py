@@ -158,7 +158,8 @@ class SocketCanDriver(Driver):
         """The start-up sequence (see docs/can.md); raises NodeError naming node + object."""
         o = self.options
         t0 = time.monotonic()
-        net = CanNetwork(o.channel, o.interface, self.clock, o.receive_buffer)
+        net = CanNetwork(o.channel, o.interface, self.clock, o.receive_buffer,
+                         ErrorLimits(o.bus_error_limit, o.tx_timeout_limit, o.error_window))
         net.connect()
         if o.interface == "socketcan":
             logger.log(*startup.receive_buffer_note(net.receive_buffer, o, len(self.nodes)))
@@ -174,9 +175,6 @@ class SocketCanDriver(Driver):
 
     def _startup(self, net: CanNetwork) -> None:
         startup.subscribe(net, self.nodes, self._hb, self.cycle, self._on_emcy)
-        o = self.options
-        net.monitor.errors.limit(ErrorLimits(o.bus_error_limit, o.tx_timeout_limit,
-                                             o.error_window))
         net.monitor.on_fault = lambda cause: self.detected(FaultEvent("", cause, 0,
                                                                       self._now()))
         net.monitor.on_receive_error = lambda exc: self.detected(FaultEvent(

@@ -242,13 +242,14 @@ class Burst:
 
     def add(self, t: float) -> bool:
         """One event at ``t`` (s, never before the previous one); True when it takes the
-        rate past the limit (once a run: again only after an event within the limit)."""
+        rate past the limit (once a run: again only after an event within the limit, or
+        after a window without events past it; with limit 0 every event is past it)."""
         times = self._times
         times.append(t)
         over = len(times) > self.limit and t - times[0] <= self.window
+        tripped = over and (not self._over or t - self.over_at > self.window)
         if over:
             self.over_at = t
-        tripped = over and not self._over
         self._over = over
         return tripped
 
@@ -337,7 +338,9 @@ class BusErrors:
         self.error_passive = False
         self.counters: tuple[int, int] | None = None
         """(TX, RX) error counters of the last frame that reported them."""
-        self.limit(limits or ErrorLimits())
+        self.limits = limits or ErrorLimits()
+        self._bus = Burst(self.limits.bus_errors, self.limits.window)
+        self._tx = Burst(self.limits.tx_timeouts, self.limits.window)
         self._bus_log = Episode(f"CAN bus errors on {channel}")
         self._tx_log = Episode(f"CAN TX timeouts on {channel}")
         self._overflow_log = Episode(f"CAN controller RX overflow on {channel} (received "
@@ -349,12 +352,6 @@ class BusErrors:
         self.quiet_after = math.inf
         """Kernel stamp past which an open episode has been quiet for the window (then
         :meth:`tick` ends it)."""
-
-    def limit(self, limits: ErrorLimits) -> None:
-        """Fault at ``limits`` from now on (rates counted afresh)."""
-        self.limits = limits
-        self._bus = Burst(limits.bus_errors, limits.window)
-        self._tx = Burst(limits.tx_timeouts, limits.window)
 
     def frame(self, can_id: int, data: bytes, stamp: float, t: float) -> str | None:
         """One error frame, received at kernel stamp ``stamp`` (s, wall clock: the log) and
@@ -371,10 +368,16 @@ class BusErrors:
             self._off_log.event(stamp, f.describe())
             return "bus off"
         if f.classes & ErrorClass.RESTARTED:
-            self.bus_off = self.error_passive = False
-            self._off_log.end(stamp)
-            self._passive_log.end(stamp)
+            self.restarted(stamp)
         return cause
+
+    def restarted(self, stamp: float) -> None:
+        """The controller restarted at kernel stamp ``stamp`` (s): a RESTARTED frame, or
+        the interface up again after going down (which sends none): error-active, not
+        bus-off."""
+        self.bus_off = self.error_passive = False
+        self._off_log.end(stamp)
+        self._passive_log.end(stamp)
 
     def _state(self, f: ErrorFrame, stamp: float) -> None:
         """The controller's error state from a CONTROLLER frame's state bits."""

@@ -21,7 +21,7 @@ import can
 import canopen
 from can.interfaces.socketcan.socketcan import SocketcanBus, build_can_frame
 
-from drivers.canopen.errors import BusErrors, Episode
+from drivers.canopen.errors import BusErrors, Episode, ErrorLimits
 from drivers.canopen.stamps import StampClock
 
 logger = logging.getLogger(__name__)
@@ -103,13 +103,14 @@ class BusMonitor(can.Listener):
     notifier thread's errors, so that python-can keeps that thread (and with it all
     reception) alive: it ends the thread at the first error no listener takes."""
 
-    def __init__(self, clock: StampClock, channel: str = "") -> None:
+    def __init__(self, clock: StampClock, channel: str = "",
+                 limits: ErrorLimits | None = None) -> None:
         self.clock = clock
         self.known: frozenset[int] = frozenset()
         self.received = 0
         self.unexpected = 0
         self.error_frames = 0
-        self.errors = BusErrors(channel)
+        self.errors = BusErrors(channel, limits)
         self._since = clock.now()
         self._stamp: float | None = None  # kernel stamp of the newest frame (wall clock, s)
         self.on_fault: Callable[[str], None] | None = None
@@ -117,6 +118,7 @@ class BusMonitor(can.Listener):
         self.receive_errors = 0
         """Receive attempts (or listeners) that raised, in all."""
         self.failing: Exception | None = None
+        self._went_down = False  # a receive failed with ENETDOWN since the last frame
         """The error of the receive attempts failing since the last frame (None: receiving)."""
         self.on_receive_error: Callable[[Exception], None] | None = None
 
@@ -144,6 +146,9 @@ class BusMonitor(can.Listener):
         if self.failing is not None:
             logger.warning("CAN receiving again (%d receive errors in all)", self.receive_errors)
             self.failing = None
+            if self._went_down:  # the interface is up again: its controller restarted
+                self._went_down = False
+                errors.restarted(stamp)
         if msg.is_error_frame:
             self.error_frames += 1
             cause = errors.frame(msg.arbitration_id, bytes(msg.data), stamp,
@@ -159,6 +164,8 @@ class BusMonitor(can.Listener):
         run of errors starts, passed to ``on_receive_error``; the next attempt waits
         :data:`RECEIVE_RETRY` s."""
         self.receive_errors += 1
+        code = exc.errno if isinstance(exc, OSError) else getattr(exc, "error_code", None)
+        self._went_down |= code == errno.ENETDOWN
         if self.failing is None:
             logger.error("CAN receive failed: %s (retrying every %g s)", exc, RECEIVE_RETRY)
         self.failing = exc
@@ -174,13 +181,14 @@ class CanNetwork:
     """One CAN bus with the canopen library's network on it."""
 
     def __init__(self, channel: str, interface: str = "socketcan",
-                 clock: StampClock | None = None, receive_buffer: int = 0) -> None:
+                 clock: StampClock | None = None, receive_buffer: int = 0,
+                 limits: ErrorLimits | None = None) -> None:
         self.channel = channel
         self.interface = interface
         self.receive_buffer = receive_buffer
         """Bytes: asked for at connect(); after it, what the kernel granted (SocketCAN)."""
         self.network = canopen.Network()
-        self.monitor = BusMonitor(clock or StampClock(), channel)
+        self.monitor = BusMonitor(clock or StampClock(), channel, limits)
         self.network.listeners.append(self.monitor)  # type: ignore[arg-type]
         self._send: FrameSender | None = None
         self._send_lock = threading.Lock()

@@ -110,6 +110,20 @@ def test_bus_errors_within_the_limit_are_counted_not_fatal(bench: Bench) -> None
     assert d.state is LifecycleState.ACTIVE and d.last_fault is None
 
 
+def test_tx_timeouts_past_the_configured_limit_fault(bench: Bench) -> None:
+    d, net = active(bench, tx_timeout_limit=2, error_window=60.0)
+    for _ in range(2):
+        bench.tap.send(error_frame(0x001))
+    assert wait_for(lambda: net.monitor.errors.counts.tx_timeout == 2)
+    bench.cycles(3)
+    assert d.state is LifecycleState.ACTIVE
+    bench.tap.send(error_frame(0x001))
+    assert bench.cycles_until(lambda _: d.state is LifecycleState.FAULT)
+    assert d.last_fault is not None
+    assert d.last_fault.cause.startswith(f"CAN TX timeouts on {bench.channel}: 3 within ")
+    assert "(more than socketcan.tx_timeout_limit = 2 " in d.last_fault.cause
+
+
 def test_error_passive_is_counted_and_warned_once_not_a_fault(
         bench: Bench, caplog: pytest.LogCaptureFixture) -> None:
     d, net = active(bench)

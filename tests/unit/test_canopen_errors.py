@@ -5,6 +5,7 @@ them. Pure: no bus (the driver on python-can's virtual bus: test_canopen_bus_err
 
 from __future__ import annotations
 
+import errno
 import logging
 
 import can
@@ -22,7 +23,7 @@ from drivers.canopen.errors import (
     Violation,
     decode,
 )
-from drivers.canopen.network import BusMonitor
+from drivers.canopen.network import BusMonitor, transmit_queue_full
 from drivers.canopen.stamps import StampClock
 
 CAN_ERR_FLAG = 0x20000000
@@ -169,6 +170,18 @@ def test_the_first_tx_timeout_faults_with_the_default_limit() -> None:
         "within socketcan.error_window = 1 s); last: TX timeout")
 
 
+def test_tx_timeouts_fault_again_after_a_quiet_window_with_the_default_limit() -> None:
+    bus = BusErrors("can0")
+    causes = frames(bus, 0x001, b"", [5.0, 5.5, 6.4, 7.5, 7.6])
+    assert [c is not None for c in causes] == [True, False, False, True, False]
+
+
+def test_a_rate_past_its_limit_faults_again_after_a_window_within_it() -> None:
+    bus = BusErrors("can0", ErrorLimits(bus_errors=1, tx_timeouts=0, window=1.0))
+    causes = frames(bus, 0x080, b"", [0.0, 0.1, 0.2, 1.5, 1.6])
+    assert [c is not None for c in causes] == [False, True, False, False, True]
+
+
 def test_error_passive_is_a_warning_once_an_episode_not_a_fault(
         caplog: pytest.LogCaptureFixture) -> None:
     bus = BusErrors("can0")
@@ -239,8 +252,8 @@ class Clocks:
 
 def test_the_monitor_passes_a_rate_past_its_limit_to_on_fault_once() -> None:
     clocks = Clocks()
-    monitor = BusMonitor(StampClock(lambda: clocks.wall, lambda: clocks.mono), "vcan9")
-    monitor.errors.limit(ErrorLimits(bus_errors=2, tx_timeouts=0, window=1.0))
+    monitor = BusMonitor(StampClock(lambda: clocks.wall, lambda: clocks.mono), "vcan9",
+                         ErrorLimits(bus_errors=2, tx_timeouts=0, window=1.0))
     causes: list[str] = []
     monitor.on_fault = causes.append
     for i in range(6):
@@ -266,3 +279,24 @@ def test_the_monitor_keeps_bus_off_until_the_restart() -> None:
                                                 is_extended_id=False, data=bytes(8)))
         assert monitor.bus_off is (can_id != 0x100)
     assert causes == ["bus off"]
+
+
+@pytest.mark.parametrize(("code", "restarted"), [(errno.ENETDOWN, True), (errno.EIO, False)])
+def test_the_interface_up_again_after_down_clears_bus_off(code: int, restarted: bool) -> None:
+    """Down and up restarts the controller without a RESTARTED frame; the raw socket's
+    receive fails with ENETDOWN meanwhile (python-can: CanOperationError with the errno)."""
+    monitor = BusMonitor(StampClock(), "vcan9")
+    monitor.on_message_received(can.Message(arbitration_id=0x044, is_error_frame=True,
+                                            is_extended_id=False, data=bytes((0, 0x20))))
+    assert monitor.bus_off and monitor.errors.error_passive
+    monitor.on_error(can.CanOperationError("Error receiving", code))
+    monitor.on_message_received(can.Message(arbitration_id=0x181, is_extended_id=False))
+    assert monitor.failing is None
+    assert monitor.bus_off is not restarted and monitor.errors.error_passive is not restarted
+
+
+def test_a_full_queue_is_recognised_from_python_cans_error_and_the_raw_socket() -> None:
+    assert transmit_queue_full(can.CanOperationError("Failed to transmit", errno.ENOBUFS))
+    assert transmit_queue_full(OSError(errno.ENOBUFS, "No buffer space available"))
+    assert not transmit_queue_full(can.CanOperationError("Failed to transmit", errno.EIO))
+    assert not transmit_queue_full(OSError(errno.ENETDOWN, "Network is down"))

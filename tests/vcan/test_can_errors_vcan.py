@@ -29,6 +29,7 @@ from tests.vcan.procs import (
     NODES,
     PLANT,
     RECORD_DIR,
+    RESET_RETRY,
     UML_DETECTION,
     DaemonProcess,
     EmulatorProcess,
@@ -46,6 +47,9 @@ START_TIMEOUT = 180.0
 COUNT_TIMEOUT = 30.0
 """s: for a count to show on the status (the daemon's receiving thread may be seconds behind
 in a loaded guest; normally within a cycle)."""
+POLL = 0.5
+"""s between two status queries while waiting for a count (each opens a Zenoh session on
+the guest's one CPU, which the daemon needs)."""
 OPTIONS = bus_options(CHANNEL)
 """The bench's driver options: its error limits are the defaults (20 bus errors, the first
 TX timeout, within 1 s)."""
@@ -93,6 +97,7 @@ class Bench:
             if done(bus):
                 return bus
             assert time.monotonic() < deadline, f"{what}: {bus}"
+            time.sleep(POLL)  # a polling interval, not a wait for an event
 
 
 @pytest.fixture(scope="module")
@@ -101,7 +106,7 @@ def shared(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Bench]:
     emu = EmulatorProcess(CHANNEL, RECORD_DIR / "can-errors.emulator.log", plant=PLANT)
     cfg = tmp / "can-errors.yaml"
     cfg.write_text(f"base: {BENCH}\ntelemetry:\n  enabled: true\n  listen: "
-                   "[tcp/127.0.0.1:7567]\n  commands: {enabled: true}\n")
+                   "[tcp/127.0.0.1:7568]\n  commands: {enabled: true}\n")
     daemon = DaemonProcess(cfg, RECORD_DIR / "daemon-can-errors.log")
     sender = can.Bus(interface="socketcan", channel=CHANNEL, receive_own_messages=False)
     try:
@@ -174,8 +179,14 @@ def test_synthetic_bus_off_faults_and_reset_waits_for_the_restart(bench: Bench) 
     line = bench.daemon.expect("-> FAULT", UML_DETECTION + COUNT_TIMEOUT)
     assert "bus off" in line, line
     bench.wait_bus(lambda b: b["bus_off"], "bus-off on the status")
-    ask(bench.cfg, "reset")  # refused while bus-off
-    bench.daemon.expect(f"reset failed: cannot reset: {CHANNEL} is bus-off", COUNT_TIMEOUT)
+    refusal = f"cannot reset: {CHANNEL} is bus-off"
+    deadline = time.monotonic() + COUNT_TIMEOUT
+    while True:  # refused first for a heartbeat the lagging guest still counts as lost
+        replies = ask(bench.cfg, "reset")
+        if any(refusal in text for _, text in replies):
+            break
+        assert time.monotonic() < deadline, f"no reset refused for bus-off: {replies}"
+        time.sleep(RESET_RETRY)
     assert bench.status()["state"] == "fault"
     bench.send(error_frame(RESTARTED))  # as the kernel sends after restart-ms
     bus = bench.wait_bus(lambda b: not b["bus_off"], "the restart on the status")
