@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -511,6 +512,43 @@ def stat(app: Application, key: str) -> int:
 
 def samples(app: Application) -> int:
     return stat(app, "samples")
+
+
+def test_a_fault_and_its_reset_keep_the_learned_state_and_the_odometry() -> None:
+    """Issue 15: recovered by one reset with nothing lost (the FNN's parameters unchanged
+    by the fault and the reset, learning going on after it; the odometry continued)."""
+    app = make_learning()
+    daemon = app.daemon
+    try:
+        daemon.submit(StartTask("reach"))
+        cycles(app, 60)
+        driver = daemon.driver
+        assert isinstance(driver, MujocoDriver)
+        driver.inject_fault("arm_3", "over-temperature", 0x4310)
+        cycles(app, 1)
+        assert daemon.state is S.FAULT
+        controller = daemon.controller
+        assert isinstance(controller, Learning)
+        meta, arrays = controller.fnn.export_state()
+        learned = samples(app)
+        snap = daemon.last_snapshot
+        assert snap is not None and snap.odometry.x > 0.05  # the task moved the base
+        x, y = snap.odometry.x, snap.odometry.y
+        cycles(app, 5)
+        driver.clear_injected_fault()
+        daemon.submit(Reset())
+        cycles(app, 1)
+        assert daemon.state is S.HOLD
+        meta_after, arrays_after = controller.fnn.export_state()
+        assert meta_after == meta and arrays_after.keys() == arrays.keys()
+        assert all(np.array_equal(arrays[k], arrays_after[k]) for k in arrays)
+        after = daemon.last_snapshot
+        assert after is not None
+        assert math.hypot(after.odometry.x - x, after.odometry.y - y) < 1e-3  # braked, kept
+        cycles(app, 2)
+        assert samples(app) > learned  # learning goes on from where it was
+    finally:
+        daemon.close()
 
 
 def test_learning_pauses_in_a_hold_after_a_violation_until_the_next_motion() -> None:
