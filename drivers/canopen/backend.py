@@ -282,6 +282,7 @@ class SocketCanDriver(Driver):
         reset succeeded (a reboot meanwhile fails it, and the next reset configures them
         again)."""
         rebooted = [n for n in self.nodes if n.id in todo.reconfigure]
+        before = {n.id: n.feedback.position for n in rebooted if n.profile.position_from_boot}
         for node in rebooted:
             logger.warning("reset: node %d (%s) rebooted since the start-up (its "
                            "configuration is lost): configuring it again", node.id, node.name)
@@ -299,7 +300,18 @@ class SocketCanDriver(Driver):
             self._wait_operational()
             self.step(f"nodes {[*todo.reconfigure, *todo.restart]} NMT operational, "
                       "TPDOs coming")
+        self._continue_positions([n for n in rebooted if n.id in before], before)
         return [n for n, f in zip(rebooted, found, strict=True) if f.uncommutated]
+
+    def _continue_positions(self, nodes: list[DriveNode], before: dict[int, float]) -> None:
+        """The rebooted ``nodes`` that count their position from the boot continue from
+        ``before`` (node ID → rad, their last position before it): the odometry runs on
+        (what a wheel turned while its drive was down is not counted)."""
+        with self.cycle.lock:  # no background cycle decodes a TPDO meanwhile
+            shifts = [(n, n.continue_position(before[n.id])) for n in nodes]
+        for node, shift in shifts:
+            self.step(f"position counted from the boot again: continued at "
+                      f"{before[node.id]:.4f} rad (shift {shift:+.4f} rad)", node.name)
 
     def _set_up(self, nodes: Sequence[DriveNode]) -> list[NodeStartup]:
         """``nodes``' start-up by SDO (in parallel), the check of what each accepted of the

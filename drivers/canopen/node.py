@@ -139,6 +139,9 @@ class DriveNode:
         self.identity: Identity | None = None
         self.supported_modes = 0
         self.feedback = Feedback()
+        self.position_shift = 0.0
+        """rad added to 0x6064: where a drive counting from its boot rebooted, the position
+        it had then (:meth:`continue_position`), so the joint's angle runs on."""
         self.state = cia402.State.NOT_READY_TO_SWITCH_ON
         # the raw RPDO values sent every cycle, layout order
         self._cw_pos = self.rpdo.position[(od.CONTROLWORD, 0)]
@@ -406,6 +409,16 @@ class DriveNode:
         """The RPDO of this cycle."""
         return self.rpdo.pack(self.rpdo_values)
 
+    def continue_position(self, before: float) -> float:
+        """After a reboot that restarted 0x6064 from 0: the position reads ``before`` (rad,
+        the last one before it) from now on; returns the shift added (rad)."""
+        if not math.isfinite(before) or not math.isfinite(self.feedback.position):
+            return 0.0
+        shift = before - self.feedback.position
+        self.position_shift += shift
+        self.feedback.position = before
+        return shift
+
     def decode(self, codec: PdoCodec, data: bytes) -> bool:
         """Apply one TPDO's values to the feedback (ValueError if malformed); True when
         it carried the statusword."""
@@ -419,7 +432,8 @@ class DriveNode:
                 self.state = cia402.decode(raw)
                 status = True
             elif index == od.POSITION_ACTUAL:
-                fb.position = self.from_device(raw, o.position_scale, o.zero_offset)
+                fb.position = self.from_device(raw, o.position_scale, o.zero_offset) + \
+                    self.position_shift
             elif index == od.VELOCITY_ACTUAL:
                 fb.velocity = self.from_device(raw, o.velocity_scale)
             elif index == od.TORQUE_ACTUAL:

@@ -82,6 +82,13 @@ class Profile:
     enable_bits: int
     """Controlword bits set in Operation Enabled beyond 0x000F (mode 7: bit 4)."""
 
+    @property
+    def position_from_boot(self) -> bool:
+        """0x6064 counts from 0 at each boot (an incremental encoder: the assumption for the
+        wheel drives, docs/can.md); an LWA4 module's position is pseudo-absolute (0x2050
+        bit 1), the same after a reboot."""
+        return not self.lwa4
+
 
 _TPDO1 = (entry(od.STATUSWORD), entry(od.TORQUE_ACTUAL), entry(od.POSITION_ACTUAL))
 _TPDO2 = (entry(od.VELOCITY_ACTUAL),)

@@ -124,6 +124,11 @@ class EmulatedDrive:
         self.offset_raw = 0
         self.latched_q = 0.0
         """rad: where the joint stopped when its drive left Operation Enabled."""
+        self.q = 0.0
+        """rad: the plant's joint position, as last given to :meth:`update_actuals`."""
+        self.position_origin = opts.zero_offset
+        """rad: the plant position 0x6064 counts from (moved to the joint's position at a
+        reboot where the profile counts from its boot)."""
         self.objects = DriveObjects(self.local, self.profile)
         self.pdos = Pdos(self.local, self.objects.value)
         self.timers = DriveTimers(self, period)
@@ -330,7 +335,8 @@ class EmulatedDrive:
     # -- reboot ----------------------------------------------------------------------------
     def reboot(self, operational: bool = False, application: bool = True) -> None:
         """Boot-up frame, then the dictionary at its stored defaults (0x1017 kept), Switch
-        On Disabled, NMT pre-operational (or operational: a drive that starts itself).
+        On Disabled, NMT pre-operational (or operational: a drive that starts itself); a
+        drive that counts its position from its boot counts from where the joint is.
         ``application`` False (NMT reset communication): only the communication objects
         (0x1000...0x1FFF) are reset; the drive's state and its other objects stay."""
         nmt = self.local.nmt
@@ -344,6 +350,8 @@ class EmulatedDrive:
             store.update(kept)
             if application:
                 self._reset_application()
+                if self.profile.position_from_boot:
+                    self.position_origin = self.q
             self.pdos.reset()
             self.timers.reset()
             nmt.send_command(NMT_RESET_NODE)  # INITIALISING: the boot-up frame
@@ -381,7 +389,8 @@ class EmulatedDrive:
     def update_actuals(self, q: float, v: float, tau: float) -> None:
         """New actual values from the plant (SI)."""
         o = self.opts
-        self.position_raw = round(o.sign * o.position_scale * (q - o.zero_offset))
+        self.q = q
+        self.position_raw = round(o.sign * o.position_scale * (q - self.position_origin))
         self.velocity_raw = round(o.sign * o.velocity_scale * v)
         self.torque_raw = max(INT16_MIN, min(INT16_MAX, round(o.sign * o.torque_scale * tau)))
         if self.state is not State.OPERATION_ENABLED:

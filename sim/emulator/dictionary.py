@@ -140,6 +140,13 @@ class DriveProfile:
         """Offers 0x6007 and the RPDO1 deadline 0x1400 sub5."""
         return not self.lwa4
 
+    @property
+    def position_from_boot(self) -> bool:
+        """0x6064 counts from 0 at each boot (an incremental encoder: the assumption for the
+        wheel drives, docs/can.md); an LWA4 module's position is pseudo-absolute (0x2050
+        bit 1), the same after a reboot."""
+        return not self.lwa4
+
 
 PRODUCT_LWA4 = 0x4C574134
 """0x1018 sub2 of the emulated LWA4 modules ("LWA4")."""

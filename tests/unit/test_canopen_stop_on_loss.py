@@ -496,6 +496,33 @@ def test_a_reset_commutates_a_rebooted_lwa4_module_again(rebooted_uncommutated: 
     assert b.cycles_until(lambda snap: healthy(snap) and d.state is LifecycleState.ACTIVE)
 
 
+def test_a_rebooted_wheel_drive_counts_from_zero_and_the_odometry_runs_on(
+        bench: Bench) -> None:
+    """A wheel drive's position restarts at its boot (an incremental encoder); the reset
+    continues the joint's angle from where it was, so the odometry does not jump back."""
+    d = bench.driver
+    d.configure()
+    d.activate()
+    moved = bench.cycles(40)  # the wheels at 0.2 rad/s: about 0.16 rad
+    assert moved.position[0] > 0.05 and moved.odometry.x > 0.005
+    bench.emulator.inject("reboot", 1)  # wheel_l
+    assert bench.cycles_until(lambda _: d.state is LifecycleState.FAULT)
+    assert bench.emulator.drive(1).position_raw == 0  # the drive counts from its boot
+    assert bench.cycles_until(lambda snap: abs(snap.velocity[1]) < 1e-4)  # wheel_r stopped
+    at_fault = d.read()
+    d.reset_fault()
+    after = d.read()
+    assert after.position[0] == pytest.approx(at_fault.position[0], abs=1e-3)
+    assert after.odometry.x == pytest.approx(at_fault.odometry.x, abs=1e-4)
+    assert after.odometry.theta == pytest.approx(at_fault.odometry.theta, abs=1e-3)
+    assert [s.what for s in d.recovery if s.joint == "wheel_l"][-1].startswith(
+        f"position counted from the boot again: continued at {at_fault.position[0]:.4f} rad")
+    d.activate()
+    turned = bench.cycles(20)
+    assert turned.position[0] > after.position[0] + 0.03  # it goes on from there
+    assert turned.odometry.x > after.odometry.x
+
+
 def test_a_later_reset_leaves_a_reconfigured_node_alone(bench: Bench) -> None:
     """The reset that configured the rebooted node made its boot count the baseline: the
     next fault's reset sends it neither SDO nor NMT."""

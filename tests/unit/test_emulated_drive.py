@@ -557,6 +557,24 @@ def test_reboot_boots_up_and_resets_the_dictionary(emulator: tuple[Emulator, can
     assert d.gains() == DriveGains(kv=6.0, ki=30.0)  # factory defaults of wheel_l
 
 
+def test_after_a_reboot_a_wheel_drive_counts_from_zero_and_an_lwa4_module_does_not(
+        emulator: tuple[Emulator, can.BusABC]) -> None:
+    """A wheel drive's 0x6064 restarts at its boot (an incremental encoder, assumed); an
+    LWA4 module's is pseudo-absolute, the same after it."""
+    emu, _ = emulator
+    wheel, module = emu.drive(1), emu.drive(3)
+    for d in (wheel, module):
+        d.update_actuals(0.5, 0.0, 0.0)
+    raw = {d.id: d.position_raw for d in (wheel, module)}
+    assert raw[1] != 0 and raw[3] != 0
+    for d in (wheel, module):
+        emu.inject("reboot", d.id)
+        d.update_actuals(0.5, 0.0, 0.0)
+    assert wheel.position_raw == 0 and module.position_raw == raw[3]
+    wheel.update_actuals(0.6, 0.0, 0.0)  # it counts on from there
+    assert wheel.position_raw == round(wheel.opts.sign * wheel.opts.position_scale * 0.1)
+
+
 def test_inject_disable_and_quickstop_on_the_bus(emulator: tuple[Emulator, can.BusABC]
                                                  ) -> None:
     emu, _ = emulator
