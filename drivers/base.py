@@ -349,6 +349,11 @@ class Driver(ABC):
             self.recovery = tuple(self._steps)
         self._fault = None
 
+    @property
+    def reset_timeout(self) -> float:
+        """The longest :meth:`reset_fault` and the activation after it may take (s)."""
+        return 1.0
+
     def step(self, what: str, joint: str = "") -> None:
         """Note one step of the fault reset in progress (the backend's ``_reset_fault``)."""
         logger.info("reset: %s%s", f"{joint}: " if joint else "", what)

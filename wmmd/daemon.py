@@ -113,6 +113,9 @@ class Daemon:
         self.exceptions = 0
         """Exceptions contained so far (see :meth:`contain`)."""
         self._contained: set[tuple[str, str]] = set()
+        self.blocking_hooks: list[Callable[[float | None], None]] = []
+        """Told, in the control thread, the longest (s) a driver call is about to keep the
+        cycle waiting (a reset), then None once it returns (the systemd watchdog's)."""
 
     # -- life ------------------------------------------------------------------------
     @property
@@ -420,7 +423,10 @@ class Daemon:
 
     def reset(self) -> None:
         """Clear the driver's fault and re-activate into HOLD (a Reset request); a reset
-        that fails leaves FAULT and raises RequestError saying why (the command's reply)."""
+        that fails leaves FAULT and raises RequestError saying why (the command's reply).
+        The :attr:`blocking_hooks` are told for how long the cycle may wait on it."""
+        for hook in self.blocking_hooks:
+            hook(self.driver.reset_timeout)
         try:
             if self.driver.state is LifecycleState.FAULT:
                 self._reset_driver()
@@ -431,7 +437,9 @@ class Daemon:
             if self.state is S.IDLE:
                 self.enter(S.FAULT, f"reset failed: {exc}", "fault")
             raise RequestError(f"reset failed: {exc}") from exc
-
+        finally:
+            for hook in self.blocking_hooks:
+                hook(None)
 
     def _reset_driver(self) -> None:
         """The driver's fault reset, each of its steps an event of kind ``recovery`` (the

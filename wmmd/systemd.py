@@ -9,6 +9,10 @@ watchdog timeout in ``$WATCHDOG_USEC`` (µs). The daemon sends newline-separated
 * ``STATUS=...`` on every daemon state change (from an event sink);
 * ``WATCHDOG=1`` from the control loop itself every half of ``WATCHDOG_USEC``, so a stalled
   loop stops the pings and systemd kills and restarts the service;
+* ``WATCHDOG_USEC=...`` (systemd 236 and later change the timeout at run time) before a
+  driver call that may keep the loop longer than the timeout (a fault reset: a
+  re-configuration and a commutation search take seconds), its bound plus the timeout, and
+  the configured timeout again once it returned, each with a ping;
 * ``STOPPING=1`` once a shutdown is requested (and at the latest on :meth:`Notifier.close`).
 
 Every send is one non-blocking ``sendto`` (``MSG_DONTWAIT``): the control thread never waits
@@ -156,6 +160,17 @@ class Notifier:
         self.watchdog_pings += 1
         self.send("WATCHDOG=1")
 
+    def extend_watchdog(self, seconds: float | None) -> None:
+        """The watchdog's timeout raised by ``seconds`` while the control thread is in a
+        call that long at most; None: back to the configured one. A ping with each."""
+        if self.watchdog_ns is None:
+            return
+        usec = 2 * self.watchdog_ns // 1000 + (0 if seconds is None else round(seconds * 1e6))
+        self.watchdog_pings += 1
+        self.send(f"WATCHDOG_USEC={usec}\nWATCHDOG=1")
+        if seconds is None and self._next_ping is not None:
+            self._next_ping = self.clock() + self.watchdog_ns
+
     def tick(self) -> None:
         """Ping the watchdog when the interval has passed (called once per cycle)."""
         if self._next_ping is None:
@@ -223,6 +238,7 @@ def attach(app: Application, env: Mapping[str, str] | None = None) -> DaemonNoti
                               watchdog_interval_ns(env) if address else None)
     app.cycle_hooks.append(notifier.cycle_hook)
     app.event_sinks.append(notifier.event_sink)
+    app.daemon.blocking_hooks.append(notifier.extend_watchdog)
     if notifier.enabled:
         logger.info("systemd notify on %s, watchdog ping every %s", env.get("NOTIFY_SOCKET"),
                     f"{notifier.watchdog_ns / 1e9:g} s" if notifier.watchdog_ns else "(off)")

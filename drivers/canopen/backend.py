@@ -512,6 +512,11 @@ class SocketCanDriver(Driver):
     def _clock(self) -> float:
         return self._now()
 
+    @property
+    def reset_timeout(self) -> float:
+        """``socketcan.reset_timeout`` (s)."""
+        return self.options.reset_timeout
+
     def _snapshot(self) -> Snapshot:
         with self.cycle.lock:  # one cycle's values: not torn by a background cycle
             fb = [(n.feedback.position, n.feedback.velocity, n.feedback.effort)

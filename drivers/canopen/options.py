@@ -127,6 +127,11 @@ class SocketCanOptions:
     commutation_timeout: float = field(default=10.0, metadata={
         "doc": "time for an LWA4 commutation search (0x2050 bit 0)", "unit": "s",
         "min": 0.1, "max": 120.0})
+    reset_timeout: float = field(default=30.0, metadata={
+        "doc": "the longest a fault reset may keep the control thread (a re-configuration by "
+               "SDO and a commutation search among it): the systemd watchdog is extended to "
+               "it meanwhile; at least boot_timeout + commutation_timeout + 2 x state_timeout",
+        "unit": "s", "min": 1.0, "max": 600.0})
     hold_cycles: int = field(default=5, metadata={
         "doc": "cycles the setpoint is held at the measured position after enabling",
         "min": 1, "max": 1000})
@@ -169,6 +174,11 @@ class SocketCanOptions:
             raise ValueError(f"socketcan.joints: node ID(s) {dup} used twice")
         if self.master_node_id in ids:
             raise ValueError(f"socketcan.master_node_id {self.master_node_id} is a drive's ID")
+        least = self.boot_timeout + self.commutation_timeout + 2 * self.state_timeout
+        if self.reset_timeout < least:
+            raise ValueError(f"socketcan.reset_timeout ({self.reset_timeout:g} s) must be at "
+                             f"least boot_timeout + commutation_timeout + 2 x state_timeout "
+                             f"({least:g} s)")
 
     def joint(self, name: str) -> JointBusOptions:
         """The bus options of joint ``name``."""

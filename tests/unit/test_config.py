@@ -290,6 +290,20 @@ def test_a_robot_joint_without_a_drive_on_the_bus_is_refused(tmp_path: Path) -> 
     assert "Traceback" not in out.stderr
 
 
+def test_a_reset_timeout_shorter_than_what_a_reset_waits_for_is_refused(
+        tmp_path: Path) -> None:
+    vcan = DEFAULT_CONFIG.parent / "wmmd-vcan.yaml"
+    path = tmp_path / "short-reset.yaml"
+    path.write_text(yaml.safe_dump({"base": str(vcan), "socketcan": {
+        "state_timeout": 5.0, "reset_timeout": 20.0}}))
+    out = subprocess.run([sys.executable, "-m", "wmmd.cli", "check-config", str(path)],
+                         capture_output=True, text=True, check=False)
+    assert out.returncode == 2, out.stderr
+    assert "socketcan.reset_timeout (20 s) must be at least boot_timeout + " \
+        "commutation_timeout + 2 x state_timeout (22 s)" in out.stderr, out.stderr
+    assert "Traceback" not in out.stderr
+
+
 def test_the_vcan_tests_drivers_use_the_benchs_bus_options() -> None:
     from tests.vcan.procs import PERIOD, ROOT, UML, bus_options
     from wmmd.build import configured_driver

@@ -15,10 +15,12 @@ from pathlib import Path
 import pytest
 
 from drivers.base import DriverError, LifecycleState
+from drivers.mujoco import MujocoDriver
 from wmmd.app import Application
 from wmmd.build import build_app
 from wmmd.options import DEFAULT_CONFIG, WmmdConfig, load_config
-from wmmd.requests import StartTask
+from wmmd.requests import Reset, StartTask
+from wmmd.states import DaemonState
 from wmmd.systemd import (
     Notifier,
     attach,
@@ -253,6 +255,40 @@ def test_stalled_loop_stops_the_pings(
         notifier.close()
         daemon.close()
     assert not runner.is_alive()
+
+
+@pytest.mark.parametrize("fails", [False, True], ids=["recovered", "refused"])
+def test_a_reset_extends_the_watchdog_by_its_bound_then_restores_it(
+        cfg: WmmdConfig, systemd_socket: tuple[FakeSystemd, str], fails: bool) -> None:
+    """A reset may keep the control thread for seconds on the bus (a re-configuration and
+    a commutation search): the timeout is raised by the driver's bound before it and set
+    back after it, whether it succeeds or not."""
+    fake, address = systemd_socket
+    app = _lockstep(cfg)
+    daemon = app.daemon
+    driver = daemon.driver
+    assert isinstance(driver, MujocoDriver)
+    notifier = attach(app, env=_env(address, watchdog_usec=2_000_000))
+    try:
+        daemon.start()
+        app.run(max_cycles=2)
+        driver.inject_fault("arm_3", "over-temperature", 0x4310)
+        app.run(max_cycles=app.loop.stats.cycles + 1)
+        assert daemon.state is DaemonState.FAULT
+        if not fails:
+            driver.clear_injected_fault()
+        fake.drain()
+        reset = Reset()
+        daemon.submit(reset)
+        app.run(max_cycles=app.loop.stats.cycles + 1)
+        assert bool(reset.done.error) is fails
+        bound = round((2.0 + driver.reset_timeout) * 1e6)
+        sent = [m for m in fake.drain() if m.startswith("WATCHDOG_USEC=")]
+        assert sent == [f"WATCHDOG_USEC={bound}\nWATCHDOG=1",
+                        "WATCHDOG_USEC=2000000\nWATCHDOG=1"]
+    finally:
+        notifier.close()
+        daemon.close()
 
 
 def test_full_socket_drops_without_blocking(tmp_path: Path) -> None:

@@ -72,7 +72,8 @@ def driver_options(channel: str) -> SocketCanOptions:
         return opts
     return replace(opts, heartbeat_producer_time=0.1, heartbeat_loss_periods=10.0,
                    sync_timeout_factor=60, master_heartbeat_timeout=3.0, rpdo_deadline=3.0,
-                   sdo_timeout=10.0, boot_timeout=30.0, state_timeout=30.0, stall_cycles=40)
+                   sdo_timeout=10.0, boot_timeout=30.0, state_timeout=30.0, stall_cycles=40,
+                   reset_timeout=120.0)
 
 
 @pytest.fixture

@@ -17,6 +17,7 @@ socketcan:
   sdo_timeout: 5.0         # a shared host stalls this guest for seconds at times (4 s seen)
   boot_timeout: 10.0
   state_timeout: 30.0      # a walk took over 10 s on a slow host (SYNC at 89 ms mean)
+  reset_timeout: 90.0      # at least boot + commutation + 2 x state timeout (80 s)
   # Every supervision time 2 s: the guest's speed follows the host's, which varied 2x within
   # minutes (session 7: SYNC gaps of 0.5-0.9 s, the daemon's receiving thread seconds behind;
   # with 1 s the drives timed out on a live master and healthy nodes were named lost).
