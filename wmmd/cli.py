@@ -19,6 +19,7 @@ import contextlib  # noqa: E402
 import json  # noqa: E402
 import logging  # noqa: E402
 import logging.handlers  # noqa: E402
+import math  # noqa: E402
 import queue  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
@@ -167,16 +168,32 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_snapshot(args: argparse.Namespace) -> int:
     """Render the simulated robot offscreen to a PNG, framed whole."""
-    from wmmd.snapshot import snapshot
+    from wmmd.snapshot import SnapshotError, snapshot
 
-    cfg, _ = _config_or_exit(args.config)
+    cfg, path = _config_or_exit(args.config)
     out = Path(args.out)
-    if not out.parent.is_dir():
-        print(f"wmmd snapshot: {out.parent} is not a directory", file=sys.stderr)
+    problem = _not_a_png_path(out)
+    if problem:
+        print(f"wmmd snapshot: --out {out}: {problem}", file=sys.stderr)
         return EXIT_CONFIG
-    snapshot(cfg, at=args.at, out=out, width=args.width, height=args.height)
+    try:
+        snapshot(cfg, at=args.at, out=out, width=args.width, height=args.height)
+    except SnapshotError as exc:
+        print(f"wmmd snapshot: {path}: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
     print(f"wrote {out}")
     return 0
+
+
+def _not_a_png_path(out: Path) -> str:
+    """Why ``out`` cannot take the PNG file (empty: it can), checked before rendering."""
+    if out.is_dir():
+        return "is a directory; give a file name ending in .png"
+    if out.suffix.lower() != ".png":
+        return "a PNG file's name ends in .png"
+    if not out.parent.is_dir():
+        return f"{out.parent} is not a directory"
+    return ""
 
 
 def cmd_bench_loop(args: argparse.Namespace) -> int:
@@ -208,6 +225,17 @@ def _positive(kind: type[int] | type[float]) -> Callable[[str], int | float]:
         return value
 
     return parse
+
+
+def _time_point(text: str) -> float:
+    """An argparse type: a finite time >= 0 (s)."""
+    try:
+        value = float(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from exc
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"{text} must be a finite time >= 0 s")
+    return value
 
 
 def _parser(command: str | None = None) -> argparse.ArgumentParser:
@@ -242,7 +270,8 @@ def _parser(command: str | None = None) -> argparse.ArgumentParser:
 
     snap = sub.add_parser("snapshot", help="render the simulated robot to a PNG")
     snap.add_argument("--config")
-    snap.add_argument("--at", type=float, default=0.0, help="simulated time of the picture (s)")
+    snap.add_argument("--at", type=_time_point, default=0.0,
+                      help="simulated time of the picture (s, >= 0)")
     snap.add_argument("--out", required=True, help="PNG file to write")
     snap.add_argument("--width", type=_positive(int), default=800)
     snap.add_argument("--height", type=_positive(int), default=600)

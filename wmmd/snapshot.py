@@ -25,6 +25,10 @@ MARGIN = 1.02
 """Camera distance over the distance at which the bounding sphere just fits."""
 
 
+class SnapshotError(ValueError):
+    """A configuration that cannot be rendered (refused before anything is built)."""
+
+
 @dataclass(frozen=True, slots=True)
 class Sphere:
     """A bounding sphere: centre (m, world frame) and radius (m)."""
@@ -82,7 +86,11 @@ def render(driver: MujocoDriver, width: int, height: int, *,
 
 def snapshot(cfg: WmmdConfig, *, at: float, out: Path, width: int, height: int) -> None:
     """Run the configuration in lockstep for ``at`` s (autostart's task started) and
-    render the robot, framed whole, to the PNG ``out``."""
+    render the robot, framed whole, to the PNG ``out``. Only the MuJoCo backend: any other
+    is refused before it is built (on socketcan that would enable the robot's drives)."""
+    if cfg.backend != "mujoco":
+        raise SnapshotError(f"backend {cfg.backend}: a snapshot renders the MuJoCo simulation "
+                            "(backend: mujoco) and never opens the drives")
     import matplotlib
 
     matplotlib.use("Agg")
@@ -98,8 +106,7 @@ def snapshot(cfg: WmmdConfig, *, at: float, out: Path, width: int, height: int) 
             daemon.submit(StartTask(cfg.task, autostart=True))
         if at > 0:
             app.run(max_cycles=round(at / cfg.loop.period_s))
-        if not isinstance(daemon.driver, MujocoDriver):
-            raise RuntimeError(f"snapshot needs the MuJoCo backend, not {cfg.backend}")
+        assert isinstance(daemon.driver, MujocoDriver)  # backend mujoco
         image = render(daemon.driver, width, height)
     finally:
         daemon.close()

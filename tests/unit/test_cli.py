@@ -149,3 +149,60 @@ def test_no_daemon_and_a_duration_shorter_than_the_wait(tool: str, tmp_path: Pat
     assert lines[1:] == ([f"wmmd record: removed {out_file}: it would hold no message"]
                          if tool == "record" else [])
     assert not out_file.exists()
+
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture
+def no_render(monkeypatch: pytest.MonkeyPatch) -> None:
+    """``wmmd snapshot`` fails the test if it builds the application it would render."""
+    import wmmd.snapshot
+
+    def refuse(*_: object, **__: object) -> None:
+        raise AssertionError("the snapshot's application was built")
+
+    monkeypatch.setattr(wmmd.snapshot, "build_app", refuse)
+
+
+@pytest.mark.usefixtures("no_render")
+def test_snapshot_refuses_another_backend_before_building_it(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A socketcan configuration would enable the robot's drives (and autostart its task)."""
+    from wmmd.cli import EXIT_CONFIG, main
+
+    config = ROOT / "config" / "wmmd-vcan.yaml"
+    out = tmp_path / "s.png"
+    assert main(["snapshot", "--config", str(config), "--out", str(out)]) == EXIT_CONFIG
+    assert capsys.readouterr().err == (f"wmmd snapshot: {config}: backend socketcan: a "
+                                       "snapshot renders the MuJoCo simulation (backend: "
+                                       "mujoco) and never opens the drives\n")
+    assert not out.exists()
+
+
+@pytest.mark.usefixtures("no_render")
+@pytest.mark.parametrize(("name", "problem"), [
+    ("", "is a directory; give a file name ending in .png"),
+    ("s.jpg", "a PNG file's name ends in .png"),
+    ("nowhere/s.png", "{tmp}/nowhere is not a directory"),
+])
+def test_snapshot_refuses_an_out_path_before_rendering(
+        name: str, problem: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from wmmd.cli import EXIT_CONFIG, main
+
+    out = tmp_path / name
+    assert main(["snapshot", "--out", str(out)]) == EXIT_CONFIG
+    assert capsys.readouterr().err == \
+        f"wmmd snapshot: --out {out}: {problem.format(tmp=tmp_path)}\n"
+
+
+@pytest.mark.parametrize("at", ["-1", "inf", "nan"])
+def test_snapshot_refuses_a_time_that_is_not_finite_and_non_negative(
+        at: str, capsys: pytest.CaptureFixture[str]) -> None:
+    from wmmd.cli import _parser
+
+    with pytest.raises(SystemExit) as exited:
+        _parser("snapshot").parse_args(["snapshot", "--at", at, "--out", "s.png"])
+    assert exited.value.code == 2
+    assert capsys.readouterr().err.endswith(
+        f"wmmd snapshot: error: argument --at: {at} must be a finite time >= 0 s\n")
