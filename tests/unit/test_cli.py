@@ -206,3 +206,49 @@ def test_snapshot_refuses_a_time_that_is_not_finite_and_non_negative(
     assert exited.value.code == 2
     assert capsys.readouterr().err.endswith(
         f"wmmd snapshot: error: argument --at: {at} must be a finite time >= 0 s\n")
+
+
+@pytest.mark.parametrize(("words", "option", "problem"), [
+    (["echo", "--count", "0"], "--count", "0 must be > 0"),
+    (["echo", "--count", "1.5"], "--count", "'1.5' is not a whole number"),
+    (["echo", "--duration", "-1"], "--duration", "-1 must be a finite time > 0 s"),
+    (["echo", "--wait", "inf"], "--wait", "inf must be a finite time > 0 s"),
+    (["record", "--out", "r.mcap", "--duration", "0"], "--duration",
+     "0 must be a finite time > 0 s"),
+    (["status", "--timeout", "-1"], "--timeout", "-1 must be a finite time > 0 s"),
+    (["cmd", "stop", "--timeout", "0"], "--timeout", "0 must be a finite time > 0 s"),
+    (["cmd", "stop", "--repeat", "0"], "--repeat", "0 must be a finite time > 0 s"),
+    (["cmd", "stop", "--repeat", "1", "--for", "nan"], "--for",
+     "nan must be a finite time > 0 s"),
+])
+def test_a_tool_refuses_a_number_out_of_range(words: list[str], option: str, problem: str,
+                                              capsys: pytest.CaptureFixture[str]) -> None:
+    """Each was taken (0 s waited nothing, --count 0 printed nothing; a negative time-out
+    raised a traceback in Zenoh): now argparse's exit 2, naming the option."""
+    from wmmd.cli import _parser
+
+    with pytest.raises(SystemExit) as exited:
+        _parser(words[0]).parse_args(words)
+    assert exited.value.code == 2
+    assert capsys.readouterr().err.endswith(
+        f"wmmd {words[0]}: error: argument {option}: {problem}\n")
+
+
+def test_cmd_refuses_an_unknown_verb_without_asking() -> None:
+    out = wmmd("cmd", "jump", "--connect", nowhere())
+    assert out.returncode == 2
+    assert out.stderr.endswith("wmmd cmd: error: argument VERB: invalid choice: 'jump' "
+                               "(choose from 'start', 'stop', 'estop', 'reset', "
+                               "'move_joints', 'base_velocity')\n")
+
+
+def test_cmd_refuses_for_without_repeat() -> None:
+    out = wmmd("cmd", "stop", "--for", "5", "--connect", nowhere())
+    assert out.returncode == 2
+    assert out.stderr == "wmmd cmd: --for: only with --repeat (how long to resend)\n"
+
+
+def test_record_refuses_a_directory_as_its_file(tmp_path: Path) -> None:
+    out = wmmd("record", "--out", str(tmp_path), "--connect", nowhere())
+    assert out.returncode == 2
+    assert out.stderr == f"wmmd record: --out {tmp_path}: is a directory; give a file name\n"

@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import sys
 import threading
 import time
@@ -242,6 +243,9 @@ def run_cmd(args: argparse.Namespace) -> int:
     except UsageError as exc:
         print(f"wmmd cmd: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    if args.for_s is not None and args.repeat is None:
+        print("wmmd cmd: --for: only with --repeat (how long to resend)", file=sys.stderr)
+        return EXIT_USAGE
     if args.robot == "*":  # reading every robot is fine; commanding them all at once is not
         print("wmmd cmd: --robot '*': a command goes to one robot; give its id",
               file=sys.stderr)
@@ -275,6 +279,8 @@ def run_record(args: argparse.Namespace) -> int:
     from wmmd.telemetry.record import Recorder
 
     out = Path(args.out)
+    if out.is_dir():
+        raise UsageError(f"--out {out}: is a directory; give a file name")
     if not out.parent.is_dir():
         raise UsageError(f"--out {out}: {out.parent} is not a directory")
     stop = _stop_on_signals()  # first: a signal while the session opens is noticed
@@ -313,13 +319,24 @@ def _guard(func: Any) -> Any:
 
 
 def _seconds(text: str) -> float:
-    """An argparse type: a number of seconds > 0."""
+    """An argparse type: a finite number of seconds > 0."""
     try:
         value = float(text)
     except ValueError as exc:
         raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from exc
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"{text} must be > 0 s")
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"{text} must be a finite time > 0 s")
+    return value
+
+
+def _count(text: str) -> int:
+    """An argparse type: a whole number > 0."""
+    try:
+        value = int(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from exc
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text} must be > 0")
     return value
 
 
@@ -335,14 +352,14 @@ def add_parser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) 
     echo.add_argument("key", nargs="?", help="state | loop | fnn | events | alive, or a "
                       "key expression (default: every key of the robot)")
     echo.add_argument("--table", action="store_true", help="a compact line per state sample")
-    echo.add_argument("--count", type=int, help="stop after this many samples")
-    echo.add_argument("--duration", type=float, help="stop after this many seconds (s)")
+    echo.add_argument("--count", type=_count, help="stop after this many samples")
+    echo.add_argument("--duration", type=_seconds, help="stop after this many seconds (s)")
     _add_wait(echo)
     add_session_arguments(echo)
     echo.set_defaults(func=_guard(run_echo))
 
     status = subparsers.add_parser("status", help="query the daemon's status")
-    status.add_argument("--timeout", type=float, default=2.0, help="s (default 2)")
+    status.add_argument("--timeout", type=_seconds, default=2.0, help="s (default 2)")
     status.add_argument("--compact", action="store_true", help="one JSON line")
     add_session_arguments(status)
     status.set_defaults(func=_guard(run_status))
@@ -350,20 +367,20 @@ def add_parser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) 
     cmd = subparsers.add_parser(
         "cmd", help="send a command: start TASK | stop | estop [REASON] | reset | "
                     "move_joints JOINT=RAD ... | base_velocity V OMEGA")
-    cmd.add_argument("verb", help=", ".join(keys.VERBS))
+    cmd.add_argument("verb", choices=keys.VERBS, metavar="VERB", help=", ".join(keys.VERBS))
     cmd.add_argument("args", nargs="*", help="positional values or NAME=VALUE")
     cmd.add_argument("--json", help="the payload as JSON (instead of arguments)")
-    cmd.add_argument("--timeout", type=float, default=2.0, help="reply time-out (s)")
-    cmd.add_argument("--repeat", type=float, metavar="S",
+    cmd.add_argument("--timeout", type=_seconds, default=2.0, help="reply time-out (s)")
+    cmd.add_argument("--repeat", type=_seconds, metavar="S",
                      help="resend every S seconds (keeps base_velocity alive)")
-    cmd.add_argument("--for", dest="for_s", type=float, metavar="S",
+    cmd.add_argument("--for", dest="for_s", type=_seconds, metavar="S",
                      help="with --repeat: for this long (s)")
     add_session_arguments(cmd)
     cmd.set_defaults(func=_guard(run_cmd))
 
     rec = subparsers.add_parser("record", help="record telemetry into an MCAP file")
     rec.add_argument("--out", required=True, help="MCAP file to write")
-    rec.add_argument("--duration", type=float, help="stop after this many seconds (s)")
+    rec.add_argument("--duration", type=_seconds, help="stop after this many seconds (s)")
     _add_wait(rec)
     rec.add_argument("--ready-file", help=argparse.SUPPRESS)  # written at the first sample
     add_session_arguments(rec)
