@@ -99,6 +99,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     except ValueError as exc:  # a robot id or an endpoint the options refuse
         print(f"wmmd run: {exc}", file=sys.stderr)
         return EXIT_CONFIG
+    if args.laps and not cfg.autostart:
+        print(f"wmmd run: --laps: only with autostart ({path} has autostart: false; there "
+              "each start command runs one lap)", file=sys.stderr)
+        return EXIT_CONFIG
     app = _built_or_exit(cfg, lockstep=args.lockstep)
     daemon = app.daemon
     apply_interpreter_settings(cfg.loop)
@@ -254,7 +258,7 @@ def _parser(command: str | None = None) -> argparse.ArgumentParser:
     run.add_argument("--lockstep", action="store_true",
                      help="advance simulated time one period per cycle, as fast as possible")
     run.add_argument("--laps", type=_positive(int), help="autostart: run the task this many times "
-                     "(default: the configuration's laps)")
+                     "(default: the configuration's laps; refused without autostart)")
     run.add_argument("--view", action="store_true", help="open MuJoCo's viewer (needs a display)")
     run.add_argument("--summary-json", metavar="FILE", help="also write the exit summary as JSON")
     from wmmd.telemetry.session import add_daemon_arguments

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 
+ROOT = Path(__file__).resolve().parents[2]
 HEAVY = ("wmmd.plan.splines", "wmmd.daemon", "wmmd.build", "scipy", "pinocchio", "ruckig")
 
 
@@ -54,6 +55,18 @@ def test_run_refuses_a_robot_id_that_is_not_one_key_chunk(
     err = capsys.readouterr().err
     assert err == f"wmmd run: --robot: robot id {robot!r} must be one key chunk (letters, " \
                   "digits, _ - .)\n"
+
+
+def test_run_refuses_laps_without_autostart(capsys: pytest.CaptureFixture[str]) -> None:
+    """``--laps`` only sets autostart's repetitions: without autostart it was ignored."""
+    from wmmd.cli import EXIT_CONFIG, main
+
+    config = ROOT / "config" / "wmmd-commands.yaml"
+    assert main(["run", "--config", str(config), "--laps", "2", "--duration", "1"]) == \
+        EXIT_CONFIG
+    assert capsys.readouterr().err == (f"wmmd run: --laps: only with autostart ({config} has "
+                                       "autostart: false; there each start command runs one "
+                                       "lap)\n")
 
 
 @pytest.mark.parametrize("option", ["--listen", "--connect"])
@@ -150,8 +163,6 @@ def test_no_daemon_and_a_duration_shorter_than_the_wait(tool: str, tmp_path: Pat
                          if tool == "record" else [])
     assert not out_file.exists()
 
-
-ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture
