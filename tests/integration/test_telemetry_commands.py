@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import json
 import os
+import subprocess
+import sys
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -14,6 +16,7 @@ import zenoh
 
 from tests.integration.harness import (
     ACL_CONFIG,
+    ROOT,
     Collector,
     DaemonProcess,
     close_all,
@@ -37,6 +40,7 @@ class Plant:
     proc: DaemonProcess
     session: zenoh.Session
     seen: Collector
+    endpoint: str
 
     def cmd(self, verb: str, payload: object = None) -> tuple[bool, dict[str, object]]:
         raw = payload if isinstance(payload, str | None) else json.dumps(payload)
@@ -78,7 +82,7 @@ def plant(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Plant]:
     seen = Collector(session, keys.everything(ROBOT))
     try:
         proc.wait_ready(session, ROBOT)
-        yield Plant(proc, session, seen)
+        yield Plant(proc, session, seen, endpoint)
     finally:
         close_all(seen, session)
         assert proc.stop() == 0, proc.log.read_text()[-2000:]
@@ -114,6 +118,32 @@ def test_bad_command_gets_an_error_and_changes_nothing(
     assert not ok and message in str(body["error"]), body
     assert plant.state() == "hold"
     assert len(plant.events()) == events
+
+
+def test_echo_of_a_quiet_key_waits_on_while_the_daemon_is_alive(plant: Plant) -> None:
+    """``wmmd echo events`` with the daemon idle in HOLD: past ``--wait`` it says the daemon
+    is there and waits on (it gave up, exit 3, asking whether a daemon ran); the e-stop's
+    event is printed then."""
+    plant.to_hold()
+    echo = subprocess.Popen([sys.executable, "-m", "wmmd.cli", "echo", "events", "--robot",
+                             ROBOT, "--connect", plant.endpoint, "--wait", "1", "--count", "1",
+                             "--duration", str(8 * TIMEOUT)],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert echo.stderr is not None
+        note = echo.stderr.readline()  # written once --wait passed with nothing heard
+        assert plant.cmd("estop", {"reason": "echo waits"})[0]
+        out, err = echo.communicate(timeout=4 * TIMEOUT)
+    finally:
+        echo.kill()
+        echo.wait()
+    assert note == (f"wmmd echo: no sample on wmm/{ROBOT}/events in 1 s, but wmm/{ROBOT}/alive "
+                    "is alive: waiting on (events come with state changes; --duration, --count "
+                    "or Ctrl-C ends it)\n")
+    assert echo.returncode == 0 and err == "", err
+    event = json.loads(out)
+    assert (event["state"], event["reason"]) == ("estop", "echo waits")
+    plant.to_hold()
 
 
 def test_start_then_stop(plant: Plant) -> None:

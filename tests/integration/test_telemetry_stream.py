@@ -188,3 +188,18 @@ def test_a_wrong_robot_id_gets_a_line_and_exit_3(daemon: tuple[DaemonProcess, st
     assert done.stdout == ""
     if tool == "record":
         assert not out.exists() and f"removed {out}" in done.stderr
+
+
+def test_a_key_that_names_nothing_is_told_apart_from_no_daemon(
+        daemon: tuple[DaemonProcess, str]) -> None:
+    """The daemon is alive, the key a typo: echo waits on past --wait, and says which."""
+    _, endpoint = daemon
+    done = run("wmmd.cli", "echo", "nothing", "--robot", ROBOT, "--wait", "1", "--duration",
+               "3", "--connect", endpoint)
+    assert done.returncode == 3 and done.stdout == ""
+    first, last = done.stderr.splitlines()
+    assert first.startswith(f"wmmd echo: no sample on wmm/{ROBOT}/nothing in 1 s, but "
+                            f"wmm/{ROBOT}/alive is alive: waiting on")
+    assert last.startswith(f"wmmd echo: no sample on wmm/{ROBOT}/nothing in ")
+    assert last.endswith(f" s (wmm/{ROBOT}/alive is alive: the key is quiet or names nothing)")
+    assert float(last.split(" in ")[1].split()[0]) >= 3.0  # waited to --duration, not --wait

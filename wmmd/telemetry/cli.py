@@ -143,18 +143,28 @@ def run_echo(args: argparse.Namespace) -> int:
         alive = sample.kind == zenoh.SampleKind.PUT
         emit(json.dumps({"key": str(sample.key_expr), "alive": alive}))
 
+    alive = threading.Event()  # the daemon's liveliness token seen: it is there, the key quiet
+    token = _alive_key(sel, opts.robot)
     if sel.endswith("/" + keys.ALIVE):
-        sub = session.liveliness().declare_subscriber(sel, on_alive, history=True)
+        subs = [session.liveliness().declare_subscriber(sel, on_alive, history=True)]
     else:
-        sub = session.declare_subscriber(sel, on_sample)
+        subs = [session.declare_subscriber(sel, on_sample),
+                session.liveliness().declare_subscriber(token, lambda _: alive.set(),
+                                                        history=True)]
     start = time.monotonic()
     end = None if args.duration is None else start + args.duration
     printed = 0
+    quiet_noted = False
     try:
         while not stop.is_set() and (wanted is None or printed < wanted):
             now = time.monotonic()
-            if (end is not None and now >= end) or (not printed and now - start >= args.wait):
+            if end is not None and now >= end:
                 break
+            if not printed and not quiet_noted and now - start >= args.wait:
+                if not alive.is_set():
+                    break  # nobody there: give up (the line below says what and where)
+                _quiet_key(sel, token, args.wait)
+                quiet_noted = True
             with cond:
                 cond.wait_for(lambda: bool(lines), timeout=0.2)
                 batch, lines[:] = lines[:], []
@@ -164,12 +174,33 @@ def run_echo(args: argparse.Namespace) -> int:
     except BrokenPipeError:
         pass
     finally:
-        undeclare(sub)
+        for sub in subs:
+            undeclare(sub)
         close(session)
     if not printed:
-        _nothing_arrived("echo", sel, opts, time.monotonic() - start)
+        waited = time.monotonic() - start
+        if alive.is_set():
+            print(f"wmmd echo: no sample on {sel} in {waited:.1f} s ({token} is alive: the key "
+                  "is quiet or names nothing)", file=sys.stderr)
+        else:
+            _nothing_arrived("echo", sel, opts, waited)
         return EXIT_NO_REPLY
     return EXIT_OK
+
+
+def _alive_key(selector: str, robot: str) -> str:
+    """The liveliness token of the robot(s) ``selector`` reads (``robot``'s when it names
+    none): ``wmm/<robot chunk>/alive``."""
+    root, _, rest = selector.partition("/")
+    chunk = rest.split("/", 1)[0] if root == keys.ROOT and rest else robot
+    return keys.key(chunk, keys.ALIVE)
+
+
+def _quiet_key(selector: str, token: str, wait: float) -> None:
+    """The stderr line of ``echo`` when the daemon is there but its key has been quiet."""
+    print(f"wmmd echo: no sample on {selector} in {wait:g} s, but {token} is alive: waiting "
+          "on (events come with state changes; --duration, --count or Ctrl-C ends it)",
+          file=sys.stderr, flush=True)
 
 
 def ask(session: zenoh.Session, selector: str, payload: bytes | None,
@@ -340,10 +371,10 @@ def _count(text: str) -> int:
     return value
 
 
-def _add_wait(p: argparse.ArgumentParser) -> None:
+def _add_wait(p: argparse.ArgumentParser, unless: str = "") -> None:
     p.add_argument("--wait", type=_seconds, default=DEFAULT_WAIT_S, metavar="S",
                    help="give up (exit 3) when no sample arrived within S seconds "
-                        f"(default {DEFAULT_WAIT_S:g})")
+                        f"(default {DEFAULT_WAIT_S:g}){unless}")
 
 
 def add_parser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -354,7 +385,7 @@ def add_parser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) 
     echo.add_argument("--table", action="store_true", help="a compact line per state sample")
     echo.add_argument("--count", type=_count, help="stop after this many samples")
     echo.add_argument("--duration", type=_seconds, help="stop after this many seconds (s)")
-    _add_wait(echo)
+    _add_wait(echo, "; while the robot's alive token is there, say so and wait on")
     add_session_arguments(echo)
     echo.set_defaults(func=_guard(run_echo))
 
