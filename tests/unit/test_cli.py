@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 
+ROOT = Path(__file__).resolve().parents[2]
 HEAVY = ("wmmd.plan.splines", "wmmd.daemon", "wmmd.build", "scipy", "pinocchio", "ruckig")
 
 
@@ -54,6 +55,18 @@ def test_run_refuses_a_robot_id_that_is_not_one_key_chunk(
     err = capsys.readouterr().err
     assert err == f"wmmd run: --robot: robot id {robot!r} must be one key chunk (letters, " \
                   "digits, _ - .)\n"
+
+
+def test_run_refuses_laps_without_autostart(capsys: pytest.CaptureFixture[str]) -> None:
+    """``--laps`` only sets autostart's repetitions: without autostart it was ignored."""
+    from wmmd.cli import EXIT_CONFIG, main
+
+    config = ROOT / "config" / "wmmd-commands.yaml"
+    assert main(["run", "--config", str(config), "--laps", "2", "--duration", "1"]) == \
+        EXIT_CONFIG
+    assert capsys.readouterr().err == (f"wmmd run: --laps: only with autostart ({config} has "
+                                       "autostart: false; there each start command runs one "
+                                       "lap)\n")
 
 
 @pytest.mark.parametrize("option", ["--listen", "--connect"])
@@ -149,3 +162,104 @@ def test_no_daemon_and_a_duration_shorter_than_the_wait(tool: str, tmp_path: Pat
     assert lines[1:] == ([f"wmmd record: removed {out_file}: it would hold no message"]
                          if tool == "record" else [])
     assert not out_file.exists()
+
+
+
+@pytest.fixture
+def no_render(monkeypatch: pytest.MonkeyPatch) -> None:
+    """``wmmd snapshot`` fails the test if it builds the application it would render."""
+    import wmmd.snapshot
+
+    def refuse(*_: object, **__: object) -> None:
+        raise AssertionError("the snapshot's application was built")
+
+    monkeypatch.setattr(wmmd.snapshot, "build_app", refuse)
+
+
+@pytest.mark.usefixtures("no_render")
+def test_snapshot_refuses_another_backend_before_building_it(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A socketcan configuration would enable the robot's drives (and autostart its task)."""
+    from wmmd.cli import EXIT_CONFIG, main
+
+    config = ROOT / "config" / "wmmd-vcan.yaml"
+    out = tmp_path / "s.png"
+    assert main(["snapshot", "--config", str(config), "--out", str(out)]) == EXIT_CONFIG
+    assert capsys.readouterr().err == (f"wmmd snapshot: {config}: backend socketcan: a "
+                                       "snapshot renders the MuJoCo simulation (backend: "
+                                       "mujoco) and never opens the drives\n")
+    assert not out.exists()
+
+
+@pytest.mark.usefixtures("no_render")
+@pytest.mark.parametrize(("name", "problem"), [
+    ("", "is a directory; give a file name ending in .png"),
+    ("s.jpg", "a PNG file's name ends in .png"),
+    ("nowhere/s.png", "{tmp}/nowhere is not a directory"),
+])
+def test_snapshot_refuses_an_out_path_before_rendering(
+        name: str, problem: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from wmmd.cli import EXIT_CONFIG, main
+
+    out = tmp_path / name
+    assert main(["snapshot", "--out", str(out)]) == EXIT_CONFIG
+    assert capsys.readouterr().err == \
+        f"wmmd snapshot: --out {out}: {problem.format(tmp=tmp_path)}\n"
+
+
+@pytest.mark.parametrize("at", ["-1", "inf", "nan"])
+def test_snapshot_refuses_a_time_that_is_not_finite_and_non_negative(
+        at: str, capsys: pytest.CaptureFixture[str]) -> None:
+    from wmmd.cli import _parser
+
+    with pytest.raises(SystemExit) as exited:
+        _parser("snapshot").parse_args(["snapshot", "--at", at, "--out", "s.png"])
+    assert exited.value.code == 2
+    assert capsys.readouterr().err.endswith(
+        f"wmmd snapshot: error: argument --at: {at} must be a finite time >= 0 s\n")
+
+
+@pytest.mark.parametrize(("words", "option", "problem"), [
+    (["echo", "--count", "0"], "--count", "0 must be > 0"),
+    (["echo", "--count", "1.5"], "--count", "'1.5' is not a whole number"),
+    (["echo", "--duration", "-1"], "--duration", "-1 must be a finite time > 0 s"),
+    (["echo", "--wait", "inf"], "--wait", "inf must be a finite time > 0 s"),
+    (["record", "--out", "r.mcap", "--duration", "0"], "--duration",
+     "0 must be a finite time > 0 s"),
+    (["status", "--timeout", "-1"], "--timeout", "-1 must be a finite time > 0 s"),
+    (["cmd", "stop", "--timeout", "0"], "--timeout", "0 must be a finite time > 0 s"),
+    (["cmd", "stop", "--repeat", "0"], "--repeat", "0 must be a finite time > 0 s"),
+    (["cmd", "stop", "--repeat", "1", "--for", "nan"], "--for",
+     "nan must be a finite time > 0 s"),
+])
+def test_a_tool_refuses_a_number_out_of_range(words: list[str], option: str, problem: str,
+                                              capsys: pytest.CaptureFixture[str]) -> None:
+    """Each was taken (0 s waited nothing, --count 0 printed nothing; a negative time-out
+    raised a traceback in Zenoh): now argparse's exit 2, naming the option."""
+    from wmmd.cli import _parser
+
+    with pytest.raises(SystemExit) as exited:
+        _parser(words[0]).parse_args(words)
+    assert exited.value.code == 2
+    assert capsys.readouterr().err.endswith(
+        f"wmmd {words[0]}: error: argument {option}: {problem}\n")
+
+
+def test_cmd_refuses_an_unknown_verb_without_asking() -> None:
+    out = wmmd("cmd", "jump", "--connect", nowhere())
+    assert out.returncode == 2
+    assert out.stderr.endswith("wmmd cmd: error: argument VERB: invalid choice: 'jump' "
+                               "(choose from 'start', 'stop', 'estop', 'reset', "
+                               "'move_joints', 'base_velocity')\n")
+
+
+def test_cmd_refuses_for_without_repeat() -> None:
+    out = wmmd("cmd", "stop", "--for", "5", "--connect", nowhere())
+    assert out.returncode == 2
+    assert out.stderr == "wmmd cmd: --for: only with --repeat (how long to resend)\n"
+
+
+def test_record_refuses_a_directory_as_its_file(tmp_path: Path) -> None:
+    out = wmmd("record", "--out", str(tmp_path), "--connect", nowhere())
+    assert out.returncode == 2
+    assert out.stderr == f"wmmd record: --out {tmp_path}: is a directory; give a file name\n"

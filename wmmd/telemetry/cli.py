@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import sys
 import threading
 import time
@@ -142,18 +143,28 @@ def run_echo(args: argparse.Namespace) -> int:
         alive = sample.kind == zenoh.SampleKind.PUT
         emit(json.dumps({"key": str(sample.key_expr), "alive": alive}))
 
+    alive = threading.Event()  # the daemon's liveliness token seen: it is there, the key quiet
+    token = _alive_key(sel, opts.robot)
     if sel.endswith("/" + keys.ALIVE):
-        sub = session.liveliness().declare_subscriber(sel, on_alive, history=True)
+        subs = [session.liveliness().declare_subscriber(sel, on_alive, history=True)]
     else:
-        sub = session.declare_subscriber(sel, on_sample)
+        subs = [session.declare_subscriber(sel, on_sample),
+                session.liveliness().declare_subscriber(token, lambda _: alive.set(),
+                                                        history=True)]
     start = time.monotonic()
     end = None if args.duration is None else start + args.duration
     printed = 0
+    quiet_noted = False
     try:
         while not stop.is_set() and (wanted is None or printed < wanted):
             now = time.monotonic()
-            if (end is not None and now >= end) or (not printed and now - start >= args.wait):
+            if end is not None and now >= end:
                 break
+            if not printed and not quiet_noted and now - start >= args.wait:
+                if not alive.is_set():
+                    break  # nobody there: give up (the line below says what and where)
+                _quiet_key(sel, token, args.wait)
+                quiet_noted = True
             with cond:
                 cond.wait_for(lambda: bool(lines), timeout=0.2)
                 batch, lines[:] = lines[:], []
@@ -163,12 +174,33 @@ def run_echo(args: argparse.Namespace) -> int:
     except BrokenPipeError:
         pass
     finally:
-        undeclare(sub)
+        for sub in subs:
+            undeclare(sub)
         close(session)
     if not printed:
-        _nothing_arrived("echo", sel, opts, time.monotonic() - start)
+        waited = time.monotonic() - start
+        if alive.is_set():
+            print(f"wmmd echo: no sample on {sel} in {waited:.1f} s ({token} is alive: the key "
+                  "is quiet or names nothing)", file=sys.stderr)
+        else:
+            _nothing_arrived("echo", sel, opts, waited)
         return EXIT_NO_REPLY
     return EXIT_OK
+
+
+def _alive_key(selector: str, robot: str) -> str:
+    """The liveliness token of the robot(s) ``selector`` reads (``robot``'s when it names
+    none): ``wmm/<robot chunk>/alive``."""
+    root, _, rest = selector.partition("/")
+    chunk = rest.split("/", 1)[0] if root == keys.ROOT and rest else robot
+    return keys.key(chunk, keys.ALIVE)
+
+
+def _quiet_key(selector: str, token: str, wait: float) -> None:
+    """The stderr line of ``echo`` when the daemon is there but its key has been quiet."""
+    print(f"wmmd echo: no sample on {selector} in {wait:g} s, but {token} is alive: waiting "
+          "on (events come with state changes; --duration, --count or Ctrl-C ends it)",
+          file=sys.stderr, flush=True)
 
 
 def ask(session: zenoh.Session, selector: str, payload: bytes | None,
@@ -242,6 +274,9 @@ def run_cmd(args: argparse.Namespace) -> int:
     except UsageError as exc:
         print(f"wmmd cmd: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    if args.for_s is not None and args.repeat is None:
+        print("wmmd cmd: --for: only with --repeat (how long to resend)", file=sys.stderr)
+        return EXIT_USAGE
     if args.robot == "*":  # reading every robot is fine; commanding them all at once is not
         print("wmmd cmd: --robot '*': a command goes to one robot; give its id",
               file=sys.stderr)
@@ -275,6 +310,8 @@ def run_record(args: argparse.Namespace) -> int:
     from wmmd.telemetry.record import Recorder
 
     out = Path(args.out)
+    if out.is_dir():
+        raise UsageError(f"--out {out}: is a directory; give a file name")
     if not out.parent.is_dir():
         raise UsageError(f"--out {out}: {out.parent} is not a directory")
     stop = _stop_on_signals()  # first: a signal while the session opens is noticed
@@ -313,20 +350,31 @@ def _guard(func: Any) -> Any:
 
 
 def _seconds(text: str) -> float:
-    """An argparse type: a number of seconds > 0."""
+    """An argparse type: a finite number of seconds > 0."""
     try:
         value = float(text)
     except ValueError as exc:
         raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from exc
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"{text} must be > 0 s")
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"{text} must be a finite time > 0 s")
     return value
 
 
-def _add_wait(p: argparse.ArgumentParser) -> None:
+def _count(text: str) -> int:
+    """An argparse type: a whole number > 0."""
+    try:
+        value = int(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from exc
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text} must be > 0")
+    return value
+
+
+def _add_wait(p: argparse.ArgumentParser, unless: str = "") -> None:
     p.add_argument("--wait", type=_seconds, default=DEFAULT_WAIT_S, metavar="S",
                    help="give up (exit 3) when no sample arrived within S seconds "
-                        f"(default {DEFAULT_WAIT_S:g})")
+                        f"(default {DEFAULT_WAIT_S:g}){unless}")
 
 
 def add_parser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -335,14 +383,14 @@ def add_parser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) 
     echo.add_argument("key", nargs="?", help="state | loop | fnn | events | alive, or a "
                       "key expression (default: every key of the robot)")
     echo.add_argument("--table", action="store_true", help="a compact line per state sample")
-    echo.add_argument("--count", type=int, help="stop after this many samples")
-    echo.add_argument("--duration", type=float, help="stop after this many seconds (s)")
-    _add_wait(echo)
+    echo.add_argument("--count", type=_count, help="stop after this many samples")
+    echo.add_argument("--duration", type=_seconds, help="stop after this many seconds (s)")
+    _add_wait(echo, "; while the robot's alive token is there, say so and wait on")
     add_session_arguments(echo)
     echo.set_defaults(func=_guard(run_echo))
 
     status = subparsers.add_parser("status", help="query the daemon's status")
-    status.add_argument("--timeout", type=float, default=2.0, help="s (default 2)")
+    status.add_argument("--timeout", type=_seconds, default=2.0, help="s (default 2)")
     status.add_argument("--compact", action="store_true", help="one JSON line")
     add_session_arguments(status)
     status.set_defaults(func=_guard(run_status))
@@ -350,20 +398,20 @@ def add_parser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) 
     cmd = subparsers.add_parser(
         "cmd", help="send a command: start TASK | stop | estop [REASON] | reset | "
                     "move_joints JOINT=RAD ... | base_velocity V OMEGA")
-    cmd.add_argument("verb", help=", ".join(keys.VERBS))
+    cmd.add_argument("verb", choices=keys.VERBS, metavar="VERB", help=", ".join(keys.VERBS))
     cmd.add_argument("args", nargs="*", help="positional values or NAME=VALUE")
     cmd.add_argument("--json", help="the payload as JSON (instead of arguments)")
-    cmd.add_argument("--timeout", type=float, default=2.0, help="reply time-out (s)")
-    cmd.add_argument("--repeat", type=float, metavar="S",
+    cmd.add_argument("--timeout", type=_seconds, default=2.0, help="reply time-out (s)")
+    cmd.add_argument("--repeat", type=_seconds, metavar="S",
                      help="resend every S seconds (keeps base_velocity alive)")
-    cmd.add_argument("--for", dest="for_s", type=float, metavar="S",
+    cmd.add_argument("--for", dest="for_s", type=_seconds, metavar="S",
                      help="with --repeat: for this long (s)")
     add_session_arguments(cmd)
     cmd.set_defaults(func=_guard(run_cmd))
 
     rec = subparsers.add_parser("record", help="record telemetry into an MCAP file")
     rec.add_argument("--out", required=True, help="MCAP file to write")
-    rec.add_argument("--duration", type=float, help="stop after this many seconds (s)")
+    rec.add_argument("--duration", type=_seconds, help="stop after this many seconds (s)")
     _add_wait(rec)
     rec.add_argument("--ready-file", help=argparse.SUPPRESS)  # written at the first sample
     add_session_arguments(rec)
