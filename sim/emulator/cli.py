@@ -5,8 +5,10 @@ injected by lines on stdin, ``KIND NODE [key=value ...]`` with KIND one of heart
 heartbeat-start, emcy (code=, schunk=), fault (code=, schunk=, persistent=0|1), silence,
 flood (duration=), disable (the drive drops to Switch On Disabled), quickstop (it enters
 Quick Stop Active, then follows 0x605A), reboot [operational] (boot-up, dictionary reset,
-back pre-operational or operational), clear; each answered by ``ok ...`` or ``error ...``.
-NODE may list several, ``4,6``: injected between the same two SYNCs. ``status`` answers
+back pre-operational or operational), sto (the power stage's supply cut: EMCY, FAULT until
+a fault reset after sto-release), sto-release, clear; each answered by ``ok ...`` or
+``error ...``. NODE may list several, ``4,6`` or ``1,2,3,4,5,6,7,8`` (an E-stop): injected
+between the same two SYNCs. ``status`` answers
 ``ok status syncs=N 1=operation_enabled 2=...`` (the SYNCs handled, each node's state).
 SIGUSR1 puts the ``--signal-node`` into FAULT, SIGUSR2 stops its heartbeat.
 """

@@ -49,12 +49,19 @@ logger = logging.getLogger(__name__)
 EMCY_RESET = 0x0000
 EMCY_GENERIC = 0x1000
 EMCY_BRAKE = 0x5441
-"""The error of a drive that comes up in FAULT (brake / safety input)."""
+"""The error of a drive that comes up in FAULT (brake / safety input); also a wheel drive's
+STO input (an assumption: docs/can.md, "The E-stop chain")."""
+EMCY_DC_LINK_UNDER_VOLTAGE_2 = 0x3222
+"""CiA 402 "DC link under-voltage No.2", SCHUNK's "Low voltage" (FZI's EMCY_schunk.ini): an
+LWA4 module whose motor supply is cut."""
 REGISTER_GENERIC = 0x01
+REGISTER_VOLTAGE = 0x04
 REGISTER_MANUFACTURER = 0x80
 REGISTER_FAULT = REGISTER_GENERIC | REGISTER_MANUFACTURER
 SCHUNK_ERROR = 0x88
 """SCHUNK error class, manufacturer byte 0 of an LWA4 EMCY."""
+SCHUNK_MOTOR_VOLTAGE_LOW = 0x74
+"""SCHUNK error code (libPowerballArm's schunkErrors.h), manufacturer byte 1."""
 
 ABORT_VALUE_RANGE = 0x06090030
 ABORT_DEVICE_STATE = 0x08000022
@@ -84,6 +91,9 @@ class Injected:
     silent: bool = False
     fault_cause: bool = False
     """A FAULT that a reset cannot clear until cleared."""
+    power_off: bool = False
+    """The power stage's supply is cut (an E-stop circuit, STO) until released: a fault
+    reset cannot clear the FAULT meanwhile."""
 
 
 class EmulatedDrive:
@@ -213,7 +223,8 @@ class EmulatedDrive:
             command = command_of(cw, self.controlword)
             self.controlword = cw
             before = self.state
-            if command is Command.FAULT_RESET and self.injected.fault_cause:
+            if command is Command.FAULT_RESET and (self.injected.fault_cause
+                                                   or self.injected.power_off):
                 return  # the cause persists
             after = next_state(before, command, self.quick_stop_option)
             if after is before:
@@ -244,6 +255,28 @@ class EmulatedDrive:
             self.injected.fault_cause = persistent
             if self.state is not State.FAULT:
                 self.enter(State.FAULT_REACTION_ACTIVE, f"error 0x{code:04X}")
+
+    def cut_power(self) -> None:
+        """The power stage's supply cut while the logic supply stays on (an E-stop circuit,
+        STO): the drive's EMCY, then Fault Reaction Active and Fault, latched until a fault
+        reset after :meth:`restore_power`. An LWA4 module reports 0x3222 with SCHUNK error
+        0x74 (motor voltage low), a wheel drive 0x5441 (its STO input; an assumption).
+        Position, 0x2050 and NMT state are kept (docs/can.md, "The E-stop chain")."""
+        with self._lock:
+            self.injected.power_off = True
+            if self.profile.lwa4:
+                self.fall_into_fault(EMCY_DC_LINK_UNDER_VOLTAGE_2, SCHUNK_MOTOR_VOLTAGE_LOW,
+                                     persistent=self.injected.fault_cause,
+                                     register=REGISTER_GENERIC | REGISTER_VOLTAGE)
+            else:
+                self.fall_into_fault(EMCY_BRAKE, persistent=self.injected.fault_cause,
+                                     register=REGISTER_GENERIC)
+
+    def restore_power(self) -> None:
+        """The power stage's supply is back (the E-stop released): no frame; the FAULT stays
+        until the master's fault reset."""
+        with self._lock:
+            self.injected.power_off = False
 
     def send_emcy(self, code: int, register: int, manufacturer: bytes = b"") -> None:
         """Send an EMCY (not while silent)."""

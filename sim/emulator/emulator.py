@@ -50,8 +50,9 @@ from wmmd.options import DEFAULT_CONFIG, RobotOptions, WmmdConfig, load_config
 logger = logging.getLogger(__name__)
 
 FAULT_KINDS = ("heartbeat-stop", "heartbeat-start", "emcy", "fault", "silence", "flood",
-               "disable", "quickstop", "reboot", "clear")
-"""Faults :meth:`Emulator.inject` knows (``clear`` undoes the others)."""
+               "disable", "quickstop", "reboot", "sto", "sto-release", "clear")
+"""Faults :meth:`Emulator.inject` knows (``clear`` undoes the others but ``sto``, which
+``sto-release`` ends)."""
 NMT_COB_ID = 0x000
 SYNC_COB_ID = 0x080
 RPDO1_BASE = 0x200
@@ -379,6 +380,10 @@ class Emulator:
             d.local_command(Command.QUICK_STOP, "injected: quick-stop input")
         elif kind == "reboot":
             d.reboot(operational)
+        elif kind == "sto":
+            d.cut_power()
+        elif kind == "sto-release":
+            d.restore_power()
         elif kind == "clear":
             if d.injected.silent:
                 self.network.subscribe(d.local.sdo.rx_cobid, d.local.sdo.on_request)

@@ -52,6 +52,12 @@ SW = {
 EMCY_HEARTBEAT = bytes.fromhex("3081110000000000")
 EMCY_RPDO = bytes.fromhex("5082110000000000")
 EMCY_SYNC = bytes.fromhex("0081110000000000")
+# the power stage's supply cut: an LWA4 module's 0x3222 (CiA 402 DC link under-voltage No.2,
+# SCHUNK "Low voltage"), register 0x05 (generic + voltage), SCHUNK error 0x88 / 0x74 (motor
+# voltage low); a wheel drive's STO input 0x5441, register 0x01 (an assumption)
+EMCY_LWA4_POWER_CUT = bytes.fromhex("2232058874000000")
+EMCY_WHEEL_STO = bytes.fromhex("4154010000000000")
+EMCY_RESET = bytes(8)
 
 
 @dataclass
@@ -470,6 +476,48 @@ def test_local_inputs_disable_and_quick_stop() -> None:
     assert d.statusword == SW[State.QUICK_STOP_ACTIVE] and sent.frames == []
 
 
+@pytest.mark.parametrize(("opts", "emcy"), [(ARM, EMCY_LWA4_POWER_CUT), (WHEEL, EMCY_WHEEL_STO)],
+                         ids=["lwa4", "wheel"])
+def test_a_power_cut_faults_until_a_fault_reset_after_its_release(
+        opts: JointBusOptions, emcy: bytes) -> None:
+    """The EMCY first (a TPDO built then shows Operation Enabled), then Fault Reaction
+    Active and Fault; a fault reset while the supply is cut changes nothing; the release
+    sends nothing; the next fault reset clears the fault (EMCY 0x0000 first). Position and
+    0x2050 are kept (the logic supply stayed on)."""
+    fake = FakeClock()
+    d, sent = enabled(opts, fake)
+    d.ext_status = 0x03  # commutation done, position verified
+    d.update_actuals(0.5, 0.0, 0.0)
+    position = d.position_raw
+    d.cut_power()
+    assert sent.frames == [(0x080 + d.id, emcy, SW[State.OPERATION_ENABLED])]
+    assert d.state is State.FAULT_REACTION_ACTIVE
+    fake.t += DriveTimers.FAULT_REACTION_TIME + EPS
+    d.poll(fake.t)
+    assert d.statusword == SW[State.FAULT]
+    for cw in (0x0000, 0x0080, 0x0000, 0x0080):  # two fault reset edges while it is cut
+        d.apply_controlword(cw)
+    assert d.statusword == SW[State.FAULT] and len(sent.frames) == 1
+    d.restore_power()
+    assert d.statusword == SW[State.FAULT] and len(sent.frames) == 1
+    d.apply_controlword(0x0000)
+    d.apply_controlword(0x0080)
+    assert d.statusword == SW[State.SWITCH_ON_DISABLED]
+    assert sent.frames[1:] == [(0x080 + d.id, EMCY_RESET, SW[State.FAULT])]
+    assert d.ext_status == 0x03 and d.position_raw == position
+
+
+def test_a_power_cut_of_a_drive_already_in_fault_keeps_its_persistent_cause() -> None:
+    d, sent = make(ARM, FakeClock())
+    d.fall_into_fault(0xFF00, 0xDD, persistent=True)
+    d.cut_power()
+    d.restore_power()
+    d.apply_controlword(0x0000)
+    d.apply_controlword(0x0080)
+    assert d.state is not State.SWITCH_ON_DISABLED  # the injected fault still persists
+    assert [data for _, data, _ in sent.frames][-1] == EMCY_LWA4_POWER_CUT
+
+
 class Injections:
     """Records what the CLI's line channel asks of the emulator."""
 
@@ -487,17 +535,19 @@ def test_cli_lines_of_the_new_injections(monkeypatch: pytest.MonkeyPatch,
                                          capsys: pytest.CaptureFixture[str]) -> None:
     monkeypatch.setattr("sys.stdin", io.StringIO(
         "disable 5\nquickstop 6\nreboot 7\nreboot 8 operational\nreboot 8 now\n"
-        "fault 4,6\nstatus\nquit\n"))
+        "fault 4,6\nstatus\nsto 1,2,3,4,5,6,7,8\nsto-release 3\nquit\n"))
     rec = Injections()
     cli._commands(rec, threading.Event(), Wakeup())  # type: ignore[arg-type]
     assert rec.calls == [("disable", 5, {}), ("quickstop", 6, {}), ("reboot", 7, {}),
                          ("reboot", 8, {"operational": True}), ("fault", 4, {}),
-                         ("fault", 6, {})]
+                         ("fault", 6, {}), *(("sto", n, {}) for n in range(1, 9)),
+                         ("sto-release", 3, {})]
     out = capsys.readouterr().out.splitlines()
     assert out[:4] == ["ok disable 5", "ok quickstop 6", "ok reboot 7",
                        "ok reboot 8 operational"]
     assert out[4].startswith("error reboot 8 now")
-    assert out[5:] == ["ok fault 4,6", "ok status syncs=7 5=fault"]
+    assert out[5:] == ["ok fault 4,6", "ok status syncs=7 5=fault", "ok sto 1,2,3,4,5,6,7,8",
+                       "ok sto-release 3"]
 
 
 # -- on the bus: reboot, injections, gains ----------------------------------------------
@@ -582,6 +632,34 @@ def test_one_injection_into_several_nodes_and_the_status_line(
     words = dict(w.split("=") for w in emu.status().split())
     assert words["syncs"] == str(emu.sync_count)
     assert words["4"] == words["6"] == "fault" and words["3"] == "switch_on_disabled"
+
+
+def test_sto_into_every_node_at_once_on_the_bus_and_its_release(
+        emulator: tuple[Emulator, can.BusABC]) -> None:
+    """``sto`` into all eight between the same two SYNCs: each sends its EMCY and ends in
+    FAULT; ``clear`` does not release it, ``sto-release`` does (the FAULT stays latched)."""
+    emu, tap = emulator
+    while tap.recv(0.0) is not None:
+        pass
+    nodes = list(range(1, 9))
+    emu.inject_all("sto", nodes)
+    emcys: dict[int, bytes] = {}
+
+    def take() -> bool:
+        m = tap.recv(0.05)
+        if m is not None and 0x081 <= m.arbitration_id <= 0x088:
+            emcys[m.arbitration_id - 0x080] = bytes(m.data)
+        return len(emcys) == len(nodes)
+
+    assert wait_for(take), emcys
+    assert {n: e[:2] for n, e in emcys.items()} == {
+        n: (b"\x22\x32" if n >= 3 else b"\x41\x54") for n in nodes}
+    assert wait_for(lambda: all(emu.drive(n).state is State.FAULT for n in nodes), WAIT)
+    emu.inject("clear", 5)
+    assert emu.drive(5).injected.power_off
+    emu.inject_all("sto-release", nodes)
+    assert not any(emu.drive(n).injected.power_off for n in nodes)
+    assert all(emu.drive(n).state is State.FAULT for n in nodes)
 
 
 def test_servo_gains_are_the_dictionary_values() -> None:
