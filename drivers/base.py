@@ -221,7 +221,8 @@ class CommandError(DriverError):
 
 @dataclass(frozen=True, slots=True)
 class FaultEvent:
-    """Why a driver entered FAULT: the joint (or "" for the bus), cause and code."""
+    """Why a driver entered FAULT: the joint (or "" for the bus, or for several joints:
+    the cause then names each), cause and code."""
 
     joint: str
     cause: str

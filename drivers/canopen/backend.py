@@ -42,11 +42,16 @@ Threads, and what each may touch:
 ``diagnostics()`` may be called from any thread: it reads plain ints and flags without a
 lock (a count may be one behind).
 
-A fault seen by any thread goes through :meth:`SocketCanDriver.detected`: the quick stop
-under ``BusCycle.lock`` at once, the event into ``_pending`` (a deque), the lifecycle's FAULT
-only if ``Driver._lock`` is free (else the control thread takes it from ``_pending`` at its
-next ``read()``). ``_supervise`` and ``_enabled_expected`` are single assignments (the
-control thread and ``detected`` write them, the cycle reads them).
+A fault seen by any thread goes through :meth:`SocketCanDriver.detected` (the bus's) or
+``_found`` (supervision's findings): the first one quick-stops every drive at once under
+``BusCycle.lock`` and opens a :class:`~drivers.canopen.gather.Gathering` (under
+``_gather_lock``, held for dictionary updates only) that takes every other node's report
+until the end of the next cycle in which every node answered (an E-stop: all eight at once);
+the cycle that closes it puts the one event into ``_pending`` (a deque), the lifecycle's
+FAULT only if ``Driver._lock`` is free (else the control thread takes it from ``_pending``
+at its next ``read()``; a walk the latch ended closes the gathering itself).
+``_supervise`` and ``_enabled_expected`` are single assignments (the control thread, the
+gathering and the closing cycle write them, the cycle reads them).
 
 Every supervision time is monotonic (:mod:`~drivers.canopen.stamps`).
 """
@@ -56,8 +61,9 @@ from __future__ import annotations
 import collections
 import logging
 import math
+import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import can
 import numpy as np
@@ -80,6 +86,7 @@ from drivers.canopen.cia402 import State
 from drivers.canopen.cycle import BusCycle, Counters
 from drivers.canopen.emcy import EMCY_BASE
 from drivers.canopen.errors import ErrorLimits
+from drivers.canopen.gather import Gathering
 from drivers.canopen.heartbeat import HeartbeatConsumer, describe
 from drivers.canopen.network import (
     NMT_PRE_OPERATIONAL,
@@ -95,7 +102,7 @@ from drivers.canopen.startup import NodeStartup
 from drivers.canopen.supervision import (
     CycleFrames,
     Expectations,
-    fault_event,
+    Finding,
     reference_time,
     sample,
     silences,
@@ -142,6 +149,9 @@ class SocketCanDriver(Driver):
         self._hb_timeout = options.heartbeat_producer_time * options.heartbeat_loss_periods
         self._emcy: collections.deque[emcy.Emcy] = collections.deque(maxlen=256)
         self._pending: collections.deque[FaultEvent] = collections.deque(maxlen=64)
+        self._gathering: Gathering | None = None
+        """The fault being gathered from every node (between the first report and its end)."""
+        self._gather_lock = threading.Lock()
         self._supervise = False
         self._enabled_expected = False
         self._boots: dict[int, int] = {}
@@ -236,6 +246,8 @@ class SocketCanDriver(Driver):
     def _on_fault(self, event: FaultEvent) -> None:
         self._supervise = False
         self._enabled_expected = False
+        with self._gather_lock:
+            self._gathering = None  # the lifecycle's fault is this one
         self._quick_stop_now()
 
     def _reset_fault(self) -> None:
@@ -255,6 +267,8 @@ class SocketCanDriver(Driver):
         uncommutated = self._reconfigure(net, todo) if net is not None else []
         self._emcy.clear()
         self._pending.clear()
+        with self._gather_lock:
+            self._gathering = None
         self.cycle.clear_faults()
         self.step("quick-stop latch lifted")
         try:  # the latch is lifted: whatever fails from here quick-stops every drive again
@@ -262,7 +276,7 @@ class SocketCanDriver(Driver):
                               lambda: self._check_pending(walking=True))
             for node in uncommutated:
                 self.step("commutation search done (0x2050 bit 0)", node.name)
-            self._walk(State.READY_TO_SWITCH_ON)
+            self._fault_reset_walk()
             self._check_pending()
             self._refuse_rebooted(counts, during="the reset")
         except BaseException:
@@ -271,6 +285,21 @@ class SocketCanDriver(Driver):
         self.step("every drive fault-reset and shut down (ready to switch on)")
         self._boots = counts
         self._supervise = True
+
+    def _fault_reset_walk(self) -> None:
+        """Every drive through the fault reset edge to ready to switch on; a drive still in
+        FAULT when the walk times out fails the reset naming every such node (the cause
+        persists: an E-stop not released)."""
+        try:
+            self._walk(State.READY_TO_SWITCH_ON)
+        except DriverError as exc:
+            faulted = [n for n in self.nodes if n.state is State.FAULT]
+            if not faulted:
+                raise
+            words = "/".join(sorted({f"0x{n.feedback.statusword:04X}" for n in faulted}))
+            raise DriverError("cannot reset: " + ", ".join(
+                f"node {n.id} ({n.name})" for n in faulted) + " still in fault after the "
+                f"fault reset (0x6041 statusword {words}): its cause persists") from exc
 
     def _reconfigure(self, net: CanNetwork, todo: recovery.ResetPlan) -> list[DriveNode]:
         """The start-up again of the nodes that rebooted since theirs (their configuration
@@ -378,6 +407,9 @@ class SocketCanDriver(Driver):
         if self.cycle.walk(target, self.options.state_timeout, nodes, disable=disable):
             return
         before = self.state
+        event = self._take_gathered(force=True)
+        if event is not None:
+            self._pending.append(event)
         self._check_pending(walking=True)
         if before is LifecycleState.FAULT or self.state is not LifecycleState.FAULT:
             raise DriverError(f"walk to {target.value} stopped by a quick stop")
@@ -416,7 +448,10 @@ class SocketCanDriver(Driver):
         for warning in verdict.warnings:
             logger.warning("%s", warning)
         if verdict.findings:
-            self.detected(fault_event(verdict.findings, self._names, self._now()))
+            self._found(verdict.findings)
+        event = self._take_gathered()
+        if event is not None:
+            self._deliver(event)
 
     def check_silence(self) -> None:
         """Heartbeat loss between cycles (the clock checks at least every quarter period)."""
@@ -425,18 +460,54 @@ class SocketCanDriver(Driver):
         now, heard = sample(self._reference_time, self._hb.last_heard)
         found = silent(heard, now, self._hb_timeout, self._names)
         if found:
-            self.detected(fault_event(found, self._names, self._now()))
+            self._found(found)
 
     def event_time(self) -> float:
         """The driver's clock (s since it was made)."""
         return self._now()
 
     def detected(self, event: FaultEvent) -> None:
-        """A fault seen on the bus: quick-stop every drive now, then latch the event."""
-        if self.cycle.stop_latch.is_set():
-            return
+        """A fault seen on the bus (a stall, send errors, bus-off): see :meth:`_report`."""
+        self._report(lambda g: g.add_event(event))
+
+    def _found(self, findings: Sequence[Finding]) -> None:
+        """Supervision's findings (one per node): see :meth:`_report`."""
+        t = self._now()
+        self._report(lambda g: g.add(findings, t))
+
+    def _report(self, add: Callable[[Gathering], None]) -> None:
+        """Into the fault being gathered; the first report (no fault latched yet) opens it
+        and quick-stops every drive now. Nothing blocks here but the quick stop's wait for
+        a cycle in progress (``BusCycle.lock``); nothing is logged."""
+        with self._gather_lock:
+            gathering = self._gathering
+            first = gathering is None
+            if gathering is None:
+                if self.cycle.stop_latch.is_set():
+                    return  # a fault is latched already (or the shutdown's quick stop)
+                gathering = self._gathering = Gathering(self.counters.cycles)
+            add(gathering)
+        if first:
+            self._enabled_expected = False  # the quick stop takes every drive out of it
+            self._quick_stop_now()
+
+    def _take_gathered(self, *, force: bool = False) -> FaultEvent | None:
+        """The gathered fault once it is complete (:meth:`Gathering.complete`; ``force``:
+        now, whatever is still missing), ending supervision; None while it is not."""
+        with self._gather_lock:
+            g = self._gathering
+            answered = [n.id for n, fresh in zip(self.nodes, self.cycle.fresh, strict=True)
+                        if fresh]
+            if g is None or not (force or g.complete(self.counters.cycles, answered,
+                                                     self._names)):
+                return None
+            self._gathering = None
         self._supervise = False
-        self._quick_stop_now()
+        return g.event(self._names)
+
+    def _deliver(self, event: FaultEvent) -> None:
+        """The gathered fault to the lifecycle: at once when ``Driver._lock`` is free, else
+        by the control thread from ``_pending``."""
         self._pending.append(event)
         if self._lock.acquire(blocking=False):
             try:

@@ -25,6 +25,7 @@ ERROR_CODES: dict[int, str] = {
     0x2310: "continuous over-current",
     0x3210: "DC link over-voltage",
     0x3220: "DC link under-voltage",
+    0x3222: "DC link under-voltage No.2",
     0x4210: "excess temperature, device",
     0x5441: "brake / safety input",
     0x6100: "internal software",
@@ -41,17 +42,20 @@ ERROR_CODES: dict[int, str] = {
     0x8612: "reference limit",
     0xFF00: "manufacturer specific",
 }
-"""Error codes of CiA 301 and CiA 402 (the ones these drives are known to send)."""
+"""Error codes of CiA 301 and CiA 402 (the ones these drives are known or assumed to send;
+0x3222, an LWA4 module's motor supply cut: SCHUNK's "Low voltage" in FZI's EMCY_schunk.ini)."""
 
 SCHUNK_CLASSES = {0x88: "error", 0x89: "warning", 0x8A: "info"}
 
 SCHUNK_CODES: dict[int, str] = {
+    0x74: "motor voltage low",
+    0x75: "motor voltage high",
     0x79: "brake voltage",
     0xDD: "commutation",
     0xDF: "I²t",
 }
-"""The SCHUNK error codes confirmed by public configuration files; others decode as
-"unknown" with their number."""
+"""The SCHUNK error codes named by public sources (configuration files; 0x74/0x75 in
+libPowerballArm's schunkErrors.h); others decode as "unknown" with their number."""
 
 
 @dataclass(frozen=True, slots=True)

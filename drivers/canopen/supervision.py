@@ -3,7 +3,8 @@
 Input: every heartbeat frame and EMCY received since the last cycle, the statuswords
 decoded in this cycle, each node's silence, and what the driver expects (supervising at
 all; every drive in Operation Enabled). Output: the findings, one per failing node, which
-:func:`fault_event` joins into one FaultEvent naming every node. No clock is read here and
+:func:`fault_event` joins into one FaultEvent naming every node (the driver gathers a
+cycle's more of them first: :mod:`~drivers.canopen.gather`). No clock is read here and
 nothing is stored: the caller passes the time.
 """
 
@@ -170,6 +171,8 @@ def _drive_state(node_id: int, name: str, statusword: int, enabled: bool) -> Fin
 
 
 def fault_event(findings: Sequence[Finding], names: Mapping[int, str], t: float) -> FaultEvent:
-    """One FaultEvent for every finding: the joints and causes joined, the first's code."""
-    joints = ", ".join(names[f.node_id] for f in findings)
-    return FaultEvent(joints, "; ".join(f.cause for f in findings), findings[0].code, t)
+    """One FaultEvent for every finding: the causes joined (each names its node), the
+    first's code; the joint of the node when there is one, "" for several."""
+    nodes = {f.node_id for f in findings}
+    joint = names[findings[0].node_id] if len(nodes) == 1 else ""
+    return FaultEvent(joint, "; ".join(f.cause for f in findings), findings[0].code, t)

@@ -204,7 +204,7 @@ def test_a_drive_leaving_operation_enabled_faults_and_two_make_one_event(
     # the next cycle normally; a bound that only a hang breaks (a TPDO may come late)
     assert d.counters.cycles - dropped[0] <= 10
     fault = d.last_fault
-    assert fault is not None and fault.joint == "arm_3, arm_4", fault
+    assert fault is not None and fault.joint == "", fault  # several: the cause names each
     assert fault.cause == (
         "node 5 (arm_3): left Operation Enabled, now switch on disabled (0x6041 statusword "
         "0x0240); node 6 (arm_4): left Operation Enabled, now switch on disabled (0x6041 "

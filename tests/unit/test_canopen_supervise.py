@@ -173,7 +173,7 @@ def test_two_nodes_failing_in_one_cycle_make_one_event_naming_both() -> None:
                       NAMES).findings
     assert [x.node_id for x in found] == [6, 5]  # one finding per node, first seen first
     event = fault_event(found, NAMES, 12.5)
-    assert event.joint == "arm_4, arm_3" and event.t == 12.5 and event.code == 0x7F
+    assert event.joint == "" and event.t == 12.5 and event.code == 0x7F  # several: each named
     assert event.cause == ("node 6 (arm_4): left NMT operational (now pre-operational); "
                            "node 5 (arm_3): left Operation Enabled, now switch on disabled "
                            "(0x6041 statusword 0x0250)")
