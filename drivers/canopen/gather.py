@@ -5,8 +5,8 @@ its EMCY, then FAULT in the TPDO answering the next SYNC. The frames of eight dr
 straddle a cycle's end. The driver quick-stops every drive at the first finding (as for any
 fault) and gathers here what the other nodes report until the end of the next cycle in which
 every node not named yet answered its SYNC (at once when every node is named): normally the
-cycle after the first finding, at most :data:`GATHER_CYCLES` cycles after it. Then the one FaultEvent goes to the lifecycle:
-one FAULT naming every node and what each reported first.
+cycle after the first finding, at most :data:`GATHER_CYCLES` cycles after it. Then the one
+FaultEvent goes to the lifecycle: one FAULT naming every node and what each reported first.
 
 Not thread-safe by itself: the driver holds its lock around every call.
 """
