@@ -35,6 +35,7 @@ from tests.vcan.procs import (
     UML_DETECTION,
     DaemonProcess,
     EmulatorProcess,
+    ask,
     bus_options,
     command,
     figure,
@@ -175,6 +176,32 @@ def test_two_nodes_failing_in_one_cycle_are_both_named(bench: Bench,
     for node in (4, 6):
         bench.emu.inject(f"clear {node}")
     bench.reset()
+
+
+def test_an_estop_of_every_drive_is_one_fault_and_one_reset_after_its_release(
+        bench: Bench, recorder: BusRecorder) -> None:
+    """Every drive's power stage cut at once (``sto`` on all 8): one FAULT naming every node,
+    the quick stop to all 8 before the next SYNC; a reset refused while the cut holds; after
+    the release one reset back to HOLD, no SDO in the record after the release."""
+    nodes = ",".join(str(n) for n in NODES)
+    t0 = time.time()
+    bench.emu.inject(f"sto {nodes}")
+    try:
+        line = bench.daemon.expect("-> FAULT", 10)
+        assert all(f"node {n} EMCY" in line for n in NODES), line
+        ask(bench.cfg, "reset")
+        bench.daemon.expect("still in fault after the fault reset", 120)
+    finally:
+        bench.emu.inject(f"sto-release {nodes}")
+    t_release = time.time()
+    bench.reset()
+    frames = recorder.stop()
+    emcys = [m.timestamp for n in NODES for m in frames_of(frames, 0x80 + n)
+             if m.timestamp >= t0]
+    assert len(emcys) >= len(NODES), "no EMCY from every node in the record"
+    assert_all_quick_stopped(frames, t0, "E-stop of every drive", min(emcys))
+    assert not [m for m in frames if m.timestamp >= t_release
+                and 0x600 < m.arbitration_id <= 0x67F], "an SDO request after the release"
 
 
 def test_an_exception_in_the_controller_stops_every_drive_and_reset_recovers(
