@@ -219,15 +219,49 @@ class CommandError(DriverError):
     """A command that does not fit the joints' declared interfaces or is not finite."""
 
 
+class FaultKind(enum.StrEnum):
+    """What kind of fault an event is, for a policy (``recovery.transient``); the cause
+    says the rest. Every kind a driver or the daemon reports: docs/can.md, "Recovery"."""
+
+    HEARTBEAT = "heartbeat"
+    """a node's heartbeat lost"""
+    REBOOT = "reboot"
+    """a node booted (its configuration lost)"""
+    NMT = "nmt"
+    """a node left NMT operational"""
+    EMCY = "emcy"
+    """an emergency message of a fault"""
+    DRIVE = "drive"
+    """a drive in FAULT, or out of Operation Enabled"""
+    STALL = "stall"
+    """the control loop did not read"""
+    SEND = "send"
+    """sends failing"""
+    BUS = "bus"
+    """the CAN controller: bus-off, bus errors or TX timeouts past their limits"""
+    RECEIVE = "receive"
+    """receiving failed"""
+    INJECTED = "injected"
+    """a fault injected into the simulation"""
+    DIVERGED = "diverged"
+    """the simulation's state not finite"""
+    EXCEPTION = "exception"
+    """an exception in a cycle, contained"""
+    ESTOP = "estop"
+    """an operator's e-stop"""
+
+
 @dataclass(frozen=True, slots=True)
 class FaultEvent:
     """Why a driver entered FAULT: the joint (or "" for the bus, or for several joints:
-    the cause then names each), cause and code."""
+    the cause then names each), cause and code, and its kinds (several when gathered from
+    several nodes; none: unclassified)."""
 
     joint: str
     cause: str
     code: int = 0
     t: float = 0.0
+    kinds: frozenset[FaultKind] = frozenset()
 
 
 @dataclass(frozen=True, slots=True)

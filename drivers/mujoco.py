@@ -33,6 +33,7 @@ from drivers.base import (
     Driver,
     DriverError,
     FaultEvent,
+    FaultKind,
     JointSpec,
     JointStatus,
     LifecycleState,
@@ -224,7 +225,7 @@ class MujocoDriver(Driver):
         if joint not in self.joint_names:
             raise ValueError(f"unknown joint {joint!r}")
         t = float(self._data.time) if self._data is not None else 0.0
-        event = FaultEvent(joint, cause, code, t)
+        event = FaultEvent(joint, cause, code, t, frozenset((FaultKind.INJECTED,)))
         self._injected[joint] = event
         self.fault(event)
 
@@ -282,7 +283,8 @@ class MujocoDriver(Driver):
         q = data.qpos[self._qadr]
         self._odometry.reset(float(q[self.wheels[0]]), float(q[self.wheels[1]]),
                              self._odometry.pose)
-        self.fault(FaultEvent("", "simulation state not finite (diverged)", 0, t_end))
+        self.fault(FaultEvent("", "simulation state not finite (diverged)", 0, t_end,
+                              frozenset((FaultKind.DIVERGED,))))
 
     def _snapshot(self) -> Snapshot:
         data = self.data

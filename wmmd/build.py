@@ -16,6 +16,7 @@ from drivers.base import Driver, FloatArray, JointRole, JointSpec, Pose2D
 from drivers.canopen.options import SocketCanOptions
 from drivers.mujoco import MujocoDriver
 from wmmd.app import Application
+from wmmd.autoreset import AutoReset
 from wmmd.config import ConfigError
 from wmmd.control.options import drive_gains
 from wmmd.control.tracking import ModelTerms, make_controller
@@ -195,7 +196,8 @@ def build_app(cfg: WmmdConfig, *, lockstep: bool = False) -> Application:
     daemon = Daemon(driver, controller, Supervisor(joints, cfg.safety), limits, tasks,
                     period_s=cfg.loop.period_s, events=events,
                     on_violation=cfg.safety.on_violation,
-                    teleop_timeout_s=cfg.telemetry.commands.teleop_timeout_s)
+                    teleop_timeout_s=cfg.telemetry.commands.teleop_timeout_s,
+                    auto_reset=AutoReset(cfg.recovery) if cfg.recovery.auto else None)
     return Application(daemon, events, cfg.loop, clock=LockstepClock() if lockstep else None)
 
 

@@ -25,11 +25,13 @@ from drivers.base import (
     Driver,
     DriverError,
     FaultEvent,
+    FaultKind,
     FloatArray,
     LifecycleState,
     Pose2D,
     Snapshot,
 )
+from wmmd.autoreset import AutoReset
 from wmmd.control.base import Controller, ControlOutput, JointLayout, Learning, Retunable
 from wmmd.plan.moves import (
     Chain,
@@ -80,7 +82,7 @@ class Daemon:
     def __init__(self, driver: Driver, controller: Controller, supervisor: Supervisor,
                  limits: KinematicLimits, tasks: dict[str, TaskPlan], *, period_s: float,
                  events: Callable[[Event], None], on_violation: str = "hold",
-                 teleop_timeout_s: float = 0.5) -> None:
+                 teleop_timeout_s: float = 0.5, auto_reset: AutoReset | None = None) -> None:
         self.driver = driver
         self.controller = controller
         self.supervisor = supervisor
@@ -113,6 +115,8 @@ class Daemon:
         self.exceptions = 0
         """Exceptions contained so far (see :meth:`contain`)."""
         self._contained: set[tuple[str, str]] = set()
+        self.auto_reset = auto_reset
+        """The automatic-reset policy (``recovery.auto``; None: off)."""
         self.blocking_hooks: list[Callable[[float | None], None]] = []
         """Told, in the control thread, the longest (s) a driver call is about to keep the
         cycle waiting (a reset), then None once it returns (the systemd watchdog's)."""
@@ -211,6 +215,8 @@ class Daemon:
             except queue.Empty:
                 break
             self._apply(request)
+        if self.auto_reset is not None and self.state is S.FAULT:
+            self._auto_reset(self.auto_reset)
         if self._shutdown.is_set() and self.state is S.RUNNING:
             self._apply(Stop())
 
@@ -386,6 +392,30 @@ class Daemon:
             self.enter(S.FAULT, f"driver fault: {f.cause if f else 'unknown'}", "fault",
                         joint=f.joint if f else "", code=f.code if f else 0)
 
+    def _auto_reset(self, policy: AutoReset) -> None:
+        """A driver fault of the kinds configured as transient reset without the operator
+        (:mod:`wmmd.autoreset`), each try and the budget's end an event of kind
+        ``recovery``."""
+        fault = self.driver.last_fault
+        if fault is None or self.driver.state is not LifecycleState.FAULT or \
+                self._shutdown.is_set():
+            return
+        t = self._snap.t if self._snap else 0.0
+        reason = policy.due(fault, t)
+        if reason is None:
+            if (why := policy.refusal(fault, t)) is not None:
+                logger.warning("%s", why)
+                self._events(Event(t, "recovery", self.state.value, why))
+            return
+        logger.warning("%s", reason)
+        self._events(Event(t, "recovery", self.state.value, reason))
+        try:
+            self.reset()
+        except RequestError:
+            policy.tried(False, t)
+        else:
+            policy.tried(True, t)
+
     def _apply(self, request: Request) -> None:
         error = ""
         try:
@@ -418,7 +448,7 @@ class Daemon:
         t = self._snap.t if self._snap else 0.0
         cause = f"exception in {where}: {type(exc).__name__}: {exc}"
         if self.driver.state in (LifecycleState.INACTIVE, LifecycleState.ACTIVE):
-            self.driver.fault(FaultEvent("", cause, 0, t))
+            self.driver.fault(FaultEvent("", cause, 0, t, frozenset((FaultKind.EXCEPTION,))))
         self.enter(S.FAULT, cause, "fault")
 
     def reset(self) -> None:

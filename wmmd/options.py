@@ -24,6 +24,7 @@ from typing import Literal
 from drivers.base import BaseGeometry, DriveMode, JointRole, JointSpec
 from drivers.canopen.options import SocketCanOptions
 from drivers.mujoco_options import DriveGains, MujocoOptions
+from wmmd.autoreset import RecoveryOptions
 from wmmd.config import ConfigError, build, digest, load_layered
 from wmmd.control.options import TrackingOptions, drive_gains
 from wmmd.realtime import RealtimeOptions
@@ -159,6 +160,8 @@ class WmmdConfig:
     loop: LoopOptions = field(default_factory=LoopOptions, metadata={"doc": "control loop"})
     safety: SafetyOptions = field(default_factory=SafetyOptions, metadata={
         "doc": "safety supervisor"})
+    recovery: RecoveryOptions = field(default_factory=RecoveryOptions, metadata={
+        "doc": "automatic reset of faults configured as transient (off by default)"})
     tasks: dict[str, TaskOptions] = field(default_factory=dict, metadata={
         "doc": "tasks by name"})
     mujoco: MujocoOptions = field(default_factory=MujocoOptions, metadata={

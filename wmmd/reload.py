@@ -42,6 +42,7 @@ RULES: tuple[tuple[str, bool], ...] = (
     # refused by LawController.retune)
     ("controller.kind", False),  # another controller is another object
     ("safety", True),  # supervisor thresholds and the violation policy
+    ("recovery", False),  # the automatic-reset policy is built at start-up
     ("telemetry", False),  # the session: endpoints, mode, robot id, queue
     ("telemetry.commands.teleop_timeout_s", True),
     ("autostart", True),  # only read at start-up: no effect until the next start

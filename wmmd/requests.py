@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from drivers.base import FaultEvent, FloatArray, JointRole
+from drivers.base import FaultEvent, FaultKind, FloatArray, JointRole
 from wmmd.plan.base_path import wheel_rates
 from wmmd.plan.moves import RuckigMove
 from wmmd.states import DaemonState
@@ -152,7 +152,7 @@ class EStop(Request):
     reason: str = "e-stop requested"
 
     def apply(self, daemon: Daemon) -> None:
-        daemon.driver.fault(FaultEvent("", self.reason))
+        daemon.driver.fault(FaultEvent("", self.reason, kinds=frozenset((FaultKind.ESTOP,))))
         if daemon.state is not S.ESTOP:  # a repeated e-stop: already latched
             daemon.enter(S.ESTOP, self.reason, "command")
 

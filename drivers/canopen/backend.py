@@ -76,6 +76,7 @@ from drivers.base import (
     Driver,
     DriverError,
     FaultEvent,
+    FaultKind,
     JointCommand,
     JointSpec,
     LifecycleState,
@@ -185,10 +186,10 @@ class SocketCanDriver(Driver):
 
     def _startup(self, net: CanNetwork) -> None:
         startup.subscribe(net, self.nodes, self._hb, self.cycle, self._on_emcy)
-        net.monitor.on_fault = lambda cause: self.detected(FaultEvent("", cause, 0,
-                                                                      self._now()))
+        net.monitor.on_fault = lambda cause: self.detected(FaultEvent(
+            "", cause, 0, self._now(), frozenset((FaultKind.BUS,))))
         net.monitor.on_receive_error = lambda exc: self.detected(FaultEvent(
-            "", f"CAN receive failed: {exc}", 0, self._now()))
+            "", f"CAN receive failed: {exc}", 0, self._now(), frozenset((FaultKind.RECEIVE,))))
         # 1. every node to pre-operational
         net.nmt(NMT_PRE_OPERATIONAL)
         boots = self._boot_counts()

@@ -21,7 +21,7 @@ import can
 import numpy as np
 import numpy.typing as npt
 
-from drivers.base import DriverError, FaultEvent, JointStatus
+from drivers.base import DriverError, FaultEvent, FaultKind, JointStatus
 from drivers.canopen import cia402
 from drivers.canopen.cia402 import State
 from drivers.canopen.heartbeat import HEARTBEAT_BASE, NMT_OPERATIONAL
@@ -32,6 +32,8 @@ from drivers.canopen.pdo import Received, TpdoCollector
 from drivers.canopen.profiles import MODE_INTERPOLATED_POSITION
 
 logger = logging.getLogger(__name__)
+
+STALL = frozenset((FaultKind.STALL,))
 
 FIRST_READ_GRACE = 5.0
 """s the control loop may take after activation before its first read() (the daemon's
@@ -189,7 +191,7 @@ class BusCycle:
             if self._unread * self.period > FIRST_READ_GRACE:
                 self.owner.detected(FaultEvent(
                     "", f"control loop stalled: no read() for {self._unread} cycles since "
-                    "the activation", 0, self.owner.event_time()))
+                    "the activation", 0, self.owner.event_time(), STALL))
             return
         self._stalled += 1
         for node in self.nodes:
@@ -198,7 +200,7 @@ class BusCycle:
         if self._stalled > self.options.stall_cycles:
             self.owner.detected(FaultEvent(
                 "", f"control loop stalled: no read() for {self._stalled} cycles", 0,
-                self.owner.event_time()))
+                self.owner.event_time(), STALL))
 
     def _send(self, net: CanNetwork, can_id: int, data: bytes) -> None:
         """Send one frame. A failure (a full transmit queue, ENOBUFS, among them) is
@@ -217,7 +219,8 @@ class BusCycle:
             if self._consecutive_send_errors == self.options.send_error_limit:
                 self.owner.detected(FaultEvent(
                     "", f"{self._consecutive_send_errors} consecutive send errors on "
-                    f"{self.options.channel} (last: {last})", 0, self.owner.event_time()))
+                    f"{self.options.channel} (last: {last})", 0, self.owner.event_time(),
+                    frozenset((FaultKind.SEND,))))
             return
         if net.send_failures.open:
             net.send_failures.end(time.monotonic())

@@ -77,9 +77,10 @@ class Gathering:
             first = self.others[0]
             if len(self.others) == 1:
                 return first
-            return FaultEvent("", "; ".join(e.cause for e in self.others), first.code, t)
+            return FaultEvent("", "; ".join(e.cause for e in self.others), first.code, t,
+                              frozenset().union(*(e.kinds for e in self.others)))
         nodes = fault_event(list(self.findings.values()), names, t)
         if not self.others:
             return nodes
         return FaultEvent("", "; ".join([nodes.cause, *(e.cause for e in self.others)]),
-                          nodes.code, t)
+                          nodes.code, t, nodes.kinds.union(*(e.kinds for e in self.others)))

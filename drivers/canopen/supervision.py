@@ -13,7 +13,7 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 
-from drivers.base import FaultEvent
+from drivers.base import FaultEvent, FaultKind
 from drivers.canopen import cia402
 from drivers.canopen.cia402 import State
 from drivers.canopen.emcy import Emcy
@@ -62,6 +62,7 @@ class Finding:
     node_id: int
     cause: str
     code: int
+    kind: FaultKind
 
 
 @dataclass(frozen=True, slots=True)
@@ -85,7 +86,7 @@ def supervise(frames: CycleFrames, expect: Expectations,
     warnings = []
     for e in frames.emcys:
         if e.is_fault:
-            found.append(Finding(e.node_id, e.describe(), e.code))
+            found.append(Finding(e.node_id, e.describe(), e.code, FaultKind.EMCY))
         else:
             warnings.append(e.describe())
     for node_id, sw in frames.statuswords.items():
@@ -138,7 +139,7 @@ def silent(last_heard: Mapping[int, float], now: float, timeout: float,
            names: Mapping[int, str]) -> list[Finding]:
     """A finding per node silent for more than ``timeout`` s at ``now``."""
     return [Finding(n, f"node {n} ({names[n]}): heartbeat lost (none for {age * 1e3:.0f} ms)",
-                    HEARTBEAT_ERROR)
+                    HEARTBEAT_ERROR, FaultKind.HEARTBEAT)
             for n, age in silences(last_heard, now, timeout).items()]
 
 
@@ -150,11 +151,11 @@ def _nmt(heartbeats: Sequence[HeartbeatFrame], names: Mapping[int, str]) -> list
         who = f"node {hb.node_id} ({names[hb.node_id]})"
         if hb.state == NMT_BOOTUP:
             out.append(Finding(hb.node_id, f"{who}: booted (boot-up heartbeat): its "
-                                           "configuration is lost", hb.state))
+                                           "configuration is lost", hb.state, FaultKind.REBOOT))
         elif hb.state != NMT_OPERATIONAL:
             out.append(Finding(hb.node_id, f"{who}: left NMT operational (now "
                                            f"{state_name(hb.state)})",
-                               hb.state))
+                               hb.state, FaultKind.NMT))
     return out
 
 
@@ -163,10 +164,11 @@ def _drive_state(node_id: int, name: str, statusword: int, enabled: bool) -> Fin
     who = f"node {node_id} ({name})"
     if state in (State.FAULT, State.FAULT_REACTION_ACTIVE):
         return Finding(node_id, f"{who}: drive reports FAULT (0x6041 statusword "
-                                f"0x{statusword:04X})", statusword)
+                                f"0x{statusword:04X})", statusword, FaultKind.DRIVE)
     if enabled and state is not State.OPERATION_ENABLED:
         return Finding(node_id, f"{who}: left Operation Enabled, now {state.value} "
-                                f"(0x6041 statusword 0x{statusword:04X})", statusword)
+                                f"(0x6041 statusword 0x{statusword:04X})", statusword,
+                       FaultKind.DRIVE)
     return None
 
 
@@ -175,4 +177,5 @@ def fault_event(findings: Sequence[Finding], names: Mapping[int, str], t: float)
     first's code; the joint of the node when there is one, "" for several."""
     nodes = {f.node_id for f in findings}
     joint = names[findings[0].node_id] if len(nodes) == 1 else ""
-    return FaultEvent(joint, "; ".join(f.cause for f in findings), findings[0].code, t)
+    return FaultEvent(joint, "; ".join(f.cause for f in findings), findings[0].code, t,
+                      frozenset(f.kind for f in findings))

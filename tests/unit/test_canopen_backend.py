@@ -19,6 +19,7 @@ from drivers.base import (
     BaseGeometry,
     DriveMode,
     DriverError,
+    FaultKind,
     JointCommand,
     JointStatus,
     LifecycleError,
@@ -180,7 +181,7 @@ def test_heartbeat_loss_quick_stops_every_drive_and_recovers(bench: Bench) -> No
     assert bench.cycles_until(lambda _: d.state is LifecycleState.FAULT, 10 * timeout)
     fault = d.last_fault
     assert fault is not None and fault.joint == "arm_4" and "node 6" in fault.cause
-    assert fault.code == 0x8130
+    assert fault.code == 0x8130 and fault.kinds == {FaultKind.HEARTBEAT}
     # from the tap's record since the start: node 6's last heartbeat, then (no sooner than the loss
     # timeout) the quick stop to all 8 nodes, all of it before the next SYNC
     frames = bench.frames_until_quick_stop(set(range(1, 9)))

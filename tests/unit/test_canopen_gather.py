@@ -3,7 +3,7 @@ it ends, and the one FaultEvent it makes."""
 
 from __future__ import annotations
 
-from drivers.base import FaultEvent
+from drivers.base import FaultEvent, FaultKind
 from drivers.canopen.gather import GATHER_CYCLES, Gathering
 from drivers.canopen.supervision import Finding
 
@@ -14,7 +14,7 @@ STARTED = 40
 
 
 def emcy(node: int, code: int = 0x3222) -> Finding:
-    return Finding(node, f"node {node} EMCY 0x{code:04X}", code)
+    return Finding(node, f"node {node} EMCY 0x{code:04X}", code, FaultKind.EMCY)
 
 
 def test_it_ends_a_cycle_later_once_every_node_not_named_answered() -> None:
@@ -43,24 +43,28 @@ def test_it_ends_at_once_when_every_node_is_named() -> None:
 def test_one_node_names_its_joint_several_name_none_each_node_once_first_report_first() -> None:
     g = Gathering(STARTED)
     g.add([emcy(3)], 1.0)
-    assert g.event(NAMES) == FaultEvent("arm_1", "node 3 EMCY 0x3222", 0x3222, 1.0)
-    later = Finding(3, "node 3 (arm_1): drive reports FAULT (0x6041 statusword 0x0208)", 0x208)
+    emcy_only = frozenset((FaultKind.EMCY,))
+    assert g.event(NAMES) == FaultEvent("arm_1", "node 3 EMCY 0x3222", 0x3222, 1.0, emcy_only)
+    later = Finding(3, "node 3 (arm_1): drive reports FAULT (0x6041 statusword 0x0208)", 0x208,
+                    FaultKind.DRIVE)
     g.add([later, emcy(1, 0x5441)], 1.02)
     assert g.event(NAMES) == FaultEvent(
-        "", "node 3 EMCY 0x3222; node 1 EMCY 0x5441", 0x3222, 1.0)
+        "", "node 3 EMCY 0x3222; node 1 EMCY 0x5441", 0x3222, 1.0, emcy_only)
 
 
 def test_faults_of_the_bus_join_once_each_after_the_nodes() -> None:
-    stall = FaultEvent("", "control loop stalled: no read() for 4 cycles", 0, 2.0)
+    stalled, bus = frozenset((FaultKind.STALL,)), frozenset((FaultKind.BUS,))
+    stall = FaultEvent("", "control loop stalled: no read() for 4 cycles", 0, 2.0, stalled)
     g = Gathering(STARTED)
     g.add_event(stall)
     assert g.event(NAMES) is stall
     g.add_event(stall)
     g.add([emcy(4)], 2.01)
     assert g.event(NAMES) == FaultEvent(
-        "", "node 4 EMCY 0x3222; control loop stalled: no read() for 4 cycles", 0x3222, 2.0)
+        "", "node 4 EMCY 0x3222; control loop stalled: no read() for 4 cycles", 0x3222, 2.0,
+        stalled | {FaultKind.EMCY})
     g = Gathering(STARTED)
     g.add_event(stall)
-    g.add_event(FaultEvent("", "bus off", 0, 2.1))
+    g.add_event(FaultEvent("", "bus off", 0, 2.1, bus))
     assert g.event(NAMES) == FaultEvent(
-        "", "control loop stalled: no read() for 4 cycles; bus off", 0, 2.0)
+        "", "control loop stalled: no read() for 4 cycles; bus off", 0, 2.0, stalled | bus)

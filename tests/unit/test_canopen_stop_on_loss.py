@@ -17,7 +17,7 @@ import can
 import pytest
 from canopen.sdo.exceptions import SdoAbortedError
 
-from drivers.base import DriverError, LifecycleState
+from drivers.base import DriverError, FaultKind, LifecycleState
 from drivers.canopen import SocketCanDriver, SocketCanOptions, cycle, make_driver, od
 from drivers.canopen.network import NMT_PRE_OPERATIONAL, NMT_START, NMT_STOP
 from sim.emulator.dictionary import EXT_COMMUTATION_DONE
@@ -230,6 +230,7 @@ def reboot_and_reset(b: Bench, operational: bool) -> list[can.Message]:
     b.emulator.inject("reboot", 5, operational=operational)
     assert b.cycles_until(lambda _: d.state is LifecycleState.FAULT)
     assert d.last_fault is not None and d.last_fault.cause.startswith("node 5 (arm_3): booted")
+    assert d.last_fault.kinds == {FaultKind.REBOOT}
     drain(b)
     d.reset_fault()
     assert d.state is LifecycleState.INACTIVE
