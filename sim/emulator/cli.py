@@ -6,7 +6,8 @@ heartbeat-start, emcy (code=, schunk=), fault (code=, schunk=, persistent=0|1), 
 flood (duration=), disable (the drive drops to Switch On Disabled), quickstop (it enters
 Quick Stop Active, then follows 0x605A), reboot [operational] (boot-up, dictionary reset,
 back pre-operational or operational), sto (the power stage's supply cut: EMCY, FAULT until
-a fault reset after sto-release), sto-release, clear; each answered by ``ok ...`` or
+a fault reset after sto-release), sto-release, heat (celsius=: an LWA4 module's board
+temperature, 0x200D:1 at its next refresh), clear; each answered by ``ok ...`` or
 ``error ...``. NODE may list several, ``4,6`` or ``1,2,3,4,5,6,7,8`` (an E-stop): injected
 between the same two SYNCs. ``status`` answers
 ``ok status syncs=N 1=operation_enabled 2=...`` (the SYNCs handled, each node's state).
@@ -147,6 +148,8 @@ def _commands(emulator: Emulator, done: threading.Event, wakeup: Wakeup) -> None
                     kw["code"] = int(value, 0)
                 elif key == "schunk":
                     kw["schunk_code"] = int(value, 0)
+                elif key == "celsius":
+                    kw["celsius"] = float(value)
                 elif key == "duration":
                     kw["duration"] = float(value)
                 elif key == "persistent":

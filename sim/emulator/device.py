@@ -3,10 +3,12 @@
 The canopen library's ``LocalNode`` serves SDO from the drive's dictionary
 (:mod:`sim.emulator.dictionary`) and its NMT slave keeps the NMT state and the heartbeat;
 this class adds what a drive does beyond that: live objects (statusword, actual values,
-0x2050), the controlword acting on the state machine (:mod:`sim.emulator.ds402`), the quick
-stop option 0x605A, faults with their EMCY first, the reboot, and the plant's command and
-actual values. Its PDOs are :mod:`sim.emulator.pdo`, its own timers (SYNC timeout,
-master-heartbeat consumer, RPDO deadline, end of a ramp) :mod:`sim.emulator.watchdog`.
+0x2050, an LWA4 module's board temperature 0x200D from :mod:`sim.emulator.thermal` and its
+error details 0x200B), the controlword acting on the state machine
+(:mod:`sim.emulator.ds402`), the quick stop option 0x605A, faults with their EMCY first,
+the reboot, and the plant's command and actual values. Its PDOs are :mod:`sim.emulator.pdo`,
+its own timers (SYNC timeout, master-heartbeat consumer, RPDO deadline, end of a ramp)
+:mod:`sim.emulator.watchdog`.
 Threads: SDO callbacks, RPDO, SYNC reception and TPDOs in the notifier thread, :meth:`on_sync`
 and the plant in the SYNC worker, :meth:`poll` in the watchdog thread, injections in the
 caller's; state changes hold the drive's lock. Every time is monotonic (s,
@@ -42,6 +44,7 @@ from sim.emulator.ds402 import (
 from sim.emulator.frames import EMCY_BASE, PdoLayout, emcy_payload
 from sim.emulator.objects import DriveObjects
 from sim.emulator.pdo import Pdos, is_pdo_object
+from sim.emulator.thermal import BoardTemperature
 from sim.emulator.watchdog import DriveTimers
 
 logger = logging.getLogger(__name__)
@@ -80,7 +83,27 @@ def _in_range(index: int, value: int) -> bool:
         return value in QUICK_STOP_OPTIONS
     if index == odx.ABORT_CONNECTION:
         return value in set(AbortConnection)
+    if index == odx.PCB_TEMPERATURE:
+        low, high = odx.TEMPERATURE_PERIOD_RANGE_MS
+        return low <= value <= high
     return True
+
+
+@dataclass(frozen=True, slots=True)
+class ErrorDetails:
+    """An LWA4 module's 0x200B after its last fault. What SCHUNK's firmware puts there is
+    not public (docs/can.md); the emulator's: the error code as ``detail``, the reason as
+    ``file``, ``line`` 0."""
+
+    detail: float = 0.0
+    file: str = ""
+    line: int = 0
+
+    def value(self, sub: int) -> float | str | int | None:
+        """The value of 0x200B sub ``sub`` (None: not a member)."""
+        values: dict[int, float | str | int] = {
+            odx.DETAIL: self.detail, odx.DETAIL_FILE: self.file, odx.DETAIL_LINE: self.line}
+        return values.get(sub)
 
 
 @dataclass
@@ -98,21 +121,25 @@ class Injected:
 
 class EmulatedDrive:
     """A drive of ``opts.profile`` on node ``opts.node_id``; joint ``index`` of the plant;
-    ``period`` (s) is the SYNC period assumed while 0x1006 is 0."""
+    ``period`` (s) is the SYNC period assumed while 0x1006 is 0; ``peak_torque`` (N·m) the
+    torque that heats an LWA4 module's board most, ``temperature_period_ms`` its stored
+    0x200D:2."""
 
     COMMUTATION_CYCLES = 10
     """SYNC cycles enabled in mode 7 until the commutation search is done."""
 
     def __init__(self, opts: JointBusOptions, index: int, *, start_in_fault: bool = False,
                  commutated: bool = False, period: float = 0.02,
-                 clock: Clock | None = None) -> None:
+                 clock: Clock | None = None, peak_torque: float = 0.0,
+                 temperature_period_ms: int = odx.TEMPERATURE_PERIOD_MS) -> None:
         self.opts = opts
         self.index = index
         self.id = opts.node_id
         self.profile = odx.PROFILES[opts.profile]
         self.clock = clock or Clock()
-        self.local = canopen.LocalNode(self.id, odx.build(opts.profile, self.id,
-                                                        () if opts.write_gains else opts.gains))
+        self.local = canopen.LocalNode(self.id, odx.build(
+            opts.profile, self.id, () if opts.write_gains else opts.gains,
+            temperature_period_ms))
         self.send: Callable[[int, bytes], None] | None = None
         """Sends a frame (COB-ID, data) on the bus; set by the emulator."""
         self.state = State.FAULT if start_in_fault else State.SWITCH_ON_DISABLED
@@ -126,10 +153,17 @@ class EmulatedDrive:
         commutation again after each unless the emulator was told it has done it."""
         self.ext_status = self._ext_at_boot
         self._commutation_cycles = 0
+        self.board = (BoardTemperature(peak_torque, self.clock.monotonic())
+                      if self.profile.lwa4 else None)
+        """An LWA4 module's board temperature (0x200D); None on a wheel drive."""
+        self.error_details = ErrorDetails()
+        """0x200B: the details of the last fault (LWA4)."""
         # live values in device units
         self.position_raw = 0
         self.velocity_raw = 0
         self.torque_raw = 0
+        self.torque = 0.0
+        """N·m: the plant's joint torque, as last given to :meth:`update_actuals`."""
         self.setpoint_raw = 0
         self.offset_raw = 0
         self.latched_q = 0.0
@@ -155,11 +189,16 @@ class EmulatedDrive:
         """The dictionary's value of an integer object (written or factory default)."""
         return self.objects.value(index, sub)
 
-    def _on_read(self, index: int, subindex: int, **_: object) -> int | None:
+    def _on_read(self, index: int, subindex: int, **_: object) -> float | str | int | None:
         live = {**self.process_values(), odx.CONTROLWORD: self.controlword,
                 odx.ERROR_CODE: self.error_code, odx.ERROR_REGISTER: self.register}
         if index == odx.EXTENDED_STATUS and self.profile.lwa4:
             return self.ext_status
+        if index == odx.PCB_TEMPERATURE and subindex == odx.TEMPERATURE_ACTUAL and \
+                self.board is not None:
+            return self.board.published
+        if index == odx.ERROR_DETAILS and self.profile.lwa4:
+            return self.error_details.value(subindex)
         if index in live and subindex == 0:
             return live[index]
         return None
@@ -217,6 +256,8 @@ class EmulatedDrive:
         before, self.state = self.state, after
         if after in (State.QUICK_STOP_ACTIVE, State.FAULT_REACTION_ACTIVE):
             self.timers.stop_since = self.clock.monotonic()
+        if after is State.FAULT_REACTION_ACTIVE:  # error_code is the fault's
+            self.error_details = ErrorDetails(float(self.error_code), why)
         logger.debug("node %d: %s -> %s (%s)", self.id, before, after, why)
         if after is State.QUICK_STOP_ACTIVE and \
                 QUICK_STOP_OPTIONS[self.quick_stop_option].ramp is None:
@@ -276,6 +317,13 @@ class EmulatedDrive:
             else:
                 self.fall_into_fault(EMCY_BRAKE, persistent=self.injected.fault_cause,
                                      register=REGISTER_GENERIC)
+
+    def heat(self, celsius: float) -> None:
+        """The board at ``celsius`` °C now (an LWA4 module): 0x200D:1 shows it at the
+        module's next refresh (0x200D:2), then it cools with the model's time constant."""
+        with self._lock:
+            assert self.board is not None
+            self.board.heat(celsius)
 
     def restore_power(self) -> None:
         """The power stage's supply is back (the E-stop released): no frame; the FAULT stays
@@ -364,6 +412,9 @@ class EmulatedDrive:
         the frames' time, see :meth:`Emulator.bus_time`) under the drive's lock."""
         with self._lock:
             self.timers.poll(now)
+            if self.board is not None:
+                self.board.advance(now, self.torque, self.value(
+                    odx.PCB_TEMPERATURE, odx.TEMPERATURE_PERIOD) * 1e-3)
 
     # -- reboot ----------------------------------------------------------------------------
     def reboot(self, operational: bool = False, application: bool = True) -> None:
@@ -383,6 +434,8 @@ class EmulatedDrive:
             store.update(kept)
             if application:
                 self._reset_application()
+                if self.board is not None:
+                    self.board.reboot(self.clock.monotonic())
                 if self.profile.position_from_boot:
                     self.position_origin = self.q
             self.pdos.reset()
@@ -400,6 +453,7 @@ class EmulatedDrive:
         self.controlword = 0
         self.error_code = EMCY_RESET
         self.error_register = 0
+        self.error_details = ErrorDetails()
         self.setpoint_raw = self.offset_raw = 0
 
     # -- plant -----------------------------------------------------------------------------
@@ -423,6 +477,7 @@ class EmulatedDrive:
         """New actual values from the plant (SI)."""
         o = self.opts
         self.q = q
+        self.torque = tau
         self.position_raw = round(o.sign * o.position_scale * (q - self.position_origin))
         self.velocity_raw = round(o.sign * o.velocity_scale * v)
         self.torque_raw = max(INT16_MIN, min(INT16_MAX, round(o.sign * o.torque_scale * tau)))

@@ -2,7 +2,8 @@
 public LWA4 facts (docs/emulator.md), independently of the master's ``drivers.canopen.od``.
 
 Three profiles: ``schunk_lwa4p`` (an LWA4 module: interpolated position, manufacturer objects
-0x200E and 0x2050, position loop gains 0x60FB; no 0x6007, no RPDO deadline), ``cia402_csv``
+0x200B error details, 0x200D board temperature, 0x200E and 0x2050, position loop gains 0x60FB;
+no 0x6007, no RPDO deadline), ``cia402_csv``
 and ``cia402_cst`` (wheel drives: cyclic synchronous velocity or torque, 0x6007, RPDO1
 deadline 0x1400 sub5; velocity loop gains 0x60F9 on csv). Dictionaries are built with the
 canopen library's ObjectDictionary API; their defaults are the drives' factory values.
@@ -42,7 +43,17 @@ COMM_TRANSMISSION_TYPE = 2
 COMM_INHIBIT_TIME = 3
 COMM_EVENT_TIMER = 5
 """RPDO communication sub5: the deadline (ms, 0 off); TPDO: the event timer."""
-# LWA4 manufacturer objects
+# LWA4 manufacturer objects (names, types and access as SCHUNK's device file Schunk_0_63.dcf)
+ERROR_DETAILS = 0x200B
+DETAIL, DETAIL_FILE, DETAIL_LINE = 1, 2, 3
+"""0x200B subindices: detail REAL32, file VISIBLE_STRING, line UNSIGNED16 (all ro)."""
+PCB_TEMPERATURE = 0x200D
+TEMPERATURE_ACTUAL, TEMPERATURE_PERIOD = 1, 2
+"""0x200D subindices: actual_pcb_temperature REAL32 ro (°C assumed), and
+pcb_temperature_update_period_ms UNSIGNED32 rw."""
+TEMPERATURE_PERIOD_MS = 20_000
+TEMPERATURE_PERIOD_RANGE_MS = (1_000, 3_600_000)
+"""The factory value and the limits of 0x200D:2 (the device file's)."""
 SYNC_TIMEOUT_FACTOR = 0x200E
 EXTENDED_STATUS = 0x2050
 EXT_COMMUTATION_DONE = 0x01
@@ -189,12 +200,16 @@ def factory_gains(profile: str, node_id: int) -> tuple[int, int] | None:
     return FACTORY_GAINS.get(node_id, FALLBACK_GAINS[profile])
 
 
+Value = int | float | str
+"""An object's default: an integer, a REAL32 or a VISIBLE_STRING."""
+
+
 def _var(name: str, index: int, subindex: int, data_type: int, access: str,
-         default: int, mappable: bool = False) -> cod.ODVariable:
+         default: Value, mappable: bool = False) -> cod.ODVariable:
     v = cod.ODVariable(name, index, subindex)
     v.data_type = data_type
     v.access_type = access
-    v.default = default
+    v.default = default  # type: ignore[assignment]  # canopen stores REAL32 and strings too
     v.pdo_mappable = mappable
     return v
 
@@ -204,7 +219,7 @@ def _add(od: cod.ObjectDictionary, name: str, index: int, data_type: int, access
     od.add_object(_var(name, index, 0, data_type, access, default, mappable))
 
 
-Member = tuple[str, int, int, str, int]
+Member = tuple[str, int, int, str, Value]
 """(name, subindex, data type, access, default) of a record's member."""
 
 
@@ -220,7 +235,7 @@ def _record(od: cod.ObjectDictionary, name: str, index: int, members: list[Membe
 
 
 def _pdo_objects(od: cod.ObjectDictionary, node_id: int, rpdo_deadline: bool) -> None:
-    mapping = [(f"mapped object {i}", i, dt.UNSIGNED32, "rw", 0)
+    mapping: list[Member] = [(f"mapped object {i}", i, dt.UNSIGNED32, "rw", 0)
                for i in range(1, MAPPED_OBJECTS + 1)]
     for n in range(N_RPDO):
         comm: list[Member] = [
@@ -284,7 +299,18 @@ def _drive(od: cod.ObjectDictionary, profile: DriveProfile) -> None:
         ("interpolation time index", 2, dt.INTEGER8, "rw", MILLI_EXPONENT)])
 
 
-def _manufacturer_lwa4(od: cod.ObjectDictionary) -> None:
+def _manufacturer_lwa4(od: cod.ObjectDictionary, temperature_period_ms: int) -> None:
+    _record(od, "error_details", ERROR_DETAILS, [
+        ("detail", DETAIL, dt.REAL32, "ro", 0.0),
+        ("file", DETAIL_FILE, dt.VISIBLE_STRING, "ro", ""),
+        ("line", DETAIL_LINE, dt.UNSIGNED16, "ro", 0)])
+    _record(od, "pcb_temperature", PCB_TEMPERATURE, [
+        ("actual_pcb_temperature", TEMPERATURE_ACTUAL, dt.REAL32, "ro", 25.0),
+        ("pcb_temperature_update_period_ms", TEMPERATURE_PERIOD, dt.UNSIGNED32, "rw",
+         temperature_period_ms)])
+    temperature = od[PCB_TEMPERATURE]
+    assert isinstance(temperature, cod.ODRecord)
+    temperature[TEMPERATURE_ACTUAL].pdo_mappable = True  # the device file's PDOMapping=1
     _add(od, "sync timeout factor", SYNC_TIMEOUT_FACTOR, dt.UNSIGNED8, "rw",
          DEFAULT_SYNC_TIMEOUT_FACTOR)
     _add(od, "extended status", EXTENDED_STATUS, dt.UNSIGNED32, "ro")
@@ -299,18 +325,19 @@ def _wheel(od: cod.ObjectDictionary) -> None:
     _add(od, "rated torque (mN·m)", RATED_TORQUE, dt.UNSIGNED32, "ro", RATED_TORQUE_MNM)
 
 
-def build(profile_name: str, node_id: int,
-          fixed_gains: tuple[float, ...] = ()) -> cod.ObjectDictionary:
+def build(profile_name: str, node_id: int, fixed_gains: tuple[float, ...] = (),
+          temperature_period_ms: int = TEMPERATURE_PERIOD_MS) -> cod.ObjectDictionary:
     """The dictionary of a drive of ``profile_name`` on ``node_id``,
     every object at its factory default; ``fixed_gains`` (SI, the gains record's order) are
     the factory gains of a drive whose gains the configuration states as fixed (it
-    describes that real drive), else :func:`factory_gains`."""
+    describes that real drive), else :func:`factory_gains`; ``temperature_period_ms`` the
+    stored value of an LWA4 module's 0x200D:2 (a module set up so)."""
     profile = PROFILES[profile_name]
     od = cod.ObjectDictionary()  # type: ignore[no-untyped-call]
     _communication(od, profile, node_id)
     _drive(od, profile)
     if profile.lwa4:
-        _manufacturer_lwa4(od)
+        _manufacturer_lwa4(od, temperature_period_ms)
     else:
         _wheel(od)
     gains = (tuple(round(g * GAIN_UNIT) for g in fixed_gains) if fixed_gains

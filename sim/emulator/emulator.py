@@ -42,7 +42,7 @@ from sim.emulator.device import (
     SCHUNK_ERROR,
     EmulatedDrive,
 )
-from sim.emulator.dictionary import PRODUCER_HEARTBEAT, PROFILES
+from sim.emulator.dictionary import PRODUCER_HEARTBEAT, PROFILES, TEMPERATURE_PERIOD_MS
 from sim.emulator.ds402 import Command
 from sim.emulator.plant import IdealPlant, MujocoPlant, Plant, gains_by_joint
 from wmmd.options import DEFAULT_CONFIG, RobotOptions, WmmdConfig, load_config
@@ -50,9 +50,9 @@ from wmmd.options import DEFAULT_CONFIG, RobotOptions, WmmdConfig, load_config
 logger = logging.getLogger(__name__)
 
 FAULT_KINDS = ("heartbeat-stop", "heartbeat-start", "emcy", "fault", "silence", "flood",
-               "disable", "quickstop", "reboot", "sto", "sto-release", "clear")
+               "disable", "quickstop", "reboot", "sto", "sto-release", "heat", "clear")
 """Faults :meth:`Emulator.inject` knows (``clear`` undoes the others but ``sto``, which
-``sto-release`` ends)."""
+``sto-release`` ends, and ``heat``, which cools off by itself)."""
 NMT_COB_ID = 0x000
 SYNC_COB_ID = 0x080
 RPDO1_BASE = 0x200
@@ -98,6 +98,9 @@ class EmulatorOptions:
     offset_shift: float = 0.0
     """Ideal plant: the shift of a joint's rest point (rad) by a torque offset at its peak
     torque (see :class:`IdealPlant`)."""
+    temperature_period_ms: int = TEMPERATURE_PERIOD_MS
+    """0x200D:2 of the LWA4 modules as they come up: how often each refreshes its board
+    temperature (ms; SCHUNK's factory value 20 000, a module may be set to 1000)."""
 
 
 class Receipts(can.Listener):
@@ -147,8 +150,10 @@ class Emulator:
             self.joints.append(spec)
         self.drives = [EmulatedDrive(jb, i, start_in_fault=jb.node_id in options.start_in_fault,
                                      commutated=options.commutated, period=self.period,
-                                     clock=self.clock)
-                       for i, jb in enumerate(bus.joints)]
+                                     clock=self.clock, peak_torque=spec.effort_max,
+                                     temperature_period_ms=options.temperature_period_ms)
+                       for i, (jb, spec) in enumerate(zip(bus.joints, self.joints,
+                                                          strict=True))]
         self._by_id = {d.id: d for d in self.drives}
         self._answering = threading.Lock()  # a SYNC's TPDOs, or one injection into many
         self._gains = [d.gains() for d in self.drives]
@@ -352,9 +357,9 @@ class Emulator:
 
     def inject(self, kind: str, node_id: int, *, code: int = 0xFF00, schunk_code: int = 0xDD,
                duration: float = 1.0, persistent: bool = True,
-               operational: bool = False) -> None:
+               operational: bool = False, celsius: float = 25.0) -> None:
         """Inject a fault into a node (see :data:`FAULT_KINDS`; ``operational``: a reboot
-        comes back NMT operational)."""
+        comes back NMT operational; ``celsius``: ``heat``'s board temperature, °C)."""
         d = self.drive(node_id)
         logger.warning("injecting %s into node %d", kind, node_id)
         if kind == "heartbeat-stop":
@@ -384,6 +389,10 @@ class Emulator:
             d.cut_power()
         elif kind == "sto-release":
             d.restore_power()
+        elif kind == "heat":
+            if d.board is None:
+                raise ValueError(f"node {node_id} is no LWA4 module: it has no 0x200D")
+            d.heat(celsius)
         elif kind == "clear":
             if d.injected.silent:
                 self.network.subscribe(d.local.sdo.rx_cobid, d.local.sdo.on_request)
