@@ -231,6 +231,18 @@ class FaultEvent:
 
 
 @dataclass(frozen=True, slots=True)
+class Notice:
+    """A condition a driver reports that is no fault (a drive's diagnostics past a
+    threshold): a warning, or with ``hold`` one for which the daemon stops the motion and
+    holds. ``t`` is the driver's clock (s), ``joint`` the joint concerned."""
+
+    t: float
+    joint: str
+    message: str
+    hold: bool = False
+
+
+@dataclass(frozen=True, slots=True)
 class RecoveryStep:
     """One step of a fault reset (:meth:`Driver.reset_fault`) for the operator: what was
     done or found, to which joint ("" for the bus or every joint), when (s, driver clock)."""
@@ -409,6 +421,11 @@ class Driver(ABC):
             raise LifecycleError(f"cannot write in state {self._state.name}")
         validate_command(self.joints, command)
         self._write(command)
+
+    def notices(self) -> list[Notice]:
+        """The notices since the last call, oldest first (control thread); none where the
+        backend has no diagnostics."""
+        return []
 
     def diagnostics(self) -> dict[str, object]:
         """The backend's counters and flags now (a bus's: docs/telemetry.md) as plain

@@ -27,6 +27,7 @@ from drivers.base import (
     FaultEvent,
     FloatArray,
     LifecycleState,
+    Notice,
     Pose2D,
     Snapshot,
 )
@@ -205,6 +206,8 @@ class Daemon:
         if self._t_start is None:
             self._t_start = snap.t
         self._follow_driver_fault()
+        for notice in self.driver.notices():
+            self._noticed(notice)
         while True:
             try:
                 request = self._requests.get_nowait()
@@ -310,6 +313,16 @@ class Daemon:
         elif first:
             self._events(Event(snap.t, "violation", self.state.value, f"safety: {v}", v.joint))
             logger.warning("safety (holding): %s", v)
+
+    def _noticed(self, n: Notice) -> None:
+        """A driver's notice (a drive's diagnostics past a threshold): an event of kind
+        ``warning``; one asking to hold ends a motion in HOLD at the measured position, as
+        a safety violation does."""
+        if n.hold and self.state in (S.RUNNING, S.STOPPING) and self._snap is not None:
+            self.laps_left = 0
+            self._hold(self._snap.position, n.message, kind="warning", joint=n.joint)
+        else:
+            self._events(Event(n.t, "warning", self.state.value, n.message, n.joint))
 
     def _hold(self, q: FloatArray, reason: str, kind: str = "state", joint: str = "") -> None:
         self.set_trajectory(Hold(q))

@@ -38,7 +38,8 @@ class Event:
     """A daemon state change or a fault: what happened, where, why."""
 
     t: float  # s, driver clock
-    kind: str  # "state", "fault", "violation", "command", "autostart", "config", "recovery"
+    kind: str  # "state", "fault", "violation", "warning", "command", "autostart", "config",
+    # "recovery"
     state: str  # daemon state after the event
     reason: str
     joint: str = ""

@@ -165,8 +165,8 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "type": "object", "required": ["schema", "t", "kind", "state", "reason"],
         "properties": {
             **_HEAD,
-            "kind": {"enum": ["state", "fault", "violation", "command", "autostart",
-                              "config", "recovery"]},
+            "kind": {"enum": ["state", "fault", "violation", "warning", "command",
+                              "autostart", "config", "recovery"]},
             "state": {"type": "string", "description": "daemon state after the event"},
             "reason": {"type": "string"}, "node": {"type": "string",
                                                    "description": "joint or '' (bus)"},

@@ -1,0 +1,66 @@
+"""A driver's notices in the daemon (the MuJoCo backend, in lockstep, its notices fed by the
+test: the bus's come from the diagnostics channel, tests/unit/test_canopen_diagnostics.py):
+a warning is an event and changes nothing; a hold ends a motion in HOLD."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from drivers.base import Notice
+from tests.unit.test_daemon import arm, cycles, daemon_parts, make  # noqa: F401 (fixture)
+from wmmd.plan.moves import Hold
+from wmmd.records import Event
+from wmmd.requests import StartTask
+from wmmd.states import DaemonState as S
+
+WARM = "node 5 (arm_3): board temperature 66.0 °C at or above the warning level 65 °C"
+HOT = "node 5 (arm_3): board temperature 76.0 °C at or above the HOLD level 75 °C"
+
+
+def feed(driver: object, *notices: Notice) -> None:
+    """The driver's next notices() returns ``notices`` once."""
+    queue = list(notices)
+
+    def take() -> list[Notice]:
+        out = queue[:]
+        queue.clear()
+        return out
+    driver.notices = take  # type: ignore[attr-defined]
+
+
+def test_a_warning_then_a_hold_while_running() -> None:
+    app, events, _ = make()
+    daemon = app.daemon
+    try:
+        daemon.submit(StartTask("reach"))
+        cycles(app, 20)
+        assert daemon.state is S.RUNNING
+        feed(daemon.driver, Notice(1.0, "arm_3", WARM))
+        cycles(app, 5)
+        assert daemon.state is S.RUNNING  # a warning changes nothing
+        warned = [e for e in events if e.kind == "warning"]
+        assert [(e.state, e.reason, e.joint) for e in warned] == [("running", WARM, "arm_3")]
+        feed(daemon.driver, Notice(2.0, "arm_3", HOT, hold=True))
+        cycles(app, 1)
+        assert daemon.state is S.HOLD
+        last: Event = events[-1]
+        assert (last.kind, last.state, last.reason, last.joint) == (
+            "warning", "hold", HOT, "arm_3")
+        assert isinstance(daemon.trajectory, Hold)  # at the measured position
+        q = arm(daemon).copy()
+        cycles(app, 50)
+        assert np.allclose(arm(daemon), q, atol=0.01)  # settled where it stopped
+        q = arm(daemon).copy()
+        cycles(app, 50)
+        assert np.allclose(arm(daemon), q, atol=1e-3)  # and stays
+        assert daemon.state is S.HOLD
+    finally:
+        daemon.close()
+
+
+def test_a_hold_while_holding_is_an_event(daemon_parts) -> None:  # noqa: F811
+    app, events, _ = daemon_parts
+    feed(app.daemon.driver, Notice(1.0, "arm_3", HOT, hold=True))
+    cycles(app, 1)
+    assert app.daemon.state is S.HOLD
+    assert [(e.kind, e.state, e.reason) for e in events][-1] == ("warning", "hold", HOT)
