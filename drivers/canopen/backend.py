@@ -79,11 +79,13 @@ from drivers.base import (
     JointCommand,
     JointSpec,
     LifecycleState,
+    Notice,
     Snapshot,
 )
 from drivers.canopen import cia402, emcy, recovery, startup
 from drivers.canopen.cia402 import State
 from drivers.canopen.cycle import BusCycle, Counters
+from drivers.canopen.diagnostics import DiagnosticsChannel
 from drivers.canopen.emcy import EMCY_BASE
 from drivers.canopen.errors import ErrorLimits
 from drivers.canopen.gather import Gathering
@@ -162,6 +164,9 @@ class SocketCanDriver(Driver):
         """s from configure() to INACTIVE (the last start-up)."""
         self.quick_stop_at = math.nan
         """Monotonic time the last quick stop was sent."""
+        self.diag = DiagnosticsChannel(self.nodes, options.diagnostics, options.sync_period,
+                                       self.clock, self._diagnosing, self._now)
+        self.cycle.side_channel = self.diag.kick
 
     # -- lifecycle hooks ---------------------------------------------------------------
     def _configure(self) -> None:
@@ -185,6 +190,7 @@ class SocketCanDriver(Driver):
 
     def _startup(self, net: CanNetwork) -> None:
         startup.subscribe(net, self.nodes, self._hb, self.cycle, self._on_emcy)
+        self.diag.subscribe(net)
         net.monitor.on_fault = lambda cause: self.detected(FaultEvent("", cause, 0,
                                                                       self._now()))
         net.monitor.on_receive_error = lambda exc: self.detected(FaultEvent(
@@ -465,6 +471,12 @@ class SocketCanDriver(Driver):
         if event is not None:
             self._deliver(event)
 
+    def _diagnosing(self) -> bool:
+        """The diagnostics channel may send: INACTIVE or ACTIVE, no fault latched (the
+        nodes' own SDO clients idle)."""
+        return self.state in (LifecycleState.INACTIVE, LifecycleState.ACTIVE) and \
+            not self.cycle.stop_latch.is_set()
+
     def check_silence(self) -> None:
         """Heartbeat loss between cycles (the clock checks at least every quarter period)."""
         if not self._supervise:
@@ -599,6 +611,11 @@ class SocketCanDriver(Driver):
         return Snapshot(t=self._now(), position=pos, velocity=vel, effort=eff, status=status,
                         odometry=odometry)
 
+    def notices(self) -> list[Notice]:
+        """The diagnostics channel's threshold crossings since the last call."""
+        queue = self.diag.notices
+        return [queue.popleft() for _ in range(len(queue))]
+
     # -- diagnostics (any thread: reads only) ----------------------------------------------
     def diagnostics(self) -> dict[str, object]:
         """The bus's counters (docs/telemetry.md, ``bus``): the cycle's since the driver
@@ -609,7 +626,8 @@ class SocketCanDriver(Driver):
             "channel": self.options.channel, "open": False, "cycles": c.cycles,
             "background_cycles": c.background_cycles, "late_tpdo": c.late_tpdo,
             "malformed": c.malformed, "emcy": c.emcy, "send_errors": c.send_errors,
-            "tx_queue_full": c.tx_queue_full}
+            "tx_queue_full": c.tx_queue_full, "diagnostics_requests": self.diag.requests,
+            "diagnostics_no_slack": self.diag.no_slack, "drives": self.diag.status()}
         net = self.cycle.net
         if net is None:
             return out
@@ -671,6 +689,13 @@ def make_driver(options: SocketCanOptions, joints: Sequence[JointSpec],
         raise ValueError(f"socketcan.tpdo_deadline ({options.tpdo_deadline * 1e3:g} ms) must "
                          f"be shorter than the SYNC period ({options.sync_period * 1e3:g} ms, "
                          f"the loop's period)")
+    d = options.diagnostics
+    if d.enabled and options.tpdo_deadline + d.answer_time + d.sync_margin > options.sync_period:
+        raise ValueError(
+            f"socketcan.diagnostics: tpdo_deadline ({options.tpdo_deadline * 1e3:g} ms) + "
+            f"answer_time ({d.answer_time * 1e3:g} ms) + sync_margin ({d.sync_margin * 1e3:g} "
+            f"ms) exceed the SYNC period ({options.sync_period * 1e3:g} ms, the loop's): no "
+            "cycle would have the slack for an exchange (shorten them, or enabled: false)")
     for name in ("master_heartbeat_timeout", "rpdo_deadline"):
         value = getattr(options, name)
         if 0 < value <= options.sync_period:

@@ -103,6 +103,10 @@ class BusCycle:
         self.walking = False
         self.on_cycle: Callable[[], None] | None = None
         """Test hook called after every cycle (in the cycle's thread)."""
+        self.side_channel: Callable[[CanNetwork, float], None] | None = None
+        """Called at the end of every cycle, under the lock, with the bus and the SYNC's
+        monotonic time: the diagnostics channel's one exchange in the slack (it sends one
+        frame at most and never waits)."""
         self._last_sync = 0.0
         self._last_foreground = 0.0
         self._consecutive_send_errors = 0
@@ -173,6 +177,8 @@ class BusCycle:
             self._collect(cycle)
             self.counters.cycles += 1
             self.owner.supervise_cycle()
+            if self.side_channel is not None:
+                self.side_channel(net, self._last_sync)
         with self.done:
             self.done.notify_all()
         if self.on_cycle is not None:

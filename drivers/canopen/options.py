@@ -69,6 +69,45 @@ class JointBusOptions:
 
 
 @dataclass(frozen=True, slots=True)
+class DiagnosticsOptions:
+    """The SDO side channel reading the LWA4 modules' board temperature (0x200D:1) during
+    operation, at most one exchange a cycle in its slack (docs/can.md, "Diagnostics
+    channel"), and the temperatures that warn and hold."""
+
+    enabled: bool = field(default=True, metadata={
+        "doc": "read every LWA4 module's board temperature while INACTIVE or ACTIVE; false: "
+               "no diagnostics read (the wheel drives never are: they offer no 0x200D)"})
+    interval: float = field(default=5.0, metadata={
+        "doc": "time between two reads of one module's temperature (the module refreshes "
+               "it every 0x200D:2 ms, 20 s from the factory: a reading is up to that much "
+               "older than its age)", "unit": "s", "min": 0.05, "max": 3600.0})
+    answer_time: float = field(default=0.004, metadata={
+        "doc": "the longest a module may take to answer: a request goes out only when this "
+               "much remains before sync_margin ahead of the next SYNC; an answer later than "
+               "that is dropped and counted as a timeout", "unit": "s", "min": 0.0005,
+        "max": 0.5})
+    sync_margin: float = field(default=0.002, metadata={
+        "doc": "how long before the next SYNC is due every answer must be in", "unit": "s",
+        "min": 0.0, "max": 0.5})
+    warning_temperature: float = field(default=65.0, metadata={
+        "doc": "a module's board this hot or hotter: a warning event, once per crossing "
+               "(an assumption: SCHUNK publishes no limit)", "unit": "°C", "min": -40.0,
+        "max": 200.0})
+    hold_temperature: float = field(default=75.0, metadata={
+        "doc": "this hot or hotter: a warning event and the daemon to HOLD, once per "
+               "crossing (an assumption)", "unit": "°C", "min": -40.0, "max": 200.0})
+    hysteresis: float = field(default=3.0, metadata={
+        "doc": "a crossing ends when the board is this much below its level; the next one "
+               "warns again", "unit": "K", "min": 0.1, "max": 50.0})
+
+    def __post_init__(self) -> None:
+        if self.warning_temperature >= self.hold_temperature:
+            raise ValueError(
+                f"socketcan.diagnostics: warning_temperature ({self.warning_temperature:g} °C) "
+                f"must be below hold_temperature ({self.hold_temperature:g} °C)")
+
+
+@dataclass(frozen=True, slots=True)
 class SocketCanOptions:
     """The SocketCAN backend: bus, timing, start-up and per-joint drives."""
 
@@ -163,6 +202,9 @@ class SocketCanOptions:
     stop_timeout: float = field(default=2.0, metadata={
         "doc": "longest controlled stop at shutdown before the drives are disabled",
         "unit": "s", "min": 0.0, "max": 30.0})
+    diagnostics: DiagnosticsOptions = field(default_factory=DiagnosticsOptions, metadata={
+        "doc": "the SDO side channel reading the LWA4 modules' board temperature during "
+               "operation, and its thresholds"})
     joints: tuple[JointBusOptions, ...] = field(default=(), metadata={
         "doc": "the drive of every robot joint (the bench's: config/wmmd-vcan.yaml); a "
                "robot joint without an entry is refused"})
