@@ -39,6 +39,11 @@ Threads, and what each may touch:
   (``startup.configure_node``; its own SDO client; the node's feedback position and state
   are single assignments).
 
+- **the cycle's end** (either thread above): the diagnostics channel
+  (:mod:`~drivers.canopen.diagnostics`) settles the last SDO exchange and sends at most one
+  request, never waiting; its answers are stored by the notifier thread; its notices are
+  drained by the control thread (``notices()``).
+
 ``diagnostics()`` may be called from any thread: it reads plain ints and flags without a
 lock (a count may be one behind).
 
