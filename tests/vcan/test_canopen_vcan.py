@@ -150,10 +150,12 @@ def test_startup_cycle_and_shutdown(emulator_factory: Callable[..., EmulatorProc
     nmt_start = [i for i, m in enumerate(frames) if m.arbitration_id == 0 and
                  bytes(m.data[:1]) == b"\x01"]
     assert nmt_start and nmt_start[0] < first_sync
-    late_sdo = [m for m in frames[first_sync:] if 0x601 <= m.arbitration_id <= 0x67F]
+    late_sdo = [m for m in frames[first_sync:] if 0x601 <= m.arbitration_id <= 0x67F
+                and bytes(m.data[:4]) != b"\x40\x0d\x20\x01"]  # the diagnostics channel's
     assert late_sdo, "the commutation check should read 0x2050 after SYNC started"
     assert all(m.data[0] == 0x40 and bytes(m.data[1:3]) == b"\x50\x20" for m in late_sdo), \
-        "only 0x2050 uploads may follow the first SYNC"
+        "only 0x2050 uploads (and 0x200D:1 ones, docs/can.md \"Diagnostics channel\") may " \
+        "follow the first SYNC"
     # the cycle (while ACTIVE under the control loop): SYNC period, one RPDO per node
     everything = sync_period_stats(frames[first_sync:], PERIOD)
     stats = sync_period_stats([m for m in frames if t_run <= m.timestamp <= t_end], PERIOD)

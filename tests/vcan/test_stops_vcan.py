@@ -201,7 +201,9 @@ def test_an_estop_of_every_drive_is_one_fault_and_one_reset_after_its_release(
     assert len(emcys) >= len(NODES), "no EMCY from every node in the record"
     assert_all_quick_stopped(frames, t0, "E-stop of every drive", min(emcys))
     assert not [m for m in frames if m.timestamp >= t_release
-                and 0x600 < m.arbitration_id <= 0x67F], "an SDO request after the release"
+                and 0x600 < m.arbitration_id <= 0x67F
+                and bytes(m.data[:4]) != b"\x40\x0d\x20\x01"], \
+        "an SDO request after the release (but the diagnostics channel's 0x200D:1 uploads)"
 
 
 def test_an_exception_in_the_controller_stops_every_drive_and_reset_recovers(
