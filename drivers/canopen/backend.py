@@ -39,6 +39,11 @@ Threads, and what each may touch:
   (``startup.configure_node``; its own SDO client; the node's feedback position and state
   are single assignments).
 
+- **the cycle's end** (either thread above): the diagnostics channel
+  (:mod:`~drivers.canopen.diagnostics`) settles the last SDO exchange and sends at most one
+  request, never waiting; its answers are stored by the notifier thread; its notices are
+  drained by the control thread (``notices()``).
+
 ``diagnostics()`` may be called from any thread: it reads plain ints and flags without a
 lock (a count may be one behind).
 
@@ -80,11 +85,13 @@ from drivers.base import (
     JointCommand,
     JointSpec,
     LifecycleState,
+    Notice,
     Snapshot,
 )
 from drivers.canopen import cia402, emcy, recovery, startup
 from drivers.canopen.cia402 import State
 from drivers.canopen.cycle import BusCycle, Counters
+from drivers.canopen.diagnostics import DiagnosticsChannel
 from drivers.canopen.emcy import EMCY_BASE
 from drivers.canopen.errors import ErrorLimits
 from drivers.canopen.gather import Gathering
@@ -163,6 +170,9 @@ class SocketCanDriver(Driver):
         """s from configure() to INACTIVE (the last start-up)."""
         self.quick_stop_at = math.nan
         """Monotonic time the last quick stop was sent."""
+        self.diag = DiagnosticsChannel(self.nodes, options.diagnostics, options.sync_period,
+                                       self.clock, self._diagnosing, self._now)
+        self.cycle.side_channel = self.diag.kick
 
     # -- lifecycle hooks ---------------------------------------------------------------
     def _configure(self) -> None:
@@ -186,6 +196,7 @@ class SocketCanDriver(Driver):
 
     def _startup(self, net: CanNetwork) -> None:
         startup.subscribe(net, self.nodes, self._hb, self.cycle, self._on_emcy)
+        self.diag.subscribe(net)
         net.monitor.on_fault = lambda cause: self.detected(FaultEvent(
             "", cause, 0, self._now(), frozenset((FaultKind.BUS,))))
         net.monitor.on_receive_error = lambda exc: self.detected(FaultEvent(
@@ -466,6 +477,12 @@ class SocketCanDriver(Driver):
         if event is not None:
             self._deliver(event)
 
+    def _diagnosing(self) -> bool:
+        """The diagnostics channel may send: INACTIVE or ACTIVE, no fault latched (the
+        nodes' own SDO clients idle)."""
+        return self.state in (LifecycleState.INACTIVE, LifecycleState.ACTIVE) and \
+            not self.cycle.stop_latch.is_set()
+
     def check_silence(self) -> None:
         """Heartbeat loss between cycles (the clock checks at least every quarter period)."""
         if not self._supervise:
@@ -600,6 +617,11 @@ class SocketCanDriver(Driver):
         return Snapshot(t=self._now(), position=pos, velocity=vel, effort=eff, status=status,
                         odometry=odometry)
 
+    def notices(self) -> list[Notice]:
+        """The diagnostics channel's threshold crossings since the last call."""
+        queue = self.diag.notices
+        return [queue.popleft() for _ in range(len(queue))]
+
     # -- diagnostics (any thread: reads only) ----------------------------------------------
     def diagnostics(self) -> dict[str, object]:
         """The bus's counters (docs/telemetry.md, ``bus``): the cycle's since the driver
@@ -610,7 +632,8 @@ class SocketCanDriver(Driver):
             "channel": self.options.channel, "open": False, "cycles": c.cycles,
             "background_cycles": c.background_cycles, "late_tpdo": c.late_tpdo,
             "malformed": c.malformed, "emcy": c.emcy, "send_errors": c.send_errors,
-            "tx_queue_full": c.tx_queue_full}
+            "tx_queue_full": c.tx_queue_full, "diagnostics_requests": self.diag.requests,
+            "diagnostics_no_slack": self.diag.no_slack, "drives": self.diag.status()}
         net = self.cycle.net
         if net is None:
             return out
@@ -672,6 +695,13 @@ def make_driver(options: SocketCanOptions, joints: Sequence[JointSpec],
         raise ValueError(f"socketcan.tpdo_deadline ({options.tpdo_deadline * 1e3:g} ms) must "
                          f"be shorter than the SYNC period ({options.sync_period * 1e3:g} ms, "
                          f"the loop's period)")
+    d = options.diagnostics
+    if d.enabled and options.tpdo_deadline + d.answer_time + d.sync_margin > options.sync_period:
+        raise ValueError(
+            f"socketcan.diagnostics: tpdo_deadline ({options.tpdo_deadline * 1e3:g} ms) + "
+            f"answer_time ({d.answer_time * 1e3:g} ms) + sync_margin ({d.sync_margin * 1e3:g} "
+            f"ms) exceed the SYNC period ({options.sync_period * 1e3:g} ms, the loop's): no "
+            "cycle would have the slack for an exchange (shorten them, or enabled: false)")
     for name in ("master_heartbeat_timeout", "rpdo_deadline"):
         value = getattr(options, name)
         if 0 < value <= options.sync_period:
