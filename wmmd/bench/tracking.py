@@ -23,6 +23,7 @@ import numpy as np
 
 from drivers.base import FloatArray, JointRole, JointSpec, Pose2D
 from wmmd.app import Application
+from wmmd.bench.progress import progress
 from wmmd.build import build_app
 from wmmd.control.base import learning_stats
 from wmmd.daemon import Daemon
@@ -92,16 +93,6 @@ def lap_metrics(lap: Lap, arm: slice) -> dict[str, Any]:
         "flange_pos_rms_m": float(np.sqrt(np.mean(np.square(lap.flange_err)))),
         "duration_s": lap.t[-1] - lap.t[0],
     }
-
-
-def _progress(done: int, total: int, label: str, t0: float) -> None:
-    if not sys.stderr.isatty():
-        return
-    width = 30
-    filled = width * done // total
-    print(f"\r[{'#' * filled}{'.' * (width - filled)}] {done}/{total} {label:<16} "
-          f"{time.monotonic() - t0:5.0f} s", end="" if done < total else "\n",
-          file=sys.stderr, flush=True)
 
 
 def run_laps(app: Application, task: str, laps: int, recorder: LapRecorder, arm: slice,
@@ -230,7 +221,7 @@ def run(args: argparse.Namespace) -> int:
         def tick(kind: str = kind) -> None:
             nonlocal done
             done += 1
-            _progress(done, total, kind, t0)
+            progress(done, total, kind, t0)
 
         results[kind] = bench_controller(cfg, kind, laps, task, on_lap=tick)
     arm = [(i, j.name) for i, j in enumerate(cfg.robot.joints) if j.role is JointRole.ARM]
