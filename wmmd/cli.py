@@ -314,7 +314,7 @@ OPTIONAL: dict[str, tuple[str, ...]] = {
 its module (``wmmd cmd`` starts in a fraction of a second instead of importing the
 planner, the solvers and the benchmarks); any other imports them all (``--help``)."""
 BENCHES = ("wmmd.telemetry.bench", "wmmd.bench.fnn", "wmmd.bench.realtime",
-           "wmmd.bench.tracking")
+           "wmmd.bench.tracking", "wmmd.bench.can")
 """Modules adding ``wmmd bench`` subcommands (besides ``loop``)."""
 
 

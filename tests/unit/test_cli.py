@@ -41,7 +41,8 @@ def test_every_subcommand_is_still_registered() -> None:
 
     top = subcommands(_parser())
     assert set(OPTIONAL) | {"run", "check-config", "snapshot", "bench"} <= set(top)
-    assert {"loop", "telemetry", "fnn", "realtime", "tracking"} <= set(subcommands(top["bench"]))
+    assert {"loop", "telemetry", "fnn", "realtime", "tracking", "can"} <= \
+        set(subcommands(top["bench"]))
     assert set(subcommands(subcommands(_parser("bench"))["bench"])) == \
         set(subcommands(top["bench"]))
 
