@@ -30,7 +30,7 @@ def test_a_short_run_reports_the_master_split_by_thread_and_the_baseline() -> No
     assert [(r["case"], r["repeat"]) for r in report["runs"]] == [
         ("mujoco", 0), ("socketcan", 0), ("mujoco", 1), ("socketcan", 1)]
     for run in report["runs"]:
-        assert run["cycles"] == 40
+        assert run["cycles"] == 40 and run["threads_ended"] == run["threads_unmeasured"] == []
         assert all(math.isfinite(v) and v >= 0 for v in run["lateness_us"].values())
         assert finite_positive(run["cpu_us"]["control"])
         assert finite_positive(run["cpu_us"]["read"]) and finite_positive(run["cpu_us"]["write"])

@@ -58,7 +58,7 @@ logger = logging.getLogger(__name__)
 CAVEAT = ("python-can's virtual bus, not SocketCAN: a frame sent is deep-copied into each "
           "other bus object's queue in the sender's thread and taken from it by the "
           "receiver's notifier, without a system call, a socket buffer or the kernel's CAN "
-          "stack; the kernel's cost per frame is absent and the copy's (about 13 us a frame "
+          "stack; the kernel's cost per frame is absent and the copy's (about 13 µs a frame "
           "on the 2-core host) stands in for it: the master's Python work is measured, its "
           "CPU on SocketCAN is not")
 GROUPS = ("control", "clock", "notifier", "emulator", "other")
@@ -112,6 +112,11 @@ class ThreadClocks:
             except OSError:
                 self.ended.add(self.threads[k].name)
             out[self.groups[k]] += self._last[k]
+
+    def unmeasured(self) -> list[str]:
+        """Threads started since (none while the bus is healthy): not sampled."""
+        known = {t.ident for t in self.threads} | {threading.get_ident()}
+        return sorted(t.name for t in threading.enumerate() if t.ident not in known)
 
     def names(self) -> dict[str, list[str]]:
         """The sampled threads' names by group."""
@@ -255,12 +260,14 @@ def run_case(cfg: WmmdConfig, case: str, cycles: int, channel: str) -> dict[str,
         loop.run(max_cycles=cycles)
         after = driver.diagnostics()
         cpu = body.per_cycle_us()
+        unmeasured = clocks.unmeasured()
     s = loop.stats.summary()
     return {"case": case, "cycles": s["cycles"], "overruns": s["overruns"],
             "lateness_us": s["lateness_us"],
             "cpu_us": {k: stats_us(v) for k, v in cpu.items()},
             "bus_counts": bus_counts(before, after),
-            "threads": clocks.names(), "threads_ended": sorted(clocks.ended)}
+            "threads": clocks.names(), "threads_ended": sorted(clocks.ended),
+            "threads_unmeasured": unmeasured}
 
 
 def bus_counts(before: dict[str, object], after: dict[str, object]) -> dict[str, int]:
