@@ -27,14 +27,15 @@ def test_a_short_run_reports_the_master_split_by_thread_and_the_baseline() -> No
     report: dict[str, Any] = json.loads(out.stdout)
     assert report["cycles"] == 40 and report["repeat"] == 2 and report["nodes"] == 8
     assert report["baseline"] == "mujoco" and "not SocketCAN" in report["caveat"]
+    bus_cases = ("socketcan", "socketcan_diagnostics")
     assert [(r["case"], r["repeat"]) for r in report["runs"]] == [
-        ("mujoco", 0), ("socketcan", 0), ("mujoco", 1), ("socketcan", 1)]
+        (case, k) for k in (0, 1) for case in ("mujoco", *bus_cases)]
     for run in report["runs"]:
         assert run["cycles"] == 40 and run["threads_ended"] == run["threads_unmeasured"] == []
         assert all(math.isfinite(v) and v >= 0 for v in run["lateness_us"].values())
         assert finite_positive(run["cpu_us"]["control"])
         assert finite_positive(run["cpu_us"]["read"]) and finite_positive(run["cpu_us"]["write"])
-    for run in (r for r in report["runs"] if r["case"] == "socketcan"):
+    for run in (r for r in report["runs"] if r["case"] in bus_cases):
         for group in ("clock", "notifier", "master", "emulator"):
             assert finite_positive(run["cpu_us"][group]), group
         assert run["cpu_us"]["master"]["mean"] > run["cpu_us"]["control"]["mean"]
@@ -45,13 +46,17 @@ def test_a_short_run_reports_the_master_split_by_thread_and_the_baseline() -> No
         assert sum(n.startswith("Cyclic send task") for n in threads["emulator"]) == 8
         bus = run["bus_counts"]  # every read ran a bus cycle or took the background clock's
         assert bus["cycles"] >= 40 >= bus["cycles"] - bus["background_cycles"]
+        # the channel: off, or asking in most cycles (6 modules, each every 8 periods)
+        asked = bus["diagnostics_requests"]
+        assert asked == 0 if run["case"] == "socketcan" else asked >= 20, bus
     for run in (r for r in report["runs"] if r["case"] == "mujoco"):
         assert run["cpu_us"]["master"] == run["cpu_us"]["control"]  # no thread of its own
         assert "clock" not in run["threads"] and "notifier" not in run["threads"]
-    ratio = report["summary"]["socketcan"]["master_to_baseline"]
-    assert finite_positive(ratio) and ratio["min"] <= ratio["median"] <= ratio["max"]
-    master = report["summary"]["socketcan"]["cpu_us"]["master"]["mean"]
-    assert finite_positive(master) and master["min"] <= master["max"]
+    for case in bus_cases:
+        ratio = report["summary"][case]["master_to_baseline"]
+        assert finite_positive(ratio) and ratio["min"] <= ratio["median"] <= ratio["max"]
+        master = report["summary"][case]["cpu_us"]["master"]["mean"]
+        assert finite_positive(master) and master["min"] <= master["max"]
 
 
 def test_a_bad_argument_is_refused_with_exit_2() -> None:

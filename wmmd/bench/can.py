@@ -20,9 +20,10 @@ driver in the same loop, so ``master / baseline`` says how the loop's driver sha
 when the bus replaces the simulator, and both are measured minutes apart at most, so a
 change in the shared machine's speed moves both.
 
-The virtual bus is not SocketCAN (see :data:`CAVEAT`). A diagnostics channel, once it
-exists, is one more case beside ``socketcan`` (its driver options), interleaved in the
-same repeats.
+The virtual bus is not SocketCAN (see :data:`CAVEAT`). ``socketcan`` runs without the
+diagnostics channel; ``socketcan_diagnostics`` with it at its most: every module's
+temperature asked for as often as the channel allows (one exchange a cycle), in the same
+repeats.
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import functools
 import json
 import logging
 import statistics
@@ -184,27 +186,32 @@ def command_for(joints: Sequence[JointSpec]) -> Command:
     return {j.name: COMMANDS[j.mode] for j in joints}
 
 
-def bench_options(cfg: WmmdConfig, channel: str) -> SocketCanOptions:
+def bench_options(cfg: WmmdConfig, channel: str, diagnostics: bool = False
+                  ) -> SocketCanOptions:
     """The bench's bus on ``channel`` of the virtual interface, the loop's SYNC period and
     the production frame rates (heartbeats every 40 ms), every loss and timeout at 1 s or
     more: the emulator shares this process, whose stalls on a loaded machine would fault
     the production times (as in tests/unit/test_canopen_backend.py). Those times change no
-    frame sent or received while the drives are healthy."""
+    frame sent or received while the drives are healthy. ``diagnostics``: the channel on,
+    each module asked every 8 periods (with the bench's 6 modules, one exchange in most
+    cycles: the channel's most); off otherwise."""
     period = cfg.loop.period_s
     cycles_per_s = round(1.0 / period)
     bus = bench_bus()
+    diag = dataclasses.replace(bus.diagnostics, enabled=diagnostics, interval=8 * period)
     return dataclasses.replace(
-        bus, channel=channel, interface="virtual", sync_period=period,
+        bus, channel=channel, interface="virtual", sync_period=period, diagnostics=diag,
         heartbeat_loss_periods=1.0 / bus.heartbeat_producer_time,
         master_heartbeat_timeout=2.0, rpdo_deadline=1.0, sync_timeout_factor=cycles_per_s,
         stall_cycles=cycles_per_s, sdo_timeout=3.0, boot_timeout=10.0, state_timeout=3.0)
 
 
 @contextlib.contextmanager
-def socketcan_case(cfg: WmmdConfig, channel: str) -> Iterator[tuple[Driver, str]]:
-    """The SocketCAN driver ACTIVE against the emulator on ``channel``; the driver and the
-    emulator's bus name (:func:`emulator_bus_name`)."""
-    options = bench_options(cfg, channel)
+def socketcan_case(cfg: WmmdConfig, channel: str, diagnostics: bool = False
+                   ) -> Iterator[tuple[Driver, str]]:
+    """The SocketCAN driver ACTIVE against the emulator on ``channel``, the diagnostics
+    channel on or off; the driver and the emulator's bus name (:func:`emulator_bus_name`)."""
+    options = bench_options(cfg, channel, diagnostics)
     joints = [j.spec() for j in cfg.robot.joints]
     emulator = Emulator(EmulatorOptions(bus=options, plant="ideal"), joints)
     bus = can.Bus(interface="virtual", channel=channel)
@@ -234,7 +241,9 @@ def mujoco_case(cfg: WmmdConfig, channel: str) -> Iterator[tuple[Driver, str]]:
 
 
 Case = Callable[[WmmdConfig, str], contextlib.AbstractContextManager[tuple[Driver, str]]]
-CASES: dict[str, Case] = {"mujoco": mujoco_case, "socketcan": socketcan_case}
+CASES: dict[str, Case] = {
+    "mujoco": mujoco_case, "socketcan": socketcan_case,
+    "socketcan_diagnostics": functools.partial(socketcan_case, diagnostics=True)}
 BASELINE = "mujoco"
 
 
@@ -272,9 +281,11 @@ def run_case(cfg: WmmdConfig, case: str, cycles: int, channel: str) -> dict[str,
 
 def bus_counts(before: dict[str, object], after: dict[str, object]) -> dict[str, int]:
     """What the bus cycle counted between two ``diagnostics()`` (none on MuJoCo): cycles,
-    those the background clock ran (the loop was late), TPDOs past their deadline."""
+    those the background clock ran (the loop was late), TPDOs past their deadline, the
+    diagnostics channel's requests and the cycles it had no slack in."""
     out = {}
-    for key in ("cycles", "background_cycles", "late_tpdo"):
+    for key in ("cycles", "background_cycles", "late_tpdo", "diagnostics_requests",
+                "diagnostics_no_slack"):
         a, b = after.get(key), before.get(key)
         if isinstance(a, int) and isinstance(b, int):
             out[key] = a - b
@@ -308,7 +319,7 @@ def summarise(runs: Sequence[dict[str, Any]], cases: Sequence[str]) -> dict[str,
 
 
 def bench_can(cfg: WmmdConfig, *, cycles: int, repeat: int,
-              cases: Sequence[str] = (BASELINE, "socketcan")) -> dict[str, Any]:
+              cases: Sequence[str] = tuple(CASES)) -> dict[str, Any]:
     """``repeat`` rounds of every case in turn (the baseline first); the runs and their
     spread (see the module docstring)."""
     apply_interpreter_settings(cfg.loop)
