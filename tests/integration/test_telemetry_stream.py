@@ -94,6 +94,7 @@ def test_state_fields_schema_and_sequence(daemon: tuple[DaemonProcess, str]) -> 
     assert loop["telemetry"]["dropped"] == 0
     fnn = sink.of("fnn")[-1].body
     assert fnn["rules"] >= 0 and "trace_p_weight" in fnn
+    assert not sink.of("diag")  # the MuJoCo driver has no diagnostics to publish
     assert [str(r.ok.key_expr) for r in alive if r.ok] == [keys.key(ROBOT, keys.ALIVE)]
 
 

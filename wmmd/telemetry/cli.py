@@ -380,7 +380,7 @@ def _add_wait(p: argparse.ArgumentParser, unless: str = "") -> None:
 def add_parser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Register ``echo``, ``status``, ``cmd`` and ``record`` on a ``wmmd`` sub-parser."""
     echo = subparsers.add_parser("echo", help="print telemetry samples as JSON lines")
-    echo.add_argument("key", nargs="?", help="state | loop | fnn | events | alive, or a "
+    echo.add_argument("key", nargs="?", help="state | loop | fnn | diag | events | alive, or a "
                       "key expression (default: every key of the robot)")
     echo.add_argument("--table", action="store_true", help="a compact line per state sample")
     echo.add_argument("--count", type=_count, help="stop after this many samples")

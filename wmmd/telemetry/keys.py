@@ -12,6 +12,9 @@ LOOP = "loop"
 """Loop timing and telemetry drops, once per ``stats_period_s``."""
 FNN = "fnn"
 """Learning-core statistics, once per ``stats_period_s`` (controllers with ``stats()``)."""
+DIAG = "diag"
+"""The driver's diagnostics (the bus's counters, each drive's readings), once per
+``stats_period_s``; drivers with none (MuJoCo) publish nothing."""
 EVENTS = "events"
 """One sample per daemon state change or fault."""
 ALIVE = "alive"
@@ -21,7 +24,7 @@ STATUS = "status"
 CMD = "cmd"
 """Queryable ``cmd/*``: one verb per last chunk."""
 
-PUBLISHED = (STATE, LOOP, FNN, EVENTS)
+PUBLISHED = (STATE, LOOP, FNN, DIAG, EVENTS)
 """Keys the publisher thread puts samples on (the ones ``wmmd record`` writes)."""
 
 VERBS = ("start", "stop", "estop", "reset", "move_joints", "base_velocity")

@@ -74,13 +74,15 @@ class Publisher:
                  queue_size: int, stats_period_s: float,
                  loop_stats: Callable[[], Mapping[str, Any]],
                  fnn_stats: Callable[[], Mapping[str, Any]] | None,
-                 clock_t: Callable[[], float]) -> None:
+                 clock_t: Callable[[], float],
+                 diagnostics: Callable[[], Mapping[str, Any]] | None = None) -> None:
         self.session = session
         self.robot = robot
         self.joints = tuple(joints)
         self.stats_period = stats_period_s
         self._loop_stats = loop_stats
         self._fnn_stats = fnn_stats
+        self._diagnostics = diagnostics
         self._clock_t = clock_t
         self._wake = threading.Event()
         self.records: DropOldestQueue[tuple[CycleRecord, int]] = DropOldestQueue(
@@ -100,6 +102,7 @@ class Publisher:
         self._state = pub(keys.STATE, zenoh.Priority.DATA)
         self._loop = pub(keys.LOOP, zenoh.Priority.DATA)
         self._fnn = pub(keys.FNN, zenoh.Priority.DATA)
+        self._diag = pub(keys.DIAG, zenoh.Priority.DATA)
         self._event = pub(keys.EVENTS, zenoh.Priority.DATA_HIGH)
         self._thread = threading.Thread(target=self._run, name="wmmd-telemetry", daemon=True)
         self._last_error_log = 0.0
@@ -133,7 +136,7 @@ class Publisher:
             self._thread.join(timeout)
             if self._thread.is_alive():
                 logger.warning("telemetry publisher did not stop within %.1f s", timeout)
-        for p in (self._state, self._loop, self._fnn, self._event):
+        for p in (self._state, self._loop, self._fnn, self._diag, self._event):
             undeclare(p)
 
     def _wall(self, mono_ns: int) -> float:
@@ -179,3 +182,6 @@ class Publisher:
         self._put(self._loop, schema.encode(payload))
         if self._fnn_stats is not None:
             self._put(self._fnn, schema.encode(schema.fnn_payload(self._fnn_stats(), t, wall)))
+        diagnostics = self._diagnostics() if self._diagnostics is not None else None
+        if diagnostics:  # a driver with none (MuJoCo) publishes nothing
+            self._put(self._diag, schema.encode(schema.diag_payload(diagnostics, t, wall)))

@@ -73,6 +73,11 @@ def fnn_payload(stats: Mapping[str, Any], t: float, wall: float) -> dict[str, An
     return {"schema": SCHEMA_VERSION, "t": t, "wall": wall, **stats}
 
 
+def diag_payload(diagnostics: Mapping[str, Any], t: float, wall: float) -> dict[str, Any]:
+    """The ``wmm/<robot>/diag`` object: the driver's ``diagnostics()`` as given."""
+    return {"schema": SCHEMA_VERSION, "t": t, "wall": wall, **diagnostics}
+
+
 def event_payload(ev: Event, wall: float) -> dict[str, Any]:
     """The ``wmm/<robot>/events`` object of one state change or fault."""
     return {"schema": SCHEMA_VERSION, "t": ev.t, "wall": wall, "kind": ev.kind,
@@ -159,6 +164,18 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "type": "object", "required": ["schema"], "properties": {**_HEAD},
         "additionalProperties": {"type": ["number", "integer"]},
         "description": "rules, last_gf, trace_p_weight, trace_p_premise, counters",
+    },
+    "diag": {
+        "$schema": "https://json-schema.org/draft/2020-12/schema", "title": "wmm.diag",
+        "type": "object", "required": ["schema", "t"],
+        "properties": {
+            **_HEAD,
+            "drives": {"type": "object", "description": "per joint of a drive read by the "
+                       "diagnostics channel: node, temperature (°C, assumed), age (s), "
+                       "reads, timeouts, refused"},
+        },
+        "description": "the driver's diagnostics: on the bus its counters (docs/telemetry.md, "
+                       "'bus') and each drive's readings",
     },
     "events": {
         "$schema": "https://json-schema.org/draft/2020-12/schema", "title": "wmm.event",

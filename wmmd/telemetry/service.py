@@ -48,7 +48,7 @@ class TelemetryService:
                 queue_size=options.queue_size, stats_period_s=options.stats_period_s,
                 loop_stats=app.loop.summary,  # cached; follows a replaced LoopStats
                 fnn_stats=lambda: learning_stats(controller),
-                clock_t=lambda: daemon.elapsed)
+                clock_t=lambda: daemon.elapsed, diagnostics=daemon.driver.diagnostics)
             digest = {"config": config_source, "config_digest": config_digest,
                       "commands_enabled": options.commands.enabled}
 
