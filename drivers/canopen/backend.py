@@ -95,7 +95,8 @@ from drivers.canopen.diagnostics import DiagnosticsChannel
 from drivers.canopen.emcy import EMCY_BASE
 from drivers.canopen.errors import ErrorLimits
 from drivers.canopen.gather import Gathering
-from drivers.canopen.heartbeat import HeartbeatConsumer, describe
+from drivers.canopen.heartbeat import NMT_PRE_OPERATIONAL as HEARTBEAT_PRE_OPERATIONAL
+from drivers.canopen.heartbeat import NMT_STOPPED, HeartbeatConsumer, describe
 from drivers.canopen.network import (
     NMT_PRE_OPERATIONAL,
     NMT_START,
@@ -561,8 +562,31 @@ class SocketCanDriver(Driver):
         return reference_time(now, net.monitor.latest, self._hb_timeout, net.backlog)
 
     def _quick_stop_now(self) -> None:
+        latched = self.cycle.stop_latch.is_set()
         if self.cycle.quick_stop():
             self.quick_stop_at = time.monotonic()
+            if not latched:  # a node leaving operational later was stopped by the RPDO
+                self._quick_stop_by_sdo()
+
+    def _quick_stop_by_sdo(self) -> None:
+        """The quick stop to the nodes last heard out of NMT operational, which process no
+        RPDO (a drive enabled there would go on at its last setpoint): 0x6040 by SDO, one
+        frame each, not waited for; a stopped node (no SDO either) first sent to
+        pre-operational. Any thread: frames only."""
+        net = self.cycle.net
+        if net is None:
+            return
+        for node in self.nodes:
+            state = self._hb.state(node.id)
+            if state not in (NMT_STOPPED, HEARTBEAT_PRE_OPERATIONAL):
+                continue
+            try:
+                if state == NMT_STOPPED:
+                    net.nmt(NMT_PRE_OPERATIONAL, node.id)
+                net.send(*node.quick_stop_sdo())
+            except (can.CanError, OSError) as exc:
+                logger.error("node %d (%s): quick stop by SDO not sent: %s", node.id,
+                             node.name, exc)
 
     def _check_pending(self, walking: bool = False) -> None:
         """In the control thread: turn a fault seen by the bus into the lifecycle's FAULT

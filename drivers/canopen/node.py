@@ -22,6 +22,7 @@ from canopen.sdo.exceptions import SdoAbortedError, SdoCommunicationError
 from drivers.base import DriverError, JointCommand, JointSpec
 from drivers.canopen import cia402, od
 from drivers.canopen.emcy import EMCY_BASE
+from drivers.canopen.network import SDO_RX_BASE
 from drivers.canopen.options import JointBusOptions, SocketCanOptions
 from drivers.canopen.pdo import (
     RPDO1_BASE,
@@ -47,6 +48,8 @@ logger = logging.getLogger(__name__)
 T = TypeVar("T")
 LATE_ANSWER = "instead"
 """In the canopen SDO client's error for an answer about another object than asked."""
+SDO_DOWNLOAD_2_BYTES = 0x2B
+"""SDO client command: initiate an expedited download of 2 bytes (CiA 301)."""
 
 
 class NodeError(DriverError):
@@ -404,6 +407,13 @@ class DriveNode:
     def controlword(self) -> int:
         """The controlword of the next RPDO."""
         return self.rpdo_values[self._cw_pos]
+
+    def quick_stop_sdo(self) -> tuple[int, bytes]:
+        """The one SDO request writing the quick-stop controlword to 0x6040 (COB-ID,
+        payload): for a node that processes no RPDO (not NMT operational, CiA 301), sent
+        without waiting for its answer."""
+        return SDO_RX_BASE + self.id, struct.pack("<BHBH2x", SDO_DOWNLOAD_2_BYTES,
+                                                  od.CONTROLWORD, 0, cia402.CW_QUICK_STOP)
 
     def rpdo_payload(self) -> bytes:
         """The RPDO of this cycle."""

@@ -23,7 +23,7 @@ from drivers.canopen.network import NMT_PRE_OPERATIONAL, NMT_START, NMT_STOP
 from sim.emulator.dictionary import EXT_COMMUTATION_DONE
 from sim.emulator.ds402 import State
 from sim.emulator.emulator import bench_bus, default_joints
-from tests.unit.test_canopen_backend import GEOMETRY, Bench, healthy, wait_for
+from tests.unit.test_canopen_backend import GEOMETRY, WAIT, Bench, healthy, wait_for
 
 MASTER_HEARTBEAT = 0x700 + 127
 SYNC = 0x080
@@ -542,6 +542,21 @@ def test_a_later_reset_leaves_a_reconfigured_node_alone(bench: Bench) -> None:
     assert not [m for m in frames if m.arbitration_id in (0, SDO_REQUEST + 5)]
 
 
+def until_sdo_quick_stop(b: Bench, node: int) -> list[can.Message]:
+    """The tap's frames up to the SDO request writing the quick stop to ``node``'s 0x6040
+    (waiting up to ``WAIT`` s: the tap's notifier delivers in its thread)."""
+    want = bytes((0x2B, 0x40, 0x60, 0x00, 0x02, 0x00, 0x00, 0x00))
+    out: list[can.Message] = []
+    deadline = time.monotonic() + WAIT
+    while time.monotonic() < deadline:
+        m = b.frames.get_message(0.05)
+        if m is not None:
+            out.append(m)
+            if m.arbitration_id == 0x600 + node and bytes(m.data) == want:
+                return out
+    raise AssertionError(f"no SDO quick stop to node {node} within {WAIT} s")
+
+
 @pytest.mark.parametrize("command", [NMT_STOP, NMT_PRE_OPERATIONAL],
                          ids=["stopped", "pre-operational"])
 def test_a_node_sent_out_of_operational_is_started_again_by_the_reset(bench: Bench,
@@ -558,6 +573,12 @@ def test_a_node_sent_out_of_operational_is_started_again_by_the_reset(bench: Ben
     assert bench.cycles_until(lambda _: d.state is LifecycleState.FAULT)
     assert d.last_fault is not None
     assert d.last_fault.cause.startswith("node 5 (arm_3): left NMT operational"), d.last_fault
+    # no RPDO reaches it out of operational: its quick stop went by SDO (a stopped node sent
+    # to pre-operational first, where SDO works)
+    fault_frames = until_sdo_quick_stop(bench, 5)
+    nmt = [tuple(m.data) for m in fault_frames if m.arbitration_id == 0 and m.data[1] == 5]
+    assert nmt == ([(0x80, 5)] if command == NMT_STOP else [])
+    assert bench.emulator.drive(5).state is not State.OPERATION_ENABLED
     drain(bench)
     d.reset_fault()
     frames = drain(bench)

@@ -16,7 +16,8 @@ import can
 from drivers.base import DriverError, LifecycleState
 from drivers.canopen import SocketCanDriver
 from drivers.canopen.heartbeat import NMT_PRE_OPERATIONAL
-from tests.unit.test_canopen_backend import Bench, bench  # noqa: F401 (the fixture)
+from sim.emulator.ds402 import State
+from tests.unit.test_canopen_backend import Bench, bench, wait_for  # noqa: F401 (the fixture)
 
 NODE = 6  # arm_4
 NMT_ENTER_PRE_OPERATIONAL = 0x80
@@ -111,6 +112,8 @@ def test_a_node_leaving_nmt_operational_faults_within_a_cycle(bench: Bench) -> N
     # the driver's receiving thread hands it the heartbeat; a loaded machine delays that
     # by a cycle or two: 1 SYNC normally, a generous bound that only a hang breaks
     assert _syncs_between_heartbeat_and_quick_stop(frames) <= 10
+    # node 6 processes no RPDO out of operational: its quick stop went by SDO (0x6040)
+    assert wait_for(lambda: bench.emulator.drive(NODE).state is not State.OPERATION_ENABLED)
     _nmt(bench, NMT_ENTER_PRE_OPERATIONAL, NODE + 1)  # a second node leaves too
     assert _run_until(bench, lambda: d._hb.state(NODE + 1) == NMT_PRE_OPERATIONAL)  # heard
     d.reset_fault()  # neither rebooted: their configuration is kept, an NMT start will do
