@@ -6,13 +6,10 @@ from __future__ import annotations
 
 import dataclasses
 import threading
-from collections.abc import Iterator
-
-import pytest
 
 from tests.integration.harness import Collector, Received, close_all
 from tests.unit.test_canopen_backend import Bench
-from tests.unit.test_canopen_bus_errors import active
+from tests.unit.test_canopen_bus_errors import active, bench  # noqa: F401 (the fixture)
 from wmmd.telemetry import keys
 from wmmd.telemetry.publisher import Publisher
 from wmmd.telemetry.schema import SCHEMA_VERSION, SCHEMAS
@@ -24,14 +21,8 @@ WAIT = 60.0
 """s for what a quiet machine delivers in 2-3 s (a round of readings, a 1 Hz sample)."""
 
 
-@pytest.fixture
-def bench() -> Iterator[Bench]:
-    b = Bench(commutated=True)
-    yield b
-    b.close()
-
-
-def test_the_drives_readings_and_the_bus_counters_arrive_once_a_period(bench: Bench) -> None:
+def test_the_drives_readings_and_the_bus_counters_arrive_once_a_period(
+        bench: Bench) -> None:  # noqa: F811
     fast = dataclasses.replace(bench.options.diagnostics, interval=0.2)  # a round in ~1 s
     d, _ = active(bench, diagnostics=fast)
     stop = threading.Event()

@@ -10,7 +10,7 @@ import logging
 import struct
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import replace
 
 import can
@@ -55,18 +55,25 @@ def drain(b: Bench) -> list[can.Message]:
     return out
 
 
-def until_nmt_stop(b: Bench, timeout: float = 10.0) -> list[can.Message]:
-    """The tap's frames up to the driver's last one, the NMT stop (waiting up to
-    ``timeout`` s: the tap's notifier delivers in its thread)."""
+def frames_until(b: Bench, last: Callable[[can.Message], bool], what: str,
+                 timeout: float = 10.0) -> list[can.Message]:
+    """The tap's frames up to the first one ``last`` holds for (waiting up to ``timeout``
+    s: the tap's notifier delivers in its thread)."""
     out: list[can.Message] = []
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         m = b.frames.get_message(0.05)
         if m is not None:
             out.append(m)
-            if m.arbitration_id == 0 and bytes(m.data[:1]) == b"\x02":
+            if last(m):
                 return out
-    raise AssertionError("no NMT stop on the bus")
+    raise AssertionError(f"no {what} on the bus within {timeout:g} s")
+
+
+def until_nmt_stop(b: Bench, timeout: float = 10.0) -> list[can.Message]:
+    """The tap's frames up to the driver's last one, the NMT stop."""
+    return frames_until(b, lambda m: m.arbitration_id == 0 and bytes(m.data[:1]) == b"\x02",
+                        "NMT stop", timeout)
 
 
 def downloads(frames: list[can.Message]) -> dict[tuple[int, int, int], int]:
@@ -543,18 +550,10 @@ def test_a_later_reset_leaves_a_reconfigured_node_alone(bench: Bench) -> None:
 
 
 def until_sdo_quick_stop(b: Bench, node: int) -> list[can.Message]:
-    """The tap's frames up to the SDO request writing the quick stop to ``node``'s 0x6040
-    (waiting up to ``WAIT`` s: the tap's notifier delivers in its thread)."""
+    """The tap's frames up to the SDO request writing the quick stop to ``node``'s 0x6040."""
     want = bytes((0x2B, 0x40, 0x60, 0x00, 0x02, 0x00, 0x00, 0x00))
-    out: list[can.Message] = []
-    deadline = time.monotonic() + WAIT
-    while time.monotonic() < deadline:
-        m = b.frames.get_message(0.05)
-        if m is not None:
-            out.append(m)
-            if m.arbitration_id == 0x600 + node and bytes(m.data) == want:
-                return out
-    raise AssertionError(f"no SDO quick stop to node {node} within {WAIT} s")
+    return frames_until(b, lambda m: m.arbitration_id == 0x600 + node
+                        and bytes(m.data) == want, f"SDO quick stop to node {node}", WAIT)
 
 
 @pytest.mark.parametrize("command", [NMT_STOP, NMT_PRE_OPERATIONAL],
