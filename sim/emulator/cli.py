@@ -7,28 +7,45 @@ flood (duration=), disable (the drive drops to Switch On Disabled), quickstop (i
 Quick Stop Active, then follows 0x605A), reboot [operational] (boot-up, dictionary reset,
 back pre-operational or operational), sto (the power stage's supply cut: EMCY, FAULT until
 a fault reset after sto-release), sto-release, heat (celsius=: an LWA4 module's board
-temperature, 0x200D:1 at its next refresh), clear; each answered by ``ok ...`` or
-``error ...``. NODE may list several, ``4,6`` or ``1,2,3,4,5,6,7,8`` (an E-stop): injected
-between the same two SYNCs. ``status`` answers
+temperature, 0x200D:1 at its next refresh), tpdo-skip and tpdo-short (cycles=N, default
+until cleared: no TPDO at all, or TPDO1 one byte short of its mapping), clear; each
+answered by ``ok ...`` or ``error ...``. NODE may list several, ``4,6`` or
+``1,2,3,4,5,6,7,8`` (an E-stop): injected between the same two SYNCs. A fault of the bus
+takes no NODE: ``error-frame classes=0x80 [data=HEX] [count=N]`` sends synthetic error
+frames (linux/can/error.h) from the emulator's socket. ``status`` answers
 ``ok status syncs=N 1=operation_enabled 2=...`` (the SYNCs handled, each node's state).
-SIGUSR1 puts the ``--signal-node`` into FAULT, SIGUSR2 stops its heartbeat.
+With ``--control PATH`` the same lines are served on a Unix socket (``wmmd emulate
+--control PATH --send 'fault 5'`` is its client). SIGUSR1 puts the ``--signal-node`` into
+FAULT, SIGUSR2 stops its heartbeat.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import logging
 import signal
+import socket
 import sys
 import threading
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
+
+import can
 
 from drivers.base import BaseGeometry, JointSpec
 from drivers.canopen.options import SocketCanOptions
 from drivers.mujoco_options import MujocoOptions
-from sim.emulator.emulator import BENCH_CONFIG, FAULT_KINDS, Emulator, EmulatorOptions, mirrored_bus
+from sim.emulator.emulator import (
+    BENCH_CONFIG,
+    BUS_KINDS,
+    FAULT_KINDS,
+    Emulator,
+    EmulatorOptions,
+    mirrored_bus,
+)
 from wmmd.options import load_config
 from wmmd.signals import TOOL_FORCE_EXIT_AFTER, SignalFlags, Wakeup
 
@@ -61,6 +78,11 @@ def _arguments(p: argparse.ArgumentParser) -> None:
                    help="LWA4 modules come up with the commutation search done")
     p.add_argument("--signal-node", type=int, default=5,
                    help="node that SIGUSR1 (FAULT) and SIGUSR2 (heartbeat stop) act on")
+    p.add_argument("--control", type=Path, default=None, metavar="PATH",
+                   help="also serve the injection protocol on a Unix socket at PATH")
+    p.add_argument("--send", action="append", default=[], metavar="LINE",
+                   help="do not emulate: send LINE (repeatable) to the emulator serving "
+                        "--control PATH and print its replies (exit 1 on an error reply)")
     p.add_argument("--log-level", default="INFO")
 
 
@@ -76,7 +98,10 @@ def _load(path: Path | None) -> tuple[SocketCanOptions, list[JointSpec], BaseGeo
 
 
 def run(args: argparse.Namespace) -> int:
-    """Serve the bus until SIGINT/SIGTERM; returns the exit status."""
+    """Serve the bus until SIGINT/SIGTERM (or, with ``--send``, be a client of a running
+    emulator's control socket); returns the exit status."""
+    if args.send:
+        return _client(args.control, args.send)
     logging.basicConfig(level=args.log_level, stream=sys.stderr,
                         format="%(asctime)s emulator %(levelname)s %(name)s: %(message)s")
     logging.getLogger("canopen").setLevel(logging.WARNING)
@@ -108,6 +133,12 @@ def run(args: argparse.Namespace) -> int:
     done = threading.Event()
     threading.Thread(target=_commands, args=(emulator, done, wakeup), name="emulator-stdin",
                      daemon=True).start()
+    try:
+        control = None if args.control is None else ControlSocket(emulator, args.control)
+    except OSError as exc:
+        emulator.close()
+        print(f"wmmd emulate: cannot serve {args.control}: {exc}", file=sys.stderr)
+        return 1
     print("ready", flush=True)
     try:
         while not (stop.is_set() or done.is_set()):
@@ -117,49 +148,155 @@ def run(args: argparse.Namespace) -> int:
             for _ in range(faults.take(signal.SIGUSR2)):
                 emulator.inject("heartbeat-stop", args.signal_node)
     finally:
+        if control is not None:
+            control.close()
         emulator.close()
     return 0
+
+
+def _client(path: Path | None, lines: list[str]) -> int:
+    """``--send``: the lines to ``path``'s emulator, its replies on stdout."""
+    if path is None:
+        print("wmmd emulate: --send needs --control PATH (the running emulator's socket)",
+              file=sys.stderr)
+        return 2
+    try:
+        replies = send_lines(path, lines)
+    except OSError as exc:
+        print(f"wmmd emulate: no emulator at {path}: {exc}", file=sys.stderr)
+        return 2
+    for reply in replies:
+        print(reply)
+    return 1 if any(not r.startswith("ok") for r in replies) else 0
 
 
 def _commands(emulator: Emulator, done: threading.Event, wakeup: Wakeup) -> None:
     """Fault injection from stdin lines; EOF leaves the emulator running; "quit" sets
     ``done`` and wakes the main thread."""
     for line in sys.stdin:
-        words = line.split()
-        if not words:
-            continue
-        if words[0] == "quit":
+        if line.split()[:1] == ["quit"]:
             done.set()
             wakeup.set()
             return
-        if words[0] == "status":
-            print(f"ok status {emulator.status()}", flush=True)
+        reply = answer(emulator, line)
+        if reply:
+            print(reply, flush=True)
+
+
+def answer(emulator: Emulator, line: str) -> str:
+    """The reply to one line of the injection protocol (see the module docstring): ``ok
+    LINE`` once injected, ``ok status ...``, ``error LINE: why`` (nothing injected), or
+    "" for an empty line."""
+    words = line.split()
+    if not words:
+        return ""
+    kind, *rest = words
+    if words == ["status"]:
+        return f"ok status {emulator.status()}"
+    try:
+        if kind in BUS_KINDS:
+            emulator.inject_bus(kind, **_keywords(kind, rest))
+        elif kind in FAULT_KINDS:
+            if not rest:
+                raise ValueError(f"{kind} needs a NODE (e.g. 5 or 4,6)")
+            nodes = [int(n, 0) for n in rest[0].split(",")]
+            emulator.inject_all(kind, nodes, **_keywords(kind, rest[1:]))
+        else:
+            raise ValueError(f"unknown fault {kind!r}; one of "
+                             f"{', '.join((*FAULT_KINDS, *BUS_KINDS))}, status, quit")
+    except (ValueError, OSError, can.CanError) as exc:
+        return f"error {line.strip()}: {exc}"
+    return f"ok {line.strip()}"
+
+
+_NUMBERS: dict[str, tuple[str, Callable[[str], Any]]] = {
+    "code": ("code", lambda v: int(v, 0)), "schunk": ("schunk_code", lambda v: int(v, 0)),
+    "celsius": ("celsius", float), "duration": ("duration", float),
+    "cycles": ("cycles", int), "classes": ("classes", lambda v: int(v, 0)),
+    "count": ("count", int), "data": ("data", bytes.fromhex),
+    "persistent": ("persistent", lambda v: v not in ("0", "false", "no")),
+}
+"""key= words of the protocol: the keyword of :meth:`Emulator.inject` and its parser."""
+
+
+def _keywords(kind: str, words: list[str]) -> dict[str, Any]:
+    """The keywords of an injection from its ``key=value`` words (ValueError naming an
+    unknown key or a bad value)."""
+    kw: dict[str, Any] = {}
+    for word in words:
+        if kind == "reboot" and word == "operational":
+            kw["operational"] = True
             continue
+        key, _, value = word.partition("=")
+        if key not in _NUMBERS:
+            raise ValueError(f"unknown key {key!r}")
+        name, parse = _NUMBERS[key]
         try:
-            kind, nodes = words[0], [int(n, 0) for n in words[1].split(",")]
-            if kind not in FAULT_KINDS:
-                raise ValueError(f"unknown fault {kind!r}")
-            kw: dict[str, Any] = {}
-            for word in words[2:]:
-                key, _, value = word.partition("=")
-                if kind == "reboot" and word == "operational":
-                    kw["operational"] = True
-                elif key == "code":
-                    kw["code"] = int(value, 0)
-                elif key == "schunk":
-                    kw["schunk_code"] = int(value, 0)
-                elif key == "celsius":
-                    kw["celsius"] = float(value)
-                elif key == "duration":
-                    kw["duration"] = float(value)
-                elif key == "persistent":
-                    kw["persistent"] = value not in ("0", "false", "no")
-                else:
-                    raise ValueError(f"unknown key {key!r}")
-            emulator.inject_all(kind, nodes, **kw)
-            print(f"ok {line.strip()}", flush=True)
-        except (ValueError, IndexError) as exc:
-            print(f"error {line.strip()}: {exc}", flush=True)
+            kw[name] = parse(value)
+        except ValueError:
+            raise ValueError(f"{key}={value!r} is no valid value") from None
+    return kw
+
+
+class ControlSocket:
+    """The injection protocol on a Unix stream socket at ``path`` (one line in, one line
+    out, per line; any number of clients one after the other), served by a thread until
+    :meth:`close` (idempotent); the emulator's own channel for tools and tests, beside
+    stdin."""
+
+    def __init__(self, emulator: Emulator, path: Path) -> None:
+        self.path = path
+        if path.is_socket():
+            path.unlink()  # a previous run's, left by a SIGKILL
+        self._server = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        self._server.bind(str(path))
+        self._server.listen(4)
+        self._emulator = emulator
+        self._closed = False
+        self._thread = threading.Thread(target=self._serve, name="emulator-control",
+                                        daemon=True)
+        self._thread.start()
+
+    def _serve(self) -> None:
+        while True:
+            try:
+                conn, _ = self._server.accept()
+            except OSError:
+                return  # closed
+            with conn, conn.makefile("rw", encoding="utf-8", newline="\n") as f:
+                try:
+                    for line in f:
+                        f.write(answer(self._emulator, line) + "\n")
+                        f.flush()
+                except OSError as exc:
+                    logger.warning("control socket: client gone: %s", exc)
+
+    def close(self) -> None:
+        """Stop serving and remove the socket file."""
+        if self._closed:
+            return
+        self._closed = True
+        with contextlib.suppress(OSError):
+            self._server.shutdown(socket.SHUT_RDWR)  # wakes the accept()
+        self._server.close()
+        self._thread.join(timeout=5.0)
+        with contextlib.suppress(FileNotFoundError):
+            self.path.unlink()
+
+
+def send_lines(path: Path, lines: list[str], timeout: float = 5.0) -> list[str]:
+    """Send ``lines`` to a running emulator's control socket; its replies, one per line
+    (OSError when no emulator serves ``path``)."""
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as sock:
+        sock.settimeout(timeout)
+        sock.connect(str(path))
+        with sock.makefile("rw", encoding="utf-8", newline="\n") as f:
+            replies = []
+            for line in lines:
+                f.write(line.strip() + "\n")
+                f.flush()
+                replies.append(f.readline().rstrip("\n"))
+            return replies
 
 
 def main(argv: list[str] | None = None) -> int:

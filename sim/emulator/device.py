@@ -117,6 +117,11 @@ class Injected:
     power_off: bool = False
     """The power stage's supply is cut (an E-stop circuit, STO) until released: a fault
     reset cannot clear the FAULT meanwhile."""
+    tpdo_skip: int = 0
+    """SYNCs still to answer with no TPDO at all (-1: until cleared)."""
+    tpdo_short: int = 0
+    """SYNCs still to answer with a TPDO1 one byte short of its mapping (-1: until
+    cleared)."""
 
 
 class EmulatedDrive:
@@ -372,7 +377,16 @@ class EmulatedDrive:
         """The TPDOs to send at this SYNC (the state as it is now)."""
         if not self.operational:
             return []
-        return self.pdos.tpdo_frames(self.process_values())
+        inj = self.injected
+        if inj.tpdo_skip:
+            inj.tpdo_skip -= inj.tpdo_skip > 0
+            return []
+        frames = self.pdos.tpdo_frames(self.process_values())
+        if inj.tpdo_short and frames:
+            inj.tpdo_short -= inj.tpdo_short > 0
+            cob, payload = frames[0]
+            frames[0] = (cob, payload[:-1])
+        return frames
 
     def on_sync(self) -> None:
         """Worker thread: apply the RPDO latched since the last SYNC, then commutation."""

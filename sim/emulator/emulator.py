@@ -50,9 +50,16 @@ from wmmd.options import DEFAULT_CONFIG, RobotOptions, WmmdConfig, load_config
 logger = logging.getLogger(__name__)
 
 FAULT_KINDS = ("heartbeat-stop", "heartbeat-start", "emcy", "fault", "silence", "flood",
-               "disable", "quickstop", "reboot", "sto", "sto-release", "heat", "clear")
+               "disable", "quickstop", "reboot", "sto", "sto-release", "heat", "tpdo-skip",
+               "tpdo-short", "clear")
 """Faults :meth:`Emulator.inject` knows (``clear`` undoes the others but ``sto``, which
 ``sto-release`` ends, and ``heat``, which cools off by itself)."""
+ERROR_CLASS_MASK = 0x1FFFFFFF
+"""The bits of an error frame's CAN ID that carry its classes."""
+ERROR_DLC = 8
+"""bytes of an error frame (CAN_ERR_DLC)."""
+BUS_KINDS = ("error-frame",)
+"""Faults of the bus, not of a node (:meth:`Emulator.inject_bus`)."""
 NMT_COB_ID = 0x000
 SYNC_COB_ID = 0x080
 RPDO1_BASE = 0x200
@@ -355,11 +362,34 @@ class Emulator:
         states = " ".join(f"{d.id}={d.state.name.lower()}" for d in self.drives)
         return f"syncs={self.sync_count} {states}"
 
+    def inject_bus(self, kind: str, *, classes: int = 0x080, data: bytes = b"",
+                   count: int = 1) -> None:
+        """A fault of the bus (:data:`BUS_KINDS`): ``error-frame`` sends ``count``
+        synthetic error frames of ``classes`` (the bits of linux/can/error.h) with
+        ``data`` (padded to 8 bytes, as the kernel sends them) from the emulator's socket:
+        on vcan they reach every other socket asking for error frames, as a controller's
+        driver's would (no controller makes any on vcan)."""
+        if kind not in BUS_KINDS:
+            raise ValueError(f"unknown bus fault {kind!r}; one of {', '.join(BUS_KINDS)}")
+        if not 0 < classes <= ERROR_CLASS_MASK or len(data) > ERROR_DLC or count < 1:
+            raise ValueError("error-frame: classes 1...0x1FFFFFFF, data at most 8 bytes, "
+                             "count at least 1")
+        bus = self.network.bus
+        if bus is None:
+            raise ValueError("the emulator is not on a bus")
+        frame = can.Message(arbitration_id=classes, is_error_frame=True, is_extended_id=False,
+                            data=data.ljust(ERROR_DLC, b"\0"))
+        logger.warning("injecting %d error frame(s) of classes 0x%03X", count, classes)
+        for _ in range(count):
+            bus.send(frame, timeout=1.0)
+
     def inject(self, kind: str, node_id: int, *, code: int = 0xFF00, schunk_code: int = 0xDD,
                duration: float = 1.0, persistent: bool = True,
-               operational: bool = False, celsius: float = 25.0) -> None:
+               operational: bool = False, celsius: float = 25.0, cycles: int = -1) -> None:
         """Inject a fault into a node (see :data:`FAULT_KINDS`; ``operational``: a reboot
-        comes back NMT operational; ``celsius``: ``heat``'s board temperature, °C)."""
+        comes back NMT operational; ``celsius``: ``heat``'s board temperature, °C;
+        ``cycles``: how many SYNCs ``tpdo-skip`` / ``tpdo-short`` last, -1 until
+        cleared)."""
         d = self.drive(node_id)
         logger.warning("injecting %s into node %d", kind, node_id)
         if kind == "heartbeat-stop":
@@ -393,7 +423,15 @@ class Emulator:
             if d.board is None:
                 raise ValueError(f"node {node_id} is no LWA4 module: it has no 0x200D")
             d.heat(celsius)
+        elif kind in ("tpdo-skip", "tpdo-short"):
+            if cycles == 0 or cycles < -1:
+                raise ValueError(f"{kind}: cycles must be at least 1 (or -1: until cleared)")
+            if kind == "tpdo-skip":
+                d.injected.tpdo_skip = cycles
+            else:
+                d.injected.tpdo_short = cycles
         elif kind == "clear":
+            d.injected.tpdo_skip = d.injected.tpdo_short = 0
             if d.injected.silent:
                 self.network.subscribe(d.local.sdo.rx_cobid, d.local.sdo.on_request)
             d.injected.silent = False

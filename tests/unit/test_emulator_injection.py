@@ -1,0 +1,133 @@
+"""The emulator's fault injections of the fault matrix (missing and short TPDOs, synthetic
+error frames) seen by the SocketCAN driver, and its injection protocol: parsed lines, and
+the control socket (a real Unix socket) that tools and the vcan tests use beside stdin."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from drivers.base import JointStatus, LifecycleState
+from sim.emulator.cli import ControlSocket, answer, send_lines
+from sim.emulator.cli import main as emulate
+from sim.emulator.ds402 import State
+from tests.unit.test_canopen_backend import Bench
+
+STALE = JointStatus.STALE | JointStatus.MISSING
+NODE = 7
+"""arm_5: joint index 6 of the driver (wheels 0, 1, then arm_1...)."""
+JOINT = NODE - 1
+SYNC = 0x080
+TPDO1 = 0x180 + NODE
+
+
+@pytest.fixture
+def active() -> Iterator[Bench]:
+    """An emulator and an active driver on a private virtual bus."""
+    b = Bench()
+    b.driver.configure()
+    b.driver.activate()
+    b.cycles(5)
+    yield b
+    b.close()
+
+
+def tpdo1_after(b: Bench, inject: str, cycles: int = 30) -> list[int | None]:
+    """Per SYNC after ``inject`` (an injection line) within ``cycles`` of the loop: the
+    length of node 7's TPDO1 that answered it, None where none did (from the tap)."""
+    b.cycles(1)
+    while b.frames.get_message(0.0) is not None:  # the record from here on
+        pass
+    assert answer(b.emulator, inject).startswith(f"ok {inject}")
+    b.cycles(cycles)
+    frames = []
+    while (m := b.frames.get_message(0.0)) is not None:  # what the tap's thread delivered
+        frames.append(m)
+    out: list[int | None] = []
+    for m in frames:
+        if m.arbitration_id == SYNC:
+            out.append(None)
+        elif m.arbitration_id == TPDO1 and out:
+            out[-1] = m.dlc
+    return out[:-2]  # the last SYNCs' answers may not be delivered yet
+
+
+def test_tpdo_skip_leaves_the_syncs_asked_unanswered(active: Bench) -> None:
+    answers = tpdo1_after(active, f"tpdo-skip {NODE} cycles=5")
+    assert answers[:5] == [None] * 5 and None not in answers[5:], answers
+    assert len(answers) >= 20, answers
+
+
+def test_tpdo_skip_until_cleared_and_the_driver_sees_the_node_stale(active: Bench) -> None:
+    answers = tpdo1_after(active, f"tpdo-skip {NODE}")
+    assert answers == [None] * len(answers), answers
+    assert active.driver.read().status[JOINT] & STALE
+    assert None not in tpdo1_after(active, f"clear {NODE}")[1:]
+
+
+def test_a_short_tpdo_is_counted_malformed(active: Bench) -> None:
+    full = tpdo1_after(active, "status")[0]
+    assert full is not None
+    answers = tpdo1_after(active, f"tpdo-short {NODE} cycles=5")
+    assert answers[:5] == [full - 1] * 5 and answers[5:] == [full] * len(answers[5:]), \
+        answers
+    assert active.driver.counters.malformed >= 1
+
+
+def test_synthetic_error_frames_reach_the_driver_by_class(active: Bench) -> None:
+    reply = answer(active.emulator, "error-frame classes=0x004 data=0010 count=3")
+    assert reply.startswith("ok"), reply
+    assert active.cycles_until(lambda _: active.driver.diagnostics().get("error_passive")
+                               is True)
+    errors = active.driver.diagnostics()["errors"]
+    assert isinstance(errors, dict) and errors.get("controller") == 3, errors
+    assert active.driver.state is LifecycleState.ACTIVE  # error-passive alone is no fault
+
+
+@pytest.mark.parametrize(("line", "why"), [
+    ("tpdo-skip", "needs a NODE"),
+    ("tpdo-skip 7 cycles=0", "cycles must be at least 1"),
+    ("tpdo-short 7 cycles=x", "cycles='x' is no valid value"),
+    ("fault 5 colour=red", "unknown key 'colour'"),
+    ("fault 99", "no emulated node 99"),
+    ("bogus 5", "unknown fault 'bogus'"),
+    ("error-frame classes=0", "classes 1...0x1FFFFFFF"),
+    ("error-frame data=00112233445566778899", "at most 8 bytes"),
+])
+def test_a_bad_line_is_refused_naming_what_is_wrong_and_injects_nothing(
+        active: Bench, line: str, why: str) -> None:
+    reply = answer(active.emulator, line)
+    assert reply.startswith(f"error {line}:") and why in reply, reply
+    assert all(d.state is State.OPERATION_ENABLED for d in active.emulator.drives)
+    assert all(not (d.injected.tpdo_skip or d.injected.tpdo_short)
+               for d in active.emulator.drives)
+
+
+def test_the_control_socket_answers_lines_and_injects(active: Bench, tmp_path: Path) -> None:
+    path = tmp_path / "emulator.sock"
+    control = ControlSocket(active.emulator, path)
+    try:
+        replies = send_lines(path, ["status", "fault 5 persistent=0", "bogus 5"])
+        assert replies[0].startswith("ok status syncs="), replies
+        assert replies[1] == "ok fault 5 persistent=0"
+        assert replies[2].startswith("error bogus 5: unknown fault"), replies
+        assert active.emulator.drive(5).state in (State.FAULT, State.FAULT_REACTION_ACTIVE)
+        assert send_lines(path, ["status"])[0].startswith("ok status")  # a second client
+        assert emulate(["--control", str(path), "--send", "status"]) == 0
+        assert emulate(["--control", str(path), "--send", "bogus 1"]) == 1
+    finally:
+        control.close()
+    control.close()  # idempotent
+    assert not path.exists()
+    with pytest.raises(OSError):
+        send_lines(path, ["status"])
+
+
+def test_the_client_without_an_emulator_says_so(tmp_path: Path,
+                                                capsys: pytest.CaptureFixture[str]) -> None:
+    assert emulate(["--control", str(tmp_path / "none.sock"), "--send", "status"]) == 2
+    assert "no emulator at" in capsys.readouterr().err
+    assert emulate(["--send", "status"]) == 2
+    assert "--send needs --control PATH" in capsys.readouterr().err
