@@ -12,6 +12,7 @@ from __future__ import annotations
 import sys
 from collections.abc import Callable
 
+from wmmd.control.base import learning_stats
 from wmmd.daemon import Daemon
 from wmmd.loop import Clock, Loop, LoopStats
 from wmmd.options import LoopOptions, WmmdConfig
@@ -102,13 +103,14 @@ class Application:
         apply_interpreter_settings(cfg.loop)
 
     def status(self) -> dict[str, object]:
-        """Plain data about the daemon now, with the loop's timing summary and the driver's
-        diagnostics (``bus``); safe to call from any thread (it only reads)."""
+        """Plain data about the daemon now, with the loop's timing summary, the driver's
+        diagnostics (``bus``), the odometry of the last cycle (m, rad) and the controller's
+        learning statistics; safe to call from any thread (it only reads)."""
         d = self.daemon
-        fault = d.driver.last_fault
+        fault, snap = d.driver.last_fault, d.last_snapshot
         traj, t = d.timeline.trajectory, d.timeline.time
         progress = 0.0
-        if d.state is S.RUNNING and traj.duration > 0 and d.last_snapshot is not None:
+        if d.state is S.RUNNING and traj.duration > 0 and snap is not None:
             progress = min(1.0, t / traj.duration)
         return {
             "state": d.state.value,
@@ -123,4 +125,7 @@ class Application:
             "loop": self.loop.summary(),
             "tasks": sorted(d.tasks),
             "bus": d.driver.diagnostics(),
+            "odometry": None if snap is None else {
+                "x": snap.odometry.x, "y": snap.odometry.y, "theta": snap.odometry.theta},
+            "learning": learning_stats(d.controller),
         }

@@ -249,6 +249,9 @@ def test_the_status_shows_the_bus(bench: Bench) -> None:
         assert bus["cycles"] > 0 and bus["tx_queue_full"] == 0
         assert set(bus) >= {"unexpected", "send_errors", "late_tpdo", "malformed",
                             "background_cycles", "error_passive", "errors"}
+        status = json.loads(json.dumps(app.status()))
+        assert set(status["odometry"]) == {"x", "y", "theta"}
+        assert status["learning"]["rules"] >= 0 and "samples" in status["learning"]
     finally:
         app.daemon.close()
     assert cast(dict[str, object], app.status()["bus"])["open"] is False
