@@ -38,6 +38,7 @@ import can
 from drivers.base import BaseGeometry, JointSpec
 from drivers.canopen.options import SocketCanOptions
 from drivers.mujoco_options import MujocoOptions
+from sim.emulator.dictionary import TEMPERATURE_PERIOD_RANGE_MS
 from sim.emulator.emulator import (
     BENCH_CONFIG,
     BUS_KINDS,
@@ -76,6 +77,10 @@ def _arguments(p: argparse.ArgumentParser) -> None:
                    metavar="NODE", help="node that comes up in FAULT (repeatable)")
     p.add_argument("--commutated", action="store_true",
                    help="LWA4 modules come up with the commutation search done")
+    p.add_argument("--temperature-period-ms", type=int, default=None, metavar="MS",
+                   help="0x200D:2 of the LWA4 modules as they come up: how often each "
+                        "refreshes its board temperature (default: SCHUNK's 20000; the "
+                        "device file allows 1000 ... 3600000)")
     p.add_argument("--signal-node", type=int, default=5,
                    help="node that SIGUSR1 (FAULT) and SIGUSR2 (heartbeat stop) act on")
     p.add_argument("--control", type=Path, default=None, metavar="PATH",
@@ -118,6 +123,14 @@ def run(args: argparse.Namespace) -> int:
     options = EmulatorOptions(bus=bus, plant=args.plant,
                               start_in_fault=tuple(args.start_in_fault),
                               commutated=args.commutated, offset_shift=args.offset_shift)
+    if args.temperature_period_ms is not None:
+        if not TEMPERATURE_PERIOD_RANGE_MS[0] <= args.temperature_period_ms \
+                <= TEMPERATURE_PERIOD_RANGE_MS[1]:
+            print(f"wmmd emulate: --temperature-period-ms {args.temperature_period_ms}: "
+                  f"outside {TEMPERATURE_PERIOD_RANGE_MS[0]} ... {TEMPERATURE_PERIOD_RANGE_MS[1]}",
+                  file=sys.stderr)
+            return 2
+        options = dataclasses.replace(options, temperature_period_ms=args.temperature_period_ms)
     try:
         emulator = Emulator(options, joints, geometry, mujoco_options=mujoco)
         emulator.start()

@@ -131,3 +131,9 @@ def test_the_client_without_an_emulator_says_so(tmp_path: Path,
     assert "no emulator at" in capsys.readouterr().err
     assert emulate(["--send", "status"]) == 2
     assert "--send needs --control PATH" in capsys.readouterr().err
+
+
+def test_a_temperature_period_outside_the_device_file_is_refused(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    assert emulate(["--channel", "none", "--temperature-period-ms", "999"]) == 2
+    assert "--temperature-period-ms 999: outside 1000 ... 3600000" in capsys.readouterr().err
