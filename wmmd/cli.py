@@ -19,14 +19,14 @@ import contextlib  # noqa: E402
 import json  # noqa: E402
 import logging  # noqa: E402
 import logging.handlers  # noqa: E402
-import math  # noqa: E402
 import queue  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
-from collections.abc import Callable, Sequence  # noqa: E402
+from collections.abc import Sequence  # noqa: E402
 from pathlib import Path  # noqa: E402
 from typing import TYPE_CHECKING  # noqa: E402
 
+from wmmd.argtypes import positive_float, positive_int, time_point  # noqa: E402
 from wmmd.options import DEFAULT_CONFIG, WmmdConfig, load_config  # noqa: E402
 from wmmd.signals import stop_signals  # noqa: E402
 
@@ -216,32 +216,6 @@ def cmd_bench_loop(args: argparse.Namespace) -> int:
     return 0
 
 
-def _positive(kind: type[int] | type[float]) -> Callable[[str], int | float]:
-    """An argparse type: a number of ``kind`` > 0."""
-
-    def parse(text: str) -> int | float:
-        try:
-            value = kind(text)
-        except ValueError as exc:
-            raise argparse.ArgumentTypeError(f"{text!r} is not {kind.__name__}") from exc
-        if not value > 0:
-            raise argparse.ArgumentTypeError(f"{text} must be > 0")
-        return value
-
-    return parse
-
-
-def _time_point(text: str) -> float:
-    """An argparse type: a finite time >= 0 (s)."""
-    try:
-        value = float(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from exc
-    if not (math.isfinite(value) and value >= 0):
-        raise argparse.ArgumentTypeError(f"{text} must be a finite time >= 0 s")
-    return value
-
-
 def _parser(command: str | None = None) -> argparse.ArgumentParser:
     """The ``wmmd`` parser; ``command``: the subcommand named (see :data:`OPTIONAL`)."""
     p = argparse.ArgumentParser(prog="wmmd", description=__doc__.splitlines()[0])
@@ -252,12 +226,12 @@ def _parser(command: str | None = None) -> argparse.ArgumentParser:
 
     run = sub.add_parser("run", help="run the daemon")
     run.add_argument("--config", help=f"configuration file (default {DEFAULT_CONFIG})")
-    run.add_argument("--duration", type=_positive(float),
+    run.add_argument("--duration", type=positive_float,
                      help="stop after this many seconds of driver time (s; simulated time on "
                           "MuJoCo: the summary gives the wall time beside it)")
     run.add_argument("--lockstep", action="store_true",
                      help="advance simulated time one period per cycle, as fast as possible")
-    run.add_argument("--laps", type=_positive(int), help="autostart: run the task this many times "
+    run.add_argument("--laps", type=positive_int, help="autostart: run the task this many times "
                      "(default: the configuration's laps; refused without autostart)")
     run.add_argument("--view", action="store_true", help="open MuJoCo's viewer (needs a display)")
     run.add_argument("--summary-json", metavar="FILE", help="also write the exit summary as JSON")
@@ -274,20 +248,20 @@ def _parser(command: str | None = None) -> argparse.ArgumentParser:
 
     snap = sub.add_parser("snapshot", help="render the simulated robot to a PNG")
     snap.add_argument("--config")
-    snap.add_argument("--at", type=_time_point, default=0.0,
+    snap.add_argument("--at", type=time_point, default=0.0,
                       help="simulated time of the picture (s, >= 0)")
     snap.add_argument("--out", required=True, help="PNG file to write")
-    snap.add_argument("--width", type=_positive(int), default=800)
-    snap.add_argument("--height", type=_positive(int), default=600)
+    snap.add_argument("--width", type=positive_int, default=800)
+    snap.add_argument("--height", type=positive_int, default=600)
     snap.set_defaults(func=cmd_snapshot)
 
     bench = sub.add_parser("bench", help="benchmarks (print JSON with --json)")
     bsub = bench.add_subparsers(dest="bench", required=True, metavar="BENCH")
     loop = bsub.add_parser("loop", help="the control loop in real time (MuJoCo backend)")
     loop.add_argument("--config")
-    loop.add_argument("--period", type=_positive(float),
+    loop.add_argument("--period", type=positive_float,
                       help="loop period (s); default from config")
-    loop.add_argument("--cycles", type=_positive(int), default=3000)
+    loop.add_argument("--cycles", type=positive_int, default=3000)
     loop.add_argument("--switch-interval", type=float,
                       help="sys.setswitchinterval (s); default from config")
     loop.add_argument("--busy-thread", action="store_true",

@@ -40,6 +40,7 @@ from sim.two_link import (
     desired_velocity,
     model_uncertainty,
 )
+from wmmd.argtypes import int_at_least
 from wmmd.fnn import Fnn, FnnConfig
 from wmmd.fnn.network import Array
 
@@ -428,15 +429,8 @@ def _arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--plots", metavar="DIR", help="write PNGs equivalent to Fig. 5-9")
     p.add_argument("--compare", action="store_true",
                    help="EKF pair vs consequent KF alone vs gradient descent on the same stream")
-    p.add_argument("--samples", type=_samples, default=7200,
+    p.add_argument("--samples", type=int_at_least(MIN_SAMPLES), default=7200,
                    help="total cycles on the training reference (default 7200; 5/6 train)")
-
-
-def _samples(text: str) -> int:
-    n = int(text)
-    if n < MIN_SAMPLES:
-        raise argparse.ArgumentTypeError(f"--samples must be ≥ {MIN_SAMPLES}, got {n}")
-    return n
 
 
 def main(argv: list[str] | None = None, build: Callable[[], argparse.ArgumentParser] | None = None

@@ -60,7 +60,9 @@ def test_a_short_run_reports_the_master_split_by_thread_and_the_baseline() -> No
 
 
 def test_a_bad_argument_is_refused_with_exit_2() -> None:
-    for args in (("--cycles", "0"), ("--repeat", "three")):
+    for args, problem in ((("--cycles", "0"), "argument --cycles: 0 must be > 0"),
+                          (("--repeat", "three"),
+                           "argument --repeat: 'three' is not a whole number")):
         out = bench(*args)
         assert out.returncode == 2
-        assert "expected a positive integer" in out.stderr and out.stdout == ""
+        assert out.stderr.endswith(f"{problem}\n") and out.stdout == ""

@@ -37,7 +37,7 @@ def test_bad_sample_count_is_refused() -> None:
                          check=False, capture_output=True, text=True, timeout=60,
                          cwd=Path(__file__).resolve().parents[2])
     assert out.returncode == 2
-    assert "--samples must be ≥ 60" in out.stderr
+    assert out.stderr.endswith("error: argument --samples: 10 must be >= 60\n")
 
 
 def test_compare_prints_its_table_without_json() -> None:

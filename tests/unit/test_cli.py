@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -221,6 +222,8 @@ def test_snapshot_refuses_a_time_that_is_not_finite_and_non_negative(
 
 
 @pytest.mark.parametrize(("words", "option", "problem"), [
+    (["run", "--duration", "0"], "--duration", "0 must be > 0"),
+    (["snapshot", "--out", "s.png", "--width", "0"], "--width", "0 must be > 0"),
     (["echo", "--count", "0"], "--count", "0 must be > 0"),
     (["echo", "--count", "1.5"], "--count", "'1.5' is not a whole number"),
     (["echo", "--duration", "-1"], "--duration", "-1 must be a finite time > 0 s"),
@@ -244,6 +247,42 @@ def test_a_tool_refuses_a_number_out_of_range(words: list[str], option: str, pro
     assert exited.value.code == 2
     assert capsys.readouterr().err.endswith(
         f"wmmd {words[0]}: error: argument {option}: {problem}\n")
+
+
+@pytest.mark.parametrize(("name", "text", "problem"), [
+    ("positive_int", "0", "0 must be > 0"),
+    ("positive_int", "1.5", "'1.5' is not a whole number"),
+    ("int_at_least_60", "59", "59 must be >= 60"),
+    ("positive_float", "0", "0 must be > 0"),
+    ("positive_float", "nan", "nan must be > 0"),
+    ("positive_float", "x", "'x' is not a number of seconds"),
+    ("seconds", "0", "0 must be a finite time > 0 s"),
+    ("seconds", "inf", "inf must be a finite time > 0 s"),
+    ("time_point", "-0.1", "-0.1 must be a finite time >= 0 s"),
+])
+def test_an_argument_type_refuses_a_value_naming_it(name: str, text: str, problem: str) -> None:
+    """The shared argparse types (wmmd.argtypes), each at its bound."""
+    parse = types()[name]
+    with pytest.raises(argparse.ArgumentTypeError) as refused:
+        parse(text)
+    assert str(refused.value) == problem
+
+
+@pytest.mark.parametrize(("name", "text", "value"), [
+    ("positive_int", "1", 1), ("int_at_least_60", "60", 60),
+    ("positive_float", "inf", float("inf")), ("seconds", "1e-3", 1e-3),
+    ("time_point", "0", 0.0),
+])
+def test_an_argument_type_takes_a_value_at_its_bound(name: str, text: str, value: float) -> None:
+    assert types()[name](text) == value
+
+
+def types() -> dict[str, Callable[[str], float]]:
+    from wmmd import argtypes
+
+    return {"positive_int": argtypes.positive_int, "int_at_least_60": argtypes.int_at_least(60),
+            "positive_float": argtypes.positive_float, "seconds": argtypes.seconds,
+            "time_point": argtypes.time_point}
 
 
 def test_cmd_refuses_an_unknown_verb_without_asking() -> None:

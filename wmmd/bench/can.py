@@ -50,6 +50,7 @@ from drivers.canopen import make_driver
 from drivers.canopen.options import SocketCanOptions
 from sim.emulator.emulator import Emulator, EmulatorOptions, bench_bus
 from wmmd.app import apply_interpreter_settings
+from wmmd.argtypes import positive_int
 from wmmd.bench.progress import progress
 from wmmd.build import configured_driver
 from wmmd.loop import Loop
@@ -373,24 +374,13 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _positive(text: str) -> int:
-    try:
-        n = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}"
-                                         ) from None
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return n
-
-
 def add_parser(bench: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Register ``can`` on the ``bench`` sub-parsers."""
     p = bench.add_parser("can", help="the CANopen master's CPU per cycle, 8 nodes, in-process "
                                      "emulator on python-can's virtual bus")
-    p.add_argument("--cycles", type=_positive, default=3000,
+    p.add_argument("--cycles", type=positive_int, default=3000,
                    help="measured cycles per case and repeat (default 3000: 60 s at 20 ms)")
-    p.add_argument("--repeat", type=_positive, default=3,
+    p.add_argument("--repeat", type=positive_int, default=3,
                    help="rounds of every case (default 3)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=run)

@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from wmmd.argtypes import positive_int
 from wmmd.fnn import Fnn, FnnConfig
 from wmmd.fnn.config import MAX_RULES_LIMIT
 from wmmd.fnn.growth import generalisation_factor
@@ -110,19 +111,12 @@ def _rule_list(text: str) -> list[int]:
     return rules
 
 
-def _positive(text: str) -> int:
-    n = int(text)
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return n
-
-
 def _arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rules", type=_rule_list, default=[8, 16, 32, 64, 128],
                    help="comma-separated rule counts (default 8,16,32,64,128)")
-    p.add_argument("--inputs", type=_positive, default=24, help="input count (default 24)")
-    p.add_argument("--outputs", type=_positive, default=8, help="output count (default 8)")
-    p.add_argument("--steps", type=_positive, default=2000, help="timed steps per rule count")
+    p.add_argument("--inputs", type=positive_int, default=24, help="input count (default 24)")
+    p.add_argument("--outputs", type=positive_int, default=8, help="output count (default 8)")
+    p.add_argument("--steps", type=positive_int, default=2000, help="timed steps per rule count")
     p.add_argument("--premise-mode", choices=["decoupled", "global"], default="decoupled")
     p.add_argument("--json", action="store_true", help="print one JSON object")
 

@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import math
 import sys
 import threading
 import time
@@ -23,6 +22,7 @@ from typing import Any, cast
 
 import zenoh
 
+from wmmd.argtypes import positive_int, seconds
 from wmmd.signals import TOOL_FORCE_EXIT_AFTER, SignalFlags, stop_signals
 from wmmd.telemetry import keys
 from wmmd.telemetry.options import TelemetryOptions
@@ -349,30 +349,8 @@ def _guard(func: Any) -> Any:
     return run
 
 
-def _seconds(text: str) -> float:
-    """An argparse type: a finite number of seconds > 0."""
-    try:
-        value = float(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from exc
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"{text} must be a finite time > 0 s")
-    return value
-
-
-def _count(text: str) -> int:
-    """An argparse type: a whole number > 0."""
-    try:
-        value = int(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from exc
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"{text} must be > 0")
-    return value
-
-
 def _add_wait(p: argparse.ArgumentParser, unless: str = "") -> None:
-    p.add_argument("--wait", type=_seconds, default=DEFAULT_WAIT_S, metavar="S",
+    p.add_argument("--wait", type=seconds, default=DEFAULT_WAIT_S, metavar="S",
                    help="give up (exit 3) when no sample arrived within S seconds "
                         f"(default {DEFAULT_WAIT_S:g}){unless}")
 
@@ -383,14 +361,14 @@ def add_parser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) 
     echo.add_argument("key", nargs="?", help="state | loop | fnn | diag | events | alive, or a "
                       "key expression (default: every key of the robot)")
     echo.add_argument("--table", action="store_true", help="a compact line per state sample")
-    echo.add_argument("--count", type=_count, help="stop after this many samples")
-    echo.add_argument("--duration", type=_seconds, help="stop after this many seconds (s)")
+    echo.add_argument("--count", type=positive_int, help="stop after this many samples")
+    echo.add_argument("--duration", type=seconds, help="stop after this many seconds (s)")
     _add_wait(echo, "; while the robot's alive token is there, say so and wait on")
     add_session_arguments(echo)
     echo.set_defaults(func=_guard(run_echo))
 
     status = subparsers.add_parser("status", help="query the daemon's status")
-    status.add_argument("--timeout", type=_seconds, default=2.0, help="s (default 2)")
+    status.add_argument("--timeout", type=seconds, default=2.0, help="s (default 2)")
     status.add_argument("--compact", action="store_true", help="one JSON line")
     add_session_arguments(status)
     status.set_defaults(func=_guard(run_status))
@@ -401,17 +379,17 @@ def add_parser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) 
     cmd.add_argument("verb", choices=keys.VERBS, metavar="VERB", help=", ".join(keys.VERBS))
     cmd.add_argument("args", nargs="*", help="positional values or NAME=VALUE")
     cmd.add_argument("--json", help="the payload as JSON (instead of arguments)")
-    cmd.add_argument("--timeout", type=_seconds, default=2.0, help="reply time-out (s)")
-    cmd.add_argument("--repeat", type=_seconds, metavar="S",
+    cmd.add_argument("--timeout", type=seconds, default=2.0, help="reply time-out (s)")
+    cmd.add_argument("--repeat", type=seconds, metavar="S",
                      help="resend every S seconds (keeps base_velocity alive)")
-    cmd.add_argument("--for", dest="for_s", type=_seconds, metavar="S",
+    cmd.add_argument("--for", dest="for_s", type=seconds, metavar="S",
                      help="with --repeat: for this long (s)")
     add_session_arguments(cmd)
     cmd.set_defaults(func=_guard(run_cmd))
 
     rec = subparsers.add_parser("record", help="record telemetry into an MCAP file")
     rec.add_argument("--out", required=True, help="MCAP file to write")
-    rec.add_argument("--duration", type=_seconds, help="stop after this many seconds (s)")
+    rec.add_argument("--duration", type=seconds, help="stop after this many seconds (s)")
     _add_wait(rec)
     rec.add_argument("--ready-file", help=argparse.SUPPRESS)  # written at the first sample
     add_session_arguments(rec)
