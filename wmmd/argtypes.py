@@ -46,14 +46,6 @@ def int_at_least(low: int) -> Callable[[str], int]:
     return parse
 
 
-def positive_float(text: str) -> float:
-    """A number of seconds > 0; ``inf`` passes (``nan`` does not)."""
-    value = _number_of_seconds(text)
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"{text} must be > 0")
-    return value
-
-
 def seconds(text: str) -> float:
     """A finite number of seconds > 0 (a duration, a time-out)."""
     value = _number_of_seconds(text)

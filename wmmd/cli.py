@@ -26,7 +26,7 @@ from collections.abc import Sequence  # noqa: E402
 from pathlib import Path  # noqa: E402
 from typing import TYPE_CHECKING  # noqa: E402
 
-from wmmd.argtypes import positive_float, positive_int, time_point  # noqa: E402
+from wmmd.argtypes import positive_int, seconds, time_point  # noqa: E402
 from wmmd.options import DEFAULT_CONFIG, WmmdConfig, load_config  # noqa: E402
 from wmmd.signals import stop_signals  # noqa: E402
 
@@ -226,7 +226,7 @@ def _parser(command: str | None = None) -> argparse.ArgumentParser:
 
     run = sub.add_parser("run", help="run the daemon")
     run.add_argument("--config", help=f"configuration file (default {DEFAULT_CONFIG})")
-    run.add_argument("--duration", type=positive_float,
+    run.add_argument("--duration", type=seconds,
                      help="stop after this many seconds of driver time (s; simulated time on "
                           "MuJoCo: the summary gives the wall time beside it)")
     run.add_argument("--lockstep", action="store_true",
@@ -259,7 +259,7 @@ def _parser(command: str | None = None) -> argparse.ArgumentParser:
     bsub = bench.add_subparsers(dest="bench", required=True, metavar="BENCH")
     loop = bsub.add_parser("loop", help="the control loop in real time (MuJoCo backend)")
     loop.add_argument("--config")
-    loop.add_argument("--period", type=positive_float,
+    loop.add_argument("--period", type=seconds,
                       help="loop period (s); default from config")
     loop.add_argument("--cycles", type=positive_int, default=3000)
     loop.add_argument("--switch-interval", type=float,

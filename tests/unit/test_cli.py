@@ -222,7 +222,7 @@ def test_snapshot_refuses_a_time_that_is_not_finite_and_non_negative(
 
 
 @pytest.mark.parametrize(("words", "option", "problem"), [
-    (["run", "--duration", "0"], "--duration", "0 must be > 0"),
+    (["run", "--duration", "0"], "--duration", "0 must be a finite time > 0 s"),
     (["snapshot", "--out", "s.png", "--width", "0"], "--width", "0 must be > 0"),
     (["echo", "--count", "0"], "--count", "0 must be > 0"),
     (["echo", "--count", "1.5"], "--count", "'1.5' is not a whole number"),
@@ -253,9 +253,7 @@ def test_a_tool_refuses_a_number_out_of_range(words: list[str], option: str, pro
     ("positive_int", "0", "0 must be > 0"),
     ("positive_int", "1.5", "'1.5' is not a whole number"),
     ("int_at_least_60", "59", "59 must be >= 60"),
-    ("positive_float", "0", "0 must be > 0"),
-    ("positive_float", "nan", "nan must be > 0"),
-    ("positive_float", "x", "'x' is not a number of seconds"),
+    ("seconds", "x", "'x' is not a number of seconds"),
     ("seconds", "0", "0 must be a finite time > 0 s"),
     ("seconds", "inf", "inf must be a finite time > 0 s"),
     ("time_point", "-0.1", "-0.1 must be a finite time >= 0 s"),
@@ -270,7 +268,7 @@ def test_an_argument_type_refuses_a_value_naming_it(name: str, text: str, proble
 
 @pytest.mark.parametrize(("name", "text", "value"), [
     ("positive_int", "1", 1), ("int_at_least_60", "60", 60),
-    ("positive_float", "inf", float("inf")), ("seconds", "1e-3", 1e-3),
+    ("seconds", "1e-3", 1e-3),
     ("time_point", "0", 0.0),
 ])
 def test_an_argument_type_takes_a_value_at_its_bound(name: str, text: str, value: float) -> None:
@@ -281,8 +279,19 @@ def types() -> dict[str, Callable[[str], float]]:
     from wmmd import argtypes
 
     return {"positive_int": argtypes.positive_int, "int_at_least_60": argtypes.int_at_least(60),
-            "positive_float": argtypes.positive_float, "seconds": argtypes.seconds,
+            "seconds": argtypes.seconds,
             "time_point": argtypes.time_point}
+
+
+def test_bench_loop_refuses_an_infinite_period(capsys: pytest.CaptureFixture[str]) -> None:
+    """It was taken, and the check against the model's time step raised an OverflowError."""
+    from wmmd.cli import _parser
+
+    with pytest.raises(SystemExit) as exited:
+        _parser("bench").parse_args(["bench", "loop", "--period", "inf"])
+    assert exited.value.code == 2
+    assert capsys.readouterr().err.endswith(
+        "wmmd bench loop: error: argument --period: inf must be a finite time > 0 s\n")
 
 
 def test_cmd_refuses_an_unknown_verb_without_asking() -> None:
