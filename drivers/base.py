@@ -367,6 +367,14 @@ class Driver(ABC):
         return self._fault
 
     @property
+    def fault_pending(self) -> bool:
+        """A fault was detected and every drive already quick-stopped, but the driver is
+        still gathering its cause (which nodes): FAULT follows within a few cycles. The
+        snapshots meanwhile show the drives out of operation, a consequence of that
+        fault, not a finding of its own. False unless a backend gathers."""
+        return False
+
+    @property
     def joint_names(self) -> tuple[str, ...]:
         """Joint names in snapshot order."""
         return tuple(j.name for j in self.joints)

@@ -238,6 +238,8 @@ class Daemon:
     def _update(self) -> None:
         snap = self._snap
         assert snap is not None
+        if self.driver.fault_pending:
+            return  # every drive quick-stopped: the driver's FAULT, naming its cause, follows
         if (v := self.supervisor.check_state(snap)) is not None:
             self._violated(v, snap)
             if self.state not in (S.HOLD, S.RUNNING, S.STOPPING):

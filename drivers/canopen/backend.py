@@ -454,6 +454,12 @@ class SocketCanDriver(Driver):
                 node.set_command(cia402.CW_ENABLE_OPERATION | node.profile.enable_bits,
                                  command[node.name])
 
+    @property
+    def fault_pending(self) -> bool:
+        """A fault's first report quick-stopped every drive; its gathering is open (any
+        thread; a single read)."""
+        return self._gathering is not None
+
     # -- CycleOwner: called by the cycle -------------------------------------------------
     def loop_supervised(self) -> bool:
         """A background cycle is a stall while ACTIVE and supervised."""

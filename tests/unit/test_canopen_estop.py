@@ -5,7 +5,10 @@ python-can's ``virtual`` bus (see test_canopen_backend.py)."""
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Iterator
+from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import pytest
@@ -14,7 +17,11 @@ from drivers.base import DriveMode, DriverError, LifecycleState
 from sim.emulator.ds402 import State
 from tests.unit.test_canopen_backend import Bench, healthy, is_quick_stop
 from tests.unit.test_canopen_stop_on_loss import SDO_REQUEST, drain
+from wmmd.build import build_app
+from wmmd.options import load_config
+from wmmd.states import DaemonState
 
+ROOT = Path(__file__).resolve().parents[2]
 NODES = list(range(1, 9))
 LWA4_CUT = "EMCY 0x3222 (DC link under-voltage No.2), register 0x05, SCHUNK error 0x74 " \
            "(motor voltage low)"
@@ -144,3 +151,32 @@ def test_one_drive_faulting_alone_is_named_with_its_joint(bench: Bench) -> None:
     bench.emulator.inject("sto-release", 6)
     d.reset_fault()
     assert d.state is LifecycleState.INACTIVE
+
+
+@pytest.mark.parametrize("on_violation", ["fault", "hold"])
+def test_the_daemon_names_the_drives_fault_not_the_quick_stop_it_caused(
+        on_violation: Literal["fault", "hold"]) -> None:
+    """An EMCY quick-stops every drive at once; until its gathering ends (the next SYNC's
+    answers) the snapshots show every drive out of operation. The daemon's FAULT names the
+    EMCY's node, not "drive not enabled" (a consequence, which the safety check took for a
+    finding of its own and latched first under ``on_violation: fault``)."""
+    bench = Bench(commutated=True)
+    bench.driver.shutdown()
+    cfg = load_config(ROOT / "config" / "wmmd-vcan.yaml")
+    cfg = dataclasses.replace(
+        cfg, socketcan=dataclasses.replace(bench.options, joints=cfg.socketcan.joints),
+        safety=dataclasses.replace(cfg.safety, on_violation=on_violation))
+    app = build_app(cfg)
+    try:
+        app.daemon.start()
+        app.loop.run(max_cycles=5)
+        assert app.daemon.state is DaemonState.HOLD
+        bench.emulator.inject("emcy", 5)
+        app.loop.run(max_cycles=5 + HANG)
+        assert app.daemon.state is DaemonState.FAULT, app.daemon.sm.reason
+        assert "node 5" in app.daemon.sm.reason and "EMCY 0xFF00" in app.daemon.sm.reason, \
+            app.daemon.sm.reason
+        assert app.daemon.last_violation is None
+    finally:
+        app.daemon.close()
+        bench.close()
