@@ -36,6 +36,9 @@ if TYPE_CHECKING:  # the run-time core loads with the subcommand that runs it
 logger = logging.getLogger("wmmd")
 
 EXIT_CONFIG = 2
+EXIT_DRIVES = 1
+"""``wmmd run``: the drives did not start (a node never seen, a refused configuration):
+the error names the node; systemd's ``Restart=on-failure`` tries again."""
 DAEMONS = ("run", "emulate")
 """Subcommands that run until stopped: they log what they do at INFO by default (the
 journal's record); every other command logs only warnings and errors unless ``-v``."""
@@ -83,6 +86,7 @@ def _built_or_exit(cfg: WmmdConfig, lockstep: bool) -> Application:
 def cmd_run(args: argparse.Namespace) -> int:
     """Run the daemon until SIGINT / SIGTERM or ``--duration`` (the service's command too:
     notify, SIGHUP reload and learned state are attached; see wmmd/service.py)."""
+    from drivers.base import DriverError
     from wmmd import realtime
     from wmmd.app import apply_interpreter_settings
     from wmmd.options import replace_config
@@ -134,7 +138,12 @@ def cmd_run(args: argparse.Namespace) -> int:
                 return EXIT_CONFIG
         realtime.lock_memory(cfg.realtime)  # before the drives are enabled: it takes a while
         app.loop.settle_heap()  # so is the collection of the start-up's garbage
-        daemon.start()
+        try:
+            daemon.start()
+        except DriverError as exc:
+            logger.error("start-up failed: %s", exc)
+            print(f"wmmd run: the drives did not start: {exc}", file=sys.stderr)
+            return EXIT_DRIVES
         if cfg.autostart:
             from wmmd.requests import StartTask
 

@@ -58,6 +58,8 @@ class NodeError(DriverError):
     def __init__(self, node_id: int, joint: str, message: str) -> None:
         self.node_id = node_id
         self.joint = joint
+        self.reason = message
+        """What failed, without the node's name."""
         super().__init__(f"node {node_id} ({joint}): {message}")
 
 
@@ -254,8 +256,8 @@ class DriveNode:
                 break
             except NodeError as exc:
                 if time.monotonic() > deadline:
-                    raise self.error(f"no SDO answer within {timeout:g} s (reading "
-                                     f"{od.describe(od.DEVICE_TYPE)}): {exc}") from exc
+                    raise self.error(f"no SDO answer within {timeout:g} s "
+                                     f"({exc.reason})") from exc
         if device_type & od.DEVICE_PROFILE_MASK != od.DEVICE_PROFILE_CIA402:
             raise self.error(f"{od.describe(od.DEVICE_TYPE)} = 0x{device_type:08X}: not a "
                              "CiA 402 drive")

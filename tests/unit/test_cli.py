@@ -312,3 +312,21 @@ def test_record_refuses_a_directory_as_its_file(tmp_path: Path) -> None:
     out = wmmd("record", "--out", str(tmp_path), "--connect", nowhere())
     assert out.returncode == 2
     assert out.stderr == f"wmmd record: --out {tmp_path}: is a directory; give a file name\n"
+
+
+def test_run_whose_drives_never_answer_exits_1_naming_the_node(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """No node on the (in-process, empty) bus: the start-up fails within boot_timeout;
+    ``wmmd run`` says which node did not answer and exits 1 (systemd's Restart=on-failure
+    tries again), no traceback."""
+    from wmmd.cli import EXIT_DRIVES, main
+
+    config = tmp_path / "empty-bus.yaml"
+    config.write_text(f"base: {ROOT / 'config' / 'wmmd-vcan.yaml'}\n"
+                      "socketcan: {interface: virtual, channel: wmmd-unit-empty, "
+                      "boot_timeout: 0.2, sdo_timeout: 0.05}\ntelemetry: {enabled: false}\n")
+    assert main(["run", "--config", str(config), "--duration", "1"]) == EXIT_DRIVES == 1
+    err = capsys.readouterr().err
+    assert "wmmd run: the drives did not start: start-up failed on 8 nodes: node 1 (wheel_l): " \
+           "no SDO answer within 0.2 s (reading 0x1000 (device type) failed: " in err, err
+    assert "Traceback" not in err
