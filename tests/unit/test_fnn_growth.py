@@ -68,6 +68,26 @@ def test_gf_drops_columns_of_negligible_firing_and_dependent_columns() -> None:
     assert generalisation_factor(H, D, 1e-12) == pytest.approx(1.0)
 
 
+def test_gf_with_the_mean_removed_ignores_a_constant_offset() -> None:
+    H = np.ones((4, 1))
+    D = 5.0 + np.array([[1.0], [-1.0], [0.0], [0.0]])  # an offset and a zero-mean part
+    assert generalisation_factor(H, D, 1e-4) == pytest.approx(100.0 / 102.0)
+    assert generalisation_factor(H, D, 1e-4, mean_removed=True) == pytest.approx(0.0)
+
+
+def test_gf_mean_removed_lets_a_network_grow_under_an_offset() -> None:
+    """Seven samples at one rule's centre, target 10 (an offset), then one far off, 10.5:
+    on raw targets the offset the rule explains keeps GF at 0.87 > k_gf = 0.5."""
+    added = {}
+    for flag in (False, True):
+        f = _net(FnnConfig(**{**GROW, "k_gf": 0.5, "gf_mean_removed": flag}))
+        for _ in range(7):
+            f.learn([0.0, 0.0], [10.0])
+        added[flag] = f.learn([0.9, 0.0], [10.5]).added
+        assert f.stats()["last_gf"] == pytest.approx(0.115 if flag else 0.874, abs=0.01)
+    assert added == {False: False, True: True}
+
+
 def _one_rule(cfg: FnnConfig) -> Fnn:
     f = _net(cfg)
     f.learn([0.0, 0.0], [0.0])
@@ -140,6 +160,8 @@ def test_config_from_mapping_defaults_and_values() -> None:
     cfg = FnnConfig.from_mapping({"max_rules": 32, "k_gf": 0.99, "e_min": 1}, "ctl.fnn")
     assert cfg.max_rules == 32 and cfg.k_gf == 0.99 and cfg.e_min == 1.0
     assert cfg.gf_window == FnnConfig().gf_window
+    assert not cfg.gf_mean_removed
+    assert FnnConfig.from_mapping({"gf_mean_removed": True}).gf_mean_removed
 
 
 @pytest.mark.parametrize("mapping, message", [
@@ -147,6 +169,9 @@ def test_config_from_mapping_defaults_and_values() -> None:
     ({"max_rules": 3.5}, r"ctl\.fnn\.max_rules: expected int, got float 3\.5"),
     ({"k_gf": "high"}, r"ctl\.fnn\.k_gf: expected float, got str 'high'"),
     ({"k_gf": True}, r"ctl\.fnn\.k_gf: expected float, got bool"),
+    ({"gf_mean_removed": 1}, r"ctl\.fnn\.gf_mean_removed: expected bool, got int 1"),
+    ({"gf_mean_removed": "yes"}, r"ctl\.fnn\.gf_mean_removed: expected bool, got str"),
+    ({"max_rules": True}, r"ctl\.fnn\.max_rules: expected int, got bool"),
     ({"beta": 1.0}, r"ctl\.fnn\.beta: 1\.0 is out of range, expected a number in \(0, 1\)"),
     ({"k_overlap": 0.9}, r"ctl\.fnn\.k_overlap: .*expected a number > 1"),
     ({"cap_policy": "prune"}, r"ctl\.fnn\.cap_policy: 'prune' .*one of"),

@@ -40,14 +40,18 @@ def distance_criterion(d_min: float, i: int, cfg: FnnConfig) -> bool:
     return d_min > distance_threshold(i, cfg)
 
 
-def generalisation_factor(H: Array, D: Array, firing_eps: float) -> float:
+def generalisation_factor(H: Array, D: Array, firing_eps: float,
+                          mean_removed: bool = False) -> float:
     """GF = Σ_k err_k of Eq. (41-43) for firing matrix H (n×u) and targets D (n×m).
 
     For several outputs err_k = ‖p_kᵀD‖² / (p_kᵀp_k·‖D‖²_F), the sum over outputs of the
     single-output ratios weighted by each output's energy. Columns whose peak firing is
     below ``firing_eps`` carry no information over the window and are dropped, as are
-    columns that the QR finds numerically dependent. GF ∈ [0, 1].
+    columns that the QR finds numerically dependent. ``mean_removed``: each column of D
+    has its mean subtracted first (Eq. 40's variance; H is not centred). GF ∈ [0, 1].
     """
+    if mean_removed:
+        D = D - D.mean(axis=0)
     energy = float(np.sum(D * D))
     if energy <= 0.0:
         return 1.0

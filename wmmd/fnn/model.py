@@ -197,7 +197,7 @@ class Fnn:
         self._last_gf_sample = i
         H = np.vstack([self.window.firing(self.C, self.S), phi])
         D = np.vstack([self.window.targets(), target])
-        self.last_gf = generalisation_factor(H, D, cfg.gf_firing_eps)
+        self.last_gf = generalisation_factor(H, D, cfg.gf_firing_eps, cfg.gf_mean_removed)
         if self.last_gf >= cfg.k_gf:
             return None
         width = np.full(self.n_inputs, max(cfg.k_overlap * d_min, cfg.sigma_floor))
