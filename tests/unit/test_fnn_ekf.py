@@ -10,6 +10,7 @@ from wmmd.fnn.ekf import (
     bound_variances,
     decoupled_premise_gain,
     downdate_blocks,
+    firing_scale,
     global_premise_step,
     weight_step,
 )
@@ -202,3 +203,56 @@ def test_weight_step_holds_the_variance_bound() -> None:
                            q=10.0, p_max=1e4)
     assert P_new[0, 0] == pytest.approx(1e4)  # 1e4 + Q, scaled back to the bound
     assert P_new[1, 1] == pytest.approx(0.5 + 10.0)  # downdated, + Q, within the bound
+
+
+def test_firing_scale_normalises_to_the_most_excited_rule() -> None:
+    np.testing.assert_array_equal(firing_scale(np.array([0.5, 0.25, 0.0])), [1.0, 0.5, 0.0])
+    np.testing.assert_array_equal(firing_scale(np.zeros(3)), np.zeros(3))
+
+
+def _premise_block(f: Fnn, j: int) -> np.ndarray:
+    if f.config.premise_mode == "decoupled":
+        return np.asarray(f.P_premise[j])
+    n = 2 * f.n_inputs
+    return np.asarray(f.P_premise[n * j:n * (j + 1), n * j:n * (j + 1)])
+
+
+def _two_distant_rules(scaled: bool, mode: str) -> Fnn:
+    """Rules at x = −0.9 and 0.9, narrowed to σ = 0.1: one never fires where the other does."""
+    f = _net(FnnConfig(q_firing_scaled=scaled, premise_mode=mode), 1, 1)
+    f.learn([-0.9], [1.0])
+    assert f.learn([0.9], [5.0]).added
+    f.S[:] = 0.1
+    return f
+
+
+@pytest.mark.parametrize("mode", ["decoupled", "global"])
+def test_a_rule_not_fired_keeps_its_covariance_with_q_scaled_by_firing(mode: str) -> None:
+    """2000 samples (40 s at 50 Hz) at rule 1 alone (rule 0's φ ≈ 1e-141): scaled, rule 0's
+    covariance stays where it was; unscaled, each variance grows by Q every sample. Rule 1,
+    the excited one, gets the full Q either way."""
+    nets = {flag: _two_distant_rules(flag, mode) for flag in (False, True)}
+    before = nets[True].P_weight[0, 0], _premise_block(nets[True], 0).copy()
+    for f in nets.values():
+        for _ in range(2000):
+            f.learn([0.9], [5.0])
+    scaled, unscaled = nets[True], nets[False]
+    assert scaled.P_weight[0, 0] == pytest.approx(before[0], rel=0, abs=1e-12)
+    np.testing.assert_allclose(_premise_block(scaled, 0), before[1], rtol=0, atol=1e-12)
+    assert unscaled.P_weight[0, 0] == pytest.approx(before[0] + 2000 * 1e-3)
+    assert np.diag(_premise_block(unscaled, 0)) == pytest.approx(
+        np.diag(before[1]) + 2000 * 1e-6)
+    assert scaled.P_weight[1, 1] == unscaled.P_weight[1, 1]
+    np.testing.assert_array_equal(_premise_block(scaled, 1), _premise_block(unscaled, 1))
+
+
+def test_q_scaled_by_firing_changes_nothing_for_a_single_rule() -> None:
+    """One rule is always the most excited: it gets the full Q, the state is bit-identical."""
+    rng = np.random.default_rng(7)
+    xs = rng.uniform(-0.5, 0.5, (300, 2))
+    nets = [_net(FnnConfig(max_rules=1, q_firing_scaled=flag), 2, 2) for flag in (False, True)]
+    for f in nets:
+        for x in xs:
+            f.learn(x, [np.sin(x[0]), x[1] ** 2])
+    for name, arr in nets[0]._arrays().items():
+        np.testing.assert_array_equal(nets[1]._arrays()[name], arr, err_msg=name)

@@ -99,6 +99,11 @@ class FnnConfig:
     """Process-noise variance Q per premise parameter per sample."""
     q_weight: float = 1e-3
     """Process-noise variance Q per weight per sample, output units²."""
+    q_firing_scaled: bool = False
+    """Scale both filters' Q per rule by its firing normalised to the most excited rule's
+    (φ_j / max_k φ_k): that rule gets the full Q, a rule that does not fire none, so the
+    covariances of rules rarely visited stay bounded instead of growing by Q every sample
+    to ``p_max_*`` (a weight variance reaches 1e4 in ≈ 55 h at 50 Hz)."""
     p0_centre: float = 1e-3
     """Initial variance of a new rule's centres, normalised units²."""
     p0_width: float = 1e-3

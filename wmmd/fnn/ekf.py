@@ -17,6 +17,10 @@ can reject a step whose numbers are not finite and keep its state unchanged.
     Cost O(u·r² + m³ + u·m²).
   - ``global``: one (2ur)² covariance, the textbook EKF, O((u·r)²·m) — for comparison.
 
+Process noise: Q is added every step (the random walk). With ``q_firing_scaled`` the
+caller scales it per rule by :func:`firing_scale`, so a rule that does not fire gains no
+variance while it learns nothing (no wind-up to the caps on rules rarely visited).
+
 Downdates are written as P − v vᵀ with v = h·√scale so that symmetry holds exactly; variances
 above their bound are scaled down symmetrically (P ← DPD), which keeps P positive semidefinite.
 """
@@ -42,10 +46,19 @@ def bound_variances(P: Array, p_max: float) -> Array:
     return scaled
 
 
+def firing_scale(phi: Array) -> Array:
+    """Per-rule factor on Q: the firing φ (u,) normalised to the most excited rule's,
+    φ_j / max_k φ_k ∈ [0, 1] (that rule gets the full Q); all zeros when nothing fires."""
+    peak = float(np.max(phi, initial=0.0))
+    return phi / peak if peak > 0.0 else np.zeros_like(phi)
+
+
 def weight_step(
-    W: Array, P: Array, phi: Array, e: Array, r: float, q: float, p_max: float
+    W: Array, P: Array, phi: Array, e: Array, r: float, q: float | Array, p_max: float
 ) -> tuple[Array, Array]:
-    """One weight-KF step for innovation e (m,); returns the proposed (W, P_w)."""
+    """One weight-KF step for innovation e (m,); returns the proposed (W, P_w).
+
+    ``q``: the process noise per weight, one for all or one per rule (u,), output units²."""
     h = P @ phi
     s = r + max(float(phi @ h), 0.0)
     W_new = W + np.outer(e, h / s)
@@ -74,11 +87,12 @@ def decoupled_premise_gain(
     return h * alpha[:, None], h * np.sqrt(beta)[:, None]
 
 
-def downdate_blocks(P: Array, v: Array, q: float, p_max: float) -> None:
-    """In place: P_j ← P_j − v_j v_jᵀ + q·I, then bound the variances (u×2r×2r stack)."""
+def downdate_blocks(P: Array, v: Array, q: float | Array, p_max: float) -> None:
+    """In place: P_j ← P_j − v_j v_jᵀ + q_j·I, then bound the variances (u×2r×2r stack);
+    ``q`` one process noise for all blocks or one per block (u,)."""
     np.subtract(P, np.einsum("ja,jb->jab", v, v), out=P)
     idx = np.arange(P.shape[1])
-    P[:, idx, idx] += q
+    P[:, idx, idx] += np.asarray(q)[..., None]
     diag = P[:, idx, idx]
     if (diag > p_max).any():
         d = np.sqrt(np.minimum(1.0, p_max / np.maximum(diag, 1e-300)))
@@ -86,13 +100,14 @@ def downdate_blocks(P: Array, v: Array, q: float, p_max: float) -> None:
 
 
 def global_premise_step(
-    delta: Array, P: Array, G: Array, e: Array, r: float, q: float, p_max: float
+    delta: Array, P: Array, G: Array, e: Array, r: float, q: float | Array, p_max: float
 ) -> tuple[Array, Array]:
     """One global premise-EKF step over all premise parameters.
 
     delta (n,) flattened premise parameters, P (n×n), G (m×n) the full Jacobian ∂y/∂δ,
-    e (m,) innovation. Returns the proposed (delta, P); NaN when the innovation covariance
-    is not positive definite, so that the caller's finiteness check rejects the step.
+    e (m,) innovation, q the process noise (one for all or one per parameter, (n,)).
+    Returns the proposed (delta, P); NaN when the innovation covariance is not positive
+    definite, so that the caller's finiteness check rejects the step.
     """
     GP = G @ P
     A = GP @ G.T

@@ -28,6 +28,7 @@ from wmmd.fnn.config import FnnConfig
 from wmmd.fnn.ekf import (
     decoupled_premise_gain,
     downdate_blocks,
+    firing_scale,
     global_premise_step,
     weight_step,
 )
@@ -258,8 +259,9 @@ class Fnn:
         cfg, r = self.config, self.n_inputs
         if cfg.parameter_learning == "gradient":
             return self._gradient_step(phi, a, e)
-        W, Pw = weight_step(self.W, self.P_weight, phi, e, cfg.r_weight, cfg.q_weight,
-                            cfg.p_max_weight)
+        scale = firing_scale(phi) if cfg.q_firing_scaled else np.ones_like(phi)
+        W, Pw = weight_step(self.W, self.P_weight, phi, e, cfg.r_weight,
+                            cfg.q_weight * scale, cfg.p_max_weight)
         W = np.clip(W, -cfg.weight_bound, cfg.weight_bound)
         e1 = target - W @ phi
         g = premise_gradients(phi, a, self.S)
@@ -276,7 +278,8 @@ class Fnn:
         else:
             G = (W[:, :, None] * g[None, :, :]).reshape(self.n_outputs, -1)
             flat, Pp = global_premise_step(np.hstack([self.C, self.S]).ravel(), Pp, G, e1,
-                                           cfg.r_premise, cfg.q_premise, cfg.p_max_premise)
+                                           cfg.r_premise, np.repeat(cfg.q_premise * scale, 2 * r),
+                                           cfg.p_max_premise)
             delta = flat.reshape(self.rules, 2 * r)
             checks = [bool(np.isfinite(Pp.sum()))]
         sums = np.array([W.sum(), Pw.sum(), delta.sum()])
@@ -286,7 +289,7 @@ class Fnn:
         self.C = np.clip(delta[:, :r], -cfg.centre_bound, cfg.centre_bound)
         self.S = np.maximum(delta[:, r:], cfg.sigma_floor)
         if self._decoupled:
-            downdate_blocks(self.P_premise, v, cfg.q_premise, cfg.p_max_premise)
+            downdate_blocks(self.P_premise, v, cfg.q_premise * scale, cfg.p_max_premise)
         else:
             self.P_premise = Pp
         return True
