@@ -28,6 +28,7 @@ from wmmd.requests import (
     StartTask,
     Stop,
 )
+from wmmd.safety import Violation
 from wmmd.states import DaemonState as S
 
 CONFIG = Path(__file__).resolve().parents[1] / "data" / "run_test.yaml"
@@ -628,5 +629,79 @@ def test_learning_pauses_while_a_joint_sample_is_not_ok(monkeypatch: pytest.Monk
         assert samples(app) == before
         cycles(app, 1)
         assert samples(app) == before + 1
+    finally:
+        daemon.close()
+
+
+def below_arm_2(app: Application) -> dict[str, bool]:
+    """A switch (``["on"]``) that puts arm_2's upper position limit under its hold pose: a
+    state violation with every joint's sample OK (no status bit to pause on)."""
+    sup = app.daemon.supervisor
+    limit = sup.pos_max.copy()
+    switch = {"on": False}
+    real_check = sup.check_state
+
+    def check_state(snap: Snapshot) -> Any:
+        sup.pos_max = np.where(np.arange(limit.size) == 3, -10.0, limit) if switch["on"] \
+            else limit
+        return real_check(snap)
+
+    sup.check_state = check_state  # type: ignore[method-assign]
+    return switch
+
+
+@pytest.mark.parametrize("trip", ["position", "stale"])
+def test_a_state_violation_while_in_hold_pauses_learning_until_the_next_motion(
+        trip: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Issue 14: in HOLD from start-up (learning), a state violation (a position limit, or
+    a stale joint past safety.stale_cycles) pauses learning from its cycle on, and the HOLD
+    after it stays paused once the violation has cleared."""
+    app = make_learning()
+    daemon = app.daemon
+    switch = below_arm_2(app) if trip == "position" else stale_arm_2(app, monkeypatch)
+    try:
+        cycles(app, 5)
+        assert daemon.state is S.HOLD and daemon.last_violation is None
+        before, paused = samples(app), stat(app, "paused")
+        assert before > 0  # it learns in HOLD
+        switch["on"] = True
+        n = 1 if trip == "position" else daemon.supervisor.options.stale_cycles + 1
+        cycles(app, n)
+        assert daemon.last_violation is not None and daemon.state is S.HOLD
+        switch["on"] = False
+        cycles(app, 20)
+        assert samples(app) == before
+        assert stat(app, "paused") == paused + n + 20
+        daemon.submit(StartTask("reach"))
+        cycles(app, 3)
+        assert daemon.state is S.RUNNING and samples(app) > before
+    finally:
+        daemon.close()
+
+
+def test_a_command_trip_in_hold_pauses_learning_from_the_next_cycle() -> None:
+    """A command refused by the supervisor (not written): the cycle's own step learned from
+    two trusted samples before the command existed; no pair spans the unwritten command,
+    and the HOLD after it learns nothing."""
+    app = make_learning()
+    daemon = app.daemon
+    sup = daemon.supervisor
+    real_check = sup.check_command
+    trip = {"on": False}
+
+    def check_command(effort: np.ndarray, setpoint: np.ndarray) -> Any:
+        return Violation("effort limit", "arm_2", 1e3, 1.0) if trip["on"] else \
+            real_check(effort, setpoint)
+
+    sup.check_command = check_command  # type: ignore[method-assign]
+    try:
+        cycles(app, 5)
+        trip["on"] = True
+        cycles(app, 1)
+        trip["on"] = False
+        assert daemon.last_violation is not None and daemon.state is S.HOLD
+        after_trip = samples(app)
+        cycles(app, 20)
+        assert samples(app) == after_trip
     finally:
         daemon.close()
