@@ -71,6 +71,11 @@ class FnnConfig:
     cycles of a trajectory the network has not yet covered."""
     gf_firing_eps: float = 1e-4
     """QR columns (rules) whose peak firing over the window is below this are dropped."""
+    gf_mean_removed: bool = False
+    """GF on the targets with their mean removed: each output's mean over the window is
+    subtracted from its column of D before the energy ratio (a reading of Eq. 40's "on
+    eliminating the mean"; off: Eq. 41-42 on the raw targets, where a constant offset such
+    as gravity keeps GF near 1)."""
     k_overlap: float = 1.2
     """Overlap factor k_0 > 1: new width = k_0·d_min."""
     sigma_0: float = 0.5
@@ -94,6 +99,11 @@ class FnnConfig:
     """Process-noise variance Q per premise parameter per sample."""
     q_weight: float = 1e-3
     """Process-noise variance Q per weight per sample, output units²."""
+    q_firing_scaled: bool = False
+    """Scale both filters' Q per rule by its firing normalised to the most excited rule's
+    (φ_j / max_k φ_k): that rule gets the full Q, a rule that does not fire none, so the
+    covariances of rules rarely visited stay bounded instead of growing by Q every sample
+    to ``p_max_*`` (a weight variance reaches 1e4 in ≈ 55 h at 50 Hz)."""
     p0_centre: float = 1e-3
     """Initial variance of a new rule's centres, normalised units²."""
     p0_width: float = 1e-3
@@ -148,9 +158,10 @@ class FnnConfig:
 
 
 def _coerce(where: str, value: Any, kind: type) -> Any:
-    """Check ``value`` is of ``kind`` (an int is accepted for a float; a bool never)."""
+    """Check ``value`` is of ``kind`` (an int is accepted for a float; a bool only for a
+    bool)."""
     accepted: tuple[type, ...] = (float, int) if kind is float else (kind,)
-    if isinstance(value, bool) or not isinstance(value, accepted):
+    if isinstance(value, bool) is not (kind is bool) or not isinstance(value, accepted):
         raise FnnConfigError(
             f"{where}: expected {kind.__name__}, got {type(value).__name__} {value!r}"
         )
