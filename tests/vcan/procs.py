@@ -188,6 +188,17 @@ class EmulatorProcess(LineProcess):
         """SYNC frames the emulator has received."""
         return int(self.status()["syncs"])
 
+    def wait_stopped(self, timeout: float = 30.0) -> None:
+        """Wait until no emulated drive is in Operation Enabled any more (each stopped by
+        itself: the master is gone); AssertionError after ``timeout`` s."""
+        deadline = time.monotonic() + timeout
+        while True:
+            states = self.states()
+            if not any(s == "operation_enabled" for s in states.values()):
+                return
+            assert time.monotonic() < deadline, f"drives still enabled: {states}"
+            time.sleep(0.05)  # a polling interval: each query costs the guest's CPU
+
 
 class DaemonProcess(LineProcess):
     """``wmmd run --config CONFIG ARGS`` (``argv0``: another command in place of ``wmmd``);

@@ -183,6 +183,21 @@ def frames_of(frames: Sequence[can.Message], cob_id: int) -> list[can.Message]:
     return [m for m in frames if m.arbitration_id == cob_id and not m.is_error_frame]
 
 
+def own_stop_latency(frames: Sequence[can.Message], node_ids: Sequence[int], t_stop: float,
+                     period: float) -> dict[int, float]:
+    """Per node, its first EMCY (a drive's own stop when the master is gone) after the last
+    SYNC sent before ``t_stop`` (within a ``period`` of it), in s from that SYNC; an
+    AssertionError names a node that sent none."""
+    last_sync = max(m.timestamp for m in frames if m.arbitration_id == SYNC_ID
+                    and m.timestamp <= t_stop + period)
+    latencies = {}
+    for node in node_ids:
+        emcys = [m.timestamp for m in frames_of(frames, 0x80 + node) if m.timestamp > last_sync]
+        assert emcys, f"node {node} sent no EMCY after the last SYNC"
+        latencies[node] = float(emcys[0] - last_sync)
+    return latencies
+
+
 def first_sync_index(frames: Sequence[can.Message]) -> int:
     """Index of the first SYNC in the record."""
     for i, m in enumerate(frames):

@@ -28,20 +28,14 @@ from tests.vcan.procs import (
     PLANT,
     RECORD_DIR,
     TARGETS,
-    UML_DETECTION,
     DaemonProcess,
     EmulatorProcess,
-    bus_options,
-    command,
     figure,
-    reset_until_hold,
 )
 from tests.vcan.record import (
     BusRecorder,
     assert_shutdown,
     frames_between_syncs,
-    frames_of,
-    quick_stop_window,
     sync_period_stats,
 )
 
@@ -52,9 +46,6 @@ START_TIMEOUT = 180.0
 EXIT_TIMEOUT = 120.0
 """s: from the end of a run to the process's exit (normally 1-3 s; a walk that fails takes
 state_timeout, 10 s, each)."""
-HB = bus_options(CHANNEL)
-HEARTBEAT_LOSS = HB.heartbeat_producer_time * HB.heartbeat_loss_periods
-"""s: the bench's heartbeat silence before a node counts as lost."""
 
 
 
@@ -123,14 +114,6 @@ def test_daemon_tracks_the_open_door_task_over_the_bus(
     assert_shutdown(frames, NODES, path=DISABLE_FROM_ENABLED)
 
 
-FAULTS = (  # (injected on node 5 = arm_3, what the daemon's FAULT names)
-    ("heartbeat-stop", "heartbeat lost"),
-    ("emcy", "EMCY 0xFF00"),
-    ("fault", "EMCY 0xFF00"),
-    ("silence", "heartbeat lost"),
-)
-
-
 @pytest.fixture(scope="module")
 def emulator_process() -> Iterator[EmulatorProcess]:
     """One emulator process for the daemon runs below (its start-up costs seconds)."""
@@ -147,56 +130,6 @@ def shared_emulator(emulator_process: EmulatorProcess) -> EmulatorProcess:
     for node in NODES:
         emulator_process.inject(f"clear {node}")
     return emulator_process
-
-
-def test_daemon_faults_quick_stop_every_drive_and_reset_recovers(
-        shared_emulator: EmulatorProcess, recorder: BusRecorder, tmp_path: Path) -> None:
-    emu = shared_emulator
-    cfg = config(tmp_path, "faults", "telemetry:\n  enabled: true\n  listen: "
-                 "[tcp/127.0.0.1:7561]\n  commands: {enabled: true}\n")
-    daemon = DaemonProcess(cfg, RECORD_DIR / "daemon-faults.log")
-    injected: list[tuple[str, float, float]] = []
-    try:
-        daemon.expect("state IDLE -> HOLD", START_TIMEOUT)
-        for kind, cause in FAULTS:
-            t_inject = time.time()
-            emu.inject(f"{kind} 5")
-            line = daemon.expect("-> FAULT", 10)
-            assert "node 5" in line and cause in line, line
-            emu.inject("clear 5")
-            reset_until_hold(cfg, 120)  # the heartbeat is back within a period or two
-            injected.append((kind, t_inject, time.time()))
-        # the end: an e-stop command (every drive quick-stopped, ESTOP), then SIGTERM
-        command(cfg, "estop")
-        daemon.expect("-> ESTOP", 30)
-    finally:
-        rc = daemon.stop(timeout=EXIT_TIMEOUT)
-    assert rc == 0, f"wmmd run exited {rc} on SIGTERM; log {daemon.log}"
-    assert "wmmd run summary" in daemon.log.read_text()
-    frames = recorder.stop()
-    assert len(injected) == len(FAULTS)
-    for kind, t0, t1 in injected:
-        window = [m for m in frames if t0 - 0.001 <= m.timestamp <= t1]
-        t_qs, _, nodes = quick_stop_window(window, NODES)
-        assert nodes == set(NODES), f"{kind}: no quick stop for nodes {set(NODES) - nodes}"
-        if kind in ("heartbeat-stop", "silence"):  # evidence: the last heartbeat + timeout
-            beats = [m.timestamp for m in frames_of(window, 0x705) if m.timestamp < t_qs]
-            latency = t_qs - (beats[-1] if beats else t0)
-            figure(f"{kind}: quick stop on all 8 nodes (before the next SYNC) "
-                   f"{latency * 1e3:.0f} ms after the last heartbeat "
-                   f"({HB.heartbeat_producer_time * 1e3:.0f} ms producer time, lost after "
-                   f"{HB.heartbeat_loss_periods:g} periods)")
-            assert latency <= (0.150 if TARGETS else 10 * HEARTBEAT_LOSS), \
-                f"{kind}: {latency * 1e3:.0f} ms"
-        else:  # evidence: the node's EMCY
-            emcys = [m.timestamp for m in frames_of(window, 0x85)]
-            assert emcys, f"{kind}: no EMCY from node 5 in the record"
-            latency = t_qs - emcys[0]
-            figure(f"{kind}: quick stop on all 8 nodes (before the next SYNC) "
-                   f"{latency * 1e3:.1f} ms after the EMCY")
-            assert latency <= (PERIOD if TARGETS else UML_DETECTION), \
-                f"{kind}: quick stop {latency * 1e3:.0f} ms after the EMCY"
-    assert_shutdown(frames, NODES, path=DISABLE_FROM_QUICK_STOP)
 
 
 DISABLE_FROM_ENABLED = (0x0007, 0x0006)

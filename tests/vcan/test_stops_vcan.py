@@ -1,10 +1,10 @@
 """Whatever fails, every drive stops and the daemon says why (daemon, emulator and candump as
 processes on a vcan; every time below is read from the candump record).
 
-One daemon serves the scenarios that a ``reset`` recovers from (a drive leaving operation
-by itself, two nodes failing in one cycle, an exception in the controller, clock steps, a
-rebooted node: its configuration lost, the reset writes it again), in the order written;
-SIGSTOP and SIGKILL get a daemon each of their own.
+What the fault matrix (test_fault_matrix_vcan.py, every scenario in HOLD) does not: one
+daemon serves clock steps and a node rebooted mid-task (its configuration lost, the reset
+writes it again, 0x1016 among it), in the order written; SIGSTOP and SIGKILL mid-task get a
+daemon each of their own.
 On a host vcan the issue's targets are asserted (a fault named within one cycle of its
 frame, every drive stopped within 100 ms of the last cycle); under User-Mode-Linux the same
 order of events, the times recorded in ``out/can/figures.txt``, a drive's own stop bounded
@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import json
 import signal
-import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -35,13 +34,12 @@ from tests.vcan.procs import (
     UML_DETECTION,
     DaemonProcess,
     EmulatorProcess,
-    ask,
     bus_options,
     command,
     figure,
     reset_until_hold,
 )
-from tests.vcan.record import SYNC_ID, BusRecorder, frames_of, quick_stop_window
+from tests.vcan.record import SYNC_ID, BusRecorder, frames_of, own_stop_latency, quick_stop_window
 
 pytestmark = pytest.mark.vcan
 
@@ -62,9 +60,6 @@ CONSUMER_HEARTBEAT_SUB1 = b"\x16\x10\x01"
 """An SDO request's multiplexer for 0x1016 sub1 (index little-endian, then subindex)."""
 STATE_BITS = 0x6F
 """The statusword bits that tell the CiA 402 state (with quick stop, bit 5)."""
-BUGGY = Path(__file__).with_name("buggy_run.py")
-"""``wmmd run`` whose controller raises while armed by SIGUSR2 (the controller-exception
-scenario: no real controller raises on request)."""
 
 
 def daemon_config(tmp_path: Path, name: str, port: int) -> Path:
@@ -96,8 +91,7 @@ def shared(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Bench]:
     tmp = tmp_path_factory.mktemp("stops")
     emu = EmulatorProcess(CHANNEL, RECORD_DIR / "stops.emulator.log", plant=PLANT)
     cfg = daemon_config(tmp, "stops", 7565)
-    daemon = DaemonProcess(cfg, RECORD_DIR / "daemon-stops.log", argv0=(sys.executable,
-                                                                       str(BUGGY)))
+    daemon = DaemonProcess(cfg, RECORD_DIR / "daemon-stops.log")
     try:
         daemon.expect("state IDLE -> HOLD", START_TIMEOUT)
         yield Bench(emu, daemon, cfg)
@@ -115,16 +109,6 @@ def bench(shared: Bench) -> Bench:
     if shared.daemon.proc.poll() is None and shared.state() != "hold":
         shared.reset()
     return shared
-
-
-def first_tpdo_leaving_operation(frames: list[can.Message], node: int, t0: float) -> float:
-    """Receive time of the node's first TPDO1 after ``t0`` whose statusword is not
-    Operation Enabled."""
-    for m in frames_of(frames, 0x180 + node):
-        sw = int.from_bytes(m.data[:2], "little")
-        if m.timestamp >= t0 and sw & STATE_BITS != OPERATION_ENABLED:
-            return float(m.timestamp)
-    raise AssertionError(f"node {node}: no TPDO left Operation Enabled after the injection")
 
 
 def assert_all_quick_stopped(frames: list[can.Message], t0: float, what: str,
@@ -147,104 +131,11 @@ def assert_all_quick_stopped(frames: list[can.Message], t0: float, what: str,
         assert latency <= UML_DETECTION, f"{what}: {latency * 1e3:.0f} ms"
 
 
-@pytest.mark.parametrize("kind, named", [("disable", "left Operation Enabled"),
-                                         ("quickstop", "left Operation Enabled")])
-def test_a_drive_leaving_operation_by_itself_is_named_within_a_cycle(
-        kind: str, named: str, bench: Bench, recorder: BusRecorder) -> None:
-    t0 = time.time()
-    bench.emu.inject(f"{kind} 5")
-    line = bench.daemon.expect("-> FAULT", 10)
-    assert "node 5" in line and named in line, line
-    frames = recorder.stop()
-    assert_all_quick_stopped(frames, t0, f"drive dropped out by itself ({kind})",
-                             first_tpdo_leaving_operation(frames, 5, t0))
-    bench.emu.inject("clear 5")
-    bench.reset()
-
-
-def test_two_nodes_failing_in_one_cycle_are_both_named(bench: Bench,
-                                                       recorder: BusRecorder) -> None:
-    t0 = time.time()
-    bench.emu.inject("fault 4,6")
-    line = bench.daemon.expect("-> FAULT", 10)
-    assert "node 4" in line and "node 6" in line, line
-    frames = recorder.stop()
-    emcys = [m.timestamp for node in (4, 6) for m in frames_of(frames, 0x80 + node)
-             if m.timestamp >= t0]
-    assert len(emcys) >= 2, "no EMCY from nodes 4 and 6 in the record"
-    assert_all_quick_stopped(frames, t0, "two nodes faulted in one cycle", max(emcys))
-    for node in (4, 6):
-        bench.emu.inject(f"clear {node}")
-    bench.reset()
-
-
-def test_an_estop_of_every_drive_is_one_fault_and_one_reset_after_its_release(
-        bench: Bench, recorder: BusRecorder) -> None:
-    """Every drive's power stage cut at once (``sto`` on all 8): one FAULT naming every node,
-    the quick stop to all 8 before the next SYNC; a reset refused while the cut holds; after
-    the release one reset back to HOLD, no SDO in the record after the release."""
-    nodes = ",".join(str(n) for n in NODES)
-    t0 = time.time()
-    bench.emu.inject(f"sto {nodes}")
-    try:
-        line = bench.daemon.expect("-> FAULT", 10)
-        assert all(f"node {n} EMCY" in line for n in NODES), line
-        ask(bench.cfg, "reset")
-        bench.daemon.expect("still in fault after the fault reset", 120)
-    finally:
-        bench.emu.inject(f"sto-release {nodes}")
-    t_release = time.time()
-    bench.reset()
-    frames = recorder.stop()
-    emcys = [m.timestamp for n in NODES for m in frames_of(frames, 0x80 + n)
-             if m.timestamp >= t0]
-    assert len(emcys) >= len(NODES), "no EMCY from every node in the record"
-    assert_all_quick_stopped(frames, t0, "E-stop of every drive", min(emcys))
-    assert not [m for m in frames if m.timestamp >= t_release
-                and 0x600 < m.arbitration_id <= 0x67F
-                and bytes(m.data[:4]) != b"\x40\x0d\x20\x01"], \
-        "an SDO request after the release (but the diagnostics channel's 0x200D:1 uploads)"
-
-
-def test_an_exception_in_the_controller_stops_every_drive_and_reset_recovers(
-        bench: Bench, recorder: BusRecorder) -> None:
-    t0 = time.time()
-    bench.daemon.proc.send_signal(signal.SIGUSR2)  # arm: the controller raises
-    line = bench.daemon.expect("-> FAULT", 10)
-    assert "exception in the controller" in line and "ZeroDivisionError" in line, line
-    status = command(bench.cfg, "status")  # status stays served
-    assert '"fault"' in status, status
-    frames = recorder.stop()
-    t_qs, _, nodes = quick_stop_window([m for m in frames if m.timestamp >= t0], NODES)
-    assert nodes == set(NODES), f"no quick stop for nodes {set(NODES) - nodes}"
-    figure(f"exception in the controller: quick stop on all 8 nodes (before the next SYNC) "
-           f"{(t_qs - t0) * 1e3:.0f} ms after the signal that armed it")
-    assert "Traceback" in bench.daemon.log.read_text()
-    bench.daemon.proc.send_signal(signal.SIGUSR2)  # disarm
-    bench.reset()
-
-
-def stopped_by_themselves(emu: EmulatorProcess) -> None:
-    """Wait (deadline 10 s) until no emulated drive is in Operation Enabled any more."""
-    deadline = time.monotonic() + 10.0
-    while True:
-        states = emu.states()
-        if not any(s == "operation_enabled" for s in states.values()):
-            return
-        assert time.monotonic() < deadline, f"drives still enabled: {states}"
-
-
 def assert_stopped_after_last_cycle(frames: list[can.Message], t_stop: float,
                                     what: str) -> None:
     """Every node's own EMCY (its stop on master loss) after the last SYNC before it,
     within the targets; the times recorded."""
-    last_sync = max(m.timestamp for m in frames if m.arbitration_id == SYNC_ID
-                    and m.timestamp <= t_stop + PERIOD)
-    latencies = {}
-    for node in NODES:
-        emcys = [m.timestamp for m in frames_of(frames, 0x80 + node) if m.timestamp > last_sync]
-        assert emcys, f"{what}: node {node} sent no EMCY after the last cycle"
-        latencies[node] = emcys[0] - last_sync
+    latencies = own_stop_latency(frames, NODES, t_stop, PERIOD)
     worst = max(latencies.values())
     figure(f"{what}: every drive stopped by itself {worst * 1e3:.0f} ms after the last SYNC "
            f"(per node, ms: { {n: round(v * 1e3) for n, v in latencies.items()} }; "
@@ -338,7 +229,7 @@ def test_a_sigstopped_daemon_leaves_every_drive_stopped_and_reset_recovers(
         t_stop = time.time()
         daemon.proc.send_signal(signal.SIGSTOP)
         try:
-            stopped_by_themselves(shared.emu)
+            shared.emu.wait_stopped()
         finally:
             daemon.proc.send_signal(signal.SIGCONT)
         line = daemon.expect("-> FAULT", 10)
@@ -362,7 +253,7 @@ def test_a_sigkilled_daemon_leaves_every_drive_stopped(
         t_kill = time.time()
         daemon.proc.kill()
         assert daemon.wait(30) == -signal.SIGKILL
-        stopped_by_themselves(shared.emu)
+        shared.emu.wait_stopped()
     finally:
         daemon.stop()
     frames = recorder.stop()
