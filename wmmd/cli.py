@@ -37,8 +37,8 @@ logger = logging.getLogger("wmmd")
 
 EXIT_CONFIG = 2
 EXIT_DRIVES = 1
-"""``wmmd run``: the drives did not start (a node never seen, a refused configuration):
-the error names the node; systemd's ``Restart=on-failure`` tries again."""
+"""``wmmd run``: the drives did not start (a node never seen, a refused configuration, no
+such CAN interface): the error names it; systemd's ``Restart=on-failure`` tries again."""
 DAEMONS = ("run", "emulate")
 """Subcommands that run until stopped: they log what they do at INFO by default (the
 journal's record); every other command logs only warnings and errors unless ``-v``."""
@@ -140,8 +140,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         app.loop.settle_heap()  # so is the collection of the start-up's garbage
         try:
             daemon.start()
-        except DriverError as exc:
-            logger.error("start-up failed: %s", exc)
+        except (DriverError, OSError) as exc:  # OSError: no such CAN interface, say
             print(f"wmmd run: the drives did not start: {exc}", file=sys.stderr)
             return EXIT_DRIVES
         if cfg.autostart:

@@ -204,16 +204,23 @@ def answer(emulator: Emulator, line: str) -> str:
     if not words:
         return ""
     kind, *rest = words
-    if words == ["status"]:
-        return f"ok status {emulator.status()}"
     try:
+        if kind == "status":
+            if rest:
+                raise ValueError("status takes no arguments")
+            return f"ok status {emulator.status()}"
         if kind in BUS_KINDS:
             emulator.inject_bus(kind, **_keywords(kind, rest))
         elif kind in FAULT_KINDS:
             if not rest:
                 raise ValueError(f"{kind} needs a NODE (e.g. 5 or 4,6)")
-            nodes = [int(n, 0) for n in rest[0].split(",")]
+            try:
+                nodes = [int(n, 0) for n in rest[0].split(",")]
+            except ValueError:
+                raise ValueError(f"NODE {rest[0]!r}: node IDs, e.g. 5 or 4,6") from None
             emulator.inject_all(kind, nodes, **_keywords(kind, rest[1:]))
+        elif kind == "quit":
+            raise ValueError("quit: only on stdin")
         else:
             raise ValueError(f"unknown fault {kind!r}; one of "
                              f"{', '.join((*FAULT_KINDS, *BUS_KINDS))}, status, quit")
@@ -222,33 +229,53 @@ def answer(emulator: Emulator, line: str) -> str:
     return f"ok {line.strip()}"
 
 
+def _flag(value: str) -> bool:
+    if value not in ("0", "1", "false", "true"):
+        raise ValueError(value)
+    return value in ("1", "true")
+
+
 _NUMBERS: dict[str, tuple[str, Callable[[str], Any]]] = {
     "code": ("code", lambda v: int(v, 0)), "schunk": ("schunk_code", lambda v: int(v, 0)),
     "celsius": ("celsius", float), "duration": ("duration", float),
     "cycles": ("cycles", int), "classes": ("classes", lambda v: int(v, 0)),
     "count": ("count", int), "data": ("data", bytes.fromhex),
-    "persistent": ("persistent", lambda v: v not in ("0", "false", "no")),
+    "persistent": ("persistent", _flag),
 }
 """key= words of the protocol: the keyword of :meth:`Emulator.inject` and its parser."""
+_KEYS: dict[str, frozenset[str]] = {
+    "emcy": frozenset(("code", "schunk")), "fault": frozenset(("code", "schunk", "persistent")),
+    "flood": frozenset(("duration",)), "heat": frozenset(("celsius",)),
+    "tpdo-skip": frozenset(("cycles",)), "tpdo-short": frozenset(("cycles",)),
+    "error-frame": frozenset(("classes", "data", "count")),
+}
+"""The keys each kind takes (none where absent)."""
 
 
 def _keywords(kind: str, words: list[str]) -> dict[str, Any]:
-    """The keywords of an injection from its ``key=value`` words (ValueError naming an
-    unknown key or a bad value)."""
+    """The keywords of an injection from its ``key=value`` words (ValueError naming a key
+    the kind does not take or a bad value)."""
     kw: dict[str, Any] = {}
+    allowed = _KEYS.get(kind, frozenset())
     for word in words:
         if kind == "reboot" and word == "operational":
             kw["operational"] = True
             continue
         key, _, value = word.partition("=")
-        if key not in _NUMBERS:
-            raise ValueError(f"unknown key {key!r}")
+        if key not in allowed:
+            takes = ", ".join(sorted(allowed)) or "none" + (" (but 'operational')"
+                                                            if kind == "reboot" else "")
+            raise ValueError(f"{kind} takes no key {key!r} (its keys: {takes})")
         name, parse = _NUMBERS[key]
         try:
             kw[name] = parse(value)
         except ValueError:
             raise ValueError(f"{key}={value!r} is no valid value") from None
     return kw
+
+
+CLIENT_TIMEOUT = 30.0
+"""s a control-socket client may stay silent before it is dropped (the next one waits)."""
 
 
 class ControlSocket:
@@ -260,10 +287,16 @@ class ControlSocket:
     def __init__(self, emulator: Emulator, path: Path) -> None:
         self.path = path
         if path.is_socket():
+            if _served(path):
+                raise FileExistsError(f"another emulator serves {path}")
             path.unlink()  # a previous run's, left by a SIGKILL
         self._server = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-        self._server.bind(str(path))
-        self._server.listen(4)
+        try:
+            self._server.bind(str(path))
+            self._server.listen(4)
+        except OSError:
+            self._server.close()
+            raise
         self._emulator = emulator
         self._closed = False
         self._thread = threading.Thread(target=self._serve, name="emulator-control",
@@ -276,13 +309,22 @@ class ControlSocket:
                 conn, _ = self._server.accept()
             except OSError:
                 return  # closed
-            with conn, conn.makefile("rw", encoding="utf-8", newline="\n") as f:
+            conn.settimeout(CLIENT_TIMEOUT)
+            with conn, conn.makefile("rw", encoding="utf-8", errors="replace",
+                                     newline="\n") as f:
                 try:
                     for line in f:
-                        f.write(answer(self._emulator, line) + "\n")
+                        f.write(self._answer(line) + "\n")
                         f.flush()
                 except OSError as exc:
-                    logger.warning("control socket: client gone: %s", exc)
+                    logger.warning("control socket: client dropped: %s", exc)
+
+    def _answer(self, line: str) -> str:
+        try:
+            return answer(self._emulator, line)
+        except Exception as exc:  # a defect: the channel stays served
+            logger.exception("control socket: %r", line)
+            return f"error {line.strip()}: {type(exc).__name__}: {exc}"
 
     def close(self) -> None:
         """Stop serving and remove the socket file."""
@@ -295,6 +337,16 @@ class ControlSocket:
         self._thread.join(timeout=5.0)
         with contextlib.suppress(FileNotFoundError):
             self.path.unlink()
+
+
+def _served(path: Path) -> bool:
+    """Whether a process accepts connections on the Unix socket ``path``."""
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as probe:
+        try:
+            probe.connect(str(path))
+        except OSError:
+            return False
+    return True
 
 
 def send_lines(path: Path, lines: list[str], timeout: float = 5.0) -> list[str]:

@@ -352,10 +352,23 @@ class Emulator:
 
     def inject_all(self, kind: str, node_ids: Sequence[int], **kw: Any) -> None:
         """:meth:`inject` into each of ``node_ids`` between the same two SYNCs (no SYNC's
-        TPDOs go out in between): several nodes failing in one cycle."""
+        TPDOs go out in between): several nodes failing in one cycle. Every node and
+        argument is checked first: a ValueError injects into none."""
+        for node_id in node_ids:
+            self._check(kind, self.drive(node_id), kw.get("cycles", -1))
         with self._answering:
             for node_id in node_ids:
                 self.inject(kind, node_id, **kw)
+
+    @staticmethod
+    def _check(kind: str, d: EmulatedDrive, cycles: int) -> None:
+        """ValueError where ``kind`` cannot be injected into ``d`` with ``cycles``."""
+        if kind not in FAULT_KINDS:
+            raise ValueError(f"unknown fault {kind!r}; one of {', '.join(FAULT_KINDS)}")
+        if kind == "heat" and d.board is None:
+            raise ValueError(f"node {d.id} is no LWA4 module: it has no 0x200D")
+        if kind in ("tpdo-skip", "tpdo-short") and (cycles == 0 or cycles < -1):
+            raise ValueError(f"{kind}: cycles must be at least 1 (or -1: until cleared)")
 
     def status(self) -> str:
         """``syncs=N`` and each node's CiA 402 state, e.g. ``3=operation_enabled``."""
@@ -389,8 +402,10 @@ class Emulator:
         """Inject a fault into a node (see :data:`FAULT_KINDS`; ``operational``: a reboot
         comes back NMT operational; ``celsius``: ``heat``'s board temperature, °C;
         ``cycles``: how many SYNCs ``tpdo-skip`` / ``tpdo-short`` last, -1 until
-        cleared)."""
+        cleared). From another thread than the bus's, call :meth:`inject_all`: it holds
+        the lock the SYNC's TPDOs are built under."""
         d = self.drive(node_id)
+        self._check(kind, d, cycles)
         logger.warning("injecting %s into node %d", kind, node_id)
         if kind == "heartbeat-stop":
             d.injected.heartbeat_stopped = True
@@ -420,12 +435,8 @@ class Emulator:
         elif kind == "sto-release":
             d.restore_power()
         elif kind == "heat":
-            if d.board is None:
-                raise ValueError(f"node {node_id} is no LWA4 module: it has no 0x200D")
             d.heat(celsius)
         elif kind in ("tpdo-skip", "tpdo-short"):
-            if cycles == 0 or cycles < -1:
-                raise ValueError(f"{kind}: cycles must be at least 1 (or -1: until cleared)")
             if kind == "tpdo-skip":
                 d.injected.tpdo_skip = cycles
             else:
@@ -442,8 +453,6 @@ class Emulator:
             ev = self._floods.pop(node_id, None)
             if ev is not None:
                 ev.set()
-        else:
-            raise ValueError(f"unknown fault {kind!r}; one of {', '.join(FAULT_KINDS)}")
 
     def _flood(self, d: EmulatedDrive, duration: float) -> None:
         """Malformed and unexpected frames from node ``d`` for ``duration`` s (1 kHz)."""

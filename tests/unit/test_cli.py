@@ -314,19 +314,25 @@ def test_record_refuses_a_directory_as_its_file(tmp_path: Path) -> None:
     assert out.stderr == f"wmmd record: --out {tmp_path}: is a directory; give a file name\n"
 
 
-def test_run_whose_drives_never_answer_exits_1_naming_the_node(
-        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    """No node on the (in-process, empty) bus: the start-up fails within boot_timeout;
-    ``wmmd run`` says which node did not answer and exits 1 (systemd's Restart=on-failure
-    tries again), no traceback."""
-    from wmmd.cli import EXIT_DRIVES, main
-
-    config = tmp_path / "empty-bus.yaml"
-    config.write_text(f"base: {ROOT / 'config' / 'wmmd-vcan.yaml'}\n"
-                      "socketcan: {interface: virtual, channel: wmmd-unit-empty, "
-                      "boot_timeout: 0.2, sdo_timeout: 0.05}\ntelemetry: {enabled: false}\n")
-    assert main(["run", "--config", str(config), "--duration", "1"]) == EXIT_DRIVES == 1
-    err = capsys.readouterr().err
-    assert "wmmd run: the drives did not start: start-up failed on 8 nodes: node 1 (wheel_l): " \
-           "no SDO answer within 0.2 s (reading 0x1000 (device type) failed: " in err, err
-    assert "Traceback" not in err
+@pytest.mark.parametrize(("bus", "named"), [
+    ("interface: virtual, channel: wmmd-unit-empty, boot_timeout: 0.2, sdo_timeout: 0.05",
+     "start-up failed on 8 nodes: node 1 (wheel_l): no SDO answer within 0.2 s (reading "
+     "0x1000 (device type) failed: "),
+    ("channel: wmmd-no-such-can", "wmmd-no-such-can"),
+], ids=["no-node-answers", "no-interface"])
+def test_run_whose_drives_do_not_start_exits_1_naming_why(
+        bus: str, named: str, tmp_path: Path) -> None:
+    """No node on the (in-process, empty) bus, or no such interface: ``wmmd run`` says why
+    in one line and exits 1 (systemd's Restart=on-failure tries again), no traceback. A
+    process of its own: a run sets the interpreter's switch interval and signal handlers."""
+    config = tmp_path / "bus.yaml"
+    config.write_text(f"base: {ROOT / 'config' / 'wmmd-vcan.yaml'}\nsocketcan: {{{bus}}}\n"
+                      "telemetry: {enabled: false}\n")
+    wmmd = str(Path(sys.executable).with_name("wmmd"))
+    run = subprocess.run([wmmd, "run", "--config", str(config), "--duration", "1"],
+                         check=False, capture_output=True, text=True, timeout=300, cwd=ROOT)
+    lines = [ln for ln in run.stderr.splitlines() if ln.startswith("wmmd run:")]
+    assert run.returncode == 1, run.stderr[-3000:]
+    assert len(lines) == 1 and lines[0].startswith("wmmd run: the drives did not start: ") \
+        and named in lines[0], run.stderr[-3000:]
+    assert "Traceback" not in run.stderr, run.stderr[-3000:]

@@ -4,6 +4,7 @@ the control socket (a real Unix socket) that tools and the vcan tests use beside
 
 from __future__ import annotations
 
+import socket
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -90,9 +91,18 @@ def test_synthetic_error_frames_reach_the_driver_by_class(active: Bench) -> None
     ("tpdo-skip", "needs a NODE"),
     ("tpdo-skip 7 cycles=0", "cycles must be at least 1"),
     ("tpdo-short 7 cycles=x", "cycles='x' is no valid value"),
-    ("fault 5 colour=red", "unknown key 'colour'"),
+    ("fault 5 colour=red", "fault takes no key 'colour'"),
+    ("fault 5 count=3", "fault takes no key 'count' (its keys: code, persistent, schunk)"),
+    ("fault 5 persistent=maybe", "persistent='maybe' is no valid value"),
+    ("error-frame cycles=2", "error-frame takes no key 'cycles'"),
+    ("disable 4 code=1", "disable takes no key 'code' (its keys: none)"),
     ("fault 99", "no emulated node 99"),
+    ("fault 5,99", "no emulated node 99"),
+    ("heat 3,1", "node 1 is no LWA4 module"),
+    ("tpdo-skip 5,x", "NODE '5,x': node IDs"),
     ("bogus 5", "unknown fault 'bogus'"),
+    ("status now", "status takes no arguments"),
+    ("quit", "only on stdin"),
     ("error-frame classes=0", "classes 1...0x1FFFFFFF"),
     ("error-frame data=00112233445566778899", "at most 8 bytes"),
 ])
@@ -101,6 +111,7 @@ def test_a_bad_line_is_refused_naming_what_is_wrong_and_injects_nothing(
     reply = answer(active.emulator, line)
     assert reply.startswith(f"error {line}:") and why in reply, reply
     assert all(d.state is State.OPERATION_ENABLED for d in active.emulator.drives)
+    assert all(not d.injected.fault_cause for d in active.emulator.drives)  # none, not some
     assert all(not (d.injected.tpdo_skip or d.injected.tpdo_short)
                for d in active.emulator.drives)
 
@@ -123,6 +134,27 @@ def test_the_control_socket_answers_lines_and_injects(active: Bench, tmp_path: P
     assert not path.exists()
     with pytest.raises(OSError):
         send_lines(path, ["status"])
+
+
+def test_the_control_socket_survives_bad_bytes_and_is_not_taken_over(
+        active: Bench, tmp_path: Path) -> None:
+    path = tmp_path / "emulator.sock"
+    control = ControlSocket(active.emulator, path)
+    try:
+        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as raw:
+            raw.connect(str(path))
+            raw.sendall(b"fault \xff\n")
+            assert raw.makefile("rb").readline().startswith(b"error fault ")
+        assert send_lines(path, ["status"])[0].startswith("ok status")  # still served
+        with pytest.raises(FileExistsError, match="another emulator serves"):
+            ControlSocket(active.emulator, path)
+        assert send_lines(path, ["status"])[0].startswith("ok status")
+    finally:
+        control.close()
+    path.touch()  # not a socket: a path of something else is never removed
+    with pytest.raises(OSError):
+        ControlSocket(active.emulator, path)
+    assert path.exists()
 
 
 def test_the_client_without_an_emulator_says_so(tmp_path: Path,

@@ -15,7 +15,10 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
+import can
+
 from drivers.canopen import SocketCanOptions
+from tests.vcan.record import own_stop_latency
 from wmmd.build import socketcan_options
 from wmmd.options import load_config
 from wmmd.telemetry import keys
@@ -211,6 +214,37 @@ class DaemonProcess(LineProcess):
                          merge_stderr=True)
 
 
+START_TIMEOUT = 180.0
+"""s: a cold start of the daemon under User-Mode-Linux (imports, planning, bus start-up)."""
+_BUS = bus_options("vcan0")
+HEARTBEAT_LOSS = _BUS.heartbeat_producer_time * _BUS.heartbeat_loss_periods
+"""s: the bench's heartbeat silence before a node counts as lost."""
+MASTER_LOSS = max(_BUS.master_heartbeat_timeout, _BUS.sync_timeout_factor * PERIOD)
+"""s: the drives' own time to notice that the master is gone (0x1016, 0x200E). Under
+User-Mode-Linux the bench's 2 s (the guest's bus stalls for up to a second on a slow host;
+with 300 ms a daemon that had just reached HOLD faulted, every drive timed out), so the
+issue's 400 ms bound there is a figure, not an assertion."""
+
+UML_SLACK = 0.4
+"""s: what User-Mode-Linux may add to a timeout: a drive's own, or the heartbeat's before a
+loss is named."""
+
+
+def assert_stopped_after_last_cycle(frames: list[can.Message], t_stop: float,
+                                    what: str) -> float:
+    """Every node's own EMCY (its stop on master loss) after the last SYNC before
+    ``t_stop``, within the targets (100 ms on a host, the drives' timeouts and
+    :data:`UML_SLACK` in UML); recorded as a figure; the worst (s)."""
+    latencies = own_stop_latency(frames, NODES, t_stop, PERIOD)
+    worst = max(latencies.values())
+    figure(f"{what}: every drive stopped by itself {worst * 1e3:.0f} ms after the last SYNC "
+           f"(per node, ms: { {n: round(v * 1e3) for n, v in latencies.items()} }; "
+           f"drives' timeouts {MASTER_LOSS * 1e3:.0f} ms)")
+    assert worst <= (0.100 if TARGETS else MASTER_LOSS + UML_SLACK), \
+        f"{what}: a drive stopped {worst * 1e3:.0f} ms after the last cycle"
+    return worst
+
+
 REPLY_TIMEOUT = 30.0
 """s a command's or status query's reply is awaited (the tools' default is 2 s)."""
 
@@ -243,16 +277,19 @@ def ask(config: Path, *words: str) -> list[tuple[bool, str]]:
         close(session)
 
 
-def reset_until_hold(config: Path, deadline: float) -> None:
+def reset_until_hold(config: Path, deadline: float) -> int:
     """``reset`` until ``status`` says HOLD, within ``deadline`` s: a reset refused or
     failed (a heartbeat still lost: on a loaded guest the daemon's receiving thread lags
-    the bus by a second at times) is asked again after :data:`RESET_RETRY`."""
+    the bus by a second at times) is asked again after :data:`RESET_RETRY`. Returns how
+    many were asked."""
     end = time.monotonic() + deadline
+    asked = 0
     while True:
         replies = ask(config, "reset")
+        asked += 1
         state = json.loads(command(config, "status"))["state"]
         if state == "hold":
-            return
+            return asked
         assert time.monotonic() < end, \
             f"no reset took within {deadline} s (state {state}): {replies}"
         time.sleep(RESET_RETRY)  # a polling interval, not a wait for an event

@@ -30,6 +30,7 @@ from tests.vcan.procs import (
     PLANT,
     RECORD_DIR,
     RESET_RETRY,
+    START_TIMEOUT,
     UML_DETECTION,
     DaemonProcess,
     EmulatorProcess,
@@ -42,8 +43,6 @@ from tests.vcan.record import BusRecorder, quick_stop_window
 
 pytestmark = pytest.mark.vcan
 
-START_TIMEOUT = 180.0
-"""s: a cold start of the daemon under User-Mode-Linux (as test_daemon_vcan.py)."""
 COUNT_TIMEOUT = 30.0
 """s: for a count to show on the status (the daemon's receiving thread may be seconds behind
 in a loaded guest; normally within a cycle)."""

@@ -27,6 +27,7 @@ from tests.vcan.procs import (
     PERIOD,
     PLANT,
     RECORD_DIR,
+    START_TIMEOUT,
     TARGETS,
     DaemonProcess,
     EmulatorProcess,
@@ -41,8 +42,6 @@ from tests.vcan.record import (
 
 pytestmark = pytest.mark.vcan
 
-START_TIMEOUT = 180.0
-"""s: a cold start of the daemon under User-Mode-Linux (imports, planning, bus start-up)."""
 EXIT_TIMEOUT = 120.0
 """s: from the end of a run to the process's exit (normally 1-3 s; a walk that fails takes
 state_timeout, 10 s, each)."""

@@ -21,9 +21,12 @@ default ``hold`` it holds the measured position instead (docs/can.md).
 
 from __future__ import annotations
 
+import datetime
+import itertools
 import json
 import math
 import signal
+import struct
 import sys
 import time
 from collections.abc import Callable, Iterator
@@ -38,10 +41,13 @@ from sim.emulator.cli import send_lines
 from tests.vcan.conftest import CHANNEL
 from tests.vcan.procs import (
     BENCH,
+    HEARTBEAT_LOSS,
+    MASTER_LOSS,
     NODES,
     PERIOD,
     PLANT,
     RECORD_DIR,
+    START_TIMEOUT,
     TARGETS,
     UML,
     UML_DETECTION,
@@ -51,6 +57,7 @@ from tests.vcan.procs import (
     bus_options,
     command,
     figure,
+    reset_until_hold,
 )
 from tests.vcan.record import (
     SYNC_ID,
@@ -60,17 +67,15 @@ from tests.vcan.record import (
     own_stop_latency,
     quick_stop_window,
 )
+from wmmd.cli import EXIT_DRIVES
 
 pytestmark = pytest.mark.vcan
 
-START_TIMEOUT = 180.0
-"""s: a cold start of the daemon under User-Mode-Linux."""
 RESET_DEADLINE = 120.0
-"""s: a reset's deadline (15 s is the UML target; a loaded guest takes longer)."""
-RESET_RETRY = 1.0
-"""s between two resets refused (a heartbeat comes back within a producer period or two)."""
+"""s: the resets' deadline (that only a hang breaks)."""
+RECOVERED = 15.0 if UML else 5.0
+"""s: the issue's target of a recovery by reset (in UML and on a host vcan)."""
 BUS = bus_options(CHANNEL)
-HEARTBEAT_LOSS = BUS.heartbeat_producer_time * BUS.heartbeat_loss_periods
 STALE_CYCLES = 40 if UML else 3
 """The bench's safety.stale_cycles (tests/vcan/wmmd-vcan-uml.yaml; the default on a host)."""
 ODOMETRY_KEPT = 0.005
@@ -79,12 +84,15 @@ PORT = 7569
 CHECKPOINT = 2.0
 """s: the daemon's learned-state checkpoint period (``state.period_s``): what a SIGKILL may
 lose of the learning."""
-MASTER_LOSS = max(BUS.master_heartbeat_timeout, BUS.sync_timeout_factor * PERIOD)
-"""s: the drives' own time to notice that the master is gone."""
 BUGGY = Path(__file__).with_name("buggy_run.py")
 ALL = ",".join(str(n) for n in NODES)
 MATRIX = RECORD_DIR / "matrix.md"
 STATE_BITS, OPERATION_ENABLED = 0x6F, 0x27
+HOLD_LEVEL = 75.0
+"""°C: socketcan.diagnostics.hold_temperature (the default)."""
+COMMUTATION = "commutation search on nodes"
+"""The start-up's log line of a commutation search (a reset after power was kept must not
+need one)."""
 DIAGNOSTICS_UPLOAD = b"\x40\x0d\x20\x01"
 """An SDO upload request of 0x200D:1 (the diagnostics channel's board temperature)."""
 QUICK_STOP = 0x0002
@@ -137,12 +145,12 @@ class Matrix:
         self.daemon = DaemonProcess(self.cfg, RECORD_DIR / "daemon-matrix.log",
                                     argv0=(sys.executable, str(BUGGY)))
 
-    def start_emulator(self, name: str) -> EmulatorProcess:
+    def start_emulator(self, name: str, *extra: str) -> EmulatorProcess:
         """An emulator on the bench's bus with its control socket (board temperatures
         refreshed every second, the device file's shortest)."""
         return EmulatorProcess(CHANNEL, RECORD_DIR / f"{name}.emulator.log",
                                "--control", str(self.socket), "--temperature-period-ms",
-                               "1000", plant=PLANT)
+                               "1000", *extra, plant=PLANT)
 
     def inject(self, line: str) -> float:
         """One injection through the control socket; the time (s, wall clock, the
@@ -161,18 +169,19 @@ class Matrix:
         self.inject(f"clear {ALL}")
         self.inject(f"sto-release {ALL}")
 
-    def reset(self) -> float:
-        """``reset`` until HOLD (refused or failed resets asked again); the time (s) from
-        the first request to HOLD."""
+    def reset(self, *, commutation: bool = False) -> tuple[float, str]:
+        """``reset`` until HOLD (:func:`reset_until_hold`): the time (s) from the first
+        request to HOLD, asserted within :data:`RECOVERED`, and the matrix's cell (how many
+        were asked). No commutation search meanwhile unless ``commutation`` (the drives
+        lost power)."""
         t0 = time.monotonic()
-        while True:
-            replies = ask(self.cfg, "reset")
-            state = self.status()["state"]
-            if state == "hold":
-                return time.monotonic() - t0
-            assert time.monotonic() - t0 < RESET_DEADLINE, \
-                f"no reset took within {RESET_DEADLINE} s (state {state}): {replies}"
-            time.sleep(RESET_RETRY)  # a polling interval, not a wait for an event
+        asked = reset_until_hold(self.cfg, RESET_DEADLINE)
+        took = time.monotonic() - t0
+        assert took <= RECOVERED, f"recovered in {took:.1f} s"
+        assert self.daemon.seen(COMMUTATION) is commutation, \
+            "a commutation search" if not commutation else "no commutation search"
+        return took, "one `reset`" if asked == 1 else (
+            f"`reset` asked {asked}× (refused while its cause held)")
 
 
 def move_base(m: Matrix) -> None:
@@ -193,7 +202,7 @@ def matrix(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Matrix]:
         move_base(m)
         yield m
     finally:
-        m.daemon.stop(timeout=60)
+        m.daemon.stop(timeout=60)  # idempotent
         m.emu.stop()
         _write_table()
 
@@ -219,7 +228,8 @@ def bench(matrix: Matrix) -> Matrix:
     if matrix.daemon.proc.poll() is None:
         matrix.clear()
         if matrix.status()["state"] != "hold":
-            matrix.reset()
+            reset_until_hold(matrix.cfg, RESET_DEADLINE)
+        matrix.daemon.seen("")  # the lines so far taken: the scenario's own come next
     return matrix
 
 
@@ -228,6 +238,7 @@ class Kept:
     """What must survive a fault and its recovery, read from the status."""
 
     odometry: tuple[float, float, float]
+    """x, y (m), theta (rad)."""
     rules: int
     samples: int
 
@@ -244,12 +255,15 @@ def kept(before: Kept, after: Kept, what: str) -> str:
     not fewer, the learner's sample count not restarted); the matrix's cell."""
     moved = math.hypot(after.odometry[0] - before.odometry[0],
                        after.odometry[1] - before.odometry[1])
+    turned = abs(after.odometry[2] - before.odometry[2])
     assert moved <= ODOMETRY_KEPT, f"{what}: odometry jumped {moved * 1e3:.1f} mm"
+    assert turned <= ODOMETRY_KEPT, f"{what}: odometry turned {turned:.4f} rad"
     assert after.rules >= before.rules, f"{what}: rules {before.rules} -> {after.rules}"
     assert after.samples >= before.samples, \
         f"{what}: the learner restarted (samples {before.samples} -> {after.samples})"
     assert before.samples > 0, f"{what}: the learner learned nothing before the fault"
-    return (f"odometry Δ {moved * 1e3:.1f} mm; {after.rules} rules, samples "
+    return (f"odometry Δ {moved * 1e3:.1f} mm, {turned * 1e3:.1f} mrad; {after.rules} "
+            f"rule(s), samples "
             f"{before.samples} → {after.samples}")
 
 
@@ -268,6 +282,8 @@ def quick_stopped(frames: list[can.Message], t0: float, t_evidence: float,
     assert latency >= 0, f"{what}: a quick stop before its evidence"
     assert latency <= (bound if TARGETS else bound + UML_DETECTION), \
         f"{what}: detected {latency * 1e3:.0f} ms after the evidence"
+    if TARGETS and bound <= 2 * PERIOD:  # a frame showed it: within a cycle of it
+        assert syncs <= 1, f"{what}: {syncs} cycles between the evidence and the stop"
     stop = "quick stop" if controlword == QUICK_STOP else f"controlword 0x{controlword:04X}"
     figure(f"matrix, {what}: {stop} on all 8 nodes {latency * 1e3:.1f} ms after the "
            f"evidence, {syncs} SYNC(s) between")
@@ -321,6 +337,19 @@ class Fault:
     """The stop every node must get before the next SYNC."""
     timeout: float = 0.0
     """s the fault must last before it is one (:attr:`Row.timeout`)."""
+    any_of: tuple[str, ...] = ()
+    """Causes of which the FAULT must name one (a silent node: its TPDOs' absence, stale
+    data, may be seen before its heartbeat's loss)."""
+
+
+def first_unanswered_sync(frames: list[can.Message], cob: int, t0: float) -> float:
+    """The first SYNC after ``t0`` that no frame ``cob`` answered before the next SYNC."""
+    syncs = [i for i, m in enumerate(frames) if m.arbitration_id == SYNC_ID
+             and m.timestamp >= t0]
+    for i, j in itertools.pairwise(syncs):
+        if not any(m.arbitration_id == cob for m in frames[i + 1:j]):
+            return float(frames[i].timestamp)
+    raise AssertionError(f"every SYNC after the injection was answered by 0x{cob:03X}")
 
 
 def _stale_bound() -> float:
@@ -333,9 +362,9 @@ FAULTS: dict[str, Fault] = {
         lambda f, t0: last_heartbeat(f, 5, first_qs_time(f, t0)), HEARTBEAT_LOSS + 0.15,
         timeout=HEARTBEAT_LOSS),
     "silence (node 5: no frame at all)": Fault(
-        "silence 5", ("node 5", "heartbeat lost"), "node 5's last heartbeat",
+        "silence 5", ("arm_3",), "node 5's last heartbeat",
         lambda f, t0: last_heartbeat(f, 5, first_qs_time(f, t0)), HEARTBEAT_LOSS + 0.15,
-        timeout=HEARTBEAT_LOSS),
+        timeout=HEARTBEAT_LOSS, any_of=("heartbeat lost", "stale data")),
     "EMCY (node 5, no state change)": Fault(
         "emcy 5", ("node 5", "EMCY 0xFF00"), "node 5's EMCY",
         lambda f, t0: emcy_time(f, (5,), t0)),
@@ -352,17 +381,16 @@ FAULTS: dict[str, Fault] = {
         "fault 4,6", ("node 4", "node 6"), "the later EMCY of nodes 4 and 6",
         lambda f, t0: emcy_time(f, (4, 6), t0, last=True)),
     "TPDO of wrong length (node 7)": Fault(
-        "tpdo-short 7", ("stale data", "arm_5"), f"node 7's first short TPDO1 "
+        "tpdo-short 7", ("stale data on arm_5",), f"node 7's first short TPDO1 "
         f"({STALE_CYCLES} stale cycles tolerated: safety.stale_cycles)",
         lambda f, t0: next(m.timestamp for m in frames_of(f, 0x187) if m.timestamp >= t0
                            and m.dlc < 8), _stale_bound(), DISABLE_OPERATION,
-        STALE_CYCLES * PERIOD),
+        (STALE_CYCLES + 1) * PERIOD),
     "TPDO missing (node 3)": Fault(
-        "tpdo-skip 3", ("stale data", "arm_1"), f"the first SYNC node 3 left unanswered "
+        "tpdo-skip 3", ("stale data on arm_1",), f"the first SYNC node 3 left unanswered "
         f"({STALE_CYCLES} stale cycles tolerated: safety.stale_cycles)",
-        lambda f, t0: next(m.timestamp for m in f if m.arbitration_id == SYNC_ID
-                           and m.timestamp >= t0), _stale_bound(), DISABLE_OPERATION,
-        STALE_CYCLES * PERIOD),
+        lambda f, t0: first_unanswered_sync(f, 0x183, t0), _stale_bound(), DISABLE_OPERATION,
+        (STALE_CYCLES + 1) * PERIOD),
     "wheel node rebooted (node 1, configuration lost)": Fault(
         "reboot 1 operational", ("node 1", "boot-up"), "node 1's boot-up frame",
         lambda f, t0: next(m.timestamp for m in frames_of(f, 0x701) if m.timestamp >= t0
@@ -378,12 +406,13 @@ def test_a_bus_fault_stops_every_drive_and_one_reset_recovers(
     t0 = bench.inject(f.inject)
     line = bench.daemon.expect("-> FAULT", 30)
     assert all(n in line for n in f.names), line
+    assert not f.any_of or any(c in line for c in f.any_of), line
     bench.clear()
-    recovery = bench.reset()
+    recovery, how = bench.reset()
     frames = recorder.stop()
     detection, stop = quick_stopped(frames, t0, f.find(frames, t0), name, f.bound,
                                     f.controlword)
-    ROWS.append(Row(name, f.evidence, detection, stop, "one `reset`", recovery,
+    ROWS.append(Row(name, f.evidence, detection, stop, how, recovery,
                     kept(before, Kept.read(bench), name), f.timeout))
 
 
@@ -396,7 +425,7 @@ def test_sto_on_every_drive_then_release(bench: Matrix, recorder: BusRecorder) -
     ask(bench.cfg, "reset")  # refused while the cut holds: every node still in FAULT
     bench.daemon.expect("still in fault after the fault reset", 120)
     t_release = bench.inject(f"sto-release {ALL}")
-    recovery = bench.reset()
+    recovery, how = bench.reset()
     frames = recorder.stop()
     detection, stop = quick_stopped(frames, t0, emcy_time(frames, NODES, t0), name, PERIOD)
     assert not [m for m in frames if m.timestamp >= t_release
@@ -404,8 +433,8 @@ def test_sto_on_every_drive_then_release(bench: Matrix, recorder: BusRecorder) -
                 and bytes(m.data[:4]) != DIAGNOSTICS_UPLOAD], \
         "an SDO request after the release (but the diagnostics channel's 0x200D:1 uploads)"
     ROWS.append(Row(name, "the first EMCY (0x3222 LWA4, 0x5441 wheels)", detection,
-                    stop + "; one FAULT naming all 8", "reset refused during the cut; one "
-                    "`reset` after the release (no SDO, no commutation)", recovery,
+                    stop + "; one FAULT naming all 8", f"reset refused during the cut; {how} "
+                    "after the release (no SDO, no commutation)", recovery,
                     kept(before, Kept.read(bench), name)))
 
 
@@ -427,11 +456,11 @@ def test_error_frames_fault_and_one_reset_recovers(name: str, bench: Matrix,
     assert named in line, line
     if "bus-off" in name:  # a reset is refused until then (test_can_errors_vcan.py)
         bench.inject("error-frame classes=0x100")  # restart-ms on a real adapter
-    recovery = bench.reset()
+    recovery, how = bench.reset()
     frames = recorder.stop()
     detection, stop = quick_stopped(frames, t0, t0, name, PERIOD)
     ROWS.append(Row(f"{name} (synthetic error frames)", "the injection (candump records no "
-                    "error frames)", detection, stop, "one `reset`" + (
+                    "error frames)", detection, stop, how + (
                         " once the interface is back" if "bus-off" in name else ""),
                     recovery, kept(before, Kept.read(bench), name)))
 
@@ -447,16 +476,23 @@ def no_fault_for(m: Matrix, cycles: int) -> None:
     assert m.status()["state"] == "hold"
 
 
+def wait_bus(m: Matrix, done: Callable[[dict[str, Any]], bool], what: str) -> None:
+    """Poll the status's ``bus`` until ``done(bus)`` (deadline 30 s)."""
+    deadline = time.monotonic() + 30.0
+    while not done(m.status()["bus"]):
+        assert time.monotonic() < deadline, what
+        time.sleep(0.5)  # a polling interval
+
+
 def test_error_passive_is_counted_and_named_not_a_fault(bench: Matrix) -> None:
     name = "error-passive (synthetic error frame)"
     before = Kept.read(bench)
     bench.inject("error-frame classes=0x004 data=0030")
-    deadline = time.monotonic() + 30.0
-    while not bench.status()["bus"].get("error_passive"):
-        assert time.monotonic() < deadline, "error-passive not on the status"
-        time.sleep(0.5)  # a polling interval
+    wait_bus(bench, lambda bus: bus["error_passive"], "error-passive on the status")
+    bench.daemon.expect(f"CAN controller error-passive on {CHANNEL}", 30)  # its warning
     no_fault_for(bench, 20)
     bench.inject("error-frame classes=0x004 data=0040")  # back to error-active
+    wait_bus(bench, lambda bus: not bus["error_passive"], "back to error-active")
     ROWS.append(Row(name, "the injection", None, "none (no fault: counted, `bus.error_passive` "
                     "on the status, a warning)", "none needed", None,
                     kept(before, Kept.read(bench), name)))
@@ -465,28 +501,48 @@ def test_error_passive_is_counted_and_named_not_a_fault(bench: Matrix) -> None:
 def test_a_flood_of_unknown_frames_is_counted_not_fatal(bench: Matrix) -> None:
     name = "a flood of unknown and malformed frames (1 kHz, 2 s)"
     before = Kept.read(bench)
-    unexpected = int(bench.status()["bus"]["unexpected"])
+    counts = bench.status()["bus"]
     bench.inject("flood 4 duration=2")
     no_fault_for(bench, int(2.0 / PERIOD))
     bus = bench.status()["bus"]
-    assert int(bus["unexpected"]) > unexpected, bus
+    assert bus["unexpected"] > counts["unexpected"] and bus["malformed"] > counts["malformed"], \
+        (counts, bus)
     ROWS.append(Row(name, "the frames", None, "none (no fault: counted as `unexpected`, "
                     "`malformed`)", "none needed", None, kept(before, Kept.read(bench), name)))
 
 
-def test_a_board_temperature_past_the_hold_level_warns(bench: Matrix) -> None:
+def hot_reading(frames: list[can.Message], node: int, celsius: float, t0: float) -> float:
+    """The first SDO upload answer of 0x200D:1 from ``node`` after ``t0`` reading at least
+    ``celsius`` (REAL32, expedited)."""
+    for m in frames_of(frames, 0x580 + node):
+        data = bytes(m.data)
+        if m.timestamp >= t0 and data[1:4] == DIAGNOSTICS_UPLOAD[1:] and \
+                struct.unpack("<f", data[4:8])[0] >= celsius:
+            return float(m.timestamp)
+    raise AssertionError(f"no 0x200D:1 reading of {celsius} °C from node {node}")
+
+
+def log_time(line: str) -> float:
+    """The wall-clock time (s) of a daemon's log line (``2026-12-21 16:11:33,738 ...``;
+    the daemon and this process share the clock and the time zone)."""
+    return datetime.datetime.strptime(line[:23], "%Y-%m-%d %H:%M:%S,%f").timestamp()
+
+
+def test_a_board_temperature_past_the_hold_level_warns(bench: Matrix,
+                                                       recorder: BusRecorder) -> None:
     name = "diagnostics threshold crossed (node 6's board at 80 °C)"
     before = Kept.read(bench)
-    t0 = time.monotonic()
-    bench.inject("heat 6 celsius=80")
+    t0 = bench.inject("heat 6 celsius=80")
     bench.daemon.expect("above the warning level", 60)
     line = bench.daemon.expect("above the HOLD level", 30)
-    detection = time.monotonic() - t0
-    assert "node 6" in line, line
+    assert "node 6 (arm_4): board temperature" in line, line
     bench.inject("heat 6 celsius=25")
-    assert bench.status()["state"] == "hold"
-    ROWS.append(Row(name, "the module's next 0x200D:1 refresh (every 1 s) and read (every "
-                    "0.5 s per module)", detection * 1e3, "none: a warning event, then HOLD",
+    frames = recorder.stop()
+    detection = log_time(line) - hot_reading(frames, 6, HOLD_LEVEL, t0)
+    assert 0 <= detection <= (PERIOD if TARGETS else UML_DETECTION), detection
+    ROWS.append(Row(name, "the answer of the first 0x200D:1 read showing it (a module "
+                    "refreshes it every 0x200D:2 ms, 1000 here; each read every 0.5 s)",
+                    detection * 1e3, "none: a warning event, then HOLD (already held)",
                     "cools by itself", None, kept(before, Kept.read(bench), name)))
 
 
@@ -496,10 +552,10 @@ def test_the_operators_estop(bench: Matrix, recorder: BusRecorder) -> None:
     t0 = time.time()
     command(bench.cfg, "estop")
     bench.daemon.expect("-> ESTOP", 30)
-    recovery = bench.reset()
+    recovery, how = bench.reset()
     frames = recorder.stop()
     detection, stop = quick_stopped(frames, t0, t0, name, 2 * PERIOD)
-    ROWS.append(Row(name, "the command sent", detection, stop, "one `reset` (never "
+    ROWS.append(Row(name, "the command sent", detection, stop, f"{how} (never "
                     "automatic)", recovery, kept(before, Kept.read(bench), name)))
 
 
@@ -513,10 +569,10 @@ def test_an_exception_in_the_controller(bench: Matrix, recorder: BusRecorder) ->
     finally:
         bench.daemon.proc.send_signal(signal.SIGUSR2)  # disarm
     assert "exception in the controller" in line and "ZeroDivisionError" in line, line
-    recovery = bench.reset()
+    recovery, how = bench.reset()
     frames = recorder.stop()
     detection, stop = quick_stopped(frames, t0, t0, name, 2 * PERIOD)
-    ROWS.append(Row(name, "the signal that armed it", detection, stop, "one `reset`",
+    ROWS.append(Row(name, "the signal that armed it", detection, stop, how,
                     recovery, kept(before, Kept.read(bench), name)))
 
 
@@ -538,10 +594,10 @@ def test_a_hung_daemon(bench: Matrix, recorder: BusRecorder) -> None:
     finally:
         bench.daemon.proc.send_signal(signal.SIGCONT)
     bench.daemon.expect("-> FAULT", 30)
-    recovery = bench.reset()
+    recovery, how = bench.reset()
     frames = recorder.stop()
     detection, stop = own_stops(frames, t_stop, name)
-    ROWS.append(Row(name, "the last SYNC", detection, stop, "one `reset`", recovery,
+    ROWS.append(Row(name, "the last SYNC", detection, stop, how, recovery,
                     kept(before, Kept.read(bench), name), MASTER_LOSS))
 
 
@@ -557,56 +613,75 @@ def test_the_emulator_killed_and_restarted(bench: Matrix, recorder: BusRecorder)
     line = bench.daemon.expect("-> FAULT", 30)
     assert "heartbeat lost" in line, line
     bench.emu = bench.start_emulator("matrix-restarted")
-    recovery = bench.reset()
+    recovery, how = bench.reset(commutation=True)  # the drives lost power: search again
     frames = recorder.stop()
     beats = [last_heartbeat(frames, n, first_qs_time(frames, t0)) for n in NODES]
-    detection, stop = quick_stopped(frames, t0, max(beats), name, HEARTBEAT_LOSS + 0.15)
-    ROWS.append(Row(name, "the last heartbeat", detection, stop, "restarted; one `reset` "
-                    "(every node configured again)", recovery,
+    detection, stop = quick_stopped(frames, t0, min(beats), name, HEARTBEAT_LOSS + 0.15)
+    ROWS.append(Row(name, "the first of the last heartbeats", detection, stop,
+                    f"restarted; {how} (every node configured again, commutation)", recovery,
                     kept(before, Kept.read(bench), name), HEARTBEAT_LOSS))
 
 
-def test_the_daemon_killed_then_a_node_never_seen_then_drives_found_in_fault(
+def test_the_daemon_that_lived_through_the_matrix_ends_cleanly(bench: Matrix) -> None:
+    """SIGTERM after every scenario above: exit 0, the summary, and no traceback but the
+    one the injected exception left."""
+    assert bench.daemon.stop(timeout=60) == 0
+    log = bench.daemon.log.read_text()
+    assert "wmmd run summary" in log
+    assert log.count("Traceback") == 1 and "ZeroDivisionError" in log, \
+        "a traceback other than the injected exception's"
+
+
+def test_the_daemon_killed_a_node_never_seen_and_a_module_in_fault_at_power_on(
         bench: Matrix, recorder: BusRecorder) -> None:
-    """Last: the shared daemon SIGKILLed (every drive stops by itself, in FAULT); a daemon
-    started while node 8 is silent fails its start-up within boot_timeout naming node 8;
-    with node 8 back, a daemon started fault-resets the drives it finds in FAULT before
+    """A daemon SIGKILLed (every drive stops by itself); one started while node 8 is silent
+    fails its start-up within boot_timeout naming node 8 (exit 1, no SYNC sent); the drives
+    power-cycled with node 4 in FAULT at power-on: a daemon started fault-resets it before
     SYNC starts, reaches HOLD with the learned state of the last checkpoint (odometry is not
     persisted: it starts at 0) and ends cleanly on SIGTERM."""
+    bench.daemon = DaemonProcess(bench.cfg, RECORD_DIR / "daemon-matrix-killed.log")
+    bench.daemon.expect("state IDLE -> HOLD", START_TIMEOUT)
     before = Kept.read(bench)
     t_kill = time.time()
     bench.daemon.proc.kill()
     assert bench.daemon.wait(30) == -signal.SIGKILL
     bench.emu.wait_stopped()
     bench.inject("silence 8")
-    t_start = time.monotonic()
+    t_start, t_failing = time.monotonic(), time.time()
     failing = DaemonProcess(bench.cfg, RECORD_DIR / "daemon-matrix-node-missing.log")
     rc = failing.wait(START_TIMEOUT)
-    failed_after = time.monotonic() - t_start
+    failed_after, t_failed = time.monotonic() - t_start, time.time()
     failing.stop()
     log = failing.log.read_text()
-    assert rc != 0 and "node 8" in log and "Traceback" not in log, log[-3000:]
-    bench.inject("clear 8")
+    assert rc == EXIT_DRIVES and "node 8 (arm_6): no SDO answer" in log, log[-3000:]
+    assert "Traceback" not in log, log[-3000:]
+    bench.emu.stop()  # the drives' power cycled: node 4 comes up in FAULT
+    bench.emu = bench.start_emulator("matrix-power-on", "--start-in-fault", "4")
+    assert bench.emu.states()[4] == "fault"
     t_start = time.monotonic()
     bench.daemon = DaemonProcess(bench.cfg, RECORD_DIR / "daemon-matrix-restarted.log")
+    bench.daemon.expect("node 4 (arm_2) came up in FAULT", START_TIMEOUT)
     bench.daemon.expect("state IDLE -> HOLD", START_TIMEOUT)
     restarted = time.monotonic() - t_start
     after = Kept.read(bench)
     assert bench.daemon.stop(timeout=60) == 0
     frames = recorder.stop()
+    assert not [m for m in frames if m.arbitration_id == SYNC_ID
+                and t_failing <= m.timestamp <= t_failed], "SYNC from the failing start-up"
     assert_shutdown(frames, NODES, path=(0x0007, 0x0006))
     lost = before.samples - after.samples
     assert after.rules >= before.rules and lost <= CHECKPOINT / PERIOD + 1, (before, after)
     detection, stop = own_stops(frames, t_kill, "daemon SIGKILLed")
     ROWS.append(Row("the daemon killed (-9)", "the last SYNC", detection, stop,
-                    "the daemon started again (systemd's `Restart=`)", restarted,
-                    f"learned state from the last checkpoint ({CHECKPOINT:g} s): {after.rules} "
-                    f"rules, samples {before.samples} → {after.samples}; odometry from 0",
-                    MASTER_LOSS))
-    ROWS.append(Row("a node never seen at start-up (node 8 silent)", "no boot-up or "
-                    "heartbeat within boot_timeout", None, f"no drive enabled (start-up "
-                    f"failed, exit {rc}, naming node 8)", "start again once it answers",
-                    failed_after, "–"))
-    ROWS.append(Row("drives in FAULT at start-up (left by the killed daemon)", "their "
-                    "statusword at start-up", None, "none needed (no drive enabled)",
-                    "fault-reset by the start-up before SYNC", restarted, "–"))
+                    "the daemon started again (systemd's `Restart=`; here after the next "
+                    "two rows)", restarted,
+                    f"learned state from the last checkpoint ({CHECKPOINT:g} s): "
+                    f"{after.rules} rule(s), samples {before.samples} → {after.samples}; "
+                    "odometry from 0", MASTER_LOSS))
+    ROWS.append(Row("a node never seen at start-up (node 8 silent)", "the daemon's start "
+                    "(its imports, then boot_timeout without an SDO answer)",
+                    failed_after * 1e3, f"no drive enabled (no SYNC sent); start-up failed, "
+                    f"exit {rc}, naming node 8", "start again once it answers", None, "–"))
+    ROWS.append(Row("a module in FAULT at power-on (node 4)", "its statusword at start-up",
+                    None, "none needed (no drive enabled)", "fault-reset by the start-up "
+                    "before SYNC starts", restarted, "–"))

@@ -25,41 +25,29 @@ import pytest
 from tests.vcan.conftest import CHANNEL
 from tests.vcan.procs import (
     BENCH,
+    HEARTBEAT_LOSS,
     NODES,
     PERIOD,
     PLANT,
     RECORD_DIR,
+    START_TIMEOUT,
     TARGETS,
     UML,
     UML_DETECTION,
+    UML_SLACK,
     DaemonProcess,
     EmulatorProcess,
-    bus_options,
+    assert_stopped_after_last_cycle,
     command,
     figure,
     reset_until_hold,
 )
-from tests.vcan.record import SYNC_ID, BusRecorder, frames_of, own_stop_latency, quick_stop_window
+from tests.vcan.record import SYNC_ID, BusRecorder, frames_of, quick_stop_window
 
 pytestmark = pytest.mark.vcan
 
-START_TIMEOUT = 180.0
-"""s: a cold start of the daemon under User-Mode-Linux."""
-BUS = bus_options(CHANNEL)
-UML_SLACK = 0.4
-"""s: what User-Mode-Linux may add to a timeout: a drive's own, or the heartbeat's before a
-loss is named."""
-MASTER_LOSS = max(BUS.master_heartbeat_timeout, BUS.sync_timeout_factor * PERIOD)
-"""s: the drives' own time to notice that the master is gone (0x1016, 0x200E). Under
-User-Mode-Linux the bench's 2 s (the guest's bus stalls for up to a second on a slow host;
-with 300 ms a daemon that had just reached HOLD faulted, every drive timed out), so the
-issue's 400 ms bound there is a figure, not an assertion."""
-HEARTBEAT_LOSS = BUS.heartbeat_producer_time * BUS.heartbeat_loss_periods
-OPERATION_ENABLED = 0x27
 CONSUMER_HEARTBEAT_SUB1 = b"\x16\x10\x01"
 """An SDO request's multiplexer for 0x1016 sub1 (index little-endian, then subindex)."""
-STATE_BITS = 0x6F
-"""The statusword bits that tell the CiA 402 state (with quick stop, bit 5)."""
 
 
 def daemon_config(tmp_path: Path, name: str, port: int) -> Path:
@@ -129,19 +117,6 @@ def assert_all_quick_stopped(frames: list[can.Message], t0: float, what: str,
         assert latency <= PERIOD, f"{what}: {latency * 1e3:.0f} ms"
     else:
         assert latency <= UML_DETECTION, f"{what}: {latency * 1e3:.0f} ms"
-
-
-def assert_stopped_after_last_cycle(frames: list[can.Message], t_stop: float,
-                                    what: str) -> None:
-    """Every node's own EMCY (its stop on master loss) after the last SYNC before it,
-    within the targets; the times recorded."""
-    latencies = own_stop_latency(frames, NODES, t_stop, PERIOD)
-    worst = max(latencies.values())
-    figure(f"{what}: every drive stopped by itself {worst * 1e3:.0f} ms after the last SYNC "
-           f"(per node, ms: { {n: round(v * 1e3) for n, v in latencies.items()} }; "
-           f"drives' timeouts {MASTER_LOSS * 1e3:.0f} ms)")
-    assert worst <= (0.100 if TARGETS else MASTER_LOSS + UML_SLACK), \
-        f"{what}: a drive stopped {worst * 1e3:.0f} ms after the last cycle"
 
 
 @pytest.mark.skipif(not UML, reason="steps the wall clock: only inside User-Mode-Linux")
