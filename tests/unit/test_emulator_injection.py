@@ -5,6 +5,7 @@ the control socket (a real Unix socket) that tools and the vcan tests use beside
 from __future__ import annotations
 
 import socket
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -35,55 +36,75 @@ def active() -> Iterator[Bench]:
     b.close()
 
 
-def tpdo1_after(b: Bench, inject: str, cycles: int = 30) -> list[int | None]:
-    """Per SYNC after ``inject`` (an injection line) within ``cycles`` of the loop: the
-    length of node 7's TPDO1 that answered it, None where none did (from the tap)."""
-    b.cycles(1)
-    while b.frames.get_message(0.0) is not None:  # the record from here on
-        pass
+class Answers:
+    """Node 7's answers to each SYNC, as the emulator's SYNC handler builds them: the
+    skip/short count the drive had before it, and the length of its TPDO1 (None: none).
+    A spy on the real method (it returns what the drive built); the injection and each
+    SYNC's answer are serialised by the emulator's lock, so the record is exact whatever
+    the machine's load (the tap's frames are not: a loaded machine delivers a TPDO after
+    the next SYNC)."""
+
+    def __init__(self, b: Bench) -> None:
+        self.drive = drive = b.emulator.drive(NODE)
+        self.seen: list[tuple[int, int | None]] = []
+        build = drive.tpdo_frames
+
+        def spy() -> list[tuple[int, bytes]]:
+            pending = drive.injected.tpdo_skip or drive.injected.tpdo_short
+            frames = build()
+            tpdo1 = [len(p) for cob, p in frames if cob == TPDO1]
+            self.seen.append((pending, tpdo1[0] if tpdo1 else None))
+            return frames
+
+        drive.tpdo_frames = spy  # type: ignore[method-assign]
+
+    def wait(self, count: int) -> list[tuple[int, int | None]]:
+        """The record once it holds ``count`` answers (deadline 10 s)."""
+        deadline = time.monotonic() + 10.0
+        while len(self.seen) < count:
+            assert time.monotonic() < deadline, self.seen
+            time.sleep(0.01)  # a polling interval: the SYNCs come every 20 ms
+        return list(self.seen)
+
+
+def answered(b: Bench, inject: str, count: int = 20) -> list[int | None]:
+    """The TPDO1 lengths of node 7's next ``count`` answers after ``inject`` (a line)."""
+    spy = Answers(b)
     assert answer(b.emulator, inject).startswith(f"ok {inject}")
-    b.cycles(cycles)
-    frames = []
-    while (m := b.frames.get_message(0.0)) is not None:  # what the tap's thread delivered
-        frames.append(m)
-    out: list[int | None] = []
-    for m in frames:
-        if m.arbitration_id == SYNC:
-            out.append(None)
-        elif m.arbitration_id == TPDO1 and out:
-            out[-1] = m.dlc
-    return out[:-2]  # the last SYNCs' answers may not be delivered yet
+    start = len(spy.seen)  # the answers before the injection (no count pending yet)
+    return [length for _, length in spy.wait(start + count)[start:]]
 
 
 def test_tpdo_skip_leaves_the_syncs_asked_unanswered(active: Bench) -> None:
-    answers = tpdo1_after(active, f"tpdo-skip {NODE} cycles=5")
-    assert answers[:5] == [None] * 5 and None not in answers[5:], answers
-    assert len(answers) >= 20, answers
+    lengths = answered(active, f"tpdo-skip {NODE} cycles=5")
+    assert lengths[:5] == [None] * 5 and None not in lengths[5:], lengths
 
 
 def test_tpdo_skip_until_cleared_and_the_driver_sees_the_node_stale(active: Bench) -> None:
-    answers = tpdo1_after(active, f"tpdo-skip {NODE}")
-    assert answers == [None] * len(answers), answers
-    assert active.driver.read().status[JOINT] & STALE
-    assert None not in tpdo1_after(active, f"clear {NODE}")[1:]
+    assert answered(active, f"tpdo-skip {NODE}") == [None] * 20
+    assert active.cycles_until(lambda snap: bool(snap.status[JOINT] & STALE))
+    lengths = answered(active, f"clear {NODE}", 5)
+    assert None not in lengths, lengths
 
 
 def test_a_short_tpdo_is_counted_malformed(active: Bench) -> None:
-    full = tpdo1_after(active, "status")[0]
+    full = answered(active, "status", 1)[0]
     assert full is not None
-    answers = tpdo1_after(active, f"tpdo-short {NODE} cycles=5")
-    assert answers[:5] == [full - 1] * 5 and answers[5:] == [full] * len(answers[5:]), \
-        answers
-    assert active.driver.counters.malformed >= 1
+    lengths = answered(active, f"tpdo-short {NODE} cycles=5")
+    assert lengths == [full - 1] * 5 + [full] * 15, lengths
+    assert active.cycles_until(lambda _: active.driver.counters.malformed >= 1)
 
 
 def test_synthetic_error_frames_reach_the_driver_by_class(active: Bench) -> None:
     reply = answer(active.emulator, "error-frame classes=0x004 data=0010 count=3")
     assert reply.startswith("ok"), reply
-    assert active.cycles_until(lambda _: active.driver.diagnostics().get("error_passive")
-                               is True)
-    errors = active.driver.diagnostics()["errors"]
-    assert isinstance(errors, dict) and errors.get("controller") == 3, errors
+
+    def counted(_: object) -> bool:
+        errors = active.driver.diagnostics()["errors"]
+        return isinstance(errors, dict) and errors.get("controller") == 3
+
+    assert active.cycles_until(counted), active.driver.diagnostics()
+    assert active.driver.diagnostics()["error_passive"] is True
     assert active.driver.state is LifecycleState.ACTIVE  # error-passive alone is no fault
 
 
