@@ -7,11 +7,12 @@ Times are read from candump's record of the bus (the frame that showed the fault
 first quick-stop RPDO), except where no frame shows the fault (error frames: candump does not
 record them; an exception in the controller): there from the moment of the injection. One
 daemon serves every scenario that a ``reset`` recovers from, in the order written (its base
-moved first, so that a lost odometry shows); the last ones end it by SIGKILL, start one that
-cannot start (a node never seen) and one that resets the drives it finds in FAULT. The rows
-go to ``out/can/matrix.md`` (docs/can.md, "The fault matrix"). On a host vcan the issue's
-targets are asserted; under User-Mode-Linux the times are figures, held to bounds that only
-a hang breaks (:data:`tests.vcan.procs.UML_DETECTION`).
+moved first, so that a lost odometry shows), then ends on SIGTERM; the last rows kill a
+daemon of their own, start one that cannot start (a node never seen) and, after a power
+cycle of the drives with a module in FAULT, one that resets it at start-up. The rows go to
+``out/can/matrix.md`` (docs/can.md, "The fault matrix"). On a host vcan the issue's targets
+are asserted; under User-Mode-Linux the times are figures, held to bounds that only a hang
+breaks (:data:`tests.vcan.procs.UML_DETECTION`), and each reset to the issue's 15 s.
 
 The daemon runs with ``safety.on_violation: fault``: stale data (a TPDO missing or short for
 ``stale_cycles``) then latches FAULT and disables every drive (the deactivation's disable
