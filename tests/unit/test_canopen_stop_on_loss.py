@@ -515,7 +515,10 @@ def test_a_rebooted_wheel_drive_counts_from_zero_and_the_odometry_runs_on(
     assert moved.position[0] > 0.05 and moved.odometry.x > 0.005
     bench.emulator.inject("reboot", 1)  # wheel_l
     assert bench.cycles_until(lambda _: d.state is LifecycleState.FAULT)
-    assert bench.emulator.drive(1).position_raw == 0  # the drive counts from its boot
+    # the drive counts from its boot: near 0, the wheel rolling on a little since (a cycle
+    # or two of it before the fault is seen), far from the 0.16 rad it had counted
+    counted = bench.emulator.drive(1).position_raw / bench.options.joints[0].position_scale
+    assert abs(counted) < moved.position[0] / 4, (counted, moved.position[0])
     assert bench.cycles_until(lambda snap: abs(snap.velocity[1]) < 1e-4)  # wheel_r stopped
     at_fault = d.read()
     d.reset_fault()
