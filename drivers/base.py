@@ -28,6 +28,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
+from drivers.tap import FrameTap
+
 logger = logging.getLogger(__name__)
 
 FloatArray = npt.NDArray[np.float64]
@@ -468,6 +470,12 @@ class Driver(ABC):
         """The notices since the last call, oldest first (control thread); none where the
         backend has no diagnostics."""
         return []
+
+    def open_frame_tap(self, maxlen: int) -> FrameTap | None:
+        """A bounded tap (:class:`~drivers.tap.FrameTap`, at most ``maxlen`` frames queued)
+        of every frame the backend receives and sends from now on, for a recorder; None
+        where the backend has no bus (this default). Any thread."""
+        return None
 
     def diagnostics(self) -> dict[str, object]:
         """The backend's counters and flags now (a bus's: docs/telemetry.md) as plain

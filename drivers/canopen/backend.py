@@ -34,6 +34,8 @@ Threads, and what each may touch:
   (``StampClock``, unlocked for that reason). A bus-off error frame, and error frames past
   their limit (``bus_error_limit``, ``tx_timeout_limit``), quick-stop from here through
   ``detected`` (which may wait for a cycle to finish: ``BusCycle.lock``).
+- **any sender and the notifier**: the frame tap (``open_frame_tap``, :mod:`drivers.tap`),
+  one locked append a frame while one is open.
 - **start-up pool** (``canopen-startup``, one thread per node; before SYNC, or beside the
   cycle when a reset configures a rebooted node again): the SDO steps of its own node only
   (``startup.configure_node``; its own SDO client; the node's feedback position and state
@@ -118,6 +120,7 @@ from drivers.canopen.supervision import (
     silent,
     supervise,
 )
+from drivers.tap import FrameTap
 
 logger = logging.getLogger(__name__)
 
@@ -174,6 +177,8 @@ class SocketCanDriver(Driver):
         self.diag = DiagnosticsChannel(self.nodes, options.diagnostics, options.sync_period,
                                        self.clock, self._diagnosing, self._now)
         self.cycle.side_channel = self.diag.kick
+        self._tap: FrameTap | None = None
+        """The frame tap opened last (``open_frame_tap``), given to every bus opened."""
 
     # -- lifecycle hooks ---------------------------------------------------------------
     def _configure(self) -> None:
@@ -182,6 +187,7 @@ class SocketCanDriver(Driver):
         t0 = time.monotonic()
         net = CanNetwork(o.channel, o.interface, self.clock, o.receive_buffer,
                          ErrorLimits(o.bus_error_limit, o.tx_timeout_limit, o.error_window))
+        net.tap = self._tap
         net.connect()
         if o.interface == "socketcan":
             logger.log(*startup.receive_buffer_note(net.receive_buffer, o, len(self.nodes)))
@@ -377,6 +383,8 @@ class SocketCanDriver(Driver):
                 self._disable()
         finally:
             self._teardown()
+            if self._tap is not None:
+                self._tap.close()  # the recorder's last frames are the NMT stop's
 
     def _disable(self) -> None:
         """Shutdown's one path to disabled drives, whatever the state: motion ends first (a
@@ -646,6 +654,23 @@ class SocketCanDriver(Driver):
         odometry = self._odometry.update(float(pos[left]), float(pos[right]))
         return Snapshot(t=self._now(), position=pos, velocity=vel, effort=eff, status=status,
                         odometry=odometry)
+
+    def open_frame_tap(self, maxlen: int) -> FrameTap:
+        """A tap of every frame from now on: each one received (in the notifier thread, with
+        its kernel stamp) and each one sent (RPDOs, SYNC, the master's heartbeat, NMT, SDO:
+        the cycle's, the diagnostics channel's and the canopen library's), stamped as
+        :class:`~drivers.tap.TappedFrame` says; kept across a failed start-up, closed by
+        :meth:`shutdown`. One at a time: ValueError while the last one is open (its consumer
+        closes it to open another). Any thread."""
+        if self._tap is not None and not self._tap.closed:
+            raise ValueError("a frame tap is open already (close it first)")
+        if self.state is LifecycleState.FINALIZED:
+            raise ValueError("the driver is shut down: no frame will come")
+        tap = self._tap = FrameTap(maxlen)
+        net = self.cycle.net
+        if net is not None:
+            net.tap = tap
+        return tap
 
     def notices(self) -> list[Notice]:
         """The diagnostics channel's threshold crossings since the last call."""

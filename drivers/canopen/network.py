@@ -4,7 +4,11 @@ The canopen library handles SDO, NMT and PDO configuration for the nodes added h
 module adds what it lacks: a monitor of every received frame (error frames through
 :mod:`~drivers.canopen.errors`, frames nobody expects, the newest frame's monotonic receive
 time), frames sent on demand by the cycle (RPDOs, SYNC, the master's heartbeat) through a
-replaceable sender, and NMT broadcast.
+replaceable sender, NMT broadcast, and the frame tap (:mod:`drivers.tap`): while one is
+set, every frame received (in the notifier thread) and every frame sent (the cycle's, and
+the canopen library's SDO and NMT) is put into it. No kernel BCM periodic job sends
+anything (the master's heartbeat was one until issue 13); the bus is opened without
+``receive_own_messages``, so a sent frame is stamped with ``time.time()`` after its send.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ from can.interfaces.socketcan.socketcan import SocketcanBus, build_can_frame
 
 from drivers.canopen.errors import BusErrors, Episode, ErrorLimits
 from drivers.canopen.stamps import StampClock
+from drivers.tap import FrameTap, TappedFrame
 
 logger = logging.getLogger(__name__)
 
@@ -37,6 +42,8 @@ SDO_TX_BASE = 0x580
 """COB-ID of a node's SDO answers: this + node ID."""
 SDO_RX_BASE = 0x600
 """COB-ID of the SDO requests to a node: this + node ID."""
+STANDARD_ID_MAX = 0x7FF
+"""The largest 11-bit identifier; canopen's network sends a larger one as extended."""
 
 FrameSender = Callable[[int, bytes], None]
 """Sends one standard frame (COB-ID, payload) now; raises OSError or can.CanError."""
@@ -92,6 +99,18 @@ def enlarge_receive_buffer(sock: socket.socket, size: int) -> int:
     return int(sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
 
 
+def received(msg: can.Message) -> TappedFrame:
+    """A received frame for the tap, with its receive stamp."""
+    return TappedFrame(msg.timestamp, msg.arbitration_id, msg.is_extended_id,
+                       msg.is_remote_frame, msg.is_error_frame, msg.dlc, bytes(msg.data), True)
+
+
+def sent(can_id: int, data: bytes, *, remote: bool = False) -> TappedFrame:
+    """A frame just sent, for the tap, stamped now (wall clock, as a receive stamp is)."""
+    return TappedFrame(time.time(), can_id, can_id > STANDARD_ID_MAX, remote, False, len(data),
+                       bytes(data), False)
+
+
 RECEIVE_RETRY = 0.01
 """s between two receive attempts while receiving fails (an interface gone down)."""
 
@@ -121,6 +140,9 @@ class BusMonitor(can.Listener):
         self._went_down = False  # a receive failed with ENETDOWN since the last frame
         """The error of the receive attempts failing since the last frame (None: receiving)."""
         self.on_receive_error: Callable[[Exception], None] | None = None
+        self.tap: FrameTap | None = None
+        """Where every frame received (and, through :class:`CanNetwork`, sent) goes; None:
+        no tap (a single assignment, read once a frame)."""
 
     @property
     def latest(self) -> float:
@@ -139,6 +161,9 @@ class BusMonitor(can.Listener):
         """Count one frame; an error frame to ``errors`` (its time converted: error frames
         only)."""
         self.received += 1
+        tap = self.tap
+        if tap is not None:
+            tap.put(received(msg))
         stamp = self._stamp = msg.timestamp
         errors = self.errors
         if stamp > errors.quiet_after:
@@ -177,6 +202,21 @@ class BusMonitor(can.Listener):
         """Nothing to release."""
 
 
+class TappedNetwork(canopen.Network):
+    """canopen's network whose own frames (SDO requests, NMT) reach ``monitor.tap``."""
+
+    def __init__(self, monitor: BusMonitor) -> None:
+        super().__init__()
+        self.monitor = monitor
+
+    def send_message(self, can_id: int, data: bytes, remote: bool = False) -> None:
+        """The library's send, then the frame into the tap (if one is set)."""
+        super().send_message(can_id, data, remote)
+        tap = self.monitor.tap
+        if tap is not None:
+            tap.put(sent(can_id, bytes(data), remote=remote))
+
+
 class CanNetwork:
     """One CAN bus with the canopen library's network on it."""
 
@@ -187,8 +227,8 @@ class CanNetwork:
         self.interface = interface
         self.receive_buffer = receive_buffer
         """Bytes: asked for at connect(); after it, what the kernel granted (SocketCAN)."""
-        self.network = canopen.Network()
         self.monitor = BusMonitor(clock or StampClock(), channel, limits)
+        self.network = TappedNetwork(self.monitor)
         self.network.listeners.append(self.monitor)  # type: ignore[arg-type]
         self._send: FrameSender | None = None
         self._send_lock = threading.Lock()
@@ -234,6 +274,18 @@ class CanNetwork:
         assert self._send is not None, "not connected"
         with self._send_lock:
             self._send(can_id, data)
+            tap = self.monitor.tap
+            if tap is not None:
+                tap.put(sent(can_id, data))
+
+    @property
+    def tap(self) -> FrameTap | None:
+        """The frame tap every frame received and sent goes to (None: none)."""
+        return self.monitor.tap
+
+    @tap.setter
+    def tap(self, tap: FrameTap | None) -> None:
+        self.monitor.tap = tap
 
     def send_sync(self) -> None:
         """Send one SYNC (no counter)."""
