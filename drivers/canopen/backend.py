@@ -423,7 +423,11 @@ class SocketCanDriver(Driver):
         self.cycle.stop_latch.clear()
 
     def _teardown(self) -> None:
+        """Stop the clock, NMT stop, close the bus; a fault being gathered is dropped (no
+        cycle will end it: ``fault_pending`` must not stay true)."""
         self.cycle.stop_clock()
+        with self._gather_lock:
+            self._gathering = None
         net, self.cycle.net = self.cycle.net, None
         if net is not None:
             try:

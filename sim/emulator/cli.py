@@ -47,6 +47,7 @@ from sim.emulator.emulator import (
     EmulatorOptions,
     mirrored_bus,
 )
+from wmmd.argtypes import int_at_least
 from wmmd.options import load_config
 from wmmd.signals import TOOL_FORCE_EXIT_AFTER, SignalFlags, Wakeup
 
@@ -77,7 +78,8 @@ def _arguments(p: argparse.ArgumentParser) -> None:
                    metavar="NODE", help="node that comes up in FAULT (repeatable)")
     p.add_argument("--commutated", action="store_true",
                    help="LWA4 modules come up with the commutation search done")
-    p.add_argument("--temperature-period-ms", type=int, default=None, metavar="MS",
+    p.add_argument("--temperature-period-ms", type=temperature_period_ms, default=None,
+                   metavar="MS",
                    help="0x200D:2 of the LWA4 modules as they come up: how often each "
                         "refreshes its board temperature (default: SCHUNK's 20000; the "
                         "device file allows 1000 ... 3600000)")
@@ -89,6 +91,18 @@ def _arguments(p: argparse.ArgumentParser) -> None:
                    help="do not emulate: send LINE (repeatable) to the emulator serving "
                         "--control PATH and print its replies (exit 1 on an error reply)")
     p.add_argument("--log-level", default="INFO")
+
+
+def temperature_period_ms(text: str) -> int:
+    """``--temperature-period-ms``: a whole number of ms within the device file's range of
+    0x200D:2 (:data:`~sim.emulator.dictionary.TEMPERATURE_PERIOD_RANGE_MS`); the shared
+    argparse type (:func:`wmmd.argtypes.int_at_least`) checks the number and its lower
+    bound, so argparse names the option and exits 2."""
+    low, high = TEMPERATURE_PERIOD_RANGE_MS
+    value = int_at_least(low)(text)
+    if value > high:
+        raise argparse.ArgumentTypeError(f"{text} must be <= {high}")
+    return value
 
 
 def _load(path: Path | None) -> tuple[SocketCanOptions, list[JointSpec], BaseGeometry,
@@ -124,12 +138,6 @@ def run(args: argparse.Namespace) -> int:
                               start_in_fault=tuple(args.start_in_fault),
                               commutated=args.commutated, offset_shift=args.offset_shift)
     if args.temperature_period_ms is not None:
-        if not TEMPERATURE_PERIOD_RANGE_MS[0] <= args.temperature_period_ms \
-                <= TEMPERATURE_PERIOD_RANGE_MS[1]:
-            print(f"wmmd emulate: --temperature-period-ms {args.temperature_period_ms}: "
-                  f"outside {TEMPERATURE_PERIOD_RANGE_MS[0]} ... {TEMPERATURE_PERIOD_RANGE_MS[1]}",
-                  file=sys.stderr)
-            return 2
         options = dataclasses.replace(options, temperature_period_ms=args.temperature_period_ms)
     try:
         emulator = Emulator(options, joints, geometry, mujoco_options=mujoco)

@@ -68,3 +68,17 @@ def test_faults_of_the_bus_join_once_each_after_the_nodes() -> None:
     g.add_event(FaultEvent("", "bus off", 0, 2.1, bus))
     assert g.event(NAMES) == FaultEvent(
         "", "control loop stalled: no read() for 4 cycles; bus off", 0, 2.0, stalled | bus)
+
+
+def test_a_shutdown_drops_the_fault_being_gathered() -> None:
+    """No cycle will end a gathering once the driver is shut down: ``fault_pending`` (which
+    the daemon reads to tell a fault's consequences from findings of their own) goes false."""
+    from drivers.canopen import make_driver
+    from sim.emulator.emulator import default_joints
+    from tests.unit.test_canopen_backend import GEOMETRY, bench_options
+
+    driver = make_driver(bench_options("wmmd-unit-gather"), default_joints(), GEOMETRY)
+    driver.detected(FaultEvent("", "injected", 0, 0.0, frozenset((FaultKind.BUS,))))
+    assert driver.fault_pending  # quick-stopped, gathering: no bus to send on
+    driver.shutdown()
+    assert not driver.fault_pending

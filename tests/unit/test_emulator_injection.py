@@ -186,7 +186,19 @@ def test_the_client_without_an_emulator_says_so(tmp_path: Path,
     assert "--send needs --control PATH" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize(("value", "why"), [("999", "999 must be >= 1000"),
+                                            ("3600001", "3600001 must be <= 3600000"),
+                                            ("1e4", "'1e4' is not a whole number")])
 def test_a_temperature_period_outside_the_device_file_is_refused(
-        capsys: pytest.CaptureFixture[str]) -> None:
-    assert emulate(["--channel", "none", "--temperature-period-ms", "999"]) == 2
-    assert "--temperature-period-ms 999: outside 1000 ... 3600000" in capsys.readouterr().err
+        value: str, why: str, capsys: pytest.CaptureFixture[str]) -> None:
+    """By the shared argparse types (wmmd.argtypes): exit 2, the option named."""
+    with pytest.raises(SystemExit) as exc:
+        emulate(["--channel", "none", "--temperature-period-ms", value])
+    assert exc.value.code == 2
+    assert f"argument --temperature-period-ms: {why}" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("value", ["1000", "3600000"])
+def test_a_temperature_period_at_the_device_files_bounds_is_taken(value: str) -> None:
+    from sim.emulator.cli import temperature_period_ms
+    assert temperature_period_ms(value) == int(value)
