@@ -471,6 +471,13 @@ class Driver(ABC):
         backend has no diagnostics."""
         return []
 
+    def hold_reasons(self) -> list[str]:
+        """Why the drives ask that nothing move now (a module still at or above its HOLD
+        temperature: what a ``hold`` notice announced and has not ended), each naming the
+        joint and the reading; none where the backend has no diagnostics. Any thread (reads
+        only)."""
+        return []
+
     def open_frame_tap(self, maxlen: int) -> FrameTap | None:
         """A bounded tap (:class:`~drivers.tap.FrameTap`, at most ``maxlen`` frames queued)
         of every frame the backend receives and sends from now on, for a recorder; None

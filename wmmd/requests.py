@@ -87,6 +87,10 @@ class StartTask(Request):
                                f"{', '.join(sorted(daemon.tasks)) or 'none'}")
         if daemon.state is not S.HOLD:
             raise RequestError(f"cannot start a task in state {daemon.state.name} (needs HOLD)")
+        hot = daemon.driver.hold_reasons()
+        if hot:
+            raise RequestError(f"cannot start task {self.task!r} while a drive asks to hold: "
+                               + "; ".join(hot))
 
     def apply(self, daemon: Daemon) -> None:
         snap = daemon.last_snapshot

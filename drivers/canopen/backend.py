@@ -659,6 +659,10 @@ class SocketCanDriver(Driver):
         return Snapshot(t=self._now(), position=pos, velocity=vel, effort=eff, status=status,
                         odometry=odometry)
 
+    def hold_reasons(self) -> list[str]:
+        """The diagnostics channel's modules still at their HOLD temperature (any thread)."""
+        return self.diag.hold_reasons()
+
     def open_frame_tap(self, maxlen: int) -> FrameTap:
         """A tap of every frame from now on: each one received (in the notifier thread, with
         its kernel stamp) and each one sent (RPDOs, SYNC, the master's heartbeat, NMT, SDO:

@@ -224,6 +224,14 @@ class DiagnosticsChannel:
         return True
 
     # -- any thread ---------------------------------------------------------------------
+    def hold_reasons(self) -> list[str]:
+        """The modules whose last reading crossed the HOLD level and has not come back
+        ``hysteresis`` below it, each with that reading."""
+        o = self.options
+        return [f"node {d.node.id} ({d.node.name}): board temperature {d.celsius:.1f} °C, "
+                f"HOLD level {o.hold_temperature:g} °C (until below "
+                f"{o.hold_temperature - o.hysteresis:g} °C)" for d in self.drives if d.held]
+
     def status(self) -> dict[str, object]:
         """Per joint of a module: its :meth:`DriveDiagnostics.status`."""
         now = self.clock.now()

@@ -164,8 +164,12 @@ def test_a_hot_module_warns_then_holds_once_a_crossing(bench: DiagBench) -> None
     reads = bench.drives()["arm_3"]["reads"]
     assert wait_for(lambda: bench.drives()["arm_3"]["reads"] >= reads + 10)
     assert bench.driver.notices() == []  # still hot: no second notice
+    hot, = bench.driver.hold_reasons()  # what refuses a task's start meanwhile
+    assert hot.startswith("node 5 (arm_3): board temperature 7")
+    assert "HOLD level 70 °C (until below 67 °C)" in hot
     bench.emulator.inject("heat", ARM_3, celsius=66.0)  # below the hold level - hysteresis
     assert wait_for(lambda: bench.drives()["arm_3"]["temperature"] < 67)
+    assert bench.driver.hold_reasons() == []
     bench.emulator.inject("heat", ARM_3, celsius=72.0)  # crossing again: a hold again
     again, = notices_until(bench, 1)
     assert again.hold

@@ -5,12 +5,13 @@ a warning is an event and changes nothing; a hold ends a motion in HOLD."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from drivers.base import Notice
 from tests.unit.test_daemon import arm, cycles, daemon_parts, make  # noqa: F401 (fixture)
 from wmmd.plan.moves import Hold
 from wmmd.records import Event
-from wmmd.requests import StartTask
+from wmmd.requests import RequestError, StartTask
 from wmmd.states import DaemonState as S
 
 WARM = "node 5 (arm_3): board temperature 66.0 °C at or above the warning level 65 °C"
@@ -64,3 +65,19 @@ def test_a_hold_while_holding_is_an_event(daemon_parts) -> None:  # noqa: F811
     cycles(app, 1)
     assert app.daemon.state is S.HOLD
     assert [(e.kind, e.state, e.reason) for e in events][-1] == ("warning", "hold", HOT)
+
+
+def test_a_task_is_not_started_while_a_drive_asks_to_hold(daemon_parts) -> None:  # noqa: F811
+    app, _, _ = daemon_parts
+    daemon = app.daemon
+    reasons = ["node 5 (arm_3): board temperature 76.0 °C, HOLD level 75 °C (until below 72 °C)"]
+    daemon.driver.hold_reasons = lambda: reasons
+    with pytest.raises(RequestError, match=r"cannot start task 'reach' while a drive asks to "
+                                           r"hold: node 5 \(arm_3\): board temperature 76.0 °C"):
+        daemon.submit(StartTask("reach"))
+    cycles(app, 2)
+    assert daemon.state is S.HOLD
+    reasons.clear()  # cooled below the hysteresis
+    daemon.submit(StartTask("reach"))
+    cycles(app, 2)
+    assert daemon.state is S.RUNNING
