@@ -18,7 +18,7 @@ from wmmd.loop import Clock, Loop, LoopStats
 from wmmd.options import LoopOptions, WmmdConfig
 from wmmd.records import CycleRecord
 from wmmd.reload import ConfigDiff
-from wmmd.sinks import EventSinks, RecordAssembler, TrackingStats
+from wmmd.sinks import Cycle, EventSinks, RecordAssembler, TrackingStats
 from wmmd.states import DaemonState
 
 S = DaemonState
@@ -31,7 +31,7 @@ def apply_interpreter_settings(loop: LoopOptions) -> None:
     sys.setswitchinterval(loop.switch_interval_s)
 
 
-def _name(fn: Callable[[], None]) -> str:
+def _name(fn: Callable[..., None]) -> str:
     """A callable's name for a log line (a bound method: Class.method)."""
     return str(getattr(fn, "__qualname__", type(fn).__name__))
 
@@ -52,7 +52,14 @@ class Application:
         self.records = RecordAssembler(n)
         self.record_sinks: list[Callable[[CycleRecord], None]] = self.records.consumers
         self.tracking = TrackingStats(n)
+        self.cycle_sinks: list[Callable[[Cycle], None]] = [self.records, self.tracking]
+        """What takes each cycle (control thread, in order): the record assembler, the
+        tracking statistics, then what attached (the recording)."""
         self.cycle_hooks: list[Callable[[], None]] = []
+        self.reconfigure_hooks: list[Callable[[WmmdConfig], None]] = []
+        """Called with a reload's configuration once the daemon took it (control thread)."""
+        self.status_parts: dict[str, Callable[[], object]] = {}
+        """More parts of :meth:`status`, by key (each safe to call from any thread)."""
         self.loop = Loop(daemon.period, self, clock=clock, stats_window=options.stats_window,
                          collect_every=options.gc_collect_every)
 
@@ -69,12 +76,11 @@ class Application:
         """Phase 3: the daemon's ``write``, then the sinks and the cycle hooks; one that
         raises is contained (:meth:`Daemon.contain`) and the others still run."""
         cycle = self.daemon.write()
-        for name, sink in (("the record sinks", self.records), ("the tracking statistics",
-                                                                 self.tracking)):
+        for sink in self.cycle_sinks:
             try:
                 sink(cycle)
             except Exception as exc:  # a bug in a sink must not end the loop
-                self.daemon.contain(name, exc)
+                self.daemon.contain(f"cycle sink {_name(sink)}", exc)
         for hook in self.cycle_hooks:
             try:
                 hook()
@@ -101,6 +107,8 @@ class Application:
         self.daemon.reconfigure(cfg, diff)
         self.loop.collect_every = cfg.loop.gc_collect_every
         apply_interpreter_settings(cfg.loop)
+        for hook in self.reconfigure_hooks:
+            hook(cfg)
 
     def status(self) -> dict[str, object]:
         """Plain data about the daemon now, with the loop's timing summary, the driver's
@@ -128,4 +136,5 @@ class Application:
             "odometry": None if snap is None else {
                 "x": snap.odometry.x, "y": snap.odometry.y, "theta": snap.odometry.theta},
             "learning": learning_stats(d.controller),
+            **{key: part() for key, part in self.status_parts.items()},
         }

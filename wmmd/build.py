@@ -19,7 +19,7 @@ from wmmd.app import Application
 from wmmd.autoreset import AutoReset
 from wmmd.config import ConfigError
 from wmmd.control.options import drive_gains
-from wmmd.control.tracking import ModelTerms, make_controller
+from wmmd.control.tracking import LawController, ModelTerms, make_controller
 from wmmd.daemon import Daemon, TaskPlan, waypoint_task
 from wmmd.loop import LockstepClock
 from wmmd.model import RobotModel
@@ -174,6 +174,20 @@ def mujoco_timestep(path: Path) -> float:
     return float(option.get("timestep", 0.002)) if option is not None else 0.002
 
 
+def build_controller(cfg: WmmdConfig, joints: Sequence[JointSpec],
+                     model: RobotModel) -> LawController:
+    """The configured controller over ``joints`` with ``model``'s terms (ConfigError naming
+    what does not fit); the daemon's and the replay's (wmmd/recording/replay.py)."""
+    geometry = cfg.robot.geometry()
+    try:
+        return make_controller(
+            joints, cfg.controller, controller_model(cfg, model),
+            (geometry.wheel_radius, geometry.track), model.digest,
+            inertia=joint_inertia(cfg, model), period_s=cfg.loop.period_s)
+    except ValueError as exc:
+        raise ConfigError(cfg.source, "", str(exc)) from exc
+
+
 def build_app(cfg: WmmdConfig, *, lockstep: bool = False) -> Application:
     """A daemon ready to ``start()``, its parts wired, in its application (loop and
     sinks; the process-wide interpreter settings: :func:`wmmd.app.apply_interpreter_settings`)."""
@@ -181,14 +195,7 @@ def build_app(cfg: WmmdConfig, *, lockstep: bool = False) -> Application:
     joints = driver.joints
     model = RobotModel.from_mjcf(cfg.robot.model_path())
     check_against_model(cfg, model)
-    terms = controller_model(cfg, model)
-    geometry = cfg.robot.geometry()
-    try:
-        controller = make_controller(
-            joints, cfg.controller, terms, (geometry.wheel_radius, geometry.track),
-            model.digest, inertia=joint_inertia(cfg, model), period_s=cfg.loop.period_s)
-    except ValueError as exc:
-        raise ConfigError(cfg.source, "", str(exc)) from exc
+    controller = build_controller(cfg, joints, model)
     limits = kinematic_limits(cfg)
     tasks = {name: task_plan(name, t, joints, model, limits, cfg.source)
              for name, t in cfg.tasks.items()}

@@ -48,7 +48,7 @@ from wmmd.reload import ConfigDiff
 from wmmd.requests import Request, RequestError, StartTask, Stop
 from wmmd.safety import Supervisor, Violation
 from wmmd.signals import Flag
-from wmmd.sinks import Cycle
+from wmmd.sinks import ControlCall, Cycle
 from wmmd.states import DaemonState, StateMachine, TransitionError
 from wmmd.timeline import Timeline
 
@@ -109,6 +109,7 @@ class Daemon:
         self._snap: Snapshot | None = None
         self._ref = Sample(np.zeros(self._n), np.zeros(self._n), np.zeros(self._n))
         self._out: ControlOutput | None = None
+        self._call: ControlCall | None = None  # the controller's call of this cycle
         self._t_start: float | None = None
         self._tracked: FloatArray | None = None  # this cycle's error (rad), when tracked
         self._in_lap = False
@@ -226,7 +227,7 @@ class Daemon:
     def update(self) -> None:
         """Phase 2: supervise, sample the reference, run the controller. An exception
         raised there is contained (:meth:`contain`): the cycle commands nothing."""
-        self._out = None
+        self._out = self._call = None
         if self.state not in (S.HOLD, S.RUNNING, S.STOPPING):
             return
         try:
@@ -253,10 +254,11 @@ class Daemon:
             if self.state not in (S.HOLD, S.RUNNING, S.STOPPING):
                 return
             self._ref = self._reference()
-        if (self._violation_hold or snap.status.any()) and isinstance(self.controller,
-                                                                      Learning):
+        paused = self._violation_hold or bool(snap.status.any())
+        if paused and isinstance(self.controller, Learning):
             self.controller.pause_learning()  # a violation, or a joint's sample not OK
         out = self.controller.update(snap, self._ref, self.period)
+        self._call = ControlCall(paused, out)
         v = self.supervisor.check_command(self.layout.commanded_effort(out), out.setpoint)
         if v is None:
             v = self.supervisor.check_bounds(out.terms, out.bounds)
@@ -280,7 +282,7 @@ class Daemon:
                 out = self._out = None
                 self.contain("the command's assembly", exc)
         return Cycle(snap, self.state, self._ref, out, self.task_name, self._tracked,
-                     self._in_lap, self._lap_started, self._lap_ended)
+                     self._in_lap, self._lap_started, self._lap_ended, self._call)
 
     # -- internals -------------------------------------------------------------------
     def _reference(self) -> Sample:

@@ -37,6 +37,16 @@ class Cycle:
     in_lap: bool  # the tracked error counts for the lap (the task proper, not its approach)
     lap_started: bool  # a run of a task started in this cycle
     lap_ended: bool  # the running task (or move) reached its end in this cycle
+    control: ControlCall | None = None  # the controller's call this cycle (None: not called)
+
+
+@dataclass(frozen=True, slots=True)
+class ControlCall:
+    """One call of the controller: whether learning was paused before it (``pause_learning``)
+    and what it answered, whatever the supervisor then did with the answer."""
+
+    paused: bool
+    out: ControlOutput
 
 
 @dataclass

@@ -287,6 +287,9 @@ class FnnEkf(LawController):
         self.fnn = self._make_fnn(joints, model_digest)
         self._last: tuple[FloatArray, FloatArray, FloatArray] | None = None  # θ, ff, effort
         self._last_t = -math.inf
+        self.theta: FloatArray | None = None
+        """The network's input in the last update (θ, SI units; None: none was computed, as
+        before the first or when the update fell back after a rejected training step)."""
 
     def _make_fnn(self, joints: Sequence[JointSpec], digest: str) -> Fnn:
         names = self.layout.names
@@ -330,6 +333,7 @@ class FnnEkf(LawController):
     def _fnn_term(self, snap: Snapshot, v_d: FloatArray, dv_d: FloatArray,
                   other: FloatArray, dt: float) -> FloatArray:
         fnn = self.fnn
+        self.theta = None
         if self._last is not None and snap.t - self._last_t > 1.5 * dt:
             self._last = None  # a gap (hold, fault, reset): the pair would span it
         self._last_t = snap.t
@@ -344,7 +348,7 @@ class FnnEkf(LawController):
                 self.fallbacks += 1
                 self._last = None
                 return np.zeros_like(v_d)
-        theta = self._theta(snap, v_d, dv_d)
+        theta = self.theta = self._theta(snap, v_d, dv_d)
         y = fnn.predict(theta)
         if not np.isfinite(y).all():
             self.fallbacks += 1

@@ -41,15 +41,20 @@ class FnnStateError(ValueError):
     """A state file cannot be loaded; nothing was changed."""
 
 
-def write(path: Path, header: dict[str, Any], arrays: dict[str, Array]) -> None:
-    """Write header and arrays to ``path`` atomically (temp file, fsync, rename)."""
+def encode(header: dict[str, Any], arrays: dict[str, Array]) -> bytes:
+    """The bytes of a state file holding ``header`` and ``arrays`` (the layout above)."""
     blobs = [np.ascontiguousarray(a, dtype="<f8").tobytes() for a in arrays.values()]
     meta = [{"name": k, "shape": list(a.shape), "nbytes": len(b)}
             for (k, a), b in zip(arrays.items(), blobs, strict=True)]
     head = json.dumps({"format_version": FORMAT_VERSION, "header": header, "arrays": meta},
                       allow_nan=False).encode()
     body = b"".join([MAGIC, _LEN.pack(len(head)), head, *blobs])
-    data = body + hashlib.sha256(body).digest()
+    return body + hashlib.sha256(body).digest()
+
+
+def write(path: Path, header: dict[str, Any], arrays: dict[str, Array]) -> None:
+    """Write header and arrays to ``path`` atomically (temp file, fsync, rename)."""
+    data = encode(header, arrays)
     path = path.resolve()
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
@@ -78,6 +83,12 @@ def read(path: Path) -> tuple[dict[str, Any], dict[str, Array]]:
         data = path.read_bytes()
     except OSError as exc:
         raise FnnStateError(f"cannot read FNN state {path}: {exc}") from exc
+    return decode(data, str(path))
+
+
+def decode(data: bytes, path: str = "<bytes>") -> tuple[dict[str, Any], dict[str, Array]]:
+    """The (caller's header, arrays) of a state file's bytes; ``path`` names them in errors
+    (FnnStateError as :func:`read`)."""
     if len(data) < len(MAGIC) + _LEN.size + _DIGEST or not data.startswith(MAGIC):
         raise FnnStateError(f"{path} is not an FNN state file (bad magic or too short)")
     body, digest = data[:-_DIGEST], data[-_DIGEST:]
@@ -102,7 +113,7 @@ def read(path: Path) -> tuple[dict[str, Any], dict[str, Array]]:
         raise FnnStateError(f"{path}: malformed header: {exc!r}") from exc
 
 
-def _arrays(path: Path, meta: list[dict[str, Any]], body: bytes, offset: int) -> dict[str, Array]:
+def _arrays(path: str, meta: list[dict[str, Any]], body: bytes, offset: int) -> dict[str, Array]:
     """Slice the array section of ``body`` as described by ``meta``."""
     out: dict[str, Array] = {}
     for item in meta:
