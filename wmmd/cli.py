@@ -32,6 +32,7 @@ from wmmd.signals import stop_signals  # noqa: E402
 
 if TYPE_CHECKING:  # the run-time core loads with the subcommand that runs it
     from wmmd.app import Application
+    from wmmd.recording.writer import Recording
 
 logger = logging.getLogger("wmmd")
 
@@ -125,6 +126,13 @@ def cmd_run(args: argparse.Namespace) -> int:
     telemetry = None
     service = attach_service(app, cfg, path, adjust=with_overrides)
     try:
+        recording = _recording(app, cfg, args.record)
+    except ValueError as exc:  # the file exists, or cannot be made
+        service.close()
+        daemon.close()
+        print(f"wmmd run: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    try:
         if cfg.telemetry.enabled:
             from wmmd.telemetry.service import TelemetryError
             from wmmd.telemetry.service import start as start_telemetry
@@ -163,6 +171,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         wall_s = time.monotonic() - started
     finally:
         with contextlib.ExitStack() as closing:  # each step runs even when one before raises
+            if recording is not None:
+                closing.callback(recording.close)  # last: it records the stop's cycles
             if viewer is not None:
                 closing.callback(viewer.close)
             if telemetry is not None:
@@ -176,6 +186,20 @@ def cmd_run(args: argparse.Namespace) -> int:
         Path(args.summary_json).write_text(json.dumps(summary, indent=2) + "\n")
     print(format_summary(summary))
     return 0
+
+
+def _recording(app: Application, cfg: WmmdConfig, override: str | None) -> Recording | None:
+    """The daemon's own recording when ``--record`` or ``recording.path`` names a file
+    (ValueError naming it when it exists or cannot be made); None otherwise."""
+    template = override or cfg.recording.path
+    if not template:
+        return None
+    from wmmd.recording.writer import RecordingError, attach, resolve_path
+
+    try:
+        return attach(app, cfg, resolve_path(template))
+    except RecordingError as exc:
+        raise ValueError(str(exc)) from exc
 
 
 def cmd_snapshot(args: argparse.Namespace) -> int:
@@ -243,6 +267,8 @@ def _parser(command: str | None = None) -> argparse.ArgumentParser:
                      "(default: the configuration's laps; refused without autostart)")
     run.add_argument("--view", action="store_true", help="open MuJoCo's viewer (needs a display)")
     run.add_argument("--summary-json", metavar="FILE", help="also write the exit summary as JSON")
+    run.add_argument("--record", metavar="FILE", help="record every cycle into this MCAP file "
+                     "(recording.path; docs/recording.md; an existing file is refused)")
     from wmmd.telemetry.session import add_daemon_arguments
 
     add_daemon_arguments(run)
@@ -291,12 +317,13 @@ OPTIONAL: dict[str, tuple[str, ...]] = {
     "emulate": ("sim.emulator.cli",),
     "echo": ("wmmd.telemetry.cli",), "status": ("wmmd.telemetry.cli",),
     "cmd": ("wmmd.telemetry.cli",), "record": ("wmmd.telemetry.cli",),
+    "replay": ("wmmd.recording.replay",),
 }
 """Subcommands registered by other modules, by name: a command line naming one imports only
 its module (``wmmd cmd`` starts in a fraction of a second instead of importing the
 planner, the solvers and the benchmarks); any other imports them all (``--help``)."""
 BENCHES = ("wmmd.telemetry.bench", "wmmd.bench.fnn", "wmmd.bench.realtime",
-           "wmmd.bench.tracking", "wmmd.bench.can")
+           "wmmd.bench.tracking", "wmmd.bench.can", "wmmd.bench.recording")
 """Modules adding ``wmmd bench`` subcommands (besides ``loop``)."""
 
 

@@ -28,6 +28,7 @@ from wmmd.autoreset import RecoveryOptions
 from wmmd.config import ConfigError, build, digest, load_layered
 from wmmd.control.options import TrackingOptions, drive_gains
 from wmmd.realtime import RealtimeOptions
+from wmmd.recording.options import RecordingOptions
 from wmmd.safety import SafetyOptions
 from wmmd.statestore import StateOptions
 from wmmd.telemetry.options import TelemetryOptions
@@ -174,6 +175,9 @@ class WmmdConfig:
         "doc": "real-time settings of the control thread (docs/service.md)"})
     state: StateOptions = field(default_factory=StateOptions, metadata={
         "doc": "learned state: periodic and at-stop saving, loading at start"})
+    recording: RecordingOptions = field(default_factory=RecordingOptions, metadata={
+        "doc": "the daemon's own recording of every cycle (docs/recording.md; off by "
+               "default)"})
     source: str = field(default="", init=False)
     digest: str = field(default="", init=False)
 

@@ -11,11 +11,13 @@ from __future__ import annotations
 import dataclasses
 import sys
 import threading
+from pathlib import Path
 from typing import Any
 
 from wmmd.app import Application, apply_interpreter_settings
 from wmmd.build import build_app
 from wmmd.options import WmmdConfig, replace_config
+from wmmd.recording.writer import attach
 from wmmd.requests import StartTask
 from wmmd.states import DaemonState
 
@@ -47,8 +49,10 @@ def moving_app(cfg: WmmdConfig) -> Application:
 
 def bench_loop(cfg: WmmdConfig, *, period: float | None, cycles: int,
                switch_interval: float | None, busy_thread: bool,
-               manage_gc: bool = True, controller: str | None = None) -> dict[str, Any]:
-    """Run ``cycles`` real-time cycles; return the timing summary as plain data."""
+               manage_gc: bool = True, controller: str | None = None,
+               record: Path | None = None) -> dict[str, Any]:
+    """Run ``cycles`` real-time cycles; return the timing summary as plain data.
+    ``record``: the daemon records every cycle into this new MCAP file meanwhile."""
     if controller is not None:
         kind = dataclasses.replace(cfg.controller, kind=controller)  # type: ignore[arg-type]
         cfg = replace_config(cfg, controller=kind)
@@ -61,6 +65,7 @@ def bench_loop(cfg: WmmdConfig, *, period: float | None, cycles: int,
     app = moving_app(cfg)
     daemon = app.daemon
     app.loop.manage_gc = manage_gc
+    recording = None if record is None else attach(app, cfg, record)
     stop = threading.Event()
     spinner = threading.Thread(target=_spin, args=(stop,), daemon=True) if busy_thread else None
     try:
@@ -71,6 +76,8 @@ def bench_loop(cfg: WmmdConfig, *, period: float | None, cycles: int,
     finally:
         stop.set()
         daemon.close()
+        if recording is not None:
+            recording.close()
     s = stats.summary()
     return {
         "period_s": cfg.loop.period_s,
@@ -86,4 +93,5 @@ def bench_loop(cfg: WmmdConfig, *, period: float | None, cycles: int,
         "switch_interval_s": sys.getswitchinterval(),
         "busy_thread": busy_thread,
         "gc_managed": manage_gc,
+        "recording": None if recording is None else recording.status(),
     }

@@ -1,0 +1,351 @@
+"""``wmmd replay FILE.mcap``: the recorded cycles fed to the controller again, offline.
+
+With the recorded controller (the default) and its recorded start state, every answer is
+compared bit for bit with the one recorded; on the same machine and numeric libraries (BLAS
+pinned to one thread, as ``wmmd`` pins it) they are identical, and the replay says where
+not, with the largest difference. With ``--controller KIND`` it shows, open loop, what
+that controller would have answered to the same inputs. docs/recording.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import platform
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any, get_args
+
+import numpy as np
+
+from drivers.base import DriveMode, FloatArray
+from wmmd.config import ConfigError, build
+from wmmd.control.base import Controller, Learning, Retunable
+from wmmd.control.options import Kind, TrackingOptions
+from wmmd.fnn.persist import FnnStateError, decode
+from wmmd.options import WmmdConfig, replace_config
+from wmmd.recording import codec
+from wmmd.recording.writer import FORMAT
+
+logger = logging.getLogger(__name__)
+
+EXIT_OK = 0
+EXIT_DIFFERS = 1
+EXIT_BAD_FILE = 2
+
+
+class ReplayError(Exception):
+    """The file is not a wmmd recording this build can replay (the message says why)."""
+
+
+@dataclass(frozen=True)
+class Header:
+    """What a recording's start holds: its metadata, configuration and learned state."""
+
+    meta: dict[str, str]
+    source: str
+    config: dict[str, Any]
+    learner: bytes | None
+
+
+def read_header(reader: Any, path: Path) -> Header:
+    """The header of an open MCAP ``reader`` (ReplayError naming what is missing)."""
+    meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+    if "wmmd" not in meta:
+        raise ReplayError(f"{path}: not a recording of the daemon (no `wmmd` metadata; "
+                          "`wmmd record` files hold the telemetry only)")
+    if meta["wmmd"].get("format") != FORMAT:
+        raise ReplayError(f"{path}: recording format {meta['wmmd'].get('format')!r}, this "
+                          f"build replays {FORMAT!r}")
+    files = {a.name: a.data for a in reader.iter_attachments()}
+    if "config.json" not in files:
+        raise ReplayError(f"{path}: no config.json attachment")
+    doc = json.loads(files["config.json"])
+    return Header(meta["wmmd"], str(doc["source"]), doc["config"], files.get("learner.wmmdfnn"))
+
+
+def platform_differences(meta: dict[str, str]) -> list[str]:
+    """How this process differs from the recording's (Python, numpy, CPU); empty: none."""
+    here = {"python": platform.python_version(), "numpy": np.__version__,
+            "machine": platform.machine(), "processor": platform.processor()}
+    return [f"{k}: recorded {meta.get(k)!r}, here {v!r}" for k, v in here.items()
+            if meta.get(k) != v]
+
+
+def _config(header: Header, kind: Kind | None) -> WmmdConfig:
+    try:
+        cfg = build(WmmdConfig, header.config, header.source)
+    except ConfigError as exc:
+        raise ReplayError(f"the recorded configuration does not load here: {exc}") from exc
+    object.__setattr__(cfg, "source", header.source)
+    if kind is not None and kind != cfg.controller.kind:
+        cfg = replace_config(cfg, controller=dataclasses.replace(cfg.controller, kind=kind))
+    return cfg
+
+
+def make_controller(cfg: WmmdConfig, header: Header, same: bool) -> tuple[Controller, str]:
+    """The controller of ``cfg`` with the recorded learned state where it fits (the
+    recorded controller: it must); returns it and where its learned state came from."""
+    from wmmd.build import build_controller
+    from wmmd.model import RobotModel
+
+    joints = [j.spec() for j in cfg.robot.joints]
+    ctrl = build_controller(cfg, joints, RobotModel.from_mjcf(cfg.robot.model_path()))
+    if not isinstance(ctrl, Learning):
+        return ctrl, "none (it does not learn)"
+    if header.learner is None:
+        return ctrl, "fresh (the recording holds none)"
+    try:
+        ctrl.fnn.import_state(*decode(header.learner, "the recording's learner.wmmdfnn"))
+    except FnnStateError as exc:
+        if same:
+            raise ReplayError(f"the recorded learned state does not load: {exc}") from exc
+        return ctrl, f"fresh (the recorded state does not fit {cfg.controller.kind})"
+    return ctrl, "recorded"
+
+
+@dataclass
+class Comparison:
+    """Recorded against replayed answers, field by field (setpoint, effort_offset, term.*)."""
+
+    compared: int = 0
+    mismatched: int = 0
+    first_mismatch: int | None = None
+    max_abs: dict[str, float] = field(default_factory=dict)
+
+    def add(self, n: int, recorded: dict[str, FloatArray], replayed: dict[str, FloatArray]
+            ) -> None:
+        """Compare cycle ``n``'s answers (bits, and the largest |difference|)."""
+        self.compared += 1
+        same = recorded.keys() == replayed.keys()
+        for key in recorded.keys() | replayed.keys():
+            a, b = recorded.get(key), replayed.get(key)
+            if a is None or b is None or a.shape != b.shape:
+                self.max_abs[key], same = float("inf"), False
+                continue
+            bits = np.array_equal(a.view(np.uint64), b.view(np.uint64))
+            same &= bits
+            diff = 0.0 if bits else _max_abs(a, b)
+            self.max_abs[key] = max(self.max_abs.get(key, 0.0), diff)
+        if not same:
+            self.mismatched += 1
+            if self.first_mismatch is None:
+                self.first_mismatch = n
+
+
+def _max_abs(a: FloatArray, b: FloatArray) -> float:
+    """max |a − b|, NaN against NaN counting 0, NaN against a number infinite."""
+    both = np.isnan(a) & np.isnan(b)
+    d = np.where(both, 0.0, np.abs(a - b))
+    return float(np.max(np.where(np.isnan(d), np.inf, d))) if d.size else 0.0
+
+
+def _answer(out: Any) -> dict[str, FloatArray]:
+    res = {"setpoint": np.asarray(out.setpoint, dtype=np.float64),
+           "effort_offset": np.asarray(out.effort_offset, dtype=np.float64)}
+    res.update({f"term.{k}": np.asarray(v, dtype=np.float64) for k, v in out.terms.items()})
+    return res
+
+
+REDRAW_S = 0.25
+"""The progress bar's redraw interval (s)."""
+
+
+class Progress:
+    """A progress bar on a terminal (nothing elsewhere), redrawn every REDRAW_S at most."""
+
+    def __init__(self, total: int, stream: IO[str] | None = None) -> None:
+        self.total, self.stream = max(total, 1), stream
+        self._shown = 0.0
+
+    def update(self, done: int) -> None:
+        """Show ``done`` of the total."""
+        now = time.monotonic()
+        if self.stream is None or (now - self._shown < REDRAW_S and done < self.total):
+            return
+        self._shown = now
+        frac = min(1.0, done / self.total)
+        bar = "#" * int(30 * frac)
+        self.stream.write(f"\rreplay [{bar:<30}] {100 * frac:3.0f}% {done}/{self.total} cycles")
+        if done >= self.total:
+            self.stream.write("\n")
+        self.stream.flush()
+
+
+@dataclass
+class Series:
+    """Per cycle the controller was called: time (s) and each joint's commanded torque
+    (N·m: the offset, or the setpoint of a torque drive), recorded and replayed."""
+
+    t: list[float] = field(default_factory=list)
+    recorded: list[FloatArray] = field(default_factory=list)
+    replayed: list[FloatArray] = field(default_factory=list)
+
+
+def _messages(reader: Any) -> Iterator[tuple[str, dict[str, Any]]]:
+    """The cycle and config messages in the order they were written."""
+    for _, channel, message in reader.iter_messages(topics=["/wmmd/cycle", "/wmmd/config"],
+                                                    log_time_order=False):
+        yield channel.topic, json.loads(message.data)
+
+
+def _cycle_count(reader: Any) -> int:
+    summary = reader.get_summary()
+    if summary is None or summary.statistics is None:
+        return 0
+    ids = [c.id for c in summary.channels.values() if c.topic == "/wmmd/cycle"]
+    return sum(summary.statistics.channel_message_counts.get(i, 0) for i in ids)
+
+
+def replay(path: Path, kind: Kind | None = None, plots: Path | None = None,
+           progress: IO[str] | None = None) -> dict[str, Any]:
+    """Replay ``path``; returns the report (JSON-able). ReplayError for a file that cannot
+    be replayed."""
+    from mcap.exceptions import McapError
+    from mcap.reader import make_reader
+
+    try:
+        with path.open("rb") as f:
+            reader = make_reader(f)
+            header = read_header(reader, path)
+            return _run(reader, header, path, kind, plots, Progress(_cycle_count(reader),
+                                                                     progress))
+    except OSError as exc:
+        raise ReplayError(f"{path}: {exc.strerror or exc}") from exc
+    except (McapError, ValueError, KeyError, TypeError) as exc:
+        raise ReplayError(f"{path}: not a readable recording: {exc!r}") from exc
+
+
+def _run(reader: Any, header: Header, path: Path, kind: Kind | None, plots: Path | None,
+         bar: Progress) -> dict[str, Any]:
+    recorded_kind = header.meta["controller"]
+    same = kind is None or kind == recorded_kind
+    cfg = _config(header, kind)
+    ctrl, start = make_controller(cfg, header, same)
+    period = float(header.meta["period_s"])
+    cmp, series = Comparison(), Series()
+    effort = np.array([j.spec().mode is DriveMode.EFFORT for j in cfg.robot.joints])
+    cycles = 0
+    t_first = t_last = None
+    started = time.perf_counter()
+    for topic, msg in _messages(reader):
+        if topic == "/wmmd/config":
+            if isinstance(ctrl, Retunable):
+                options = build(TrackingOptions, msg["controller"], str(path), "controller")
+                if not same:
+                    options = dataclasses.replace(options, kind=cfg.controller.kind)
+                ctrl.retune(options)
+            continue
+        cycles += 1
+        bar.update(cycles)
+        t_last = float(msg["t"])
+        t_first = t_last if t_first is None else t_first
+        control = msg["control"]
+        if control is None:
+            continue
+        if control["paused"] and isinstance(ctrl, Learning):
+            ctrl.pause_learning()
+        out = _answer(ctrl.update(codec.decode_snapshot(msg), codec.decode_reference(msg),
+                                  period))
+        rec = codec.decode_output(msg)
+        if same:
+            cmp.add(int(msg["cycle"]), rec, out)
+        series.t.append(t_last)
+        series.recorded.append(np.where(effort, rec["setpoint"], rec["effort_offset"]))
+        series.replayed.append(np.where(effort, out["setpoint"], out["effort_offset"]))
+    bar.update(bar.total)
+    wall = time.perf_counter() - started
+    simulated = 0.0 if t_first is None or t_last is None else t_last - t_first
+    report: dict[str, Any] = {
+        "file": str(path), "recorded_controller": recorded_kind,
+        "controller": cfg.controller.kind, "learned_state": start, "cycles": cycles,
+        "controlled_cycles": len(series.t), "simulated_s": simulated, "wall_s": wall,
+        "speed": simulated / wall if wall > 0 else None,
+        "platform": platform_differences(header.meta) or "same",
+    }
+    if isinstance(ctrl, Learning):
+        report["rules"] = ctrl.fnn.rules
+    if same:
+        report.update(exact=cmp.mismatched == 0, compared=cmp.compared,
+                      mismatched=cmp.mismatched, first_mismatch=cmp.first_mismatch,
+                      max_abs_diff=cmp.max_abs)
+    if plots is not None and series.t:
+        report["plots"] = [str(p) for p in _plot(series, cfg, recorded_kind, plots)]
+    return report
+
+
+def _plot(series: Series, cfg: WmmdConfig, recorded_kind: str, out: Path) -> list[Path]:
+    """One figure: each joint's commanded torque, recorded and replayed, over time."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out.mkdir(parents=True, exist_ok=True)
+    names = [j.name for j in cfg.robot.joints]
+    t = np.array(series.t)
+    rec, rep = np.array(series.recorded), np.array(series.replayed)
+    cols = 2
+    rows = (len(names) + cols - 1) // cols
+    fig, axes = plt.subplots(rows, cols, figsize=(11, 2.2 * rows), sharex=True, squeeze=False)
+    for i, name in enumerate(names):
+        ax = axes[i // cols][i % cols]
+        ax.plot(t, rec[:, i], label=f"recorded ({recorded_kind})", lw=1.2)
+        ax.plot(t, rep[:, i], "--", label=f"replayed ({cfg.controller.kind})", lw=1.0)
+        ax.set_ylabel(f"{name} (N·m)")
+        ax.grid(alpha=0.3)
+    for ax in axes[-1]:
+        ax.set_xlabel("t (s)")
+    for ax in axes.flat[len(names):]:
+        ax.set_visible(False)
+    axes[0][0].legend(loc="best", fontsize=8)
+    fig.suptitle("Commanded torque beyond the drives' own loops")
+    fig.tight_layout()
+    path = out / "replay_torque.png"
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return [path]
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    """``wmmd replay``: print the report (JSON with ``--json``); exit 1 when the recorded
+    controller's answers were not reproduced, 2 for a file that cannot be replayed."""
+    stream = sys.stderr if sys.stderr.isatty() and not args.json else None
+    try:
+        report = replay(Path(args.file), args.controller,
+                        Path(args.plots) if args.plots else None, stream)
+    except ReplayError as exc:
+        print(f"wmmd replay: {exc}", file=sys.stderr)
+        return EXIT_BAD_FILE
+    if args.json:
+        print(json.dumps(report))
+    else:
+        for key, value in report.items():
+            print(f"{key}: {value}")
+    if report.get("exact") is False:
+        where = ("on another platform: " + "; ".join(report["platform"])
+                 if report["platform"] != "same" else "on the same platform")
+        print(f"wmmd replay: {report['mismatched']} of {report['compared']} answers differ "
+              f"from the recording (first at cycle {report['first_mismatch']}, largest "
+              f"|difference| {max(report['max_abs_diff'].values()):.3g}) {where}",
+              file=sys.stderr)
+        return EXIT_DIFFERS
+    return EXIT_OK
+
+
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """Register ``wmmd replay``."""
+    p = sub.add_parser("replay", help="re-run the controller on a recording's cycles "
+                       "(docs/recording.md)")
+    p.add_argument("file", help="an MCAP file the daemon recorded (recording.path, --record)")
+    p.add_argument("--controller", choices=get_args(Kind),
+                   help="answer with this controller instead, open loop (default: the "
+                        "recorded one, compared bit for bit)")
+    p.add_argument("--plots", metavar="DIR", help="write the commanded torques' figure here")
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.set_defaults(func=cmd_replay)

@@ -1,0 +1,252 @@
+"""The daemon's own recording: an MCAP file written by a thread of its own.
+
+The control thread only hands references on (:meth:`Recording.on_cycle`, ``on_event``,
+``on_retune``: a ``put_nowait`` into a bounded queue; when it is full the item is dropped
+and counted, the cycle never waits). The writer thread encodes (:mod:`wmmd.recording.codec`),
+drains the driver's CAN frame tap and writes; compression works in small chunks so that no
+call keeps the interpreter lock for long.
+
+What a file holds (docs/recording.md): the attachments ``config.json`` (the whole
+configuration as plain data) and, for a learning controller, ``learner.wmmdfnn`` (its
+learned state when the recording started, in the state file's format); the metadata
+``wmmd`` (robot, backend, controller, joints, period, the numeric libraries) and, at the
+end, ``wmmd.counts`` (messages written and dropped); the channels of
+:data:`wmmd.recording.codec.TOPICS`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import json
+import logging
+import platform
+import queue
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import IO, TYPE_CHECKING, Any, cast
+
+import numpy as np
+from mcap.writer import CompressionType, Writer
+
+from wmmd.control.base import Controller, Learning
+from wmmd.fnn import persist
+from wmmd.recording import codec
+from wmmd.recording.options import RecordingOptions
+from wmmd.records import Event
+from wmmd.sinks import Cycle
+
+if TYPE_CHECKING:
+    from drivers.tap import FrameTap
+    from wmmd.app import Application
+    from wmmd.options import WmmdConfig
+
+logger = logging.getLogger(__name__)
+
+CHUNK_BYTES = 64 * 1024
+"""MCAP chunk size: each chunk is compressed in one call (about a millisecond or less)."""
+TAP_POLL_S = 0.05
+"""How often the writer drains the CAN frame tap when nothing else arrives (s)."""
+FORMAT = "1"
+"""The recording's layout version (metadata ``wmmd.format``); the replay checks it."""
+
+
+class RecordingError(Exception):
+    """The recording cannot be made (the file exists, its directory is not writable)."""
+
+
+def resolve_path(template: str, now: datetime.datetime | None = None) -> Path:
+    """The file a ``recording.path`` names: ``{utc}`` → the UTC time like 20261221T183000Z."""
+    when = now or datetime.datetime.now(datetime.UTC)
+    return Path(template.replace("{utc}", when.strftime("%Y%m%dT%H%M%SZ")))
+
+
+def config_data(cfg: WmmdConfig) -> dict[str, Any]:
+    """The whole configuration as plain data (what ``wmmd.config.build`` reads back)."""
+    data = dataclasses.asdict(cfg)
+    for key in ("source", "digest"):
+        data.pop(key)
+    return data
+
+
+def _learner_probe(controller: Controller) -> Callable[[], tuple[Any, ...]] | None:
+    """What the cycle's message tells of a learning controller (control thread, cheap)."""
+    if not isinstance(controller, Learning):
+        return None
+    fnn = controller.fnn
+
+    def probe() -> tuple[Any, ...]:
+        c = fnn.counters
+        return (fnn.rules, c["samples"], c["rejected"], getattr(controller, "fallbacks", 0),
+                getattr(controller, "theta", None))
+
+    return probe
+
+
+def _learner(item: tuple[Any, ...] | None) -> dict[str, Any] | None:
+    if item is None:
+        return None
+    rules, samples, rejected, fallbacks, theta = item
+    return {"rules": rules, "samples": samples, "rejected": rejected, "fallbacks": fallbacks,
+            "theta": None if theta is None else codec.pack(theta)}
+
+
+class Recording:
+    """One MCAP file the daemon records into; :meth:`close` (idempotent) finishes it."""
+
+    def __init__(self, path: Path, options: RecordingOptions, cfg: WmmdConfig,
+                 controller: Controller, joints: tuple[str, ...], robot: str, *,
+                 tap: FrameTap | None = None) -> None:
+        """Open ``path`` (RecordingError when it exists or cannot be made) and write the
+        header: the configuration, the controller's learned state now, the metadata."""
+        try:
+            self._file: IO[bytes] = path.open("xb")
+        except OSError as exc:
+            raise RecordingError(f"recording.path: cannot create {path}: {exc.strerror}"
+                                 + (" (a recording is never overwritten)"
+                                    if isinstance(exc, FileExistsError) else "")) from exc
+        self.path = path
+        self._probe = _learner_probe(controller)
+        self._tap = tap
+        self._queue: queue.Queue[tuple[str, int, Any]] = queue.Queue(options.queue)
+        self.counts = {"cycles": 0, "events": 0, "configs": 0, "can_frames": 0,
+                       "dropped_cycles": 0, "dropped_events": 0, "dropped_configs": 0, "errors": 0}
+        self._n = 0
+        self._writer = Writer(self._file, chunk_size=CHUNK_BYTES,
+                              compression=CompressionType.ZSTD)
+        self._writer.start(profile="", library="wmmd")
+        self._channels = {topic: self._writer.register_channel(
+            topic=topic, message_encoding="json",
+            schema_id=self._writer.register_schema(
+                name=name, encoding="jsonschema", data=json.dumps(codec.SCHEMAS[name]).encode()))
+            for topic, name in codec.TOPICS.items()}
+        self._header(cfg, controller, joints, robot)
+        self._closed = False
+        self._thread = threading.Thread(target=self._run, name="wmmd-recording", daemon=True)
+        self._thread.start()
+        logger.info("recording to %s", path)
+
+    def _header(self, cfg: WmmdConfig, controller: Controller, joints: tuple[str, ...],
+                robot: str) -> None:
+        now = time.time_ns()
+        w = self._writer
+        w.add_attachment(now, now, "config.json", "application/json", json.dumps(
+            {"source": cfg.source, "config": config_data(cfg)}).encode())
+        if isinstance(controller, Learning):
+            w.add_attachment(now, now, "learner.wmmdfnn", "application/octet-stream",
+                             persist.encode(*controller.fnn.export_state()))
+        w.add_metadata("wmmd", {
+            "format": FORMAT, "robot": robot, "backend": cfg.backend,
+            "controller": controller.name, "joints": json.dumps(list(joints)),
+            "period_s": repr(cfg.loop.period_s), "python": platform.python_version(),
+            "numpy": np.__version__, "machine": platform.machine(),
+            "processor": platform.processor(), "started_ns": str(now)})
+
+    # -- the control thread ------------------------------------------------------------
+    def _put(self, kind: str, item: Any) -> None:
+        try:
+            self._queue.put_nowait((kind, time.time_ns(), item))
+        except queue.Full:
+            self.counts[f"dropped_{kind}s"] += 1
+
+    def on_cycle(self, cycle: Cycle) -> None:
+        """A cycle sink (control thread): hand the cycle on, or count it dropped."""
+        self._put("cycle", (cycle, None if self._probe is None else self._probe()))
+
+    def on_event(self, event: Event) -> None:
+        """An event sink (control thread)."""
+        self._put("event", event)
+
+    def on_retune(self, cfg: WmmdConfig) -> None:
+        """A reload's controller options, taken before the next cycle (control thread)."""
+        self._put("config", dataclasses.asdict(cfg.controller))
+
+    def status(self) -> dict[str, object]:
+        """The file and what was written and dropped so far (any thread)."""
+        return {"path": str(self.path), **self.counts,
+                "dropped_can_frames": 0 if self._tap is None else self._tap.dropped}
+
+    # -- the writer thread -------------------------------------------------------------
+    def _add(self, topic: str, wall_ns: int, body: dict[str, Any]) -> None:
+        self._writer.add_message(self._channels[topic], log_time=wall_ns,
+                                 publish_time=wall_ns, data=json.dumps(body).encode())
+
+    def _write(self, kind: str, wall_ns: int, item: Any) -> None:
+        if kind == "cycle":
+            cycle, learner = item
+            self._add("/wmmd/cycle", wall_ns, codec.encode_cycle(self._n, cycle,
+                                                                 _learner(learner)))
+            self._add("/tf", wall_ns, codec.encode_odometry(cycle.snap.odometry, wall_ns))
+            self._n += 1
+        elif kind == "event":
+            self._add("/wmmd/events", wall_ns, codec.encode_event(item, wall_ns))
+        else:
+            self._add("/wmmd/config", wall_ns, {"after_cycle": self._n - 1,
+                                                "controller": item})
+        self.counts[f"{kind}s"] += 1
+
+    def _drain_tap(self) -> None:
+        if self._tap is None:
+            return
+        frames = self._tap.drain()
+        if frames:
+            self._add("/wmmd/can", int(frames[0].timestamp * 1e9), codec.encode_frames(frames))
+            self.counts["can_frames"] += len(frames)
+
+    def _run(self) -> None:
+        while True:
+            try:
+                item = self._queue.get(timeout=TAP_POLL_S)
+            except queue.Empty:
+                self._drain_tap()
+                continue
+            if item[0] == "end":
+                break
+            try:
+                self._write(*item)
+                self._drain_tap()
+            except Exception:  # a bug in encoding must not stop the recording of the rest
+                self.counts["errors"] += 1
+                if self.counts["errors"] == 1:
+                    logger.exception("recording %s: a message could not be written "
+                                     "(further failures counted)", self.path)
+        self._drain_tap()
+
+    def close(self) -> None:
+        """Write what is queued, the counts, and finish the file (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        if self._tap is not None:
+            self._tap.close()  # the frames queued so far are still drained
+        self._queue.put(("end", 0, None))  # blocks only while the queue is full
+        self._thread.join()
+        counts = self.status()
+        self._writer.add_metadata("wmmd.counts", {k: str(v) for k, v in counts.items()})
+        cast(Any, self._writer).finish()
+        self._file.close()
+        dropped = {k: v for k, v in counts.items()
+                   if (k.startswith("dropped") or k == "errors") and v}
+        if dropped:
+            logger.warning("recording %s: dropped %s", self.path, dropped)
+        logger.info("recording %s: %d cycles, %d events, %d CAN frames", self.path,
+                    self.counts["cycles"], self.counts["events"], self.counts["can_frames"])
+
+
+def attach(app: Application, cfg: WmmdConfig, path: Path) -> Recording:
+    """Record ``app``'s cycles, events and reloads into ``path`` (main thread, after the
+    learned state was loaded and before the first cycle); RecordingError as
+    :class:`Recording`. The caller closes it after the daemon closed."""
+    daemon = app.daemon
+    driver = daemon.driver
+    options = cfg.recording
+    tap = driver.open_frame_tap(options.can_queue) if options.can_frames else None
+    rec = Recording(path, options, cfg, daemon.controller, tuple(j.name for j in driver.joints),
+                    cfg.telemetry.robot, tap=tap)
+    app.cycle_sinks.append(rec.on_cycle)
+    app.event_sinks.append(rec.on_event)
+    app.reconfigure_hooks.append(rec.on_retune)
+    app.status_parts["recording"] = rec.status
+    return rec
