@@ -336,3 +336,39 @@ def test_a_recording_over_the_bus_holds_every_frame_sent_and_received(tmp_path: 
     assert sdo and not any(f["rx"] for f in sdo)
     started = int(meta["wmmd"]["started_ns"]) / 1e9  # the stamps are wall-clock seconds
     assert all(started - 1.0 < f["t"] < ended for f in frames)
+
+
+def test_a_reload_that_retunes_the_controller_is_replayed_where_it_happened(
+        tmp_path: Path) -> None:
+    """The robust gain of arm_2 doubled by a reload mid-task: the replay retunes at the
+    same cycle (without it every later answer would differ)."""
+    import dataclasses
+
+    from wmmd.build import build_app
+    from wmmd.options import load_config, replace_config
+    from wmmd.recording.replay import replay
+    from wmmd.recording.writer import attach
+    from wmmd.reload import diff
+
+    cfg = load_config(config(tmp_path))
+    app = build_app(cfg, lockstep=True)
+    out = tmp_path / "retuned.mcap"
+    rec = attach(app, cfg, out)
+    gains = dict(cfg.controller.gains)
+    gains["arm_2"] = dataclasses.replace(gains["arm_2"], d=2 * gains["arm_2"].d)
+    new = replace_config(cfg, controller=dataclasses.replace(cfg.controller, gains=gains))
+    try:
+        app.daemon.start()
+        from wmmd.requests import StartTask
+
+        app.daemon.submit(StartTask(cfg.task))
+        app.run(max_cycles=150)
+        app.reconfigure(new, diff(cfg, new))
+        app.run(max_cycles=300)  # the loop's count goes on
+    finally:
+        app.daemon.close()
+        rec.close()
+    _, by_topic, _ = read_all(out)
+    assert [m["after_cycle"] for m in by_topic["/wmmd/config"]] == [149]
+    report = replay(out)
+    assert report["exact"] is True and report["compared"] == 300
