@@ -10,7 +10,9 @@ and the figures are measured, recorded in ``out/can/figures.txt`` and held to lo
 
 from __future__ import annotations
 
+import bisect
 import json
+import math
 import signal
 import subprocess
 import sys
@@ -18,6 +20,7 @@ import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
+import can
 import pytest
 
 from tests.vcan.conftest import CHANNEL
@@ -75,8 +78,10 @@ def test_daemon_tracks_the_open_door_task_over_the_bus(
         tmp_path: Path) -> None:
     emulator_factory(plant=PLANT)
     summary = tmp_path / "summary.json"
+    recording = tmp_path / "open-door.mcap"
     daemon = DaemonProcess(config(tmp_path, "run", "autostart: true\nlaps: 1\n"),
-                           RECORD_DIR / "daemon-open-door.log", "--summary-json", str(summary))
+                           RECORD_DIR / "daemon-open-door.log", "--summary-json", str(summary),
+                           "--record", str(recording))
     try:
         daemon.expect("state IDLE -> HOLD", START_TIMEOUT)
         daemon.expect("state HOLD -> RUNNING", 30)
@@ -111,6 +116,39 @@ def test_daemon_tracks_the_open_door_task_over_the_bus(
             f"node {node} missed its RPDO in {missed[node]} of {len(counts)} cycles"
     figure(f"SYNC periods without a node's RPDO while the task ran (node: count): {missed}")
     assert_shutdown(frames, NODES, path=DISABLE_FROM_ENABLED)
+    assert_recorded_as_the_bus_saw_it(recording, frames)
+
+
+def assert_recorded_as_the_bus_saw_it(recording: Path, frames: list[can.Message]) -> None:
+    """The daemon's own recording (docs/recording.md) holds every TPDO candump saw while it
+    recorded, each with the kernel's receive stamp, and its replay is exact."""
+    from mcap.reader import make_reader
+
+    with recording.open("rb") as f:
+        tapped = [fr for _, _, m in make_reader(f).iter_messages(topics=["/wmmd/can"])
+                  for fr in json.loads(m.data)["frames"]]
+    rx = [fr for fr in tapped if fr["rx"] and 0x181 <= fr["id"] <= 0x188]
+    t0, t1 = rx[0]["t"], rx[-1]["t"]
+    seen = [m for m in frames if 0x181 <= m.arbitration_id <= 0x188 and t0 <= m.timestamp <= t1]
+    stamps: dict[tuple[int, str], list[float]] = {}
+    for m in seen:
+        stamps.setdefault((m.arbitration_id, bytes(m.data).hex()), []).append(m.timestamp)
+    worst = max(_nearest(stamps.get((fr["id"], fr["data"]), []), fr["t"]) for fr in rx)
+    figure(f"recording over the bus: {len(tapped)} frames, {len(rx)} TPDOs of candump's "
+           f"{len(seen)} in that time, each found there within {worst * 1e3:.3f} ms")
+    assert worst < 0.005, "a recorded TPDO candump did not see (id, data, kernel stamp)"
+    assert len(rx) >= 0.99 * len(seen), f"recorded {len(rx)} TPDOs, candump saw {len(seen)}"
+    replay = subprocess.run([str(Path(sys.executable).with_name("wmmd")), "replay",
+                             str(recording), "--json"], capture_output=True, text=True,
+                            timeout=600, check=False)
+    assert replay.returncode == 0, replay.stderr
+    assert json.loads(replay.stdout)["exact"] is True
+
+
+def _nearest(times: list[float], t: float) -> float:
+    """|t − the nearest of ``times``| (sorted ascending; inf when empty)."""
+    k = bisect.bisect_left(times, t)
+    return min((abs(times[i] - t) for i in (k - 1, k) if 0 <= i < len(times)), default=math.inf)
 
 
 @pytest.fixture(scope="module")
