@@ -128,7 +128,7 @@ def assert_recorded_as_the_bus_saw_it(recording: Path, frames: list[can.Message]
         tapped = [fr for _, _, m in make_reader(f).iter_messages(topics=["/wmmd/can"])
                   for fr in json.loads(m.data)["frames"]]
     rx = [fr for fr in tapped if fr["rx"] and 0x181 <= fr["id"] <= 0x188]
-    t0, t1 = rx[0]["t"], rx[-1]["t"]
+    t0, t1 = rx[0]["t"] - 0.01, rx[-1]["t"] + 0.01  # candump's stamps: whole microseconds
     seen = [m for m in frames if 0x181 <= m.arbitration_id <= 0x188 and t0 <= m.timestamp <= t1]
     stamps: dict[tuple[int, str], list[float]] = {}
     for m in seen:
