@@ -60,3 +60,14 @@ def time_point(text: str) -> float:
     if not (math.isfinite(value) and value >= 0):
         raise argparse.ArgumentTypeError(f"{text} must be a finite time >= 0 s")
     return value
+
+
+def hours(text: str) -> float:
+    """A finite number of hours > 0 (a soak's length)."""
+    try:
+        value = float(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of hours") from exc
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"{text} must be a finite number of hours > 0")
+    return value
