@@ -291,6 +291,7 @@ OPTIONAL: dict[str, tuple[str, ...]] = {
     "emulate": ("sim.emulator.cli",),
     "echo": ("wmmd.telemetry.cli",), "status": ("wmmd.telemetry.cli",),
     "cmd": ("wmmd.telemetry.cli",), "record": ("wmmd.telemetry.cli",),
+    "view": ("wmmd.view.cli",),
 }
 """Subcommands registered by other modules, by name: a command line naming one imports only
 its module (``wmmd cmd`` starts in a fraction of a second instead of importing the

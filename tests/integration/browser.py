@@ -1,0 +1,113 @@
+"""Debian's ``chromium``, headless, driven over the DevTools protocol (CDP) for the view's
+tests: a page opened, screenshots taken, every network request the page made noted.
+
+Rendering is in software (SwiftShader, through ANGLE: there is no GPU); the flags that keep
+a headless Chromium off the network (no background traffic, no component updates) are the
+ones a closed machine needs anyway.
+"""
+
+from __future__ import annotations
+
+import base64
+import contextlib
+import json
+import logging
+import os
+import shutil
+import signal
+import subprocess
+import time
+import urllib.request
+from pathlib import Path
+from typing import Any
+
+from websockets.sync.client import ClientConnection, connect
+
+logger = logging.getLogger(__name__)
+
+CHROMIUM = shutil.which("chromium")
+FLAGS = ("--headless=new", "--no-sandbox", "--use-angle=swiftshader",
+         "--enable-unsafe-swiftshader", "--no-first-run", "--disable-background-networking",
+         "--disable-component-update", "--disable-sync", "--disable-default-apps",
+         "--mute-audio", "--hide-scrollbars", "--remote-debugging-port=0")
+START_TIMEOUT = 60.0
+"""s for Chromium to open its DevTools port."""
+CALL_TIMEOUT = 60.0
+"""s for one DevTools call (a screenshot in software takes 1-6 s on two loaded cores)."""
+
+
+class Browser:
+    """One headless Chromium with one page; :attr:`requests` lists every URL it asked for."""
+
+    def __init__(self, workdir: Path, width: int = 1280, height: int = 800) -> None:
+        if CHROMIUM is None:
+            raise RuntimeError("chromium is not installed")
+        profile = workdir / "chromium-profile"
+        self.log = workdir / "chromium.log"
+        with self.log.open("wb") as log:
+            self.proc = subprocess.Popen(
+                [CHROMIUM, *FLAGS, f"--user-data-dir={profile}",
+                 f"--window-size={width},{height}", "about:blank"],
+                stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+        self.requests: list[str] = []
+        self._id = 0
+        self._ws = self._connect(profile / "DevToolsActivePort")
+        self.call("Network.enable")
+        self.call("Page.enable")
+
+    def _connect(self, port_file: Path) -> ClientConnection:
+        end = time.monotonic() + START_TIMEOUT
+        while not port_file.is_file() or not port_file.read_text().strip():
+            if self.proc.poll() is not None or time.monotonic() > end:
+                raise RuntimeError("chromium did not start:\n" + self.log.read_text()[-2000:])
+            time.sleep(0.1)
+        port = int(port_file.read_text().split()[0])
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/json/list", timeout=10) as r:
+            pages = [t for t in json.load(r) if t["type"] == "page"]
+        return connect(pages[0]["webSocketDebuggerUrl"], max_size=None,
+                       open_timeout=CALL_TIMEOUT)
+
+    def call(self, method: str, **params: Any) -> dict[str, Any]:
+        """One DevTools command; its result (the events before it are looked at)."""
+        self._id += 1
+        self._ws.send(json.dumps({"id": self._id, "method": method, "params": params}))
+        while True:
+            msg = json.loads(self._ws.recv(timeout=CALL_TIMEOUT))
+            if msg.get("method") == "Network.requestWillBeSent":
+                self.requests.append(msg["params"]["request"]["url"])
+            if msg.get("id") == self._id:
+                if "error" in msg:
+                    raise RuntimeError(f"{method}: {msg['error']}")
+                return dict(msg.get("result", {}))
+
+    def open(self, url: str) -> None:
+        """Navigate the page to ``url``."""
+        self.call("Page.navigate", url=url)
+
+    def screenshot(self, path: Path) -> tuple[float, float]:
+        """Write a PNG of the page; returns the Unix times (s) the capture began and
+        ended (the picture is of a frame drawn in between)."""
+        begin = time.time()
+        data = self.call("Page.captureScreenshot", format="png")["data"]
+        end = time.time()
+        path.write_bytes(base64.b64decode(data))
+        return begin, end
+
+    def evaluate(self, expression: str) -> Any:
+        """The value of a JavaScript expression in the page."""
+        return self.call("Runtime.evaluate", expression=expression,
+                         returnByValue=True)["result"].get("value")
+
+    def close(self) -> None:
+        """End the browser: every process of it (its own process group)."""
+        try:
+            self._ws.close()
+        finally:
+            for sig, wait in ((signal.SIGTERM, 10.0), (signal.SIGKILL, 5.0)):
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(self.proc.pid, sig)
+                try:
+                    self.proc.wait(wait)
+                    break
+                except subprocess.TimeoutExpired:
+                    continue
