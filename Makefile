@@ -11,7 +11,7 @@ ARGS   ?=
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet -e '.[test]'
+	$(BIN)/pip install --quiet -e '.[test,view]'
 	touch $@
 
 setup: $(STAMP)
@@ -59,12 +59,14 @@ mutate: setup
 # Debian packages the tests need beyond Python: User-Mode-Linux (a kernel with vcan), kmod,
 # systemd (systemd-analyze, and the PID 1 of the service tests), iproute2, can-utils (candump
 # records the vcan tests' bus traffic), patchelf (points a newer UML kernel fetched by
-# tests/uml at its own glibc where the distribution's kernel does not boot).
-SYSTEM_PACKAGES := user-mode-linux kmod systemd iproute2 can-utils patchelf
+# tests/uml at its own glibc where the distribution's kernel does not boot), chromium (the
+# headless browser of the view's tests, tests/integration/test_view.py).
+SYSTEM_PACKAGES := user-mode-linux kmod systemd iproute2 can-utils patchelf chromium
 system-deps:
 	@if command -v linux.uml >/dev/null && command -v modprobe >/dev/null \
 	    && command -v systemd-analyze >/dev/null && command -v ip >/dev/null \
-	    && command -v candump >/dev/null && command -v patchelf >/dev/null; then :; \
+	    && command -v candump >/dev/null && command -v patchelf >/dev/null \
+	    && command -v chromium >/dev/null; then :; \
 	elif [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
 	  echo "installing $(SYSTEM_PACKAGES) (apt)"; \
 	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq \

@@ -51,6 +51,7 @@ class Browser:
                 stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
         self.requests: list[str] = []
         self._id = 0
+        self._stack = contextlib.ExitStack()
         self._ws = self._connect(profile / "DevToolsActivePort")
         self.call("Network.enable")
         self.call("Page.enable")
@@ -64,25 +65,31 @@ class Browser:
         port = int(port_file.read_text().split()[0])
         with urllib.request.urlopen(f"http://127.0.0.1:{port}/json/list", timeout=10) as r:
             pages = [t for t in json.load(r) if t["type"] == "page"]
-        return connect(pages[0]["webSocketDebuggerUrl"], max_size=None,
-                       open_timeout=CALL_TIMEOUT)
+        return self._stack.enter_context(connect(pages[0]["webSocketDebuggerUrl"],
+                                                 max_size=None, open_timeout=CALL_TIMEOUT))
+
+    def _next(self) -> dict[str, Any]:
+        msg: dict[str, Any] = json.loads(self._ws.recv(timeout=CALL_TIMEOUT))
+        if msg.get("method") == "Network.requestWillBeSent":
+            self.requests.append(msg["params"]["request"]["url"])
+        return msg
 
     def call(self, method: str, **params: Any) -> dict[str, Any]:
         """One DevTools command; its result (the events before it are looked at)."""
         self._id += 1
         self._ws.send(json.dumps({"id": self._id, "method": method, "params": params}))
         while True:
-            msg = json.loads(self._ws.recv(timeout=CALL_TIMEOUT))
-            if msg.get("method") == "Network.requestWillBeSent":
-                self.requests.append(msg["params"]["request"]["url"])
+            msg = self._next()
             if msg.get("id") == self._id:
                 if "error" in msg:
                     raise RuntimeError(f"{method}: {msg['error']}")
                 return dict(msg.get("result", {}))
 
     def open(self, url: str) -> None:
-        """Navigate the page to ``url``."""
+        """Navigate the page to ``url`` and wait for its load event."""
         self.call("Page.navigate", url=url)
+        while self._next().get("method") != "Page.loadEventFired":
+            pass
 
     def screenshot(self, path: Path) -> tuple[float, float]:
         """Write a PNG of the page; returns the Unix times (s) the capture began and
@@ -101,7 +108,7 @@ class Browser:
     def close(self) -> None:
         """End the browser: every process of it (its own process group)."""
         try:
-            self._ws.close()
+            self._stack.close()
         finally:
             for sig, wait in ((signal.SIGTERM, 10.0), (signal.SIGKILL, 5.0)):
                 with contextlib.suppress(ProcessLookupError):

@@ -66,8 +66,7 @@ def readout(robot: str, body: Mapping[str, Any]) -> str:
     """The page's time readout (Markdown): the published ``t`` of the state shown."""
     t = body.get("t")
     t_text = f"{t:.2f}" if isinstance(t, int | float) else "?"
-    return (f"## {robot}  t = {t_text} s\n\n"
-            f"state **{body.get('state', '?')}** · seq {body.get('seq', '?')}")
+    return f"### t = {t_text} s\n\n{robot} {body.get('state', '?')}, seq {body.get('seq', '?')}"
 
 
 def event_line(body: Mapping[str, Any]) -> tuple[str, str]:

@@ -27,7 +27,7 @@ from wmmd.view.scene import Posed, Scene, ShapeGroup
 
 logger = logging.getLogger(__name__)
 
-FLUSH_TICK_S = 0.1
+FLUSH_TICK_S = 0.05
 """Rerun's batcher sends what was logged every this many seconds (its default, 8 ms, makes
 so many small chunks that a software-rendered page falls seconds behind)."""
 SERVER_MEMORY = "512MiB"
@@ -38,14 +38,15 @@ its own origin, so their frames share no common one."""
 TRAIL_POINTS = 2000
 TRAIL_STEP_M = 0.005
 """A path gets a point when it moved this far since its last one (m)."""
-PATH_PERIOD_S = 0.25
+PATH_PERIOD_S = 0.5
 """How often the paths are sent again (s)."""
 PLOT_WINDOW_S = 30.0
 """The time series show the last this many seconds."""
 GHOST_RGBA = (255, 150, 40, 90)
+GHOST_FILL = "TransparentFillMajorWireframe"
 PATH_COLORS = {"platform": (60, 60, 200), "platform_ref": (255, 150, 40),
                "flange": (40, 160, 60), "flange_ref": (255, 150, 40)}
-EYE = ((2.0, -2.4, 1.7), (-0.1, 0.0, 0.55))
+EYE = ((1.5, -1.8, 1.25), (-0.15, 0.0, 0.5))
 """The 3D camera's start: position and target (m) beside and above the robot."""
 
 
@@ -75,11 +76,12 @@ class Robot:
 
 
 def url(web_port: int, grpc_uri: str) -> str:
-    """The address of the page that shows the recording served at ``grpc_uri``."""
-    return f"http://127.0.0.1:{web_port}/?url={quote(grpc_uri, safe='')}"
+    """The address of the page that shows the recording served at ``grpc_uri`` (without
+    Rerun's welcome screen, whose examples it would fetch from app.rerun.io)."""
+    return f"http://127.0.0.1:{web_port}/?url={quote(grpc_uri, safe='')}&hide_welcome_screen"
 
 
-def _shape(group: ShapeGroup, rgba: Any, fill: str) -> Any:
+def _shape(group: ShapeGroup, rgba: Any, fill: rr.components.FillMode) -> Any:
     """The static part of a group: sizes, colours, fill mode."""
     if group.kind == "box":
         return rr.Boxes3D(half_sizes=group.size[:, :3], colors=rgba, fill_mode=fill)
@@ -92,8 +94,12 @@ def _shape(group: ShapeGroup, rgba: Any, fill: str) -> Any:
 
 def _moved(group: ShapeGroup, posed: Posed) -> Any:
     """The per-frame part of a group: where each geom is."""
-    kind = {"box": rr.Boxes3D, "cylinder": rr.Cylinders3D, "sphere": rr.Ellipsoids3D}
-    return kind[group.kind].from_fields(centers=posed.position, quaternions=posed.quat_xyzw)
+    c, q = posed.position, posed.quat_xyzw
+    if group.kind == "box":
+        return rr.Boxes3D.from_fields(centers=c, quaternions=q)
+    if group.kind == "cylinder":
+        return rr.Cylinders3D.from_fields(centers=c, quaternions=q)
+    return rr.Ellipsoids3D.from_fields(centers=c, quaternions=q)
 
 
 def blueprint(robots: list[str]) -> rrb.Blueprint:
@@ -142,8 +148,7 @@ class Page:
         self.robots: dict[str, Robot] = {}
         self.rec = rr.RecordingStream(
             "wmmd_view", batcher_config=rr.ChunkBatcherConfig(flush_tick=FLUSH_TICK_S))
-        grpc = self.rec.serve_grpc(grpc_port=grpc_port, server_memory_limit=SERVER_MEMORY,
-                                   newest_first=True)
+        grpc = self.rec.serve_grpc(grpc_port=grpc_port, server_memory_limit=SERVER_MEMORY)
         rr.serve_web_viewer(web_port=web_port, open_browser=False, connect_to=grpc)
         self.url = url(web_port, grpc)
         self.rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
@@ -156,9 +161,10 @@ class Page:
         w, p = f"world/{name}", f"plots/{name}"
         self.rec.log(w, rr.Transform3D(translation=(0.0, robot.offset, 0.0)), static=True)
         for g in self.scene.groups:
-            self.rec.log(f"{w}/robot/{g.kind}", _shape(g, g.rgba, "solid"), static=True)
-            self.rec.log(f"{w}/ghost/{g.kind}", _shape(g, GHOST_RGBA,
-                         "transparentfillmajorwireframe"), static=True)
+            solid = _shape(g, g.rgba, rr.components.FillMode.Solid)
+            self.rec.log(f"{w}/robot/{g.kind}", solid, static=True)
+            ghost = _shape(g, GHOST_RGBA, rr.components.FillMode[GHOST_FILL])
+            self.rec.log(f"{w}/ghost/{g.kind}", ghost, static=True)
         self.rec.log(f"{p}/events", rr.SeriesPoints(names=["event"], markers=["cross"],
                                                      marker_sizes=[6.0]), static=True)
         self.rec.send_blueprint(blueprint(list(self.robots)))
