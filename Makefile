@@ -12,6 +12,7 @@ $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet -e '.[test,view]'
+	$(BIN)/python -m tests.foxglove_schemas $(VENV)/foxglove-schemas.json  # for the tests
 	touch $@
 
 setup: $(STAMP)
@@ -60,13 +61,14 @@ mutate: setup
 # systemd (systemd-analyze, and the PID 1 of the service tests), iproute2, can-utils (candump
 # records the vcan tests' bus traffic), patchelf (points a newer UML kernel fetched by
 # tests/uml at its own glibc where the distribution's kernel does not boot), chromium (the
-# headless browser of the view's tests, tests/integration/test_view.py).
-SYSTEM_PACKAGES := user-mode-linux kmod systemd iproute2 can-utils patchelf chromium
+# headless browser of the view's tests, tests/integration/test_view.py), nodejs (npm fetches
+# Foxglove's JSON schemas the recording's tests validate against: tests/foxglove_schemas.py).
+SYSTEM_PACKAGES := user-mode-linux kmod systemd iproute2 can-utils patchelf chromium nodejs
 system-deps:
 	@if command -v linux.uml >/dev/null && command -v modprobe >/dev/null \
 	    && command -v systemd-analyze >/dev/null && command -v ip >/dev/null \
 	    && command -v candump >/dev/null && command -v patchelf >/dev/null \
-	    && command -v chromium >/dev/null; then :; \
+	    && command -v chromium >/dev/null && command -v npm >/dev/null; then :; \
 	elif [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
 	  echo "installing $(SYSTEM_PACKAGES) (apt)"; \
 	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq \

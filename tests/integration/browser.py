@@ -29,7 +29,10 @@ CHROMIUM = shutil.which("chromium")
 FLAGS = ("--headless=new", "--no-sandbox", "--use-angle=swiftshader",
          "--enable-unsafe-swiftshader", "--no-first-run", "--disable-background-networking",
          "--disable-component-update", "--disable-sync", "--disable-default-apps",
-         "--mute-audio", "--hide-scrollbars", "--remote-debugging-port=0")
+         "--mute-audio", "--hide-scrollbars", "--remote-debugging-port=0",
+         "--host-resolver-rules=MAP * ~NOTFOUND, EXCLUDE 127.0.0.1")
+"""``--host-resolver-rules``: no name but loopback resolves, so nothing the page asks
+elsewhere leaves the machine (the tests use loopback only)."""
 START_TIMEOUT = 60.0
 """s for Chromium to open its DevTools port."""
 CALL_TIMEOUT = 60.0

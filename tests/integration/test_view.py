@@ -69,8 +69,12 @@ def _view(tmp: Path, endpoint: str) -> tuple[subprocess.Popen[bytes], str]:
     out = tmp / "view.out"
     cmd = [sys.executable, "-m", "wmmd.cli", "view", "--connect", endpoint,
            "--port", str(free_port()), "--grpc-port", str(free_port()), "--wait", "120"]
+    env = {**os.environ, "XDG_CONFIG_HOME": str(tmp / "config"), "HOME": str(tmp)}
+    rerun = Path(sys.executable).with_name("rerun")  # its analytics off in this home
+    subprocess.run([str(rerun), "analytics", "disable"], env=env, check=True,
+                   capture_output=True, timeout=60)
     with out.open("wb") as f, (tmp / "view.err").open("wb") as err:
-        proc = subprocess.Popen(cmd, stdout=f, stderr=err, cwd=ROOT)
+        proc = subprocess.Popen(cmd, stdout=f, stderr=err, cwd=ROOT, env=env)
     end = time.monotonic() + FIRST_ROBOT_TIMEOUT
     while time.monotonic() < end:
         m = re.search(r"^(http://\S+)$", out.read_text(), re.M)
