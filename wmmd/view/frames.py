@@ -1,5 +1,6 @@
 """What the view takes from a telemetry sample: pure functions of the JSON payloads
-(docs/telemetry.md), no Rerun, no Zenoh."""
+(docs/telemetry.md) and of the daemon's own recording's messages (docs/recording.md), no
+Rerun, no Zenoh."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+from wmmd.recording import codec
 from wmmd.telemetry import keys
 
 Pose2D = tuple[float, float, float]
@@ -88,3 +90,36 @@ def percentiles(body: Mapping[str, Any], name: str) -> dict[str, float]:
     if not isinstance(stat, Mapping):
         return {}
     return {k: float(v) for k, v in stat.items() if isinstance(v, int | float)}
+
+
+def from_cycle(msg: Mapping[str, Any], robot: str, joints: Sequence[str],
+               wall: float) -> list[tuple[str, dict[str, Any]]]:
+    """What one ``/wmmd/cycle`` message of the daemon's own recording (docs/recording.md)
+    shows, as the telemetry would have: a ``state`` sample and, for a learning controller,
+    an ``fnn`` one, keyed ``wmm/<robot>/<name>``; ``wall``: its log time (s)."""
+    snap, ref = codec.decode_snapshot(msg), codec.decode_reference(msg)
+    out = codec.decode_output(msg)
+    base = ref.base
+    state: dict[str, Any] = {
+        "t": snap.t, "wall": wall, "seq": msg["cycle"], "state": msg["state"],
+        "joints": list(joints), "q": snap.position.tolist(), "q_ref": ref.q.tolist(),
+        "q_error": (ref.q - snap.position).tolist(),
+        "effort_offset": out["effort_offset"].tolist() if out else [],
+        "odometry": {"x": snap.odometry.x, "y": snap.odometry.y,
+                     "theta": snap.odometry.theta},
+        "base_ref": None if base is None else {"x": base.x, "y": base.y, "theta": base.theta},
+    }
+    samples = [(keys.key(robot, keys.STATE), state)]
+    learner = msg.get("learner")
+    if isinstance(learner, Mapping):
+        samples.append((keys.key(robot, keys.FNN), {
+            "t": snap.t, "wall": wall, "rules": learner.get("rules"),
+            "fallbacks": learner.get("fallbacks")}))
+    return samples
+
+
+def from_recorded_event(msg: Mapping[str, Any], robot: str
+                        ) -> tuple[str, dict[str, Any]]:
+    """A ``/wmmd/events`` message (foxglove.Log with the event's own fields) as an
+    ``events`` sample."""
+    return keys.key(robot, keys.EVENTS), dict(msg.get("event") or {})

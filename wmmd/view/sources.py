@@ -1,14 +1,17 @@
 """Where the view's samples come from: the live telemetry (a Zenoh subscriber) or a
-recording of ``wmmd record`` played at its own pace. Either hands ``(key, payload)`` pairs
+recording played at its own pace (of ``wmmd record``, or the daemon's own:
+docs/recording.md). Either hands ``(key, payload)`` pairs
 to an inbox that the viewer's thread drains; a Zenoh callback does nothing else."""
 
 from __future__ import annotations
 
+import json
 import logging
 import queue
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import zenoh
 from mcap.reader import make_reader
@@ -56,19 +59,43 @@ class Recording:
     def _play(self) -> None:
         try:
             with self.path.open("rb") as f:
+                reader = make_reader(f)
+                daemon = {m.name: dict(m.metadata) for m in reader.iter_metadata()}.get("wmmd")
                 start: tuple[float, int] | None = None
-                for _, channel, message in make_reader(f).iter_messages(log_time_order=True):
-                    if not self._belongs(channel.topic):
+                for _, channel, message in reader.iter_messages(log_time_order=True):
+                    samples = self._samples(daemon, channel.topic, message)
+                    if not samples:
                         continue
                     if start is None:
                         start = (time.monotonic(), message.log_time)
                     due = start[0] + (message.log_time - start[1]) * 1e-9
                     if self._stop.wait(max(0.0, due - time.monotonic())):
                         return
-                    self._inbox.put((channel.topic, message.data))
+                    for sample in samples:
+                        self._inbox.put(sample)
                     self.count += 1
         finally:
             self.ended.set()
+
+    def _samples(self, daemon: dict[str, str] | None, topic: str, message: Any
+                 ) -> list[tuple[str, bytes]]:
+        """What a message hands the viewer: a telemetry key's sample as it is (a file of
+        ``wmmd record``); the daemon's own recording's cycles and events as the
+        telemetry would have shown them (:func:`frames.from_cycle`)."""
+        if daemon is None:
+            return [(topic, message.data)] if self._belongs(topic) else []
+        robot = daemon.get("robot", "")
+        if not frames.wanted(robot, self.robot):
+            return []
+        body = json.loads(message.data)
+        if topic == "/wmmd/cycle":
+            pairs = frames.from_cycle(body, robot, json.loads(daemon["joints"]),
+                                      message.log_time * 1e-9)
+        elif topic == "/wmmd/events":
+            pairs = [frames.from_recorded_event(body, robot)]
+        else:
+            return []
+        return [(key, json.dumps(value).encode()) for key, value in pairs]
 
     def _belongs(self, topic: str) -> bool:
         try:
