@@ -341,6 +341,11 @@ class Driver(ABC):
 
     INACTIVE_BEHAVIOUR = ""
     """What the joints do when not ACTIVE (hold on brakes, or zero torque)."""
+    command_latency_cycles = 0
+    """Cycles between the command written in a cycle and the first snapshot whose effort
+    it produced, beyond one: 0 where the next ``read`` measures it (MuJoCo steps the
+    physics with it in between); 1 where the drives apply a command at the next SYNC and
+    report the effort at the one after (CiA 402 synchronous PDOs)."""
 
     def __init__(self, joints: Sequence[JointSpec], geometry: BaseGeometry) -> None:
         if len({j.name for j in joints}) != len(joints):

@@ -174,16 +174,19 @@ def mujoco_timestep(path: Path) -> float:
     return float(option.get("timestep", 0.002)) if option is not None else 0.002
 
 
-def build_controller(cfg: WmmdConfig, joints: Sequence[JointSpec],
-                     model: RobotModel) -> LawController:
-    """The configured controller over ``joints`` with ``model``'s terms (ConfigError naming
-    what does not fit); the daemon's and the replay's (wmmd/recording/replay.py)."""
+def build_controller(cfg: WmmdConfig, joints: Sequence[JointSpec], model: RobotModel,
+                     command_latency: int) -> LawController:
+    """The configured controller over ``joints`` with ``model``'s terms, its training
+    pairs aligned to the driver's ``command_latency`` (cycles, ``Driver.
+    command_latency_cycles``); ConfigError naming what does not fit. The daemon's and the
+    replay's (wmmd/recording/replay.py)."""
     geometry = cfg.robot.geometry()
     try:
         return make_controller(
             joints, cfg.controller, controller_model(cfg, model),
             (geometry.wheel_radius, geometry.track), model.digest,
-            inertia=joint_inertia(cfg, model), period_s=cfg.loop.period_s)
+            inertia=joint_inertia(cfg, model), period_s=cfg.loop.period_s,
+            command_latency=command_latency)
     except ValueError as exc:
         raise ConfigError(cfg.source, "", str(exc)) from exc
 
@@ -195,7 +198,7 @@ def build_app(cfg: WmmdConfig, *, lockstep: bool = False) -> Application:
     joints = driver.joints
     model = RobotModel.from_mjcf(cfg.robot.model_path())
     check_against_model(cfg, model)
-    controller = build_controller(cfg, joints, model)
+    controller = build_controller(cfg, joints, model, driver.command_latency_cycles)
     limits = kinematic_limits(cfg)
     tasks = {name: task_plan(name, t, joints, model, limits, cfg.source)
              for name, t in cfg.tasks.items()}

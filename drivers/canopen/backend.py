@@ -139,6 +139,9 @@ class SocketCanDriver(Driver):
     what has a job of its own is apart (start-up steps, the bus cycle, supervision, the
     reset's plan, the nodes, the ramp)."""
 
+    command_latency_cycles = 1
+    """A cycle's RPDOs go out before the next SYNC, which applies them; the effort they
+    produce is what the drives report at the SYNC after (docs/can.md)."""
     INACTIVE_BEHAVIOUR = (
         "every drive is shut down (CiA 402 'ready to switch on'): power stage off, brakes "
         "engaged; SYNC and heartbeats keep running; no command survives leaving ACTIVE. "

@@ -123,3 +123,40 @@ def test_the_weight_filter_follows_a_changed_plant_after_a_long_time(settled: in
         f.learn(x, [5.0])
     assert f.predict(x)[0] == pytest.approx(5.0, abs=0.05)
     assert f.rules == 1 and f.counters["rejected"] == 0
+
+
+@pytest.mark.parametrize("latency", [0, 1, 2])
+def test_each_training_pair_holds_the_effort_its_command_produced(
+        latency: int, monkeypatch: pytest.MonkeyPatch) -> None:
+    """With the driver's command latency L (cycles), cycle k trains θ of cycle k − 1 − L
+    on the efforts measured at k − 1 and k: on CAN (L = 1) those of the command computed
+    two cycles before, as on MuJoCo (L = 0) those of the one before."""
+    terms = ModelTerms(gravity=lambda q: NOMINAL[2:],
+                       inverse_dynamics=lambda pose, q, v, dv: NOMINAL.copy())
+    c = make_controller(JOINTS, TrackingOptions(gains=GAINS, kind="fnn_ekf_ff"), terms,
+                        (0.1, 0.5), "digest", inertia=INERTIA, period_s=PERIOD,
+                        command_latency=latency)
+    assert isinstance(c, FnnEkf)
+    pairs: list[tuple[np.ndarray, np.ndarray]] = []
+    real = c.fnn.learn
+
+    def spy(theta: np.ndarray, target: np.ndarray) -> object:
+        pairs.append((theta.copy(), target.copy()))
+        return real(theta, target)
+
+    monkeypatch.setattr(c.fnn, "learn", spy)
+    thetas, others, efforts = [], [], []
+    for k in range(8):
+        efforts.append(np.full(8, float(k)))
+        ref = Sample(q=Q + OFFSET * (1 + k), v=np.zeros(8), a=np.zeros(8))  # θ differs a cycle
+        out = c.update(_still(k * PERIOD, efforts[-1]), ref, PERIOD)
+        assert c.theta is not None
+        thetas.append(c.theta.copy())
+        others.append(out.terms["robust"] + out.terms["feedforward"])
+    assert len(pairs) == 8 - 1 - latency  # none before the first command's effort is seen
+    for i, (theta, target) in enumerate(pairs):
+        k = i + 1 + latency  # the cycle that trained it
+        j = k - 1 - latency  # the cycle whose command produced efforts k − 1 and k
+        np.testing.assert_array_equal(theta, thetas[j])
+        np.testing.assert_allclose(target, 0.5 * (efforts[k - 1] + efforts[k]) - others[j],
+                                   rtol=0, atol=1e-12)

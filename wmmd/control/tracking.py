@@ -33,6 +33,7 @@ truth but not its disturbance). All are retunable; the three FNN kinds are learn
 
 from __future__ import annotations
 
+import collections
 import logging
 import math
 from collections.abc import Callable, Sequence
@@ -275,17 +276,26 @@ class FnnEkf(LawController):
 
     def __init__(self, joints: Sequence[JointSpec], options: TrackingOptions,
                  model: ModelTerms, geometry: tuple[float, float], *, model_digest: str,
-                 inertia: FloatArray, period_s: float) -> None:
+                 inertia: FloatArray, period_s: float, command_latency: int = 0) -> None:
         """``model_digest`` names the model the network learns against (its state file
-        keeps it); the rest as :class:`LawController`."""
+        keeps it); ``command_latency``: the cycles by which the driver's measured effort
+        lags the command beyond MuJoCo's (``Driver.command_latency_cycles``: 0 there, 1 on
+        CAN), so that each training pair holds the effort its θ's command produced; the
+        rest as :class:`LawController`."""
         super().__init__(joints, options, model, geometry, inertia=inertia,
                          period_s=period_s)
+        if command_latency < 0:
+            raise ValueError(f"command latency {command_latency} cycles: must be >= 0")
         self.fallbacks = 0
         self.paused = 0
         """Cycles the daemon paused learning in (:meth:`pause_learning`)."""
         self._pause = False
         self.fnn = self._make_fnn(joints, model_digest)
-        self._last: tuple[FloatArray, FloatArray, FloatArray] | None = None  # θ, ff, effort
+        self._pending: collections.deque[tuple[FloatArray, FloatArray]] = collections.deque(
+            maxlen=command_latency + 1)
+        """θ and the other terms of the last cycles, oldest first: the oldest is trained
+        once the efforts its command produced are measured."""
+        self._effort_prev: FloatArray | None = None  # the last cycle's measured effort
         self._last_t = -math.inf
         self.theta: FloatArray | None = None
         """The network's input in the last update (θ, SI units; None: none was computed, as
@@ -334,19 +344,21 @@ class FnnEkf(LawController):
                   other: FloatArray, dt: float) -> FloatArray:
         fnn = self.fnn
         self.theta = None
-        if self._last is not None and snap.t - self._last_t > 1.5 * dt:
-            self._last = None  # a gap (hold, fault, reset): the pair would span it
+        if snap.t - self._last_t > 1.5 * dt:
+            self._forget()  # a gap (hold, fault, reset): the pair would span it
         self._last_t = snap.t
         paused, self._pause = self._pause, False
         if paused:
             self.paused += 1
-            self._last = None
-        if self._last is not None and self.options.learn:
-            theta_prev, other_prev, effort_prev = self._last
-            target = 0.5 * (effort_prev + snap.effort) - other_prev
-            if fnn.learn(theta_prev, target).rejected:
+            self._forget()
+        pending = self._pending
+        if (len(pending) == pending.maxlen and self._effort_prev is not None
+                and self.options.learn):
+            theta_old, other_old = pending[0]
+            target = 0.5 * (self._effort_prev + snap.effort) - other_old
+            if fnn.learn(theta_old, target).rejected:
                 self.fallbacks += 1
-                self._last = None
+                self._forget()
                 return np.zeros_like(v_d)
         theta = self.theta = self._theta(snap, v_d, dv_d)
         y = fnn.predict(theta)
@@ -354,8 +366,15 @@ class FnnEkf(LawController):
             self.fallbacks += 1
             y = np.zeros_like(v_d)
         y = np.clip(y, -self.fnn_limit, self.fnn_limit)
-        self._last = None if paused else (theta, other, snap.effort.copy())
+        if not paused:
+            pending.append((theta, other))
+            self._effort_prev = snap.effort.copy()
         return y
+
+    def _forget(self) -> None:
+        """No training pair spans what came before."""
+        self._pending.clear()
+        self._effort_prev = None
 
     def _bounds(self) -> dict[str, FloatArray]:
         return {"fnn": self.fnn_limit}
@@ -386,11 +405,12 @@ CONTROLLERS: dict[str, type[LawController]] = {
 
 def make_controller(joints: Sequence[JointSpec], options: TrackingOptions,
                     model: ModelTerms, geometry: tuple[float, float], model_digest: str, *,
-                    inertia: FloatArray, period_s: float) -> LawController:
+                    inertia: FloatArray, period_s: float,
+                    command_latency: int = 0) -> LawController:
     """The controller of ``options.kind`` (ValueError naming the key when the options or
     the model do not fit it); arguments as :class:`LawController` and :class:`FnnEkf`."""
     cls = CONTROLLERS[options.kind]
     if issubclass(cls, FnnEkf):
         return cls(joints, options, model, geometry, model_digest=model_digest,
-                   inertia=inertia, period_s=period_s)
+                   inertia=inertia, period_s=period_s, command_latency=command_latency)
     return cls(joints, options, model, geometry, inertia=inertia, period_s=period_s)

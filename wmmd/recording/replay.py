@@ -95,7 +95,8 @@ def make_controller(cfg: WmmdConfig, header: Header, same: bool) -> tuple[Contro
     from wmmd.model import RobotModel
 
     joints = [j.spec() for j in cfg.robot.joints]
-    ctrl = build_controller(cfg, joints, RobotModel.from_mjcf(cfg.robot.model_path()))
+    ctrl = build_controller(cfg, joints, RobotModel.from_mjcf(cfg.robot.model_path()),
+                            int(header.meta["command_latency_cycles"]))
     if not isinstance(ctrl, Learning):
         return ctrl, "none (it does not learn)"
     if header.learner is None:

@@ -98,7 +98,7 @@ class Recording:
 
     def __init__(self, path: Path, options: RecordingOptions, cfg: WmmdConfig,
                  controller: Controller, joints: tuple[str, ...], robot: str, *,
-                 tap: FrameTap | None = None) -> None:
+                 tap: FrameTap | None = None, command_latency: int = 0) -> None:
         """Open ``path`` (RecordingError when it exists or cannot be made) and write the
         header: the configuration, the controller's learned state now, the metadata."""
         try:
@@ -122,14 +122,14 @@ class Recording:
             schema_id=self._writer.register_schema(
                 name=name, encoding="jsonschema", data=json.dumps(codec.SCHEMAS[name]).encode()))
             for topic, name in codec.TOPICS.items()}
-        self._header(cfg, controller, joints, robot)
+        self._header(cfg, controller, joints, robot, command_latency)
         self._closed = False
         self._thread = threading.Thread(target=self._run, name="wmmd-recording", daemon=True)
         self._thread.start()
         logger.info("recording to %s", path)
 
     def _header(self, cfg: WmmdConfig, controller: Controller, joints: tuple[str, ...],
-                robot: str) -> None:
+                robot: str, command_latency: int) -> None:
         now = time.time_ns()
         w = self._writer
         w.add_attachment(now, now, "config.json", "application/json", json.dumps(
@@ -140,7 +140,8 @@ class Recording:
         w.add_metadata("wmmd", {
             "format": FORMAT, "robot": robot, "backend": cfg.backend,
             "controller": controller.name, "joints": json.dumps(list(joints)),
-            "period_s": repr(cfg.loop.period_s), "python": platform.python_version(),
+            "period_s": repr(cfg.loop.period_s), "command_latency_cycles": str(command_latency),
+            "python": platform.python_version(),
             "numpy": np.__version__, "machine": platform.machine(),
             "processor": platform.processor(), "started_ns": str(now)})
 
@@ -244,7 +245,8 @@ def attach(app: Application, cfg: WmmdConfig, path: Path) -> Recording:
     options = cfg.recording
     tap = driver.open_frame_tap(options.can_queue) if options.can_frames else None
     rec = Recording(path, options, cfg, daemon.controller, tuple(j.name for j in driver.joints),
-                    cfg.telemetry.robot, tap=tap)
+                    cfg.telemetry.robot, tap=tap,
+                    command_latency=driver.command_latency_cycles)
     app.cycle_sinks.append(rec.on_cycle)
     app.event_sinks.append(rec.on_event)
     app.reconfigure_hooks.append(rec.on_retune)
