@@ -92,8 +92,9 @@ def _in_range(index: int, value: int) -> bool:
 @dataclass(frozen=True, slots=True)
 class ErrorDetails:
     """An LWA4 module's 0x200B after its last fault. What SCHUNK's firmware puts there is
-    not public (docs/can.md); the emulator's: the error code as ``detail``, the reason as
-    ``file``, ``line`` 0."""
+    not public (docs/can.md); the emulator's: the error code (0x603F) as ``detail``, the
+    reason as ``file``, the cause's :class:`~sim.emulator.dictionary.FaultLine` as
+    ``line``."""
 
     detail: float = 0.0
     file: str = ""
@@ -256,13 +257,15 @@ class EmulatedDrive:
         """The drive function is on: the joint follows its setpoint or stops under control."""
         return self.state in TORQUE_ON
 
-    def enter(self, after: State, why: str) -> None:
-        """Change state (lock held); the quick stop or fault reaction starts its ramp."""
+    def enter(self, after: State, why: str, line: int = 0) -> None:
+        """Change state (lock held); the quick stop or fault reaction starts its ramp, the
+        latter filling 0x200B (``line``: its cause's :class:`~sim.emulator.dictionary.
+        FaultLine`)."""
         before, self.state = self.state, after
         if after in (State.QUICK_STOP_ACTIVE, State.FAULT_REACTION_ACTIVE):
             self.timers.stop_since = self.clock.monotonic()
         if after is State.FAULT_REACTION_ACTIVE:  # error_code is the fault's
-            self.error_details = ErrorDetails(float(self.error_code), why)
+            self.error_details = ErrorDetails(float(self.error_code), why, line)
         logger.debug("node %d: %s -> %s (%s)", self.id, before, after, why)
         if after is State.QUICK_STOP_ACTIVE and \
                 QUICK_STOP_OPTIONS[self.quick_stop_option].ramp is None:
@@ -294,10 +297,11 @@ class EmulatedDrive:
                 self.enter(after, why)
 
     def fall_into_fault(self, code: int = EMCY_GENERIC, schunk_code: int = 0,
-                        persistent: bool = False, register: int = REGISTER_FAULT) -> None:
+                        persistent: bool = False, register: int = REGISTER_FAULT,
+                        line: int = odx.FaultLine.INJECTED) -> None:
         """Fault Reaction Active, then Fault (``persistent``: a reset fails until
-        :meth:`clear`). The EMCY goes first, as a drive's error handler sends it on the
-        event: a SYNC answered in between shows the old statusword."""
+        :meth:`clear`; ``line``: 0x200B:3). The EMCY goes first, as a drive's error handler
+        sends it on the event: a SYNC answered in between shows the old statusword."""
         manufacturer = bytes((SCHUNK_ERROR, schunk_code)) if schunk_code else b""
         with self._lock:
             self.send_emcy(code, register, manufacturer)
@@ -305,7 +309,7 @@ class EmulatedDrive:
             self.error_register = register
             self.injected.fault_cause = persistent
             if self.state is not State.FAULT:
-                self.enter(State.FAULT_REACTION_ACTIVE, f"error 0x{code:04X}")
+                self.enter(State.FAULT_REACTION_ACTIVE, f"error 0x{code:04X}", line)
 
     def cut_power(self) -> None:
         """The power stage's supply cut while the logic supply stays on (an E-stop circuit,
@@ -318,7 +322,8 @@ class EmulatedDrive:
             if self.profile.lwa4:
                 self.fall_into_fault(EMCY_DC_LINK_UNDER_VOLTAGE_2, SCHUNK_MOTOR_VOLTAGE_LOW,
                                      persistent=self.injected.fault_cause,
-                                     register=REGISTER_GENERIC | REGISTER_VOLTAGE)
+                                     register=REGISTER_GENERIC | REGISTER_VOLTAGE,
+                                     line=odx.FaultLine.POWER_CUT)
             else:
                 self.fall_into_fault(EMCY_BRAKE, persistent=self.injected.fault_cause,
                                      register=REGISTER_GENERIC)

@@ -11,6 +11,7 @@ canopen library's ObjectDictionary API; their defaults are the drives' factory v
 
 from __future__ import annotations
 
+import enum
 import logging
 from dataclasses import dataclass
 
@@ -47,6 +48,19 @@ COMM_EVENT_TIMER = 5
 ERROR_DETAILS = 0x200B
 DETAIL, DETAIL_FILE, DETAIL_LINE = 1, 2, 3
 """0x200B subindices: detail REAL32, file VISIBLE_STRING, line UNSIGNED16 (all ro)."""
+
+
+class FaultLine(enum.IntEnum):
+    """What an emulated module puts in 0x200B:3 ``line`` for each cause of a fault. The
+    firmware's own (the source line of the check that failed) is not public: these fixed
+    numbers stand in for it, one per reaction of the emulator, so that a test predicts them."""
+
+    INJECTED = 100
+    """``fault N``"""
+    POWER_CUT = 110
+    """``sto N``: the power stage's supply cut"""
+    MASTER_HEARTBEAT = 200
+    """the master's heartbeat lost (0x1016)"""
 PCB_TEMPERATURE = 0x200D
 TEMPERATURE_ACTUAL, TEMPERATURE_PERIOD = 1, 2
 """0x200D subindices: actual_pcb_temperature REAL32 ro (°C assumed), and

@@ -123,7 +123,8 @@ class DriveTimers:
         self.master_seen = None
         d.send_emcy(EMCY_HEARTBEAT, REGISTER_COMM_ERROR)
         if d.profile.lwa4:
-            self._fault_reaction(EMCY_HEARTBEAT, "master heartbeat lost")
+            self._fault_reaction(EMCY_HEARTBEAT, "master heartbeat lost",
+                                 odx.FaultLine.MASTER_HEARTBEAT)
         else:
             self._abort_connection(EMCY_HEARTBEAT, "master heartbeat lost")
 
@@ -139,12 +140,13 @@ class DriveTimers:
         d.send_emcy(EMCY_RPDO_TIMEOUT, REGISTER_COMM_ERROR)
         self._abort_connection(EMCY_RPDO_TIMEOUT, "RPDO1 deadline (0x1400 sub5)")
 
-    def _fault_reaction(self, code: int, why: str) -> None:
-        """Transition 13 for error ``code`` (its EMCY already sent)."""
+    def _fault_reaction(self, code: int, why: str, line: int = 0) -> None:
+        """Transition 13 for error ``code`` (its EMCY already sent; ``line``: an LWA4
+        module's 0x200B:3)."""
         d = self.drive
         d.error_code = code
         d.error_register = REGISTER_COMM_ERROR
-        d.enter(State.FAULT_REACTION_ACTIVE, why)
+        d.enter(State.FAULT_REACTION_ACTIVE, why, line)
 
     def _abort_connection(self, code: int, why: str) -> None:
         """The 0x6007 reaction to error ``code`` (its EMCY already sent)."""

@@ -6,6 +6,7 @@ square of the torque, the refresh only every 0x200D:2 ms, the ``heat`` injection
 from __future__ import annotations
 
 import struct
+from typing import Any
 
 import pytest
 from canopen.sdo.exceptions import SdoAbortedError
@@ -102,10 +103,33 @@ def test_a_fault_fills_the_error_details_and_a_reset_keeps_them() -> None:
     d.fall_into_fault(0x4310, 0x80)
     assert struct.unpack("<f", d.local.get_data(0x200B, 1))[0] == float(0x4310)
     assert d.local.get_data(0x200B, 2) == b"error 0x4310"
-    assert d.local.get_data(0x200B, 3) == b"\x00\x00"
+    assert d.local.get_data(0x200B, 3) == struct.pack("<H", 100)  # FaultLine.INJECTED
     fake.t += 0.05
     d.poll(fake.t)  # the fault reaction's end: Fault
     for cw in (0x0000, 0x0080):  # the fault reset's rising edge
         d.apply_controlword(cw)
     assert d.state.name == "SWITCH_ON_DISABLED"
     assert d.local.get_data(0x200B, 2) == b"error 0x4310"  # the last fault's, still
+
+
+def lose_the_masters_heartbeat(d: EmulatedDrive, fake: FakeClock) -> None:
+    write(d, 0x1016, 1, "<I", (0x7F << 16) | 80)
+    d.timers.master_seen = fake.t  # its last heartbeat, then none for 100 ms
+    fake.t += 0.1
+    d.poll(fake.t)
+
+
+@pytest.mark.parametrize(("cause", "code", "line"), [
+    (lambda d, fake: d.fall_into_fault(0x4310), 0x4310, 100),
+    (lambda d, fake: d.cut_power(), 0x3222, 110),
+    (lose_the_masters_heartbeat, 0x8130, 200),
+], ids=["fault", "sto", "master-heartbeat"])
+def test_each_cause_of_a_fault_has_its_own_line(cause: Any, code: int, line: int) -> None:
+    """0x200B:1 the fault's error code, :3 the emulator's number for the cause
+    (``FaultLine``, docs/emulator.md): what the master's report of a fault is tested by."""
+    fake = FakeClock()
+    d, _ = enabled(ARM, fake)
+    cause(d, fake)
+    assert d.state.name == "FAULT_REACTION_ACTIVE"
+    assert struct.unpack("<f", d.local.get_data(0x200B, 1))[0] == float(code)
+    assert struct.unpack("<H", d.local.get_data(0x200B, 3))[0] == line
