@@ -42,9 +42,11 @@ Threads, and what each may touch:
   are single assignments).
 
 - **the cycle's end** (either thread above): the diagnostics channel
-  (:mod:`~drivers.canopen.diagnostics`) settles the last SDO exchange and sends at most one
-  request, never waiting; its answers are stored by the notifier thread; its notices are
-  drained by the control thread (``notices()``).
+  (:mod:`~drivers.canopen.diagnostics`) settles the last SDO exchange, notes the modules'
+  faults and sends at most one request, never waiting; its answers are stored by the
+  notifier thread; its notices are drained by the control thread (``notices()``). A reset
+  (control thread) sets its ``resetting`` flag and waits until no exchange is in flight
+  before the library's SDO clients may be used.
 
 ``diagnostics()`` may be called from any thread: it reads plain ints and flags without a
 lock (a count may be one behind).
@@ -175,7 +177,8 @@ class SocketCanDriver(Driver):
         self.quick_stop_at = math.nan
         """Monotonic time the last quick stop was sent."""
         self.diag = DiagnosticsChannel(self.nodes, options.diagnostics, options.sync_period,
-                                       self.clock, self._diagnosing, self._now)
+                                       self.clock, self._diagnosing, self._watching_faults,
+                                       self._now)
         self.cycle.side_channel = self.diag.kick
         self._tap: FrameTap | None = None
         """The frame tap opened last (``open_frame_tap``), given to every bus opened."""
@@ -270,6 +273,17 @@ class SocketCanDriver(Driver):
         self._quick_stop_now()
 
     def _reset_fault(self) -> None:
+        """The reset with the diagnostics channel silent (its ``resetting``), once no
+        exchange of it is in flight: the nodes' own SDO clients are used undisturbed."""
+        self.diag.resetting = True
+        try:
+            self.cycle.wait(lambda: self.diag.idle, 3 * self.options.sync_period + 0.5,
+                            lambda: "a diagnostics exchange still in flight")
+            self._reset()
+        finally:
+            self.diag.resetting = False
+
+    def _reset(self) -> None:
         """The reset's checks and :func:`~drivers.canopen.recovery.plan`, the nodes
         configured again or started as it says, the latch lifted, then every drive
         fault-reset and shut down (each checked by the walk) and the commutation where a
@@ -502,6 +516,12 @@ class SocketCanDriver(Driver):
         return self.state in (LifecycleState.INACTIVE, LifecycleState.ACTIVE) and \
             not self.cycle.stop_latch.is_set()
 
+    def _watching_faults(self) -> bool:
+        """The diagnostics channel notes the modules' faults and may read their 0x200B:
+        INACTIVE, ACTIVE or FAULT (not while UNCONFIGURED: the start-up's SDO)."""
+        return self.state in (LifecycleState.INACTIVE, LifecycleState.ACTIVE,
+                              LifecycleState.FAULT)
+
     def check_silence(self) -> None:
         """Heartbeat loss between cycles (the clock checks at least every quarter period)."""
         if not self._supervise:
@@ -681,7 +701,8 @@ class SocketCanDriver(Driver):
         return tap
 
     def notices(self) -> list[Notice]:
-        """The diagnostics channel's threshold crossings since the last call."""
+        """The diagnostics channel's threshold crossings and faults' error details since
+        the last call (control thread, in every state)."""
         queue = self.diag.notices
         return [queue.popleft() for _ in range(len(queue))]
 

@@ -10,6 +10,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Literal
 
+import can
 import numpy as np
 import pytest
 
@@ -35,6 +36,11 @@ def bench() -> Iterator[Bench]:
     b = Bench(commutated=True)
     yield b
     b.close()
+
+
+def details_request(m: can.Message) -> bool:
+    """The diagnostics channel's upload of a faulted module's 0x200B (not the reset's)."""
+    return bytes(m.data[:3]) == b"\x40\x0b\x20"
 
 
 def named_once_each(cause: str) -> dict[int, str]:
@@ -79,7 +85,8 @@ def test_an_estop_of_every_drive_is_one_fault_naming_every_node_and_one_reset_af
         d.reset_fault()
     assert d.state is LifecycleState.FAULT and d.cycle.stop_latch.is_set()
 
-    # released: one reset brings every drive back, no SDO (no commutation), no NMT
+    # released: one reset brings every drive back, no SDO (no commutation; the diagnostics
+    # channel's 0x200B uploads of the faulted modules apart), no NMT
     bench.emulator.inject_all("sto-release", NODES)
     drain(bench)
     d.reset_fault()
@@ -94,8 +101,8 @@ def test_an_estop_of_every_drive_is_one_fault_naming_every_node_and_one_reset_af
     assert healthy(snap) and d.state is LifecycleState.ACTIVE
     np.testing.assert_allclose(snap.position[arm], held, atol=1e-3)  # positions kept
     frames = drain(bench)
-    assert not [m for m in frames if SDO_REQUEST < m.arbitration_id <= SDO_REQUEST + 127
-                or m.arbitration_id == 0]
+    assert not [m for m in frames if (SDO_REQUEST < m.arbitration_id <= SDO_REQUEST + 127
+                and not details_request(m)) or m.arbitration_id == 0]
     assert bench.cycles_until(lambda s: healthy(s) and d.state is LifecycleState.ACTIVE)
 
 
