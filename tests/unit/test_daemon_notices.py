@@ -81,3 +81,19 @@ def test_a_task_is_not_started_while_a_drive_asks_to_hold(daemon_parts) -> None:
     daemon.submit(StartTask("reach"))
     cycles(app, 2)
     assert daemon.state is S.RUNNING
+
+
+def test_a_notice_in_fault_is_a_warning_event(daemon_parts) -> None:  # noqa: F811
+    """The bus's error details come after the driver's FAULT (docs/can.md): the daemon
+    drains notices in every state."""
+    app, events, _ = daemon_parts
+    driver = app.daemon.driver
+    driver.inject_fault("arm_3", "over-temperature", 0x4310)
+    cycles(app, 1)
+    assert app.daemon.state is S.FAULT
+    details = "node 5 (arm_3): error details 0x200B: detail 17168, line 100"
+    feed(driver, Notice(1.0, "arm_3", details))
+    cycles(app, 1)
+    assert app.daemon.state is S.FAULT
+    assert [(e.kind, e.state, e.reason, e.joint) for e in events][-1] == (
+        "warning", "fault", details, "arm_3")
