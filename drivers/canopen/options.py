@@ -75,8 +75,9 @@ class DiagnosticsOptions:
     channel"), and the temperatures that warn and hold."""
 
     enabled: bool = field(default=True, metadata={
-        "doc": "read every LWA4 module's board temperature while INACTIVE or ACTIVE; false: "
-               "no diagnostics read (the wheel drives never are: they offer no 0x200D)"})
+        "doc": "read every LWA4 module's board temperature while INACTIVE or ACTIVE, and a "
+               "faulted module's error details (0x200B) once per fault; false: no "
+               "diagnostics read (the wheel drives never are: they offer neither)"})
     interval: float = field(default=5.0, metadata={
         "doc": "time between two reads of one module's temperature (the module refreshes "
                "it every 0x200D:2 ms, 20 s from the factory: a reading is up to that much "

@@ -98,6 +98,9 @@ COMMUTATION = "commutation search on nodes"
 need one)."""
 DIAGNOSTICS_UPLOAD = b"\x40\x0d\x20\x01"
 """An SDO upload request of 0x200D:1 (the diagnostics channel's board temperature)."""
+DIAGNOSTICS_UPLOADS = (DIAGNOSTICS_UPLOAD, b"\x40\x0b\x20\x01", b"\x40\x0b\x20\x03")
+"""The diagnostics channel's SDO uploads: the temperature and a faulted module's error
+details (0x200B:1 detail, :3 line), read after a FAULT."""
 QUICK_STOP = 0x0002
 DISABLE_OPERATION = 0x0007
 """The first controlword of the deactivation that ``on_violation: fault`` makes (a
@@ -433,8 +436,8 @@ def test_sto_on_every_drive_then_release(bench: Matrix, recorder: BusRecorder) -
     detection, stop = quick_stopped(frames, t0, emcy_time(frames, NODES, t0), name, PERIOD)
     assert not [m for m in frames if m.timestamp >= t_release
                 and 0x600 < m.arbitration_id <= 0x67F
-                and bytes(m.data[:4]) != DIAGNOSTICS_UPLOAD], \
-        "an SDO request after the release (but the diagnostics channel's 0x200D:1 uploads)"
+                and bytes(m.data[:4]) not in DIAGNOSTICS_UPLOADS], \
+        "an SDO request after the release (but the diagnostics channel's uploads)"
     ROWS.append(Row(name, "the first EMCY (0x3222 LWA4, 0x5441 wheels)", detection,
                     stop + "; one FAULT naming all 8", f"reset refused during the cut; {how} "
                     "after the release (no SDO, no commutation)", recovery,
