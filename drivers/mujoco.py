@@ -9,7 +9,11 @@ servo (PI on the velocity error + ``effort_offset``), all saturated at the joint
 limit. A brake is a stiff joint constraint at the position latched when the drive was
 disabled. Perturbations of the simulated "truth" (friction, damping, armature, payload,
 disturbance torques) are applied after loading the file, never written in it, so the nominal
-model built from the same file differs from the truth by exactly them.
+model built from the same file differs from the truth by exactly them. ``change_truth``
+changes the payload, the dry friction and the disturbance at run time, between two reads
+(``wmmd bench adapt``): only the simulator's truth, nothing on the driver interface, and no
+model built from the configuration (the controller's, an oracle's) learns of it; a new
+``configure`` starts from the configured truth again.
 """
 
 from __future__ import annotations
@@ -40,7 +44,7 @@ from drivers.base import (
     Pose2D,
     Snapshot,
 )
-from drivers.mujoco_options import DriveGains, MujocoOptions
+from drivers.mujoco_options import Disturbance, DriveGains, MujocoOptions
 
 logger = logging.getLogger(__name__)
 
@@ -148,10 +152,48 @@ class MujocoDriver(Driver):
         model.actuator_forcelimited[act] = 1
         limit = self._emax * self._inv_gear  # actuator space: joint torque = gear · force
         model.actuator_forcerange[act] = np.column_stack([-limit, limit])
-        dist = self.options.perturbations.disturbance
+        self._friction0 = model.dof_frictionloss[self._dadr].copy()
+        self._payload = model.body("payload").id
+        self._set_disturbance(model, self.options.perturbations.disturbance)
+
+    def _set_disturbance(self, model: mujoco.MjModel, dist: Mapping[str, Disturbance]) -> None:
+        """The disturbance torques per joint from the next step on."""
         self._dist_dof = np.array([model.joint(n).dofadr[0] for n in dist], dtype=np.int64)
         self._dist_amp = np.array([d.amplitude for d in dist.values()])
         self._dist_omega = np.array([d.omega for d in dist.values()])
+
+    # -- run-time changes of the simulated truth (benches; never on the bus) ----------
+    def change_truth(self, *, payload_mass: float | None = None,
+                     friction_scale: float | None = None,
+                     disturbance: Mapping[str, Disturbance] | None = None) -> None:
+        """Change the simulated truth from the next read on (call it between reads, from
+        the control thread; after configure). ``payload_mass`` (kg): the point mass at the
+        flange, in place of the present one; ``friction_scale``: every joint's dry friction
+        as that multiple of the configured truth's; ``disturbance``: the disturbance
+        torques per joint, in place of the present ones. The derived constants of the model
+        (subtree masses, inverse weights of the constraints) are recomputed after a payload
+        change, as compiling with that mass would have set them. ValueError on a negative
+        value or an unknown joint."""
+        if payload_mass is not None and payload_mass < 0.0:
+            raise ValueError(f"payload_mass {payload_mass} kg < 0")
+        if friction_scale is not None and friction_scale < 0.0:
+            raise ValueError(f"friction_scale {friction_scale} < 0")
+        unknown = sorted(set(disturbance or ()) - set(self.joint_names))
+        if unknown:
+            raise ValueError(f"disturbance: unknown joint(s) {unknown}")
+        with self._lock:
+            model = self.model
+            if payload_mass is not None:
+                model.body_mass[self._payload] = payload_mass
+                mujoco.mj_setConst(model, mujoco.MjData(model))  # scratch data: ours stays
+            if friction_scale is not None:
+                model.dof_frictionloss[self._dadr] = friction_scale * self._friction0
+            if disturbance is not None:
+                self.data.qfrc_applied[self._dist_dof] = 0.0  # the joints left undisturbed
+                self._set_disturbance(model, disturbance)
+        logger.info("simulated truth changed: payload %s kg, friction ×%s, disturbance on %s",
+                    payload_mass, friction_scale,
+                    sorted(disturbance) if disturbance is not None else None)
 
     def _reset_commands(self) -> None:
         n = len(self.joints)
