@@ -323,7 +323,8 @@ OPTIONAL: dict[str, tuple[str, ...]] = {
 its module (``wmmd cmd`` starts in a fraction of a second instead of importing the
 planner, the solvers and the benchmarks); any other imports them all (``--help``)."""
 BENCHES = ("wmmd.telemetry.bench", "wmmd.bench.fnn", "wmmd.bench.realtime",
-           "wmmd.bench.tracking", "wmmd.bench.can", "wmmd.bench.recording", "wmmd.bench.soak")
+           "wmmd.bench.tracking", "wmmd.bench.can", "wmmd.bench.recording", "wmmd.bench.soak",
+           "wmmd.bench.adapt")
 """Modules adding ``wmmd bench`` subcommands (besides ``loop``)."""
 
 

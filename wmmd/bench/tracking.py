@@ -126,17 +126,24 @@ def arm_columns(joints: Sequence[JointSpec]) -> slice:
     return slice(at[0], at[-1] + 1)
 
 
-def bench_controller(cfg: WmmdConfig, kind: str, laps: int, task: str,
-                     on_lap: Any = None) -> dict[str, Any]:
-    """All laps of one controller: per-lap metrics, final rule count, update timing."""
+def lockstep_app(cfg: WmmdConfig, kind: str) -> tuple[Application, LapRecorder, slice]:
+    """A lockstep daemon of controller ``kind`` with a lap recorder on its records, and
+    the arm's columns; not yet started."""
     controller = dataclasses.replace(cfg.controller, kind=kind)  # type: ignore[arg-type]
     cfg = replace_config(cfg, controller=controller)
     app = build_app(cfg, lockstep=True)
-    daemon = app.daemon
     model = RobotModel.from_mjcf(cfg.robot.model_path())
-    arm = arm_columns(daemon.driver.joints)
-    recorder = LapRecorder(daemon, model, arm)
+    arm = arm_columns(app.daemon.driver.joints)
+    recorder = LapRecorder(app.daemon, model, arm)
     app.record_sinks.append(recorder)
+    return app, recorder, arm
+
+
+def bench_controller(cfg: WmmdConfig, kind: str, laps: int, task: str,
+                     on_lap: Any = None) -> dict[str, Any]:
+    """All laps of one controller: per-lap metrics, final rule count, update timing."""
+    app, recorder, arm = lockstep_app(cfg, kind)
+    daemon = app.daemon
     try:
         daemon.start()
         per_lap = run_laps(app, task, laps, recorder, arm, max_lap_s=600.0, on_lap=on_lap)
