@@ -380,7 +380,8 @@ def _print_table(report: dict[str, Any]) -> None:
     laps = report["laps"]
     print(f"task {report['task']}, {laps} laps; arm joint RMS per lap (°):")
     for e in report["events"]:
-        print(f"  before lap {e['lap']}: {e['kind']} {e['value']:g} ({e['unit']})")
+        on = f" on {e['joint']}, {e['omega_rad_s']:g} rad/s" if "joint" in e else ""
+        print(f"  before lap {e['lap']}: {e['kind']} {e['value']:g} ({e['unit']}){on}")
     print(f"  {'controller':<16}" + "".join(f"{i:>7}" for i in range(1, laps + 1)))
     for kind, r in report["controllers"].items():
         print(f"  {kind:<16}" + "".join(f"{x:7.3f}" for x in r["arm_joint_rms_deg"]))
