@@ -15,6 +15,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -187,30 +188,15 @@ def test_a_replay_says_where_an_answer_differs(lap: Path, tmp_path: Path) -> Non
     """One recorded setpoint changed by one ulp: the replay exits 1 naming that cycle."""
     changed = tmp_path / "changed.mcap"
     target = 500
-    with lap.open("rb") as f, changed.open("wb") as g:
-        reader, writer = make_reader(f), Writer(g)
-        writer.start()
-        ids: dict[int, int] = {}
-        for a in reader.iter_attachments():
-            writer.add_attachment(a.create_time, a.log_time, a.name, a.media_type, a.data)
-        for m in reader.iter_metadata():
-            writer.add_metadata(m.name, dict(m.metadata))
-        for schema, channel, message in reader.iter_messages(log_time_order=False):
-            assert schema is not None
-            if channel.id not in ids:
-                sid = writer.register_schema(schema.name, schema.encoding, schema.data)
-                ids[channel.id] = writer.register_channel(channel.topic, channel.message_encoding,
-                                                          sid)
-            data = message.data
-            if channel.topic == "/wmmd/cycle":
-                body = json.loads(data)
-                if body["cycle"] == target:
-                    sp = codec.unpack(body["control"]["setpoint"])
-                    sp[3] = np.nextafter(sp[3], np.inf)
-                    body["control"]["setpoint"] = codec.pack(sp)
-                    data = json.dumps(body).encode()
-            writer.add_message(ids[channel.id], message.log_time, data, message.publish_time)
-        writer.finish()  # type: ignore[no-untyped-call]
+
+    def one_ulp(body: dict[str, Any]) -> dict[str, Any]:
+        if body["cycle"] == target:
+            sp = codec.unpack(body["control"]["setpoint"])
+            sp[3] = np.nextafter(sp[3], np.inf)
+            body["control"]["setpoint"] = codec.pack(sp)
+        return body
+
+    _rewrite(lap, changed, one_ulp)
     run = wmmd("replay", str(changed), "--json")
     assert run.returncode == 1
     report = json.loads(run.stdout)
@@ -372,3 +358,91 @@ def test_a_reload_that_retunes_the_controller_is_replayed_where_it_happened(
     assert [m["after_cycle"] for m in by_topic["/wmmd/config"]] == [149]
     report = replay(out)
     assert report["exact"] is True and report["compared"] == 300
+
+
+def _rewrite(src: Path, dst: Path,
+             edit: Callable[[dict[str, Any]], dict[str, Any] | None]) -> None:
+    """``src`` copied into ``dst`` message by message, each cycle message through ``edit``
+    (None: left out)."""
+    with src.open("rb") as f, dst.open("wb") as g:
+        reader, writer = make_reader(f), Writer(g)
+        writer.start()
+        ids: dict[int, int] = {}
+        for a in reader.iter_attachments():
+            writer.add_attachment(a.create_time, a.log_time, a.name, a.media_type, a.data)
+        for m in reader.iter_metadata():
+            writer.add_metadata(m.name, dict(m.metadata))
+        for schema, channel, message in reader.iter_messages(log_time_order=False):
+            assert schema is not None
+            if channel.id not in ids:
+                sid = writer.register_schema(schema.name, schema.encoding, schema.data)
+                ids[channel.id] = writer.register_channel(channel.topic, channel.message_encoding,
+                                                          sid)
+            data = message.data
+            if channel.topic == "/wmmd/cycle":
+                body = edit(json.loads(data))
+                if body is None:
+                    continue
+                data = json.dumps(body).encode()
+            writer.add_message(ids[channel.id], message.log_time, data, message.publish_time)
+        writer.finish()  # type: ignore[no-untyped-call]
+
+
+def test_a_dropped_cycle_is_named_and_the_answers_before_it_compared(lap: Path,
+                                                                     tmp_path: Path) -> None:
+    gap = tmp_path / "gap.mcap"
+    _rewrite(lap, gap, lambda body: None if body["cycle"] == 300 else body)
+    run = wmmd("replay", str(gap), "--json")
+    assert run.returncode == 0, run.stderr
+    report = json.loads(run.stdout)
+    assert report["first_missing_cycle"] == 300 and report["exact"] is True
+    assert report["compared"] == sum(1 for c in read_all(lap)[1]["/wmmd/cycle"]
+                                     if c["control"] is not None and c["cycle"] < 300)
+    assert "cycle 300" in run.stderr and "dropped" in run.stderr
+
+
+def test_a_recording_cut_off_replays_what_it_holds(lap: Path, tmp_path: Path) -> None:
+    """As a daemon killed mid-run leaves it: no summary, the last chunk half written."""
+    cut = tmp_path / "cut.mcap"
+    data = lap.read_bytes()
+    cut.write_bytes(data[:len(data) // 2])
+    run = wmmd("replay", str(cut), "--json")
+    assert run.returncode == 0, run.stderr
+    report = json.loads(run.stdout)
+    assert report["truncated"] and report["exact"] is True
+    assert 100 < report["compared"] < len(read_all(lap)[1]["/wmmd/cycle"])
+    assert "ends early" in run.stderr
+
+
+def test_a_file_that_cannot_be_written_ends_the_recording_not_the_cycle(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The disk full (ENOSPC from the writer): logged once, ``failed`` in the status,
+    the control thread's calls go on and ``close`` returns."""
+    import errno
+
+    from wmmd.options import load_config
+    from wmmd.recording.options import RecordingOptions
+    from wmmd.recording.writer import Recording
+    from wmmd.records import Event
+
+    def full(self: Recording, kind: str, wall_ns: int, item: Any) -> None:
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(Recording, "_write", full)
+
+    class Plain:
+        name = "pd"
+
+    rec = Recording(tmp_path / "full.mcap", RecordingOptions(queue=16),
+                    load_config(ROOT / "config" / "wmmd.yaml"), Plain(),  # type: ignore[arg-type]
+                    ("a",), "r")
+    ev = Event(0.0, "state", "hold", "x")
+    rec.on_event(ev)
+    deadline = time.monotonic() + 30
+    while rec.status()["failed"] is None and time.monotonic() < deadline:
+        rec.on_event(ev)  # the control thread goes on; nothing waits
+        time.sleep(0.01)
+    assert "No space left on device" in str(rec.status()["failed"])
+    for _ in range(100):
+        rec.on_event(ev)
+    rec.close()

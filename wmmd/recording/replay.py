@@ -53,20 +53,85 @@ class Header:
     learner: bytes | None
 
 
-def read_header(reader: Any, path: Path) -> Header:
-    """The header of an open MCAP ``reader`` (ReplayError naming what is missing)."""
-    meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+@dataclass
+class Scan:
+    """One pass over a recording's records, in file order, to its end or to where it was
+    cut off (a daemon killed, a disk full): the metadata, attachments, the reloads'
+    options by the cycle they followed, the number of cycles."""
+
+    meta: dict[str, dict[str, str]] = field(default_factory=dict)
+    files: dict[str, bytes] = field(default_factory=dict)
+    configs: dict[int, list[dict[str, Any]]] = field(default_factory=dict)
+    cycles: int = 0
+    truncated: str | None = None
+
+
+def records(path: Path, topics: frozenset[str]) -> Iterator[Any]:
+    """Every record of ``path`` in file order, a message only of ``topics`` (as
+    ``(topic, record)``); a file cut off ends the iteration with ``Truncated``."""
+    from mcap.exceptions import McapError
+    from mcap.records import Channel, Message
+    from mcap.stream_reader import StreamReader
+
+    channels: dict[int, str] = {}
+    with path.open("rb") as f:
+        try:
+            for record in StreamReader(f).records:
+                if isinstance(record, Channel):
+                    channels[record.id] = record.topic
+                elif isinstance(record, Message):
+                    topic = channels.get(record.channel_id, "")
+                    if topic in topics:
+                        yield topic, record
+                else:
+                    yield record
+        except (McapError, EOFError, ValueError) as exc:
+            yield Truncated(f"{type(exc).__name__}: {exc}")
+
+
+@dataclass(frozen=True)
+class Truncated:
+    """Where a recording's records end before the file's end (why)."""
+
+    why: str
+
+
+def scan(path: Path) -> Scan:
+    """The first pass (see :class:`Scan`)."""
+    from mcap.records import Attachment, Metadata
+
+    out = Scan()
+    for item in records(path, frozenset(("/wmmd/cycle", "/wmmd/config"))):
+        if isinstance(item, Metadata):
+            out.meta[item.name] = dict(item.metadata)
+        elif isinstance(item, Attachment):
+            out.files[item.name] = item.data
+        elif isinstance(item, Truncated):
+            out.truncated = item.why
+        elif isinstance(item, tuple) and item[0] == "/wmmd/cycle":
+            out.cycles += 1
+        elif isinstance(item, tuple):
+            body = json.loads(item[1].data)
+            out.configs.setdefault(int(body["after_cycle"]), []).append(body["controller"])
+    return out
+
+
+def read_header(found: Scan, path: Path) -> Header:
+    """The header of a scanned recording (ReplayError naming what is missing)."""
+    meta = found.meta
     if "wmmd" not in meta:
+        if found.truncated is not None and not meta:
+            raise ReplayError(f"{path}: not a readable recording ({found.truncated})")
         raise ReplayError(f"{path}: not a recording of the daemon (no `wmmd` metadata; "
                           "`wmmd record` files hold the telemetry only)")
     if meta["wmmd"].get("format") != FORMAT:
         raise ReplayError(f"{path}: recording format {meta['wmmd'].get('format')!r}, this "
                           f"build replays {FORMAT!r}")
-    files = {a.name: a.data for a in reader.iter_attachments()}
-    if "config.json" not in files:
+    if "config.json" not in found.files:
         raise ReplayError(f"{path}: no config.json attachment")
-    doc = json.loads(files["config.json"])
-    return Header(meta["wmmd"], str(doc["source"]), doc["config"], files.get("learner.wmmdfnn"))
+    doc = json.loads(found.files["config.json"])
+    return Header(meta["wmmd"], str(doc["source"]), doc["config"],
+                  found.files.get("learner.wmmdfnn"))
 
 
 def platform_differences(meta: dict[str, str]) -> list[str]:
@@ -188,41 +253,42 @@ class Series:
     replayed: list[FloatArray] = field(default_factory=list)
 
 
-def _messages(reader: Any) -> Iterator[tuple[str, dict[str, Any]]]:
-    """The cycle and config messages in the order they were written."""
-    for _, channel, message in reader.iter_messages(topics=["/wmmd/cycle", "/wmmd/config"],
-                                                    log_time_order=False):
-        yield channel.topic, json.loads(message.data)
-
-
-def _cycle_count(reader: Any) -> int:
-    summary = reader.get_summary()
-    if summary is None or summary.statistics is None:
-        return 0
-    ids = [c.id for c in summary.channels.values() if c.topic == "/wmmd/cycle"]
-    return sum(summary.statistics.channel_message_counts.get(i, 0) for i in ids)
+def _cycles(path: Path) -> Iterator[dict[str, Any]]:
+    """The cycle messages in the order they were written (to where the file was cut)."""
+    for item in records(path, frozenset(("/wmmd/cycle",))):
+        if isinstance(item, tuple):
+            yield json.loads(item[1].data)
 
 
 def replay(path: Path, kind: Kind | None = None, plots: Path | None = None,
            progress: IO[str] | None = None) -> dict[str, Any]:
     """Replay ``path``; returns the report (JSON-able). ReplayError for a file that cannot
     be replayed."""
-    from mcap.exceptions import McapError
-    from mcap.reader import make_reader
-
     try:
-        with path.open("rb") as f:
-            reader = make_reader(f)
-            header = read_header(reader, path)
-            return _run(reader, header, path, kind, plots, Progress(_cycle_count(reader),
-                                                                     progress))
+        found = scan(path)
+        header = read_header(found, path)
+        return _run(found, header, path, kind, plots, Progress(found.cycles, progress))
     except OSError as exc:
         raise ReplayError(f"{path}: {exc.strerror or exc}") from exc
-    except (McapError, ValueError, KeyError, TypeError) as exc:
+    except (ValueError, KeyError, TypeError) as exc:
         raise ReplayError(f"{path}: not a readable recording: {exc!r}") from exc
 
 
-def _run(reader: Any, header: Header, path: Path, kind: Kind | None, plots: Path | None,
+def _retune(ctrl: Controller, options: list[dict[str, Any]], cfg: WmmdConfig, path: Path,
+            after: int) -> None:
+    """Apply the reloads recorded after cycle ``after`` (ReplayError if one is refused)."""
+    if not isinstance(ctrl, Retunable):
+        return
+    for data in options:
+        tuned = build(TrackingOptions, data, str(path), "controller")
+        try:
+            ctrl.retune(dataclasses.replace(tuned, kind=cfg.controller.kind))
+        except ValueError as exc:
+            raise ReplayError(f"{path}: the reload recorded after cycle {after} does not "
+                              f"apply to {cfg.controller.kind}: {exc}") from exc
+
+
+def _run(found: Scan, header: Header, path: Path, kind: Kind | None, plots: Path | None,
          bar: Progress) -> dict[str, Any]:
     recorded_kind = header.meta["controller"]
     same = kind is None or kind == recorded_kind
@@ -231,18 +297,17 @@ def _run(reader: Any, header: Header, path: Path, kind: Kind | None, plots: Path
     period = float(header.meta["period_s"])
     cmp, series = Comparison(), Series()
     effort = np.array([j.spec().mode is DriveMode.EFFORT for j in cfg.robot.joints])
-    cycles = 0
+    cycles = expected = 0
+    gap: int | None = None
     t_first = t_last = None
     started = time.perf_counter()
-    for topic, msg in _messages(reader):
-        if topic == "/wmmd/config":
-            if isinstance(ctrl, Retunable):
-                options = build(TrackingOptions, msg["controller"], str(path), "controller")
-                if not same:
-                    options = dataclasses.replace(options, kind=cfg.controller.kind)
-                ctrl.retune(options)
-            continue
-        cycles += 1
+    for msg in _cycles(path):
+        n = int(msg["cycle"])
+        if n != expected and gap is None:
+            gap = expected  # a dropped cycle: the controller's state no longer the daemon's
+        for after in sorted(a for a in found.configs if a < n):
+            _retune(ctrl, found.configs.pop(after), cfg, path, after)
+        expected, cycles = n + 1, cycles + 1
         bar.update(cycles)
         t_last = float(msg["t"])
         t_first = t_last if t_first is None else t_first
@@ -254,8 +319,8 @@ def _run(reader: Any, header: Header, path: Path, kind: Kind | None, plots: Path
         out = _answer(ctrl.update(codec.decode_snapshot(msg), codec.decode_reference(msg),
                                   period))
         rec = codec.decode_output(msg)
-        if same:
-            cmp.add(int(msg["cycle"]), rec, out)
+        if same and gap is None:
+            cmp.add(n, rec, out)
         series.t.append(t_last)
         series.recorded.append(np.where(effort, rec["setpoint"], rec["effort_offset"]))
         series.replayed.append(np.where(effort, out["setpoint"], out["effort_offset"]))
@@ -268,6 +333,7 @@ def _run(reader: Any, header: Header, path: Path, kind: Kind | None, plots: Path
         "controlled_cycles": len(series.t), "simulated_s": simulated, "wall_s": wall,
         "speed": simulated / wall if wall > 0 else None,
         "platform": platform_differences(header.meta) or "same",
+        "first_missing_cycle": gap, "truncated": found.truncated,
     }
     if isinstance(ctrl, Learning):
         report["rules"] = ctrl.fnn.rules
@@ -328,6 +394,13 @@ def cmd_replay(args: argparse.Namespace) -> int:
     else:
         for key, value in report.items():
             print(f"{key}: {value}")
+    if report["first_missing_cycle"] is not None:
+        print(f"wmmd replay: cycle {report['first_missing_cycle']} and others are not in the "
+              "recording (dropped: its queue was full); answers compared up to there",
+              file=sys.stderr)
+    if report["truncated"] is not None:
+        print(f"wmmd replay: the recording ends early ({report['truncated']}): replayed "
+              "what it holds (a daemon killed, or a disk full)", file=sys.stderr)
     if report.get("exact") is False:
         where = ("on another platform: " + "; ".join(report["platform"])
                  if report["platform"] != "same" else "on the same platform")

@@ -16,6 +16,7 @@ end, ``wmmd.counts`` (messages written and dropped); the channels of
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import datetime
 import json
@@ -49,6 +50,8 @@ CHUNK_BYTES = 64 * 1024
 """MCAP chunk size: each chunk is compressed in one call (about a millisecond or less)."""
 TAP_POLL_S = 0.05
 """How often the writer drains the CAN frame tap when nothing else arrives (s)."""
+CLOSE_TIMEOUT_S = 30.0
+"""How long :meth:`Recording.close` waits for the writer thread to write what is queued."""
 FORMAT = "1"
 """The recording's layout version (metadata ``wmmd.format``); the replay checks it."""
 
@@ -111,9 +114,15 @@ class Recording:
         self._probe = _learner_probe(controller)
         self._tap = tap
         self._queue: queue.Queue[tuple[str, int, Any]] = queue.Queue(options.queue)
+        self._configs: collections.deque[tuple[int, int, dict[str, Any]]] = collections.deque()
+        """Reloads' controller options (never dropped: they are rare and the replay needs
+        every one): after which cycle, when, what."""
         self.counts = {"cycles": 0, "events": 0, "configs": 0, "can_frames": 0,
-                       "dropped_cycles": 0, "dropped_events": 0, "dropped_configs": 0, "errors": 0}
+                       "dropped_cycles": 0, "dropped_events": 0, "errors": 0}
         self._n = 0
+        """Cycles handed over so far (control thread): the next cycle's number, counted
+        whether its message is written or dropped, so that a drop leaves a gap."""
+        self._failed: str | None = None  # why the writer stopped (the file cannot be written)
         self._writer = Writer(self._file, chunk_size=CHUNK_BYTES,
                               compression=CompressionType.ZSTD)
         self._writer.start(profile="", library="wmmd")
@@ -153,21 +162,25 @@ class Recording:
             self.counts[f"dropped_{kind}s"] += 1
 
     def on_cycle(self, cycle: Cycle) -> None:
-        """A cycle sink (control thread): hand the cycle on, or count it dropped."""
-        self._put("cycle", (cycle, None if self._probe is None else self._probe()))
+        """A cycle sink (control thread): hand the cycle on, numbered, or count it
+        dropped (its number then missing in the file)."""
+        n, self._n = self._n, self._n + 1
+        self._put("cycle", (n, cycle, None if self._probe is None else self._probe()))
 
     def on_event(self, event: Event) -> None:
         """An event sink (control thread)."""
         self._put("event", event)
 
     def on_retune(self, cfg: WmmdConfig) -> None:
-        """A reload's controller options, taken before the next cycle (control thread)."""
-        self._put("config", dataclasses.asdict(cfg.controller))
+        """A reload's controller options, taken before the next cycle (control thread;
+        never dropped)."""
+        self._configs.append((self._n - 1, time.time_ns(), dataclasses.asdict(cfg.controller)))
 
     def status(self) -> dict[str, object]:
         """The file and what was written and dropped so far (any thread)."""
         return {"path": str(self.path), **self.counts,
-                "dropped_can_frames": 0 if self._tap is None else self._tap.dropped}
+                "dropped_can_frames": 0 if self._tap is None else self._tap.dropped,
+                "failed": self._failed}
 
     # -- the writer thread -------------------------------------------------------------
     def _add(self, topic: str, wall_ns: int, body: dict[str, Any]) -> None:
@@ -176,17 +189,18 @@ class Recording:
 
     def _write(self, kind: str, wall_ns: int, item: Any) -> None:
         if kind == "cycle":
-            cycle, learner = item
-            self._add("/wmmd/cycle", wall_ns, codec.encode_cycle(self._n, cycle,
-                                                                 _learner(learner)))
+            n, cycle, learner = item
+            self._add("/wmmd/cycle", wall_ns, codec.encode_cycle(n, cycle, _learner(learner)))
             self._add("/tf", wall_ns, codec.encode_odometry(cycle.snap.odometry, wall_ns))
-            self._n += 1
-        elif kind == "event":
-            self._add("/wmmd/events", wall_ns, codec.encode_event(item, wall_ns))
         else:
-            self._add("/wmmd/config", wall_ns, {"after_cycle": self._n - 1,
-                                                "controller": item})
+            self._add("/wmmd/events", wall_ns, codec.encode_event(item, wall_ns))
         self.counts[f"{kind}s"] += 1
+
+    def _write_configs(self) -> None:
+        while self._configs:
+            after, wall_ns, options = self._configs.popleft()
+            self._add("/wmmd/config", wall_ns, {"after_cycle": after, "controller": options})
+            self.counts["configs"] += 1
 
     def _drain_tap(self) -> None:
         if self._tap is None:
@@ -197,23 +211,31 @@ class Recording:
             self.counts["can_frames"] += len(frames)
 
     def _run(self) -> None:
-        while True:
+        """Write until the end is queued; a file that cannot be written (OSError: the disk
+        full, say) ends the recording, logged once: the queue is then only drained."""
+        ended = False
+        while not ended:
             try:
-                item = self._queue.get(timeout=TAP_POLL_S)
+                item: tuple[str, int, Any] | None = self._queue.get(timeout=TAP_POLL_S)
             except queue.Empty:
-                self._drain_tap()
+                item = None
+            ended = item is not None and item[0] == "end"
+            if self._failed is not None:
                 continue
-            if item[0] == "end":
-                break
             try:
-                self._write(*item)
+                if item is not None and not ended:
+                    self._write(*item)
+                self._write_configs()
                 self._drain_tap()
+            except OSError as exc:
+                self._failed = f"{self.path}: {exc.strerror or exc}"
+                logger.error("recording stopped, the file cannot be written: %s (the cycles "
+                             "after are not recorded)", self._failed)
             except Exception:  # a bug in encoding must not stop the recording of the rest
                 self.counts["errors"] += 1
                 if self.counts["errors"] == 1:
                     logger.exception("recording %s: a message could not be written "
                                      "(further failures counted)", self.path)
-        self._drain_tap()
 
     def close(self) -> None:
         """Write what is queued, the counts, and finish the file (idempotent)."""
@@ -222,12 +244,22 @@ class Recording:
         self._closed = True
         if self._tap is not None:
             self._tap.close()  # the frames queued so far are still drained
-        self._queue.put(("end", 0, None))  # blocks only while the queue is full
-        self._thread.join()
+        try:
+            self._queue.put(("end", 0, None), timeout=CLOSE_TIMEOUT_S)
+        except queue.Full:  # the writer thread is gone or stuck: end without it
+            logger.error("recording %s: the writer did not take the end in %.0f s",
+                         self.path, CLOSE_TIMEOUT_S)
+        self._thread.join(CLOSE_TIMEOUT_S)
         counts = self.status()
-        self._writer.add_metadata("wmmd.counts", {k: str(v) for k, v in counts.items()})
-        cast(Any, self._writer).finish()
-        self._file.close()
+        try:
+            if self._failed is None and not self._thread.is_alive():
+                self._writer.add_metadata("wmmd.counts",
+                                          {k: str(v) for k, v in counts.items()})
+                cast(Any, self._writer).finish()
+        except OSError as exc:
+            logger.error("recording %s: cannot finish the file: %s", self.path, exc)
+        finally:
+            self._file.close()
         dropped = {k: v for k, v in counts.items()
                    if (k.startswith("dropped") or k == "errors") and v}
         if dropped:
@@ -244,9 +276,14 @@ def attach(app: Application, cfg: WmmdConfig, path: Path) -> Recording:
     driver = daemon.driver
     options = cfg.recording
     tap = driver.open_frame_tap(options.can_queue) if options.can_frames else None
-    rec = Recording(path, options, cfg, daemon.controller, tuple(j.name for j in driver.joints),
-                    cfg.telemetry.robot, tap=tap,
-                    command_latency=driver.command_latency_cycles)
+    try:
+        rec = Recording(path, options, cfg, daemon.controller,
+                        tuple(j.name for j in driver.joints), cfg.telemetry.robot, tap=tap,
+                        command_latency=driver.command_latency_cycles)
+    except BaseException:
+        if tap is not None:
+            tap.close()  # nobody will drain it
+        raise
     app.cycle_sinks.append(rec.on_cycle)
     app.event_sinks.append(rec.on_event)
     app.reconfigure_hooks.append(rec.on_retune)
