@@ -174,10 +174,13 @@ class MujocoDriver(Driver):
         (subtree masses, inverse weights of the constraints) are recomputed after a payload
         change, as compiling with that mass would have set them. ValueError on a negative
         value or an unknown joint."""
-        if payload_mass is not None and payload_mass < 0.0:
-            raise ValueError(f"payload_mass {payload_mass} kg < 0")
-        if friction_scale is not None and friction_scale < 0.0:
-            raise ValueError(f"friction_scale {friction_scale} < 0")
+        if payload_mass is not None and not 0.0 <= payload_mass < math.inf:
+            raise ValueError(f"payload_mass {payload_mass} kg: expected a finite mass >= 0")
+        if friction_scale is not None and not 0.0 <= friction_scale < math.inf:
+            raise ValueError(f"friction_scale {friction_scale}: expected a finite scale >= 0")
+        if disturbance and not all(math.isfinite(d.amplitude) and math.isfinite(d.omega)
+                                   for d in disturbance.values()):
+            raise ValueError(f"disturbance {disturbance}: amplitudes and rates must be finite")
         unknown = sorted(set(disturbance or ()) - set(self.joint_names))
         if unknown:
             raise ValueError(f"disturbance: unknown joint(s) {unknown}")

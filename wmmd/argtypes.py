@@ -71,3 +71,14 @@ def hours(text: str) -> float:
     if not (math.isfinite(value) and value > 0):
         raise argparse.ArgumentTypeError(f"{text} must be a finite number of hours > 0")
     return value
+
+
+PORT_MAX = 65535
+
+
+def port(text: str) -> int:
+    """A TCP port number, 1 to 65535."""
+    value = _whole(text)
+    if not 1 <= value <= PORT_MAX:
+        raise argparse.ArgumentTypeError(f"{text} is not a port (1 to {PORT_MAX})")
+    return value

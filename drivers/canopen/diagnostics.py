@@ -51,6 +51,8 @@ UPLOAD_REQUEST = 0x40
 UPLOAD_RESPONSE_MASK, UPLOAD_RESPONSE = 0xE0, 0x40
 EXPEDITED, SIZE_GIVEN = 0x02, 0x01
 ABORT = 0x80
+SDO_FRAME = 8
+"""Bytes of every SDO frame (CiA 301): a shorter answer is malformed, not stored."""
 """SDO server command: abort transfer (the abort code in bytes 4-7)."""
 LATE_ANSWER = 0.25
 """s after a request unanswered within its slack during which its answer may still come
@@ -171,8 +173,9 @@ class DiagnosticsChannel:
         """An SDO answer of a module: stored when it answers the request in flight (the
         same module and object: an abort names it too)."""
         p = self._pending
-        if p is None or p.answer is not None or self._by_cob.get(can_id) is not p.drive:
-            return
+        if (p is None or p.answer is not None or self._by_cob.get(can_id) is not p.drive
+                or len(data) != SDO_FRAME):
+            return  # not ours, or a malformed frame (an SDO frame has 8 bytes)
         if bytes(data[1:4]) != struct.pack("<HB", *p.member.obj):
             return  # the library's exchange, not ours
         p.answered_at = self.clock.convert(timestamp)

@@ -31,7 +31,8 @@ def test_events_parse_from_the_command_line():
         Event(3, "payload", 2.0), Event(5, "friction", 2.0),
         Event(6, "disturbance", 2.5, "arm_4", 1.5))
     for bad in ("3:payload", "x:payload:2", "3:mass:2", "0:payload:2", "3:friction:-1",
-                "3:disturbance:arm_4:2"):
+                "3:disturbance:arm_4:2", "3:payload:nan", "3:payload:inf",
+                "3:disturbance:arm_4:1:nan"):
         with pytest.raises(argparse.ArgumentTypeError):
             parse_events(bad)
 

@@ -47,3 +47,11 @@ def test_a_soak_of_another_rest_pattern_is_not_continued(tmp_path: Path) -> None
     with pytest.raises(SoakError, match="another configuration or rest pattern"):
         soak(cfg, CONFIG, 2 * LAP_H, hold_every=5, hold_s=2.0, state=tmp_path)
     assert (tmp_path / "soak.json").read_text() == before
+
+
+def test_a_soak_whose_learned_state_is_gone_is_not_continued_afresh(tmp_path: Path) -> None:
+    cfg = load_config(CONFIG)
+    soak(cfg, CONFIG, LAP_H, hold_every=1, hold_s=2.0, state=tmp_path)
+    (tmp_path / "learner.wmmdfnn").unlink()
+    with pytest.raises(SoakError, match="cannot continue"):
+        soak(cfg, CONFIG, 2 * LAP_H, hold_every=1, hold_s=2.0, state=tmp_path)

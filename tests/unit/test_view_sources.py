@@ -49,3 +49,11 @@ def test_another_robot_s_recording_shows_nothing(tmp_path: Path) -> None:
     player = Recording(out, "other", inbox)
     assert player.ended.wait(120)
     assert inbox.empty() and player.count == 0
+
+
+def test_a_file_that_is_not_mcap_is_refused_before_the_page_is_served(tmp_path: Path) -> None:
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"not a recording")
+    run = wmmd("view", "--mcap", str(junk), timeout=60)
+    assert run.returncode == 2
+    assert f"--mcap {junk}: not an MCAP file" in run.stderr and "http" not in run.stdout

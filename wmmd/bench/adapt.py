@@ -15,6 +15,7 @@ import argparse
 import dataclasses
 import json
 import logging
+import math
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -105,8 +106,8 @@ def parse_events(text: str) -> tuple[Event, ...]:
             raise argparse.ArgumentTypeError(
                 f"event {item!r}: expected LAP:payload:KG, LAP:friction:SCALE or "
                 "LAP:disturbance:JOINT:AMP:OMEGA") from exc
-        if lap < 1 or event.value < 0.0:
-            raise argparse.ArgumentTypeError(f"event {item!r}: lap ≥ 1, value ≥ 0")
+        if lap < 1 or not 0.0 <= event.value < math.inf or not math.isfinite(event.omega):
+            raise argparse.ArgumentTypeError(f"event {item!r}: lap ≥ 1, finite values ≥ 0")
         events.append(event)
     return tuple(sorted(events, key=lambda e: e.lap))
 
@@ -337,6 +338,12 @@ def run(args: argparse.Namespace) -> int:
     unknown = [k for k in kinds if k not in KINDS]
     if unknown:
         print(f"wmmd bench adapt: unknown controller(s) {unknown}", file=sys.stderr)
+        return 2
+    names = {j.name for j in cfg.robot.joints}
+    strays = [e for e in events if e.kind == "disturbance" and e.joint not in names]
+    if strays:
+        print(f"wmmd bench adapt: --events: no joint {strays[0].joint!r} (joints: "
+              f"{', '.join(sorted(names))})", file=sys.stderr)
         return 2
     late = [e for e in events if e.lap > laps]
     if late:

@@ -11,18 +11,19 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
+import sys
 import tempfile
 from pathlib import Path
 from typing import Any
 
 from wmmd.argtypes import positive_int
 from wmmd.bench.loop import bench_loop
-from wmmd.options import DEFAULT_CONFIG, load_config
+from wmmd.options import DEFAULT_CONFIG, WmmdConfig, load_config
 
 
-def run_rounds(config: Path, cycles: int, rounds: int) -> dict[str, Any]:
-    """``rounds`` pairs of ``cycles``-cycle runs, without then with the recording."""
-    cfg = load_config(config)
+def run_rounds(cfg: WmmdConfig, config: Path, cycles: int, rounds: int) -> dict[str, Any]:
+    """``rounds`` pairs of ``cycles``-cycle runs of ``cfg`` (loaded from ``config``),
+    without then with the recording."""
     runs: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory() as tmp:
         for k in range(rounds):
@@ -47,8 +48,15 @@ def run_rounds(config: Path, cycles: int, rounds: int) -> dict[str, Any]:
 
 def run(args: argparse.Namespace) -> int:
     """The bench's command."""
-    result = run_rounds(Path(args.config) if args.config else DEFAULT_CONFIG, args.cycles,
-                        args.rounds)
+    from wmmd.config import ConfigError
+
+    path = Path(args.config) if args.config else DEFAULT_CONFIG
+    try:
+        cfg = load_config(path)
+    except ConfigError as exc:
+        print(f"wmmd: configuration error: {exc}", file=sys.stderr)
+        return 2
+    result = run_rounds(cfg, path, args.cycles, args.rounds)
     print(json.dumps(result) if args.json else json.dumps(result, indent=1))
     return 0
 

@@ -6,8 +6,11 @@ up); after every lap a record: the arm's RMS error, rules, the largest entry of 
 covariance against its cap, rejected updates and fallbacks, the process's resident memory.
 Lockstep runs at about ten times real time here, so a 12-hour soak takes more than an
 hour: with ``--state DIR`` the soak saves its records and the learned state after every
-lap (atomically) and a later call with the same DIR continues where it stopped (a fresh
-daemon at the start pose, the learned state loaded, the laps counted on). docs/fnn.md.
+lap (each file atomically: the records after the learned state, so the state is never
+older than the records) and a later call with the same DIR continues where it stopped (a
+fresh daemon at the start pose, the learned state loaded, the laps counted on; the
+network's GF gating restarts: its last GF sample is not in the state file).
+docs/fnn.md, "Soak".
 """
 
 from __future__ import annotations
@@ -117,11 +120,13 @@ def soak(cfg: WmmdConfig, path: Path, simulated_hours: float, *, hold_every: int
     app = build_app(cfg, lockstep=True)
     daemon = app.daemon
     learner = directory / "learner.wmmdfnn"
-    if record.laps and isinstance(daemon.controller, Learning) and learner.exists():
+    if record.laps and isinstance(daemon.controller, Learning):
         try:
-            daemon.controller.fnn.load(learner)
+            daemon.controller.fnn.load(learner)  # a soak's laps go on with its network
         except FnnStateError as exc:
-            raise SoakError(f"{learner}: {exc}") from exc
+            daemon.close()
+            raise SoakError(f"{learner}: {exc} (the soak's records are there, its "
+                            "learned state not: it cannot continue)") from exc
     goal = simulated_hours * HOUR_S
     rest_until = [-1.0]
     shown = [time.monotonic()]
@@ -186,8 +191,14 @@ def _report(record: Soak, directory: Path, wall_s: float) -> dict[str, Any]:
 
 def run(args: argparse.Namespace) -> int:
     """The bench's command: the report as JSON on stdout, progress on stderr."""
+    from wmmd.config import ConfigError
+
     path = Path(args.config) if args.config else DEFAULT_CONFIG
-    cfg = load_config(path)
+    try:
+        cfg = load_config(path)
+    except ConfigError as exc:
+        print(f"wmmd: configuration error: {exc}", file=sys.stderr)
+        return 2
     try:
         report = soak(cfg, path, args.simulated_hours, hold_every=args.hold_every,
                       hold_s=args.hold_s, state=Path(args.state) if args.state else None,

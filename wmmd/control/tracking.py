@@ -280,8 +280,9 @@ class FnnEkf(LawController):
         """``model_digest`` names the model the network learns against (its state file
         keeps it); ``command_latency``: the cycles by which the driver's measured effort
         lags the command beyond MuJoCo's (``Driver.command_latency_cycles``: 0 there, 1 on
-        CAN), so that each training pair holds the effort its θ's command produced; the
-        rest as :class:`LawController`."""
+        CAN), so that each training pair's target, the mean of two consecutive measured
+        efforts, holds the one its θ's command produced (beside the command before's, as
+        on MuJoCo); the rest as :class:`LawController`."""
         super().__init__(joints, options, model, geometry, inertia=inertia,
                          period_s=period_s)
         if command_latency < 0:

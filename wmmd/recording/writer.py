@@ -21,6 +21,7 @@ import dataclasses
 import datetime
 import json
 import logging
+import math
 import platform
 import queue
 import threading
@@ -191,7 +192,9 @@ class Recording:
         if kind == "cycle":
             n, cycle, learner = item
             self._add("/wmmd/cycle", wall_ns, codec.encode_cycle(n, cycle, _learner(learner)))
-            self._add("/tf", wall_ns, codec.encode_odometry(cycle.snap.odometry, wall_ns))
+            pose = cycle.snap.odometry
+            if math.isfinite(pose.x) and math.isfinite(pose.y) and math.isfinite(pose.theta):
+                self._add("/tf", wall_ns, codec.encode_odometry(pose, wall_ns))
         else:
             self._add("/wmmd/events", wall_ns, codec.encode_event(item, wall_ns))
         self.counts[f"{kind}s"] += 1

@@ -13,11 +13,12 @@ import logging
 import math
 import queue
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from wmmd.argtypes import positive_int
+from wmmd.argtypes import port
 from wmmd.telemetry import keys
 from wmmd.telemetry.cli import (
     EXIT_NO_REPLY,
@@ -132,26 +133,46 @@ def show(page: Page, items: list[tuple[str, bytes]], robot: str) -> int:
 
 
 def pump(page: Page, inbox: Inbox, robot: str, stop: SignalFlags, *, rate: float,
-         wait: float | None) -> int:
+         wait: float | None, ended: threading.Event | None = None) -> int:
     """Show what arrives, at most ``rate`` frames a second, until a signal (or no first
-    sample within ``wait`` s); returns the samples shown."""
+    sample within ``wait`` s; a recording's end, ``ended``, is said once, the page stays);
+    returns the samples shown."""
     period = 1.0 / rate
     start = time.monotonic()
     shown = 0
+    said = False
     while not stop.is_set():
         frame = time.monotonic()
         shown += show(page, _drain(inbox, period), robot)
         if wait is not None and not shown and time.monotonic() - start >= wait:
             break
+        if ended is not None and ended.is_set() and inbox.empty() and not said:
+            said = True
+            print(f"wmmd view: the recording played to its end ({shown} samples shown); "
+                  "the page stays up until SIGINT or SIGTERM", file=sys.stderr)
         stop.wait(max(0.0, frame + period - time.monotonic()))
     return shown
+
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+def _check_mcap(path: Path) -> None:
+    """UsageError unless ``path`` is a file that starts as an MCAP file does."""
+    try:
+        with path.open("rb") as f:
+            head = f.read(len(MCAP_MAGIC))
+    except OSError as exc:
+        raise UsageError(f"--mcap {path}: {exc.strerror or exc}") from exc
+    if head != MCAP_MAGIC:
+        raise UsageError(f"--mcap {path}: not an MCAP file")
 
 
 def run_view(args: argparse.Namespace) -> int:
     """Serve the live view of ``--robot`` (or a recording's) until SIGINT or SIGTERM."""
     stop = _stop_on_signals()  # first: a signal while the page starts is noticed
-    if args.mcap is not None and not Path(args.mcap).is_file():
-        raise UsageError(f"--mcap {args.mcap}: no such file")
+    if args.mcap is not None:
+        _check_mcap(Path(args.mcap))
     opts = _options(args)  # a bad --robot or configuration: refused before anything opens
     page = _page(args)
     print(page.url, flush=True)
@@ -160,7 +181,8 @@ def run_view(args: argparse.Namespace) -> int:
     if args.mcap is not None:
         recording = Recording(Path(args.mcap), opts.robot, inbox)
         try:
-            shown = pump(page, inbox, opts.robot, stop, rate=args.rate, wait=None)
+            shown = pump(page, inbox, opts.robot, stop, rate=args.rate, wait=None,
+                         ended=recording.ended)
         finally:
             recording.close()
         if not recording.count:
@@ -187,13 +209,14 @@ def add_parser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) 
     """Register ``view`` on a ``wmmd`` sub-parser."""
     view = subparsers.add_parser(
         "view", help="a live view of the robot(s) in a web browser (the view extra)")
-    view.add_argument("--port", type=positive_int, default=DEFAULT_WEB_PORT,
+    view.add_argument("--port", type=port, default=DEFAULT_WEB_PORT,
                       help=f"the web page's port (default {DEFAULT_WEB_PORT})")
-    view.add_argument("--grpc-port", type=positive_int, default=DEFAULT_GRPC_PORT,
+    view.add_argument("--grpc-port", type=port, default=DEFAULT_GRPC_PORT,
                       help=f"the data server's port, the page's source "
                            f"(default {DEFAULT_GRPC_PORT})")
     view.add_argument("--mcap", metavar="FILE",
-                      help="play this recording of wmmd record instead of the live telemetry")
+                      help="play this recording (of wmmd record, or the daemon's own) instead "
+                           "of the live telemetry")
     view.add_argument("--rate", type=_rate, metavar="HZ", default=DEFAULT_RATE_HZ,
                       help=f"frames a second at most (default {DEFAULT_RATE_HZ:g})")
     _add_wait(view, " (live only)")
