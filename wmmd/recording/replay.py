@@ -13,7 +13,6 @@ import argparse
 import dataclasses
 import json
 import logging
-import platform
 import sys
 import time
 from collections.abc import Iterator
@@ -30,7 +29,7 @@ from wmmd.control.options import Kind, TrackingOptions
 from wmmd.fnn.persist import FnnStateError, decode
 from wmmd.options import WmmdConfig, replace_config
 from wmmd.recording import codec
-from wmmd.recording.writer import FORMAT
+from wmmd.recording.writer import FORMAT, numeric_platform
 
 logger = logging.getLogger(__name__)
 
@@ -134,10 +133,10 @@ def read_header(found: Scan, path: Path) -> Header:
                   found.files.get("learner.wmmdfnn"))
 
 
-def platform_differences(meta: dict[str, str]) -> list[str]:
-    """How this process differs from the recording's (Python, numpy, CPU); empty: none."""
-    here = {"python": platform.python_version(), "numpy": np.__version__,
-            "machine": platform.machine(), "processor": platform.processor()}
+def platform_differences(meta: dict[str, str], model: Path) -> list[str]:
+    """How this process and the robot description ``model`` differ from the recording's
+    (:func:`wmmd.recording.writer.numeric_platform`); empty: none."""
+    here = numeric_platform(model)
     return [f"{k}: recorded {meta.get(k)!r}, here {v!r}" for k, v in here.items()
             if meta.get(k) != v]
 
@@ -332,7 +331,7 @@ def _run(found: Scan, header: Header, path: Path, kind: Kind | None, plots: Path
         "controller": cfg.controller.kind, "learned_state": start, "cycles": cycles,
         "controlled_cycles": len(series.t), "simulated_s": simulated, "wall_s": wall,
         "speed": simulated / wall if wall > 0 else None,
-        "platform": platform_differences(header.meta) or "same",
+        "platform": platform_differences(header.meta, cfg.robot.model_path()) or "same",
         "first_missing_cycle": gap, "truncated": found.truncated,
     }
     if isinstance(ctrl, Learning):

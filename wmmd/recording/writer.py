@@ -19,6 +19,7 @@ from __future__ import annotations
 import collections
 import dataclasses
 import datetime
+import hashlib
 import json
 import logging
 import math
@@ -73,6 +74,30 @@ def config_data(cfg: WmmdConfig) -> dict[str, Any]:
     for key in ("source", "digest"):
         data.pop(key)
     return data
+
+
+def numeric_platform(model: Path) -> dict[str, str]:
+    """What a bit-for-bit replay needs to be the same (metadata strings): Python, numpy
+    and its BLAS, MuJoCo, Pinocchio, the CPU and its SIMD level, the robot description's
+    SHA-256 (the replay compares each with its own)."""
+    import mujoco
+    import pinocchio
+
+    deps = cast(dict[str, Any], np.show_config(mode="dicts"))
+    blas = deps.get("Build Dependencies", {}).get("blas", {})
+    simd = deps.get("SIMD Extensions", {}).get("found", [])
+    cpu = ""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            cpu = next((line.split(":", 1)[1].strip() for line in f
+                        if line.startswith("model name")), "")
+    except OSError:
+        pass
+    return {"python": platform.python_version(), "numpy": np.__version__,
+            "blas": f"{blas.get('name', '?')} {blas.get('version', '?')}",
+            "mujoco": mujoco.__version__, "pinocchio": pinocchio.__version__,
+            "machine": platform.machine(), "cpu": cpu, "simd": " ".join(simd),
+            "model_sha256": hashlib.sha256(model.read_bytes()).hexdigest()}
 
 
 def _learner_probe(controller: Controller) -> Callable[[], tuple[Any, ...]] | None:
@@ -151,9 +176,7 @@ class Recording:
             "format": FORMAT, "robot": robot, "backend": cfg.backend,
             "controller": controller.name, "joints": json.dumps(list(joints)),
             "period_s": repr(cfg.loop.period_s), "command_latency_cycles": str(command_latency),
-            "python": platform.python_version(),
-            "numpy": np.__version__, "machine": platform.machine(),
-            "processor": platform.processor(), "started_ns": str(now)})
+            "started_ns": str(now), **numeric_platform(cfg.robot.model_path())})
 
     # -- the control thread ------------------------------------------------------------
     def _put(self, kind: str, item: Any) -> None:
