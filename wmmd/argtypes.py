@@ -62,15 +62,24 @@ def time_point(text: str) -> float:
     return value
 
 
-def hours(text: str) -> float:
-    """A finite number of hours > 0 (a soak's length)."""
-    try:
-        value = float(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number of hours") from exc
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"{text} must be a finite number of hours > 0")
-    return value
+def finite_above_zero(noun: str, unit: str) -> Callable[[str], float]:
+    """The type of a finite number > 0 of ``noun`` (an error message names it and ``unit``)."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number of {noun}") from exc
+        if not (math.isfinite(value) and value > 0):
+            raise argparse.ArgumentTypeError(f"{text} must be a finite number of {noun} "
+                                             f"> 0 {unit}")
+        return value
+
+    return parse
+
+
+hours = finite_above_zero("hours", "h")
+"""A soak's length."""
 
 
 PORT_MAX = 65535

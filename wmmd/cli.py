@@ -45,7 +45,9 @@ DAEMONS = ("run", "emulate")
 journal's record); every other command logs only warnings and errors unless ``-v``."""
 
 
-def _config_or_exit(path: str | None) -> tuple[WmmdConfig, Path]:
+def config_or_exit(path: str | None) -> tuple[WmmdConfig, Path]:
+    """The configuration at ``path`` (default: the shipped one) and its path; on a
+    ConfigError the message on stderr and exit 2 (every command that reads one)."""
     from wmmd.config import ConfigError
 
     cfg_path = Path(path) if path else DEFAULT_CONFIG
@@ -64,7 +66,7 @@ def cmd_check_config(args: argparse.Namespace) -> int:
 
         print(reference_markdown(WmmdConfig, NOT_IN_FILE), end="")
         return 0
-    cfg, path = _config_or_exit(args.path)
+    cfg, path = config_or_exit(args.path)
     _built_or_exit(cfg, lockstep=True).daemon.close()  # the model, the controller, every task
     print(f"{path}: ok (backend {cfg.backend}, {len(cfg.robot.joints)} joints, "
           f"period {cfg.loop.period_s * 1e3:g} ms, tasks: {', '.join(sorted(cfg.tasks))})")
@@ -98,7 +100,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     def with_overrides(loaded: WmmdConfig) -> WmmdConfig:
         return replace_config(loaded, telemetry=daemon_options(loaded.telemetry, args))
 
-    cfg, path = _config_or_exit(args.config)
+    cfg, path = config_or_exit(args.config)
     try:
         cfg = with_overrides(cfg)
     except ValueError as exc:  # a robot id or an endpoint the options refuse
@@ -206,7 +208,7 @@ def cmd_snapshot(args: argparse.Namespace) -> int:
     """Render the simulated robot offscreen to a PNG, framed whole."""
     from wmmd.snapshot import SnapshotError, snapshot
 
-    cfg, path = _config_or_exit(args.config)
+    cfg, path = config_or_exit(args.config)
     out = Path(args.out)
     problem = _not_a_png_path(out)
     if problem:
@@ -236,7 +238,7 @@ def cmd_bench_loop(args: argparse.Namespace) -> int:
     """Measure the control loop in real time on the MuJoCo backend."""
     from wmmd.bench.loop import bench_loop
 
-    cfg, _ = _config_or_exit(args.config)
+    cfg, _ = config_or_exit(args.config)
     result = bench_loop(cfg, period=args.period, cycles=args.cycles,
                         switch_interval=args.switch_interval, busy_thread=args.busy_thread,
                         manage_gc=not args.interpreter_gc, controller=args.controller)

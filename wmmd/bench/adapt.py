@@ -33,7 +33,7 @@ from wmmd.bench.progress import progress
 from wmmd.bench.tracking import CONTROLLERS as KINDS
 from wmmd.bench.tracking import Lap, LapRecorder, lockstep_app, run_laps
 from wmmd.control.base import learning_stats
-from wmmd.options import DEFAULT_CONFIG, WmmdConfig, load_config
+from wmmd.options import WmmdConfig
 from wmmd.records import CycleRecord
 
 logger = logging.getLogger(__name__)
@@ -320,13 +320,9 @@ def write_plots(results: dict[str, Any], events: Sequence[Event], out: Path) -> 
 
 def run(args: argparse.Namespace) -> int:
     """Entry point of ``wmmd bench adapt``."""
-    from wmmd.config import ConfigError
+    from wmmd.cli import config_or_exit
 
-    try:
-        cfg = load_config(Path(args.config) if args.config else DEFAULT_CONFIG)
-    except ConfigError as exc:
-        print(f"wmmd: configuration error: {exc}", file=sys.stderr)
-        return 2
+    cfg, _ = config_or_exit(args.config)
     if cfg.backend != "mujoco":
         print("wmmd bench adapt: needs the MuJoCo backend", file=sys.stderr)
         return 2

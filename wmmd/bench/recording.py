@@ -11,14 +11,13 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
-import sys
 import tempfile
 from pathlib import Path
 from typing import Any
 
 from wmmd.argtypes import positive_int
 from wmmd.bench.loop import bench_loop
-from wmmd.options import DEFAULT_CONFIG, WmmdConfig, load_config
+from wmmd.options import DEFAULT_CONFIG, WmmdConfig
 
 
 def run_rounds(cfg: WmmdConfig, config: Path, cycles: int, rounds: int) -> dict[str, Any]:
@@ -48,14 +47,9 @@ def run_rounds(cfg: WmmdConfig, config: Path, cycles: int, rounds: int) -> dict[
 
 def run(args: argparse.Namespace) -> int:
     """The bench's command."""
-    from wmmd.config import ConfigError
+    from wmmd.cli import config_or_exit
 
-    path = Path(args.config) if args.config else DEFAULT_CONFIG
-    try:
-        cfg = load_config(path)
-    except ConfigError as exc:
-        print(f"wmmd: configuration error: {exc}", file=sys.stderr)
-        return 2
+    cfg, path = config_or_exit(args.config)
     result = run_rounds(cfg, path, args.cycles, args.rounds)
     print(json.dumps(result) if args.json else json.dumps(result, indent=1))
     return 0

@@ -33,7 +33,7 @@ from wmmd.argtypes import hours, positive_int, time_point
 from wmmd.build import build_app
 from wmmd.control.base import Learning
 from wmmd.fnn.persist import FnnStateError
-from wmmd.options import DEFAULT_CONFIG, WmmdConfig, load_config, replace_config
+from wmmd.options import DEFAULT_CONFIG, WmmdConfig, replace_config
 from wmmd.requests import StartTask
 from wmmd.states import DaemonState
 from wmmd.summary import rss_mb
@@ -191,14 +191,9 @@ def _report(record: Soak, directory: Path, wall_s: float) -> dict[str, Any]:
 
 def run(args: argparse.Namespace) -> int:
     """The bench's command: the report as JSON on stdout, progress on stderr."""
-    from wmmd.config import ConfigError
+    from wmmd.cli import config_or_exit
 
-    path = Path(args.config) if args.config else DEFAULT_CONFIG
-    try:
-        cfg = load_config(path)
-    except ConfigError as exc:
-        print(f"wmmd: configuration error: {exc}", file=sys.stderr)
-        return 2
+    cfg, path = config_or_exit(args.config)
     try:
         report = soak(cfg, path, args.simulated_hours, hold_every=args.hold_every,
                       hold_s=args.hold_s, state=Path(args.state) if args.state else None,

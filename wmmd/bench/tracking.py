@@ -28,7 +28,7 @@ from wmmd.build import build_app
 from wmmd.control.base import learning_stats
 from wmmd.daemon import Daemon
 from wmmd.model import RobotModel
-from wmmd.options import DEFAULT_CONFIG, WmmdConfig, load_config, replace_config
+from wmmd.options import WmmdConfig, replace_config
 from wmmd.records import CycleRecord
 from wmmd.requests import StartTask
 from wmmd.states import DaemonState
@@ -203,13 +203,9 @@ def plot_last_lap(lap: Lap, kind: str, out: Path, arm: list[tuple[int, str]]) ->
 
 def run(args: argparse.Namespace) -> int:
     """Entry point of ``wmmd bench tracking``."""
-    from wmmd.config import ConfigError
+    from wmmd.cli import config_or_exit
 
-    try:
-        cfg = load_config(Path(args.config) if args.config else DEFAULT_CONFIG)
-    except ConfigError as exc:
-        print(f"wmmd: configuration error: {exc}", file=sys.stderr)
-        return 2
+    cfg, _ = config_or_exit(args.config)
     task = "open_door_quick" if args.quick else args.task or cfg.task
     if task not in cfg.tasks:
         print(f"wmmd bench tracking: no task {task!r} in the configuration", file=sys.stderr)

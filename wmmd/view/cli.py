@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import math
 import queue
 import sys
 import threading
@@ -18,7 +17,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from wmmd.argtypes import port
+from wmmd.argtypes import finite_above_zero, port
 from wmmd.telemetry import keys
 from wmmd.telemetry.cli import (
     EXIT_NO_REPLY,
@@ -49,15 +48,7 @@ DEFAULT_WEB_PORT = 9090
 DEFAULT_GRPC_PORT = 9876
 
 
-def _rate(text: str) -> float:
-    """A frame rate: a finite number of frames a second > 0."""
-    try:
-        value = float(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from exc
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"{text} must be a finite rate > 0 Hz")
-    return value
+_rate = finite_above_zero("frames a second", "Hz")
 
 
 def _model(args: argparse.Namespace) -> Path:
