@@ -25,7 +25,13 @@ from drivers.canopen.node import DriveNode
 from sim.emulator import device
 from sim.emulator.emulator import default_joints
 from tests.unit.test_canopen_backend import bench_options, wait_for
-from tests.unit.test_canopen_diagnostics import FAST, LWA4, PERIOD, DiagBench
+from tests.unit.test_canopen_diagnostics import (
+    FAST,
+    LWA4,
+    PERIOD,
+    DiagBench,
+    requests_between_syncs,
+)
 
 ARM_3 = 5
 DETAILS = {1: b"\x0b\x20\x01", 3: b"\x0b\x20\x03"}
@@ -117,16 +123,6 @@ def test_asked_again_after_a_reset_and_a_new_fault(bench: DiagBench) -> None:
     notice, = notices_until(bench, 1)
     assert notice.message == "node 5 (arm_3): error details 0x200B: detail 12834, line 110"
     assert details_requests(frames, ARM_3) == [1, 3]
-
-
-def requests_between_syncs(frames: list[can.Message]) -> list[int]:
-    counts: list[int] = []
-    for m in frames:
-        if m.arbitration_id == 0x080:
-            counts.append(0)
-        elif counts and 0x601 <= m.arbitration_id <= 0x67F:
-            counts[-1] += 1
-    return counts[1:-1]
 
 
 def test_an_estop_of_every_module_reads_each_once_one_request_a_cycle(
