@@ -120,12 +120,14 @@ def test_rule_refused_when_sample_inside_accommodation_boundary() -> None:
 
 
 def test_rule_refused_when_gf_above_threshold() -> None:
-    # GF = (φ·2)² / ((1 + φ²)·4) with φ = exp(−(0.9/0.5)²) ≈ 0.039: about 1.5e-3
-    f = _one_rule(FnnConfig(**{**GROW, "k_gf": 1e-3}))
+    # On raw targets (Eq. 41): GF = (φ·2)² / ((1 + φ²)·4) with φ = exp(−(0.9/0.5)²) ≈ 0.039,
+    # about 1.5e-3
+    raw = {**GROW, "gf_mean_removed": False}
+    f = _one_rule(FnnConfig(**{**raw, "k_gf": 1e-3}))
     assert not f.learn([0.9, 0.0], [2.0]).added
     phi = np.exp(-(0.9 / 0.5) ** 2)
     assert f.stats()["last_gf"] == pytest.approx(phi**2 / (1 + phi**2))
-    g = _one_rule(FnnConfig(**{**GROW, "k_gf": 2e-3}))
+    g = _one_rule(FnnConfig(**{**raw, "k_gf": 2e-3}))
     assert g.learn([0.9, 0.0], [2.0]).added
 
 
@@ -160,8 +162,8 @@ def test_config_from_mapping_defaults_and_values() -> None:
     cfg = FnnConfig.from_mapping({"max_rules": 32, "k_gf": 0.99, "e_min": 1}, "ctl.fnn")
     assert cfg.max_rules == 32 and cfg.k_gf == 0.99 and cfg.e_min == 1.0
     assert cfg.gf_window == FnnConfig().gf_window
-    assert not cfg.gf_mean_removed
-    assert FnnConfig.from_mapping({"gf_mean_removed": True}).gf_mean_removed
+    assert cfg.gf_mean_removed
+    assert not FnnConfig.from_mapping({"gf_mean_removed": False}).gf_mean_removed
 
 
 @pytest.mark.parametrize("mapping, message", [

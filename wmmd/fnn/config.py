@@ -71,11 +71,11 @@ class FnnConfig:
     cycles of a trajectory the network has not yet covered."""
     gf_firing_eps: float = 1e-4
     """QR columns (rules) whose peak firing over the window is below this are dropped."""
-    gf_mean_removed: bool = False
+    gf_mean_removed: bool = True
     """GF on the targets with their mean removed: each output's mean over the window is
     subtracted from its column of D before the energy ratio (a reading of Eq. 40's "on
     eliminating the mean"; off: Eq. 41-42 on the raw targets, where a constant offset such
-    as gravity keeps GF near 1)."""
+    as gravity keeps GF near 1 and growth stalls)."""
     k_overlap: float = 1.2
     """Overlap factor k_0 > 1: new width = k_0·d_min."""
     sigma_0: float = 0.5
