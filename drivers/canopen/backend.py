@@ -379,9 +379,13 @@ class SocketCanDriver(Driver):
                       f"{before[node.id]:.4f} rad (shift {shift:+.4f} rad)", node.name)
 
     def _set_up(self, nodes: Sequence[DriveNode]) -> list[NodeStartup]:
-        """``nodes``' start-up by SDO (in parallel), the check of what each accepted of the
-        stop-on-master-loss objects, then each held shut down (disabled where in FAULT)."""
+        """``nodes``' start-up by SDO (in parallel; a module found in FAULT has its 0x200B
+        reported), the check of what each accepted of the stop-on-master-loss objects, then
+        each held shut down (disabled where in FAULT)."""
         found = startup.configure_nodes(nodes, self.options)
+        for node, f in zip(nodes, found, strict=True):
+            if f.details is not None:
+                self.diag.found_in_fault(node, f.details)
         startup.check_stop_on_loss(nodes, found, self.options.allow_unsupervised_drives)
         with self.cycle.lock:
             for node in nodes:

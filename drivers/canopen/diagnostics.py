@@ -51,9 +51,9 @@ UPLOAD_REQUEST = 0x40
 UPLOAD_RESPONSE_MASK, UPLOAD_RESPONSE = 0xE0, 0x40
 EXPEDITED, SIZE_GIVEN = 0x02, 0x01
 ABORT = 0x80
+"""SDO server command: abort transfer (the abort code in bytes 4-7)."""
 SDO_FRAME = 8
 """Bytes of every SDO frame (CiA 301): a shorter answer is malformed, not stored."""
-"""SDO server command: abort transfer (the abort code in bytes 4-7)."""
 LATE_ANSWER = 0.25
 """s after a request unanswered within its slack during which its answer may still come
 (the in-process emulator's came up to 69 ms late): a reset waits that long before the
@@ -217,6 +217,16 @@ class DiagnosticsChannel:
                 d.details = FaultDetails(self.event_time())
             elif state not in (State.FAULT, State.FAULT_REACTION_ACTIVE):
                 d.faulted = False
+
+    def found_in_fault(self, node: DriveNode, details: FaultDetails) -> None:
+        """A module the start-up found in FAULT, with its 0x200B as the start-up read it
+        before the fault reset: reported as a fault's details are (a Notice, a log line,
+        ``error_details``), stamped now."""
+        for d in self.drives:
+            if d.node is node:
+                details.t = self.event_time()
+                d.details = details
+                self._details_settled(d, details)
 
     def _details_due(self, deadline: float) -> Exchange | None:
         """The exchange for the first module (node order) with a sub of its fault's 0x200B

@@ -199,6 +199,13 @@ class DriveNode:
         signed = index in (od.MODES_DISPLAY, od.MODES_OF_OPERATION)
         return int.from_bytes(data, "little", signed=signed)
 
+    def upload(self, index: int, subindex: int) -> bytes:
+        """Upload an object's bytes by SDO as the drive sends them; the canopen library's
+        ``SdoAbortedError`` (the drive refused) and ``SdoCommunicationError`` (no answer)
+        are left to the caller."""
+        sdo = self._sdo()
+        return self._exchange(lambda: sdo.upload(index, subindex))
+
     def write(self, index: int, subindex: int, value: int) -> None:
         """Download an integer object by SDO, sized by the dictionary."""
         try:

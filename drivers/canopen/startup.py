@@ -10,15 +10,19 @@ step here raises :class:`NodeError` naming the node, the joint and the object.
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
+from canopen.sdo.exceptions import SdoAbortedError, SdoCommunicationError
+
 from drivers.base import DriverError
 from drivers.canopen import cia402, od
 from drivers.canopen.cia402 import State
 from drivers.canopen.cycle import BusCycle
+from drivers.canopen.errordetails import MEMBERS, FaultDetails
 from drivers.canopen.heartbeat import (
     HEARTBEAT_BASE,
     NMT_OPERATIONAL,
@@ -51,6 +55,9 @@ class NodeStartup:
     stops: StopOnLoss
     uncommutated: bool
     """An LWA4 module whose commutation search is not done (0x2050 bit 0 clear)."""
+    details: FaultDetails | None = None
+    """An LWA4 module found in FAULT: its 0x200B as read before the fault reset (its
+    ``t`` NaN: the driver's clock is the caller's)."""
 
 
 def subscribe(net: CanNetwork, nodes: Sequence[DriveNode], hb: HeartbeatConsumer,
@@ -118,15 +125,40 @@ def configure_node(node: DriveNode, options: SocketCanOptions) -> NodeStartup:
         node.read(od.POSITION_ACTUAL), node.opts.position_scale, node.opts.zero_offset)
     sw = node.read_statusword()
     node.state = cia402.decode(sw)
+    details = None
     if node.state in (State.FAULT, State.FAULT_REACTION_ACTIVE):
-        fault_reset_sdo(node, sw, options.state_timeout)
-    return NodeStartup(stops, node.profile.lwa4 and not node.commutation_done())
+        details = read_error_details(node) if node.profile.lwa4 else None
+        fault_reset_sdo(node, sw, options.state_timeout, details)
+    return NodeStartup(stops, node.profile.lwa4 and not node.commutation_done(), details)
 
 
-def fault_reset_sdo(node: DriveNode, statusword: int, timeout: float) -> None:
-    """Fault reset by SDO before SYNC: 0x6040 = 0, then bit 7 rising, then poll 0x6041."""
-    logger.warning("node %d (%s) came up in FAULT (statusword 0x%04X): resetting",
-                   node.id, node.name, statusword)
+def read_error_details(node: DriveNode) -> FaultDetails:
+    """An LWA4 module's 0x200B:1 and :3 by SDO while it is in FAULT, before a fault reset
+    that may clear them; a sub the module refuses or does not answer is given up, named as
+    the diagnostics channel names it."""
+    details = FaultDetails(math.nan)
+    for member in MEMBERS:
+        try:
+            data = node.upload(*member.obj)
+        except SdoAbortedError as exc:
+            details.refused(member, f"not supported (SDO abort 0x{exc.code:08X})")
+        except SdoCommunicationError as exc:
+            details.refused(member, f"no answer ({exc})")
+        else:
+            if len(data) == member.size:
+                details.took(member, member.decode(data))
+            else:
+                details.refused(member, f"{len(data)} bytes, not {member.size}")
+    return details
+
+
+def fault_reset_sdo(node: DriveNode, statusword: int, timeout: float,
+                    details: FaultDetails | None = None) -> None:
+    """Fault reset by SDO before SYNC: 0x6040 = 0, then bit 7 rising, then poll 0x6041;
+    ``details``: the module's 0x200B read before, named in the log line."""
+    read = "" if details is None else f", error details 0x200B: {details.describe()}"
+    logger.warning("node %d (%s) came up in FAULT (statusword 0x%04X%s): resetting",
+                   node.id, node.name, statusword, read)
     deadline = time.monotonic() + timeout
     while True:
         node.write(od.CONTROLWORD, 0, cia402.CW_DISABLE_VOLTAGE)

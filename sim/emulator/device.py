@@ -162,7 +162,9 @@ class EmulatedDrive:
         self.board = (BoardTemperature(peak_torque, self.clock.monotonic())
                       if self.profile.lwa4 else None)
         """An LWA4 module's board temperature (0x200D); None on a wheel drive."""
-        self.error_details = ErrorDetails()
+        self.error_details = ErrorDetails(float(EMCY_BRAKE), "in FAULT at power-on",
+                                          odx.FaultLine.POWER_ON) if start_in_fault \
+            else ErrorDetails()
         """0x200B: the details of the last fault (LWA4)."""
         # live values in device units
         self.position_raw = 0

@@ -61,6 +61,8 @@ class FaultLine(enum.IntEnum):
     """``sto N``: the power stage's supply cut"""
     MASTER_HEARTBEAT = 200
     """the master's heartbeat lost (0x1016)"""
+    POWER_ON = 300
+    """in FAULT at power-on (``--start-in-fault N``)"""
 PCB_TEMPERATURE = 0x200D
 TEMPERATURE_ACTUAL, TEMPERATURE_PERIOD = 1, 2
 """0x200D subindices: actual_pcb_temperature REAL32 ro (°C assumed), and

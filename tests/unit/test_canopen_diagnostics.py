@@ -35,10 +35,12 @@ FAST = DiagnosticsOptions(interval=0.1, answer_time=0.008, warning_temperature=6
 
 class DiagBench(Bench):
     """The bench with the driver's diagnostics options ``diag`` and the modules refreshing
-    their temperature every second (0x200D:2 = 1000, the device file's minimum)."""
+    their temperature every second (0x200D:2 = 1000, the device file's minimum); the
+    nodes ``start_in_fault`` in FAULT at power-on."""
 
-    def __init__(self, diag: DiagnosticsOptions) -> None:
-        super().__init__(temperature_period_ms=1000, commutated=True)
+    def __init__(self, diag: DiagnosticsOptions, start_in_fault: tuple[int, ...] = ()) -> None:
+        super().__init__(temperature_period_ms=1000, commutated=True,
+                         start_in_fault=start_in_fault)
         self.options = dataclasses.replace(self.options, diagnostics=diag)
         self.driver = make_driver(self.options, default_joints(), GEOMETRY)
 

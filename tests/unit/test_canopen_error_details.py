@@ -137,6 +137,27 @@ def test_an_estop_of_every_module_reads_each_once_one_request_a_cycle(
     assert len(notices_until(bench, len(LWA4))) == len(LWA4)
 
 
+def test_a_module_in_fault_at_power_on_has_its_details_read_before_its_reset() -> None:
+    """The start-up resets a module found in FAULT before SYNC starts, so the channel never
+    sees that fault: the start-up reads its 0x200B first (the emulator's for a power-on
+    fault: the brake's code 0x5441 and line 300) and reports it as the channel would."""
+    b = DiagBench(SLOW, start_in_fault=(ARM_3,))
+    try:
+        b.driver.configure()
+        got = details(b)
+        assert got is not None and got["complete"]
+        assert (got["detail"], got["line"], got["unread"]) == (float(0x5441), 300, {})
+        notice, = notices_until(b, 1)
+        assert (notice.joint, notice.hold) == ("arm_3", False)
+        assert notice.message == "node 5 (arm_3): error details 0x200B: detail 21569, line 300"
+        assert all(details(b, f"arm_{n - 2}") is None for n in LWA4 if n != ARM_3)
+        b.driver.activate()
+        assert b.driver.state is LifecycleState.ACTIVE
+        assert details_requests(b.log(0.5), ARM_3) == []  # not asked again by the channel
+    finally:
+        b.close()
+
+
 def test_a_module_refusing_0x200b_is_reported_not_supported(
         bench: DiagBench, monkeypatch: pytest.MonkeyPatch) -> None:
     def refuse(self: object, sub: int) -> None:
@@ -152,6 +173,23 @@ def test_a_module_refusing_0x200b_is_reported_not_supported(
     assert got["unread"] == {"detail": "not supported (SDO abort 0x06020000)",
                              "line": "not supported (SDO abort 0x06020000)"}
     assert bench.driver.state is LifecycleState.FAULT  # nothing raised, nothing else
+
+
+def test_a_module_in_fault_at_power_on_refusing_0x200b_still_starts(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    def refuse(self: object, sub: int) -> None:
+        raise SdoAbortedError(0x06020000)
+    monkeypatch.setattr(device.ErrorDetails, "value", refuse)
+    b = DiagBench(SLOW, start_in_fault=(ARM_3,))
+    try:
+        b.driver.configure()
+        notice, = notices_until(b, 1)
+        assert notice.message == ("node 5 (arm_3): error details 0x200B: not supported "
+                                  "(SDO abort 0x06020000)")
+        b.driver.activate()
+        assert b.driver.state is LifecycleState.ACTIVE
+    finally:
+        b.close()
 
 
 DELAY = 0.1
