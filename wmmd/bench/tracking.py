@@ -24,6 +24,7 @@ import numpy as np
 from drivers.base import FloatArray, JointRole, JointSpec, Pose2D
 from wmmd.app import Application
 from wmmd.bench.progress import progress
+from wmmd.bench.world import WORLD_KEYS, position_rms, world_metrics
 from wmmd.build import build_app
 from wmmd.control.base import learning_stats
 from wmmd.daemon import Daemon
@@ -40,20 +41,32 @@ CONTROLLERS = ("pd", "pd_gravity", "fnn_ekf", "fnn_ekf_paper", "fnn_ekf_ff", "co
 
 @dataclasses.dataclass
 class Lap:
-    """What one lap recorded: reference and measured joints, platform and flange."""
+    """What one lap recorded: the reference (as commanded, and as planned before any
+    whole-body correction) and measured joints, the platform's planned, odometry and true
+    poses (x, y, θ) and the flange's world position from each (m)."""
 
     t: list[float] = dataclasses.field(default_factory=list)
     q_ref: list[FloatArray] = dataclasses.field(default_factory=list)
+    q_plan: list[FloatArray] = dataclasses.field(default_factory=list)
     q: list[FloatArray] = dataclasses.field(default_factory=list)
     base_ref: list[tuple[float, float]] = dataclasses.field(default_factory=list)
     base: list[tuple[float, float]] = dataclasses.field(default_factory=list)
-    flange_err: list[float] = dataclasses.field(default_factory=list)
+    pose_plan: list[tuple[float, float, float]] = dataclasses.field(default_factory=list)
+    pose_odom: list[tuple[float, float, float]] = dataclasses.field(default_factory=list)
+    pose_true: list[tuple[float, float, float]] = dataclasses.field(default_factory=list)
+    flange_plan: list[FloatArray] = dataclasses.field(default_factory=list)
+    flange_odom: list[FloatArray] = dataclasses.field(default_factory=list)
+    flange_true: list[FloatArray] = dataclasses.field(default_factory=list)
 
 
 class LapRecorder:
     """A record sink keeping the RUNNING cycles of the current lap's task proper, after
-    the arm's approach move to point 1 (bench only: it does the flange kinematics on the
-    control thread, which a daemon's sink must never do)."""
+    the arm's approach move to point 1 (bench only: it samples the plan again and does the
+    flange kinematics on the control thread, which a daemon's sink must never do).
+
+    The planned flange is the plan's arm joints on the planned platform pose; the flange
+    from odometry and the true flange put the measured arm joints on the odometry and the
+    simulator's true pose (the odometry again on a backend without a true pose)."""
 
     def __init__(self, daemon: Daemon, model: RobotModel, arm: slice) -> None:
         self.daemon = daemon
@@ -64,33 +77,49 @@ class LapRecorder:
     def __call__(self, rec: CycleRecord) -> None:
         if rec.state != DaemonState.RUNNING.value or rec.base_ref is None:
             return
-        start = getattr(self.daemon.trajectory, "task_start", 0.0)
-        if self.daemon.trajectory_time < start:
+        daemon = self.daemon
+        start = getattr(daemon.trajectory, "task_start", 0.0)
+        if daemon.trajectory_time < start:
             return
-        true = rec.true_pose or rec.odometry
+        plan = daemon.trajectory.sample(daemon.trajectory_time)
+        odom = rec.odometry
+        true = rec.true_pose or odom
         ref = Pose2D(rec.base_ref.x, rec.base_ref.y, rec.base_ref.theta)
-        lap = self.lap
+        lap, arm, fk = self.lap, self.arm, self.model.flange_world_pose
         lap.t.append(rec.t)
         lap.q_ref.append(rec.q_ref.copy())
+        lap.q_plan.append(plan.q.copy())
         lap.q.append(rec.q.copy())
         lap.base_ref.append((ref.x, ref.y))
         lap.base.append((true.x, true.y))
-        f_ref = self.model.flange_world_pose(ref, rec.q_ref[self.arm])[:3, 3]
-        f = self.model.flange_world_pose(true, rec.q[self.arm])[:3, 3]
-        lap.flange_err.append(float(np.linalg.norm(f - f_ref)))
+        lap.pose_plan.append((ref.x, ref.y, ref.theta))
+        lap.pose_odom.append((odom.x, odom.y, odom.theta))
+        lap.pose_true.append((true.x, true.y, true.theta))
+        lap.flange_plan.append(fk(ref, plan.q[arm])[:3, 3])
+        lap.flange_odom.append(fk(odom, rec.q[arm])[:3, 3])
+        lap.flange_true.append(fk(true, rec.q[arm])[:3, 3])
 
 
 def lap_metrics(lap: Lap, arm: slice) -> dict[str, Any]:
-    """Per-lap errors: arm joint RMS and peak (rad), platform and flange RMS (m)."""
+    """Per-lap errors (rad, m): the arm joints' RMS and peak against the reference the
+    drives were given (``arm_joint_*``) and the RMS against the plan before any whole-body
+    correction (``arm_joint_plan_rms_rad``); the platform's and the flange's true error
+    against the plan (``base_pos_rms_m``, ``flange_pos_rms_m``) and its two parts
+    (:func:`wmmd.bench.world.world_metrics`)."""
     if not lap.t:
         raise RuntimeError("the lap recorded no running cycle with a platform reference")
-    err = np.array(lap.q_ref)[:, arm] - np.array(lap.q)[:, arm]
-    base = np.array(lap.base_ref) - np.array(lap.base)
+    q = np.array(lap.q)[:, arm]
+    err = np.array(lap.q_ref)[:, arm] - q
+    plan_err = np.array(lap.q_plan)[:, arm] - q
     return {
         "arm_joint_rms_rad": float(np.sqrt(np.mean(err ** 2))),
         "arm_joint_max_rad": float(np.abs(err).max()),
-        "base_pos_rms_m": float(np.sqrt(np.mean(np.sum(base ** 2, axis=1)))),
-        "flange_pos_rms_m": float(np.sqrt(np.mean(np.square(lap.flange_err)))),
+        "arm_joint_plan_rms_rad": float(np.sqrt(np.mean(plan_err ** 2))),
+        "base_pos_rms_m": position_rms(np.array(lap.base_ref), np.array(lap.base)),
+        "flange_pos_rms_m": position_rms(np.array(lap.flange_plan), np.array(lap.flange_true)),
+        **world_metrics(np.array(lap.pose_plan), np.array(lap.pose_odom),
+                        np.array(lap.pose_true), np.array(lap.flange_plan),
+                        np.array(lap.flange_odom), np.array(lap.flange_true)),
         "duration_s": lap.t[-1] - lap.t[0],
     }
 
@@ -151,7 +180,8 @@ def bench_controller(cfg: WmmdConfig, kind: str, laps: int, task: str,
         daemon.close()
     stats = learning_stats(daemon.controller)
     result: dict[str, Any] = {k: [lap[k] for lap in per_lap] for k in (
-        "arm_joint_rms_rad", "arm_joint_max_rad", "base_pos_rms_m", "flange_pos_rms_m")}
+        "arm_joint_rms_rad", "arm_joint_max_rad", "base_pos_rms_m", "flange_pos_rms_m",
+        "arm_joint_plan_rms_rad", *WORLD_KEYS)}
     result["rules"] = int(stats.get("rules", 0))
     result["fallbacks"] = int(stats.get("fallbacks", 0))
     result["update_us"] = app.loop.stats.update.percentiles_us()
