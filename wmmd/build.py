@@ -26,6 +26,7 @@ from wmmd.model import RobotModel
 from wmmd.options import TaskOptions, WmmdConfig
 from wmmd.plan.moves import KinematicLimits, PlanningError
 from wmmd.plan.open_door import OpenDoorTask, load_task
+from wmmd.plan.whole_body import WholeBody
 from wmmd.safety import Supervisor
 from wmmd.sinks import EventSinks
 
@@ -120,12 +121,14 @@ def controller_model(cfg: WmmdConfig, nominal: RobotModel) -> ModelTerms:
 def task_plan(name: str, task: TaskOptions, joints: Sequence[JointSpec], model: RobotModel,
               limits: KinematicLimits, source: str) -> TaskPlan:
     """A task ready to start at a cycle boundary: the open-door task is planned here, once
-    (about 0.1 s), so that a start only places it and adds the approach move."""
+    (about 0.1 s), so that a start only places it and adds the approach move; with
+    ``whole_body`` its trajectories carry the correction of :mod:`wmmd.plan.whole_body`."""
     if task.kind == "open_door":
         spec = load_task(task.file_path())
         spec = dataclasses.replace(spec, times=spec.times / task.speed)
+        whole_body = WholeBody(model, joints) if task.whole_body else None
         try:
-            door = OpenDoorTask(spec, model, limits)
+            door = OpenDoorTask(spec, model, limits, whole_body=whole_body)
         except PlanningError as exc:
             raise ConfigError(source, f"tasks.{name}", str(exc)) from exc
         return TaskPlan(name, door)

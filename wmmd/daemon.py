@@ -286,13 +286,19 @@ class Daemon:
 
     # -- internals -------------------------------------------------------------------
     def _reference(self) -> Sample:
-        """The reference at this cycle (the teleoperation dead-man checked first)."""
+        """The reference at this cycle (the teleoperation dead-man checked first); while
+        RUNNING a trajectory with a ``whole_body`` correction (the open-door task's) has
+        its arm part corrected for the snapshot's odometry (wmmd/plan/whole_body.py): a
+        task that ends holds where the corrected reference ended."""
         line = self.timeline
         if line.dead_man_expired() and self.state is S.RUNNING:
             self.set_trajectory(RuckigMove(self._ref, self.limits))
             self.enter(S.STOPPING, "base_velocity not refreshed (dead-man time-out)")
         t_traj = line.time
         sample = line.trajectory.sample(t_traj)
+        whole_body = getattr(line.trajectory, "whole_body", None)
+        if whole_body is not None and self.state is S.RUNNING and self._snap is not None:
+            sample = whole_body.correct(sample, self._snap.odometry, self._snap.velocity)
         ended = t_traj >= line.trajectory.duration
         if self.state in (S.RUNNING, S.STOPPING) and line.teleop_until is None and ended:
             if self.state is S.STOPPING:

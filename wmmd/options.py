@@ -131,6 +131,11 @@ class TaskOptions:
     speed: float = field(default=1.0, metadata={
         "doc": "open_door: time scale of the task's segments (1.5 = 1.5 times faster)",
         "min": 0.1, "max": 2.0})
+    whole_body: bool = field(default=True, metadata={
+        "doc": "open_door: each cycle, correct the arm's reference so that the flange's "
+               "planned world pose is held against the platform's odometry error "
+               "(docs/tracking.md, \"Accuracy in the world\"); waypoints tasks plan no "
+               "world target"})
 
     def __post_init__(self) -> None:
         if self.kind == "waypoints" and not self.waypoints:

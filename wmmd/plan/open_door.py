@@ -47,6 +47,7 @@ from wmmd.plan.splines import (
     spline_piece,
     tabulate,
 )
+from wmmd.plan.whole_body import WholeBody
 
 logger = logging.getLogger(__name__)
 
@@ -518,8 +519,12 @@ class OpenDoorTrajectory:
     ``base_pose`` and ``flange_reference`` give the metrics' references on the same clock."""
 
     def __init__(self, plan: OpenDoorPlan, table: PiecewisePolynomial,
-                 approach: RuckigMove | None, base_to_arm: FloatArray) -> None:
+                 approach: RuckigMove | None, base_to_arm: FloatArray,
+                 whole_body: WholeBody | None = None) -> None:
         self.plan = plan
+        self.whole_body = whole_body
+        """The correction that holds the flange's world target against the odometry's error,
+        applied by whoever samples the trajectory with the odometry at hand (None: none)."""
         self.table = table
         """The placed task's table: (x, y, θ) then the eight coordinates, on the task clock."""
         self._approach = approach
@@ -602,9 +607,12 @@ class OpenDoorTask:
     millisecond plus the approach move, fit for a task start at a cycle boundary."""
 
     def __init__(self, task: str | Path | OpenDoorSpec, model: RobotModel,
-                 limits: KinematicLimits, *, geometry: BaseGeometry | None = None) -> None:
+                 limits: KinematicLimits, *, geometry: BaseGeometry | None = None,
+                 whole_body: WholeBody | None = None) -> None:
         spec = task if isinstance(task, OpenDoorSpec) else load_task(task)
         self.plan = plan_open_door(spec, model, limits, geometry=geometry)
+        self.whole_body = whole_body
+        """Given to every trajectory built (:attr:`OpenDoorTrajectory.whole_body`)."""
         self._limits = limits
         self._base_to_arm = _base_to_arm(model)
 
@@ -626,7 +634,8 @@ class OpenDoorTask:
             approach = RuckigMove(Sample(start_q[arm].copy(), z, z.copy()),
                                   KinematicLimits(lim.velocity[arm], lim.acceleration[arm],
                                                   lim.jerk[arm]), goal=goal)
-        return OpenDoorTrajectory(self.plan, table, approach, self._base_to_arm)
+        return OpenDoorTrajectory(self.plan, table, approach, self._base_to_arm,
+                                  self.whole_body)
 
 
 def open_door_task(path: str | Path, model: RobotModel, limits: KinematicLimits,
