@@ -152,6 +152,10 @@ CASES = [
     ("bad controller kind", _set("controller.kind", "mpc"), "controller.kind: got 'mpc'"),
     ("fnn threshold refused by the fnn's own validation", _set("controller.fnn", {"beta": 2.0}),
      "controller.fnn.beta"),
+    ("whole-body compensation is on or off", _set("tasks.open_door.whole_body", "yes please"),
+     "tasks.open_door.whole_body: got 'yes please', expected"),
+    ("whole-body compensation is not a number", _set("tasks.open_door.whole_body", 1),
+     "tasks.open_door.whole_body: got 1, expected"),
 ]
 
 

@@ -26,6 +26,7 @@ from collections.abc import Sequence
 
 import numpy as np
 import pinocchio as pin
+from scipy.linalg.lapack import dposv
 
 from drivers.base import FloatArray, JointSpec, Pose2D
 from wmmd.model import ACTUATED_DOF, WHEEL_DOF, RobotModel
@@ -35,8 +36,9 @@ logger = logging.getLogger(__name__)
 
 DAMPING = 0.01
 """λ of the damped least squares (JJᵀ + λ²I)⁻¹ (m and rad: the Jacobian's mixed units)."""
-MAX_CORRECTION = 0.15
-"""rad: the largest correction of one joint; a larger one is scaled down, every joint alike."""
+MAX_CORRECTION = 0.3
+"""rad: the largest correction of one joint; a larger one is scaled down, every joint alike
+(the baselines' platform heading errors ask for up to 0.27 rad on the open-door task)."""
 
 
 def planar(x: float, y: float, theta: float) -> pin.SE3:
@@ -70,6 +72,7 @@ class WholeBody:
         self._mount = self._d.oMf[self._m.getFrameId(model.ARM_BASE_FRAME)].copy()
         self._mount_inv = self._mount.inverse()
         self._eye = np.eye(6) * damping ** 2
+        self._rhs = np.empty((6, 2))  # the second step's and the velocity's right-hand sides
 
     def _kinematics(self, q_arm: FloatArray) -> tuple[pin.SE3, FloatArray]:
         """The flange in the arm-base frame and its LOCAL Jacobian (6×6) at ``q_arm``."""
@@ -81,8 +84,13 @@ class WholeBody:
         return self._mount_inv * flange, jac[:, self._vi]
 
     def _solve(self, jac: FloatArray, err: FloatArray) -> FloatArray:
-        """The damped least-squares answer Jᵀ(JJᵀ + λ²I)⁻¹·err (err (6,) or (6, k))."""
-        return np.asarray(jac.T @ np.linalg.solve(jac @ jac.T + self._eye, err))
+        """The damped least-squares answer Jᵀ(JJᵀ + λ²I)⁻¹·err (err (6,) or (6, k)), by
+        Cholesky (LAPACK's dposv: the matrix is symmetric positive definite for λ > 0)."""
+        _, x, info = dposv(jac @ jac.T + self._eye, err)
+        if info != 0:
+            raise ValueError(f"whole-body correction: no solution (LAPACK dposv info {info}); "
+                             f"the Jacobian holds {jac.tolist()}")
+        return np.asarray(jac.T @ x)
 
     def correct(self, ref: Sample, odometry: Pose2D, velocity: FloatArray) -> Sample:
         """``ref`` with its arm part corrected for the platform at ``odometry`` instead of
@@ -106,20 +114,23 @@ class WholeBody:
         q = q_plan + self._solve(pin.Jlog6(ierr.inverse()) @ j_plan, pin.log6(ierr).vector)
         f, jac = self._kinematics(q)
         twist = self._target_twist(ref, velocity, shift, g, f_plan, j_plan @ v_plan, target)
-        rhs = np.column_stack((pin.log6(f.actInv(target)).vector, twist - jac @ v_plan))
+        rhs = self._rhs
+        rhs[:, 0] = pin.log6(f.actInv(target)).vector
+        rhs[:, 1] = twist - jac @ v_plan
         steps = self._solve(jac, rhs)
         q = q + steps[:, 0]
         v = v_plan + steps[:, 1]
         dq = q - q_plan
-        peak = float(np.max(np.abs(dq)))
+        peak = float(abs(dq).max())
         if peak > self.max_correction:
             q = q_plan + dq * (self.max_correction / peak)
-        held = np.clip(q, self.lower, self.upper)
+        held = np.minimum(np.maximum(q, self.lower), self.upper)
         if peak > self.max_correction or (held != q).any():
             q = held
             _, jac = self._kinematics(q)
             v = v_plan + self._solve(jac, twist - jac @ v_plan)
-        v = np.clip(v, -self.rate * (q > self.lower), self.rate * (q < self.upper))
+        v = np.minimum(np.maximum(v, -self.rate * (q > self.lower)),
+                       self.rate * (q < self.upper))
         q_out, v_out = ref.q.copy(), ref.v.copy()
         q_out[arm], v_out[arm] = q, v
         return Sample(q_out, v_out, ref.a, base)
