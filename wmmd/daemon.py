@@ -286,10 +286,11 @@ class Daemon:
 
     # -- internals -------------------------------------------------------------------
     def _reference(self) -> Sample:
-        """The reference at this cycle (the teleoperation dead-man checked first); while
-        RUNNING a trajectory with a ``whole_body`` correction (the open-door task's) has
-        its arm part corrected for the snapshot's odometry (wmmd/plan/whole_body.py): a
-        task that ends holds where the corrected reference ended."""
+        """The reference at this cycle (the teleoperation dead-man checked first). A
+        trajectory with a ``whole_body`` correction (the open-door task's; a Hold or a
+        stop's ramp has none) has its arm part corrected for the snapshot's odometry
+        (wmmd/plan/whole_body.py): a task that ends holds where the corrected reference
+        ended, a stop ramps down from it."""
         line = self.timeline
         if line.dead_man_expired() and self.state is S.RUNNING:
             self.set_trajectory(RuckigMove(self._ref, self.limits))
@@ -297,7 +298,7 @@ class Daemon:
         t_traj = line.time
         sample = line.trajectory.sample(t_traj)
         whole_body = getattr(line.trajectory, "whole_body", None)
-        if whole_body is not None and self.state is S.RUNNING and self._snap is not None:
+        if whole_body is not None and self._snap is not None:
             sample = whole_body.correct(sample, self._snap.odometry, self._snap.velocity)
         ended = t_traj >= line.trajectory.duration
         if self.state in (S.RUNNING, S.STOPPING) and line.teleop_until is None and ended:
