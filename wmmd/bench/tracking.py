@@ -4,7 +4,8 @@ Each controller runs the configured task for N laps on the MuJoCo backend in loc
 against the same perturbed simulated truth (the configuration's ``mujoco.perturbations``),
 the learning controllers learning across laps. Per lap it reports the arm joints' RMS and
 peak error (rad), the platform's position error (m, the simulator's true pose against
-the reference path) and the flange's position error in the world (m).
+the reference path) and the flange's position error in the world (m), each split into what
+odometry sees and what it does not (wmmd/bench/world.py).
 """
 
 from __future__ import annotations
