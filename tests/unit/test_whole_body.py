@@ -5,6 +5,7 @@ without a world target (the model's own FK is the judge, never the code under te
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 from collections.abc import Callable
 
@@ -21,7 +22,7 @@ from wmmd.plan.moves import Hold, Sample
 from wmmd.plan.open_door import DEFAULT_TASK, OpenDoorTask, OpenDoorTrajectory
 from wmmd.plan.whole_body import MAX_CORRECTION, WholeBody
 from wmmd.records import CycleRecord
-from wmmd.requests import StartTask
+from wmmd.requests import StartTask, Stop
 from wmmd.states import DaemonState
 
 ARM = slice(2, 8)
@@ -254,3 +255,36 @@ def test_hold_after_the_task_keeps_where_the_corrected_reference_ended(
     for q in held:
         np.testing.assert_allclose(q, corrected, rtol=0.0, atol=1e-3)
         np.testing.assert_array_equal(q, held[0])
+
+
+def test_a_stop_ramps_down_from_the_corrected_reference_without_a_step(
+        cfg: WmmdConfig) -> None:
+    """Stopped mid-task, the ramp starts where the corrected reference was (position and
+    velocity; it starts one cycle later, as every stop does), not at the plan: before and
+    after, every cycle's reference moves by what its rates say."""
+    app = app_with(cfg, True)
+    daemon = app.daemon
+    refs: list[tuple[str, np.ndarray, np.ndarray]] = []
+    app.record_sinks.append(lambda rec: refs.append((rec.state, rec.q_ref.copy(),
+                                                     rec.v_ref.copy())))
+    daemon.start()
+    try:
+        daemon.submit(StartTask("open_door_quick"))
+        app.loop.run(max_cycles=300)
+        daemon.submit(Stop())
+        app.loop.run(max_cycles=app.loop.stats.cycles + 150)
+    finally:
+        daemon.close()
+    states = [s for s, _, _ in refs]
+    k = states.index(DaemonState.STOPPING.value)
+    assert states[k - 1] == DaemonState.RUNNING.value
+    assert states[-1] == DaemonState.HOLD.value
+    _, q_last, v_last = refs[k - 1]
+    _, q_ramp, v_ramp = refs[k]
+    np.testing.assert_array_equal(q_ramp, q_last)  # the corrected reference, not the plan
+    np.testing.assert_allclose(v_ramp, v_last, rtol=0.0, atol=1e-9)
+    period = cfg.loop.period_s
+    for window in (refs[k - 20:k], refs[k:k + 20]):
+        for (_, q0, v0), (_, q1, v1) in itertools.pairwise(window):
+            step = q1[ARM] - q0[ARM]
+            assert np.all(np.abs(step - 0.5 * period * (v0[ARM] + v1[ARM])) < 2e-3 * period)
