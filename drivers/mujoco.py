@@ -22,6 +22,7 @@ import ctypes
 import logging
 import math
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -44,7 +45,7 @@ from drivers.base import (
     Pose2D,
     Snapshot,
 )
-from drivers.mujoco_options import Disturbance, DriveGains, MujocoOptions
+from drivers.mujoco_options import Disturbance, DoorOptions, DriveGains, MujocoOptions
 
 logger = logging.getLogger(__name__)
 
@@ -56,8 +57,36 @@ BRAKE_SOLIMP = (0.99, 0.999, 0.001, 0.5, 2.0)
 PERIOD_TOLERANCE = 1e-6
 """How far the period may be from a whole number of physics steps, in steps."""
 
+DOOR_LEAF = (0.30, 0.75, 0.03, 0.05, 1.25)
+"""m: the door leaf's radial extent from the hinge axis (inner, outer edge), thickness, and
+its bottom and top edge above the floor. The hinge axis is the centre of the platform's turn
+while the door opens, so the leaf starts clear of the base and the wheels (0.27 m out)."""
+DOOR_LEAF_ALPHA = 0.6
+"""Opacity of the leaf once shown: translucent, so that pictures show the hand behind it."""
+DOOR_STANDOFF = 0.06
+"""m: the leaf's mid-plane ahead of the handle bar, on the side the door opens to."""
+DOOR_BAR = (0.012, 0.15)
+"""m: the handle bar's radius and half length (vertical)."""
+GRIP_MASS = 0.1
+"""kg: the part of the handle that slides along the bar with the gripper (gravity
+compensated: it stays where it is put until grasped)."""
+GRASP_SOLREF = (0.004, 1.0)
+"""The grasp constraint: time constant 4 ms, critically damped."""
+
 _BAD_STATE_WARNINGS = (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQVEL,
                        mujoco.mjtWarning.mjWARN_BADQPOS)
+
+
+@dataclass(frozen=True, slots=True)
+class DoorState:
+    """The door in the simulated truth: hinge angle (rad, opening positive), the grasp
+    constraint's force on the handle (N) and its residual, the distance between the
+    flange and its grip on the handle (m); both 0 while not grasped."""
+
+    angle: float
+    force: float
+    residual: float
+    grasped: bool
 
 
 class MujocoDriver(Driver):
@@ -154,7 +183,24 @@ class MujocoDriver(Driver):
         model.actuator_forcerange[act] = np.column_stack([-limit, limit])
         self._friction0 = model.dof_frictionloss[self._dadr].copy()
         self._payload = model.body("payload").id
+        self._index_door(model)
         self._set_disturbance(model, self.options.perturbations.disturbance)
+
+    def _index_door(self, model: mujoco.MjModel) -> None:
+        """Addresses of the door's mocap frame, hinge, handle slide and grasp (if any)."""
+        self.has_door = self.options.door.enabled
+        if not self.has_door:
+            return
+        self._door_mocap = int(model.body("door_frame").mocapid[0])
+        self._door_grip = model.body("door_grip").id
+        hinge, slide = model.joint("door_hinge"), model.joint("door_grip_slide")
+        self._door_q = (int(hinge.qposadr[0]), int(slide.qposadr[0]))
+        self._door_v = (int(hinge.dofadr[0]), int(slide.dofadr[0]))
+        self._grasp = model.equality("door_grasp").id
+        root = model.body("door_frame").id
+        self._door_geoms = np.flatnonzero(model.body_rootid[model.geom_bodyid] == root)
+        leaf = self._door_geoms == model.geom("door_leaf_geom").id
+        self._door_alpha = np.where(leaf, DOOR_LEAF_ALPHA, 1.0)
 
     def _set_disturbance(self, model: mujoco.MjModel, dist: Mapping[str, Disturbance]) -> None:
         """The disturbance torques per joint from the next step on."""
@@ -197,6 +243,69 @@ class MujocoDriver(Driver):
         logger.info("simulated truth changed: payload %s kg, friction ×%s, disturbance on %s",
                     payload_mass, friction_scale,
                     sorted(disturbance) if disturbance is not None else None)
+
+    # -- the door of the open-door task (simulation events; never on the bus) ---------
+    def place_door(self, hinge: tuple[float, float], heading: float, radius: float,
+                   handle_z: float) -> None:
+        """Show the door and put it, closed and at rest, with its hinge axis vertical
+        through ``hinge`` (x, y in the world, m), the handle ``radius`` m from it in the
+        direction ``heading`` (rad, ccw from the world's x) at ``handle_z`` m above the
+        floor; the grasp released.
+        Call it between reads (control thread). DriverError without a door."""
+        with self._lock:
+            model, data = self.model, self._door_data()
+            data.eq_active[self._grasp] = 0
+            data.mocap_pos[self._door_mocap] = (hinge[0], hinge[1], 0.0)
+            data.mocap_quat[self._door_mocap] = (math.cos(heading / 2), 0.0, 0.0,
+                                                 math.sin(heading / 2))
+            model.body_pos[self._door_grip] = (radius, 0.0, 0.0)
+            model.geom_rgba[self._door_geoms, 3] = self._door_alpha  # shown from now on
+            data.qpos[list(self._door_q)] = (0.0, handle_z)
+            data.qvel[list(self._door_v)] = 0.0
+            mujoco.mj_forward(model, data)
+        logger.info("door placed: hinge at (%.3f, %.3f) m, handle %.3f m out at %.1f°, "
+                    "%.3f m high", hinge[0], hinge[1], radius, math.degrees(heading), handle_z)
+
+    def grasp(self) -> None:
+        """The gripper closes on the handle where the flange is now: the grasp constraint
+        (a ball joint, orientation free) engages with its anchor on the handle set to the
+        flange's present position, so it starts with zero residual and drags nothing.
+        Call it between reads. DriverError without a door."""
+        with self._lock:
+            model, data = self.model, self._door_data()
+            mujoco.mj_kinematics(model, data)
+            flange = data.xpos[self._payload]
+            grip = self._door_grip
+            model.eq_data[self._grasp, :6] = 0.0
+            model.eq_data[self._grasp, 3:6] = data.xmat[grip].reshape(3, 3).T @ (
+                flange - data.xpos[grip])
+            data.eq_active[self._grasp] = 1
+        logger.info("door grasped")
+
+    def release(self) -> None:
+        """The gripper lets go of the handle (between reads). DriverError without a door."""
+        with self._lock:
+            self._door_data().eq_active[self._grasp] = 0
+        logger.info("door released")
+
+    def door_state(self) -> DoorState:
+        """The door now (after the last read). DriverError without a door."""
+        model, data = self.model, self._door_data()
+        angle = float(data.qpos[self._door_q[0]])
+        if not data.eq_active[self._grasp]:
+            return DoorState(angle, 0.0, 0.0, False)
+        grip = self._door_grip
+        anchor = data.xpos[grip] + data.xmat[grip].reshape(3, 3) @ model.eq_data[self._grasp, 3:6]
+        residual = float(np.linalg.norm(data.xpos[self._payload] - anchor))
+        rows = (data.efc_type == mujoco.mjtConstraint.mjCNSTR_EQUALITY) & (
+            data.efc_id == self._grasp)
+        force = float(np.linalg.norm(data.efc_force[rows]))
+        return DoorState(angle, force, residual, True)
+
+    def _door_data(self) -> mujoco.MjData:
+        if not self.options.door.enabled:
+            raise DriverError("the scene has no door (mujoco.door.enabled is off)")
+        return self.data
 
     def _reset_commands(self) -> None:
         n = len(self.joints)
@@ -471,6 +580,43 @@ def _build_model(options: MujocoOptions, joints: Sequence[str]) -> mujoco.MjMode
         for name, value in p.armature.items():
             spec.joint(name).armature += value
         spec.body("payload").mass = p.payload_mass
+        if options.door.enabled:
+            _add_door(spec, options.door)
         return spec.compile()
     except (ValueError, mujoco.FatalError) as exc:
         raise DriverError(f"cannot load {options.model}: {exc}") from exc
+
+
+def _add_door(spec: mujoco.MjSpec, door: DoorOptions) -> None:
+    """The door, a tree of its own: a mocap frame on the floor (placed at run time), the
+    leaf on a vertical hinge through the frame's origin (the leaf along the frame's x),
+    the handle's grip sliding freely along a vertical bar, and the grasp constraint between
+    the flange (body ``payload``) and the grip, off. No geom of it collides with anything;
+    all are transparent (not drawn) until the door is first placed."""
+    inner, outer, thick, bottom, top = DOOR_LEAF
+    size = np.array([outer - inner, thick, top - bottom])
+    centre = [(inner + outer) / 2, DOOR_STANDOFF, (bottom + top) / 2]
+    frame = spec.worldbody.add_body(name="door_frame", mocap=True)
+    sq = size ** 2
+    leaf = frame.add_body(name="door_leaf", mass=door.mass, ipos=centre, explicitinertial=True,
+                          inertia=door.mass / 12 * np.array([sq[1] + sq[2], sq[0] + sq[2],
+                                                             sq[0] + sq[1]]))
+    leaf.add_joint(name="door_hinge", type=mujoco.mjtJoint.mjJNT_HINGE, axis=[0, 0, 1],
+                   frictionloss=door.hinge_friction, stiffness=[door.stiffness, 0, 0],
+                   springref=0.0, damping=[door.damping, 0, 0])
+    invisible = {"contype": 0, "conaffinity": 0}
+    leaf.add_geom(name="door_leaf_geom", type=mujoco.mjtGeom.mjGEOM_BOX, pos=centre,
+                  size=size / 2, rgba=[0.62, 0.45, 0.28, 0.0], **invisible)
+    grip = leaf.add_body(name="door_grip", mass=GRIP_MASS, ipos=[0, 0, 0],
+                         inertia=[1e-4, 1e-4, 1e-4], explicitinertial=True, gravcomp=1.0)
+    grip.add_joint(name="door_grip_slide", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[0, 0, 1])
+    radius, half = DOOR_BAR
+    metal = [0.85, 0.80, 0.55, 0.0]
+    grip.add_geom(name="door_handle_bar", type=mujoco.mjtGeom.mjGEOM_CYLINDER,
+                  size=[radius, half, 0], rgba=metal, **invisible)
+    for z in (-0.8 * half, 0.8 * half):
+        grip.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX, pos=[0, DOOR_STANDOFF / 2, z],
+                      size=[radius, DOOR_STANDOFF / 2, radius], rgba=metal, **invisible)
+    spec.add_equality(name="door_grasp", type=mujoco.mjtEq.mjEQ_CONNECT,
+                      objtype=mujoco.mjtObj.mjOBJ_BODY, name1="payload", name2="door_grip",
+                      active=False, solref=GRASP_SOLREF)

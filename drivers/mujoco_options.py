@@ -1,5 +1,5 @@
-"""Options of the MuJoCo backend (``mujoco`` in ``wmmd.yaml``): drive models and the
-perturbations of the simulated truth.
+"""Options of the MuJoCo backend (``mujoco`` in ``wmmd.yaml``): drive models, the
+perturbations of the simulated truth and the door of the open-door task.
 
 Imports only the standard library, so that loading a configuration does not load MuJoCo.
 """
@@ -48,6 +48,26 @@ class Perturbations:
 
 
 @dataclass(frozen=True, slots=True)
+class DoorOptions:
+    """The hinged door of the open-door task, in the simulation only (docs/tracking.md,
+    "The door"): a leaf on a vertical hinge with dry friction, a closing spring and
+    damping, and a vertical handle bar the gripper holds during the pull."""
+
+    enabled: bool = field(default=True, metadata={
+        "doc": "add the door to the scene (off: the robot alone, the scene before the door)"})
+    mass: float = field(default=5.0, metadata={
+        "doc": "mass of the leaf (a uniform box 0.45 × 0.03 × 1.2 m)", "unit": "kg",
+        "min": 0.01})
+    hinge_friction: float = field(default=2.0, metadata={
+        "doc": "dry friction of the hinge", "unit": "N·m", "min": 0.0})
+    stiffness: float = field(default=5.0, metadata={
+        "doc": "closing spring of the hinge (torque per angle opened)", "unit": "N·m/rad",
+        "min": 0.0})
+    damping: float = field(default=1.0, metadata={
+        "doc": "viscous damping of the hinge", "unit": "N·m·s/rad", "min": 0.0})
+
+
+@dataclass(frozen=True, slots=True)
 class MujocoOptions:
     """Options of the MuJoCo backend."""
 
@@ -62,3 +82,5 @@ class MujocoOptions:
         "doc": "joint positions at configure (others at the file's zero)", "unit": "rad"})
     perturbations: Perturbations = field(default_factory=Perturbations, metadata={
         "doc": "perturbations of the simulated truth"})
+    door: DoorOptions = field(default_factory=DoorOptions, metadata={
+        "doc": "the door the open-door task opens (simulation only)"})

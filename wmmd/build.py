@@ -21,6 +21,7 @@ from wmmd.config import ConfigError
 from wmmd.control.options import drive_gains
 from wmmd.control.tracking import LawController, ModelTerms, make_controller
 from wmmd.daemon import Daemon, TaskPlan, waypoint_task
+from wmmd.door import DoorScene
 from wmmd.loop import LockstepClock
 from wmmd.model import RobotModel
 from wmmd.options import TaskOptions, WmmdConfig
@@ -193,7 +194,8 @@ def build_controller(cfg: WmmdConfig, joints: Sequence[JointSpec], model: RobotM
 
 def build_app(cfg: WmmdConfig, *, lockstep: bool = False) -> Application:
     """A daemon ready to ``start()``, its parts wired, in its application (loop and
-    sinks; the process-wide interpreter settings: :func:`wmmd.app.apply_interpreter_settings`)."""
+    sinks; the process-wide interpreter settings: :func:`wmmd.app.apply_interpreter_settings`).
+    On MuJoCo with ``mujoco.door`` on, the door's scene hook (wmmd/door.py) is attached."""
     driver = configured_driver(cfg)
     joints = driver.joints
     model = RobotModel.from_mjcf(cfg.robot.model_path())
@@ -208,7 +210,10 @@ def build_app(cfg: WmmdConfig, *, lockstep: bool = False) -> Application:
                     on_violation=cfg.safety.on_violation,
                     teleop_timeout_s=cfg.telemetry.commands.teleop_timeout_s,
                     auto_reset=AutoReset(cfg.recovery) if cfg.recovery.auto else None)
-    return Application(daemon, events, cfg.loop, clock=LockstepClock() if lockstep else None)
+    app = Application(daemon, events, cfg.loop, clock=LockstepClock() if lockstep else None)
+    if isinstance(driver, MujocoDriver) and driver.options.door.enabled:
+        app.cycle_hooks.append(DoorScene(daemon, driver))
+    return app
 
 
 def open_viewer(app: Application) -> Any:

@@ -2,7 +2,8 @@
 
 The camera looks from the direction of the model's ``overview`` camera but is placed so
 that the bounding sphere of every geom of the robot (the base, the wheels, the arm and
-its payload, wherever the run took them) fits the picture with a margin.
+its payload, wherever the run took them) and of the door, once the open-door task placed
+it, fits the picture with a margin.
 """
 
 from __future__ import annotations
@@ -43,6 +44,18 @@ def robot_geoms(model: mujoco.MjModel, joint: str) -> npt.NDArray[np.int_]:
     return np.flatnonzero(model.body_rootid[model.geom_bodyid] == root)
 
 
+def scene_geoms(model: mujoco.MjModel, joint: str) -> npt.NDArray[np.int_]:
+    """The geoms a picture frames: the robot's (:func:`robot_geoms`) and the door's once
+    it is shown (placed by the open-door task; drivers/mujoco.py)."""
+    geoms = robot_geoms(model, joint)
+    if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "door_frame") < 0:
+        return geoms
+    root = model.body("door_frame").id
+    door = np.flatnonzero((model.body_rootid[model.geom_bodyid] == root)
+                          & (model.geom_rgba[:, 3] > 0))
+    return np.concatenate([geoms, door])
+
+
 def bounds(model: mujoco.MjModel, data: mujoco.MjData, geoms: npt.NDArray[np.int_]) -> Sphere:
     """A sphere holding each geom's bounding sphere, at the present pose (after a forward
     pass: ``data.geom_xpos`` current)."""
@@ -71,11 +84,12 @@ def framing(model: mujoco.MjModel, data: mujoco.MjData, sphere: Sphere,
 
 def render(driver: MujocoDriver, width: int, height: int, *,
            segmentation: bool = False) -> npt.NDArray[np.uint8] | npt.NDArray[np.int32]:
-    """The robot framed whole: RGB (height × width × 3, uint8), or with ``segmentation``
-    each pixel's (object id, object type) (height × width × 2, int32)."""
+    """The robot (and the door, once shown) framed whole: RGB (height × width × 3,
+    uint8), or with ``segmentation`` each pixel's (object id, object type) (height × width
+    × 2, int32)."""
     model, data = driver.model, driver.data
     mujoco.mj_forward(model, data)  # geom and camera poses of the present state
-    cam = framing(model, data, bounds(model, data, robot_geoms(model, driver.joints[0].name)),
+    cam = framing(model, data, bounds(model, data, scene_geoms(model, driver.joints[0].name)),
                   width / height)
     with mujoco.Renderer(model, height, width) as renderer:
         if segmentation:

@@ -23,6 +23,7 @@ import numpy as np
 
 from drivers.base import FloatArray, JointRole, JointSpec, Pose2D
 from wmmd.app import Application
+from wmmd.bench.door import DoorRecorder, door_summary
 from wmmd.bench.progress import progress
 from wmmd.build import build_app
 from wmmd.control.base import learning_stats
@@ -141,12 +142,21 @@ def lockstep_app(cfg: WmmdConfig, kind: str) -> tuple[Application, LapRecorder, 
 
 def bench_controller(cfg: WmmdConfig, kind: str, laps: int, task: str,
                      on_lap: Any = None) -> dict[str, Any]:
-    """All laps of one controller: per-lap metrics, final rule count, update timing."""
+    """All laps of one controller: per-lap metrics (with the door's, when the scene has
+    one), final rule count, update timing."""
     app, recorder, arm = lockstep_app(cfg, kind)
+    door = DoorRecorder.attach(app)
     daemon = app.daemon
+
+    def lap_done() -> None:
+        if door is not None:
+            door.end_lap()
+        if on_lap is not None:
+            on_lap()
+
     try:
         daemon.start()
-        per_lap = run_laps(app, task, laps, recorder, arm, max_lap_s=600.0, on_lap=on_lap)
+        per_lap = run_laps(app, task, laps, recorder, arm, max_lap_s=600.0, on_lap=lap_done)
     finally:
         daemon.close()
     stats = learning_stats(daemon.controller)
@@ -157,6 +167,8 @@ def bench_controller(cfg: WmmdConfig, kind: str, laps: int, task: str,
     result["update_us"] = app.loop.stats.update.percentiles_us()
     result["lap_s"] = per_lap[-1]["duration_s"]
     result["_last_lap"] = per_lap[-1]["last"]
+    if door is not None:
+        result["door"] = door_summary(door.laps)
     return result
 
 
@@ -206,6 +218,9 @@ def run(args: argparse.Namespace) -> int:
     from wmmd.cli import config_or_exit
 
     cfg, _ = config_or_exit(args.config)
+    if args.no_door:
+        cfg = replace_config(cfg, mujoco=dataclasses.replace(
+            cfg.mujoco, door=dataclasses.replace(cfg.mujoco.door, enabled=False)))
     task = "open_door_quick" if args.quick else args.task or cfg.task
     if task not in cfg.tasks:
         print(f"wmmd bench tracking: no task {task!r} in the configuration", file=sys.stderr)
@@ -251,6 +266,18 @@ def _print_table(report: dict[str, Any]) -> None:
               f"{np.degrees(r['arm_joint_max_rad'][-1]):11.3f} "
               f"{1e3 * r['base_pos_rms_m'][-1]:13.2f} {1e3 * r['flange_pos_rms_m'][-1]:15.2f} "
               f"{r['rules']:5d}")
+    doors = {kind: r["door"] for kind, r in report["controllers"].items() if "door" in r}
+    if not doors:
+        return
+    final = next(iter(doors.values()))["final_angle_deg"]
+    print(f"door, per lap (the task opens it to {final:.1f}°):")
+    print(f"  {'controller':<16} {'angle (°)':>24} {'peak force (N)':>24} "
+          f"{'max residual (mm)':>24}")
+    for kind, d in doors.items():
+        angle = " / ".join(f"{v:.1f}" for v in d["angle_deg"])
+        force = " / ".join(f"{v:.1f}" for v in d["peak_force_n"])
+        residual = " / ".join(f"{1e3 * v:.3f}" for v in d["max_residual_m"])
+        print(f"  {kind:<16} {angle:>24} {force:>24} {residual:>24}")
 
 
 def add_parser(bench: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -262,5 +289,7 @@ def add_parser(bench: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
     p.add_argument("--controllers", help="comma-separated subset (default: all six)")
     p.add_argument("--quick", action="store_true", help="the short task, one lap (tests)")
     p.add_argument("--plots", metavar="DIR", help="write Fig. 15-16 style PNGs of the last lap")
+    p.add_argument("--no-door", action="store_true",
+                   help="without the door (mujoco.door.enabled off: the scene before it)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=run)
