@@ -72,6 +72,14 @@ GRIP_MASS = 0.1
 compensated: it stays where it is put until grasped)."""
 GRASP_SOLREF = (0.004, 1.0)
 """The grasp constraint: time constant 4 ms, critically damped."""
+RELEASE_S = 0.5
+"""s: how long the gripper takes to let go. Over it the grasp's time constant grows
+geometrically, step by step, to :data:`RELEASE_TIMECONST` (its stiffness falls by
+(0.5 / 0.004)² ≈ 16 000), then the constraint is off: an arm the door had deflected relaxes
+smoothly instead of springing back (let go at once, a 43 N load snapped the wrist to
+1.8 rad/s, past its limit)."""
+RELEASE_TIMECONST = 0.5
+"""s: the grasp's time constant at the end of the release."""
 
 _BAD_STATE_WARNINGS = (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQVEL,
                        mujoco.mjtWarning.mjWARN_BADQPOS)
@@ -81,7 +89,7 @@ _BAD_STATE_WARNINGS = (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWAR
 class DoorState:
     """The door in the simulated truth: hinge angle (rad, opening positive), the grasp
     constraint's force on the handle (N) and its residual, the distance between the
-    flange and its grip on the handle (m); both 0 while not grasped."""
+    flange and its grip on the handle (m); both 0 while not grasped (releasing: not)."""
 
     angle: float
     force: float
@@ -189,6 +197,7 @@ class MujocoDriver(Driver):
     def _index_door(self, model: mujoco.MjModel) -> None:
         """Addresses of the door's mocap frame, hinge, handle slide and grasp (if any)."""
         self.has_door = self.options.door.enabled
+        self._release_steps = -1
         if not self.has_door:
             return
         self._door_mocap = int(model.body("door_frame").mocapid[0])
@@ -234,7 +243,9 @@ class MujocoDriver(Driver):
             model = self.model
             if payload_mass is not None:
                 model.body_mass[self._payload] = payload_mass
+                anchors = model.eq_data.copy()  # mj_setConst re-anchors a connect at qpos0
                 mujoco.mj_setConst(model, mujoco.MjData(model))  # scratch data: ours stays
+                model.eq_data[:] = anchors  # the grasp keeps the anchor it engaged with
             if friction_scale is not None:
                 model.dof_frictionloss[self._dadr] = friction_scale * self._friction0
             if disturbance is not None:
@@ -254,7 +265,7 @@ class MujocoDriver(Driver):
         Call it between reads (control thread). DriverError without a door."""
         with self._lock:
             model, data = self.model, self._door_data()
-            data.eq_active[self._grasp] = 0
+            self._end_release()
             data.mocap_pos[self._door_mocap] = (hinge[0], hinge[1], 0.0)
             data.mocap_quat[self._door_mocap] = (math.cos(heading / 2), 0.0, 0.0,
                                                  math.sin(heading / 2))
@@ -279,20 +290,46 @@ class MujocoDriver(Driver):
             model.eq_data[self._grasp, :6] = 0.0
             model.eq_data[self._grasp, 3:6] = data.xmat[grip].reshape(3, 3).T @ (
                 flange - data.xpos[grip])
+            self._end_release()
             data.eq_active[self._grasp] = 1
         logger.info("door grasped")
 
     def release(self) -> None:
-        """The gripper lets go of the handle (between reads). DriverError without a door."""
+        """The gripper starts letting go of the handle, over the next :data:`RELEASE_S`
+        s of simulated time (between reads; nothing while not grasped). DriverError
+        without a door."""
         with self._lock:
-            self._door_data().eq_active[self._grasp] = 0
-        logger.info("door released")
+            if self._door_data().eq_active[self._grasp] and self._release_steps < 0:
+                self._release_steps = 0
+                logger.info("door released")
+
+    @property
+    def releasing(self) -> bool:
+        """The gripper is letting go of the handle (:meth:`release`)."""
+        return self.has_door and self._release_steps >= 0
+
+    def _release_step(self) -> None:
+        """One physics step further into the release: the grasp softer, or off at its end."""
+        model = self.model
+        total = round(RELEASE_S / model.opt.timestep)
+        self._release_steps += 1
+        if self._release_steps >= total:
+            self._end_release()
+            return
+        ratio = RELEASE_TIMECONST / GRASP_SOLREF[0]
+        model.eq_solref[self._grasp, 0] = GRASP_SOLREF[0] * ratio ** (self._release_steps / total)
+
+    def _end_release(self) -> None:
+        """The grasp off and stiff again for the next one."""
+        self.data.eq_active[self._grasp] = 0
+        self.model.eq_solref[self._grasp] = GRASP_SOLREF
+        self._release_steps = -1
 
     def door_state(self) -> DoorState:
         """The door now (after the last read). DriverError without a door."""
         model, data = self.model, self._door_data()
         angle = float(data.qpos[self._door_q[0]])
-        if not data.eq_active[self._grasp]:
+        if not data.eq_active[self._grasp] or self._release_steps >= 0:
             return DoorState(angle, 0.0, 0.0, False)
         grip = self._door_grip
         anchor = data.xpos[grip] + data.xmat[grip].reshape(3, 3) @ model.eq_data[self._grasp, 3:6]
@@ -404,9 +441,11 @@ class MujocoDriver(Driver):
         data.ctrl[self._act] = self._enabled * self._inv_gear * (
             self._feedforward + self._kp * self._q_ref + self._kv * self._v_ref
             + self._ki * self._integral)
-        if self._dist_dof.size:
+        if self._dist_dof.size or self.releasing:
             for _ in range(self.substeps):
                 self._apply_disturbance()
+                if self.releasing:
+                    self._release_step()
                 mujoco.mj_step(model, data)
         else:
             mujoco.mj_step(model, data, nstep=self.substeps)

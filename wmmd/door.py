@@ -77,9 +77,10 @@ def door_placement(traj: OpenDoorTrajectory) -> DoorPlacement:
 
 class DoorScene:
     """Cycle hook: at each start of an open-door trajectory the door is put, closed, where
-    its plan says (from the platform's true pose and odometry then); the grasp engages at
-    the first cycle boundary at or after :data:`GRASP_POINT`'s time and releases at
-    :data:`RELEASE_POINT`'s, or when the task ends otherwise."""
+    its plan says (from the platform's true pose and odometry then), as soon as the
+    gripper has let go of the last lap's (:data:`drivers.mujoco.RELEASE_S`); the grasp
+    engages at the first cycle boundary at or after :data:`GRASP_POINT`'s time and starts
+    releasing at :data:`RELEASE_POINT`'s, or when the task ends otherwise."""
 
     def __init__(self, daemon: Daemon, driver: MujocoDriver) -> None:
         self.daemon = daemon
@@ -88,6 +89,7 @@ class DoorScene:
         """The present lap's door, in the world (None before the first open-door task)."""
         self._traj: OpenDoorTrajectory | None = None
         self._keys: FloatArray = np.zeros(0)
+        self._pending: DoorPlacement | None = None
         self._grasped = self._done = False
 
     def __call__(self) -> None:
@@ -97,8 +99,10 @@ class DoorScene:
             self._release()
             return
         if traj is not self._traj:
-            self._place(traj)
-        if self._done or traj is not self._traj:
+            self._plan(traj)
+        if self._pending is not None and not self.driver.releasing:
+            self._place(self._pending)
+        if self._done or self._pending is not None:
             return
         t = daemon.trajectory_time
         if not self._grasped and t >= self._keys[GRASP_POINT - 1]:
@@ -108,15 +112,20 @@ class DoorScene:
             self._release()
             self._done = True
 
-    def _place(self, traj: OpenDoorTrajectory) -> None:
+    def _plan(self, traj: OpenDoorTrajectory) -> None:
+        """Where this trajectory's door stands in the world, from the platform's pose now."""
         snap = self.daemon.last_snapshot
         if snap is None:
             return
         self._release()
         self._traj, self._keys, self._done = traj, traj.key_times, False
-        here = door_placement(traj).in_world(snap.odometry, snap.true_pose or snap.odometry)
+        self._pending = door_placement(traj).in_world(snap.odometry,
+                                                      snap.true_pose or snap.odometry)
+
+    def _place(self, here: DoorPlacement) -> None:
+        """Put the door there, once the gripper has let go of the last lap's."""
         self.driver.place_door(here.hinge, here.heading, here.radius, here.handle_z)
-        self.placement = here
+        self.placement, self._pending = here, None
 
     def _release(self) -> None:
         if self._grasped:

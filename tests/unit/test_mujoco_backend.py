@@ -24,6 +24,7 @@ from drivers.base import (
 from drivers.mujoco import MujocoDriver
 from drivers.mujoco_options import (
     Disturbance,
+    DoorOptions,
     MujocoOptions,
     Perturbations,
 )
@@ -184,7 +185,9 @@ def test_model_loads_in_mujoco_and_pinocchio():
     assert d.model.nu == 8 and d.model.opt.timestep == 0.001
     assert d.model.opt.integrator == mujoco.mjtIntegrator.mjINT_IMPLICITFAST
     nominal = RobotModel.from_mjcf(MODEL)
-    assert nominal.model.nv == d.model.nv == 14
+    robot_only = make(door=DoorOptions(enabled=False))
+    assert nominal.model.nv == robot_only.model.nv == 14
+    assert d.model.nv == 14 + 2  # the door's hinge and its handle's slide
 
 
 def test_no_model_is_refused():
