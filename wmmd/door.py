@@ -88,7 +88,8 @@ class DoorScene:
         self.placement: DoorPlacement | None = None
         """The present lap's door, in the world (None before the first open-door task)."""
         self._traj: OpenDoorTrajectory | None = None
-        self._keys: FloatArray = np.zeros(0)
+        self.trajectory_keys: FloatArray = np.zeros(0)
+        """The present lap's key times (s of trajectory time, Table 1's points)."""
         self._pending: DoorPlacement | None = None
         self._grasped = self._done = False
 
@@ -105,10 +106,10 @@ class DoorScene:
         if self._done or self._pending is not None:
             return
         t = daemon.trajectory_time
-        if not self._grasped and t >= self._keys[GRASP_POINT - 1]:
+        if not self._grasped and t >= self.trajectory_keys[GRASP_POINT - 1]:
             self.driver.grasp()
             self._grasped = True
-        elif self._grasped and t >= self._keys[RELEASE_POINT - 1]:
+        elif self._grasped and t >= self.trajectory_keys[RELEASE_POINT - 1]:
             self._release()
             self._done = True
 
@@ -118,7 +119,7 @@ class DoorScene:
         if snap is None:
             return
         self._release()
-        self._traj, self._keys, self._done = traj, traj.key_times, False
+        self._traj, self.trajectory_keys, self._done = traj, traj.key_times, False
         self._pending = door_placement(traj).in_world(snap.odometry,
                                                       snap.true_pose or snap.odometry)
 

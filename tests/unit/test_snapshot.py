@@ -58,3 +58,49 @@ def test_the_default_picture_holds_the_whole_robot() -> None:
         # large enough to see: the robot spans most of the picture's narrower side
         assert max((bottom - top) / height, (right - left) / width) > 0.5, picture
         assert set(result["tip"]) & set(picture["seen"]), picture  # the arm's last link
+
+
+DOOR_SCRIPT = """
+import json, sys
+import mujoco
+import numpy as np
+from wmmd.build import build_app
+from wmmd.options import DEFAULT_CONFIG, load_config
+from wmmd.requests import StartTask
+from wmmd.snapshot import render, robot_geoms
+app = build_app(load_config(DEFAULT_CONFIG), lockstep=True)
+app.daemon.start()
+app.daemon.submit(StartTask("open_door"))
+app.run(max_cycles=800)  # 16 s: the door half open
+driver = app.daemon.driver
+model = driver.model
+robot = robot_geoms(model, driver.joints[0].name)
+door = np.flatnonzero(model.body_rootid[model.geom_bodyid] == model.body("door_frame").id)
+try:
+    seg = render(driver, 800, 500, segmentation=True)
+except Exception as exc:
+    print("unavailable", exc)
+    sys.exit(3)
+geom = seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM)
+out = {}
+for name, ids in (("robot", robot), ("door", door)):
+    mask = np.isin(seg[..., 0], ids) & geom
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    out[name] = [int(rows[0]), int(rows[-1]), int(cols[0]), int(cols[-1])] if rows.size else []
+app.daemon.close()
+print(json.dumps(out))
+"""
+
+
+def test_the_picture_of_the_task_frames_robot_and_door() -> None:
+    env = {**os.environ, "MUJOCO_GL": "egl"}
+    out = subprocess.run([sys.executable, "-c", DOOR_SCRIPT], env=env, cwd=ROOT,
+                         capture_output=True, text=True, timeout=180, check=False)
+    if out.returncode == 3:
+        pytest.skip(f"offscreen rendering (EGL) unavailable: {out.stdout.strip()}")
+    assert out.returncode == 0, out.stderr
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    for name in ("robot", "door"):
+        assert result[name], name  # seen
+        top, bottom, left, right = result[name]
+        assert top > 0 and left > 0 and bottom < 500 - 1 and right < 800 - 1, (name, result)
