@@ -13,7 +13,10 @@ model built from the same file differs from the truth by exactly them. ``change_
 changes the payload, the dry friction and the disturbance at run time, between two reads
 (``wmmd bench adapt``): only the simulator's truth, nothing on the driver interface, and no
 model built from the configuration (the controller's, an oracle's) learns of it; a new
-``configure`` starts from the configured truth again.
+``configure`` starts from the configured truth again. With ``options.door`` on, the scene
+also holds the open-door task's door, a tree of its own that touches nothing:
+``place_door``, ``grasp`` and ``release`` are simulation events (the application's
+``wmmd/door.py`` ties them to the task's phases), ``door_state`` what a bench measures.
 """
 
 from __future__ import annotations
@@ -119,6 +122,9 @@ class MujocoDriver(Driver):
         self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
         self.substeps = 0
         """Physics steps per read (set at configure)."""
+        self.has_door = options.door.enabled
+        """The scene holds the door (``options.door.enabled``)."""
+        self._release_steps = -1
 
     # -- access to the simulated truth (tests, rendering; never for a controller) ----
     @property
@@ -196,7 +202,6 @@ class MujocoDriver(Driver):
 
     def _index_door(self, model: mujoco.MjModel) -> None:
         """Addresses of the door's mocap frame, hinge, handle slide and grasp (if any)."""
-        self.has_door = self.options.door.enabled
         self._release_steps = -1
         if not self.has_door:
             return
