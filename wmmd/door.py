@@ -91,6 +91,7 @@ class DoorScene:
         self.trajectory_keys: FloatArray = np.zeros(0)
         """The present lap's key times (s of trajectory time, Table 1's points)."""
         self._pending: DoorPlacement | None = None
+        self._fitted: dict[int, tuple[object, DoorPlacement]] = {}
         self._grasped = self._done = False
 
     def __call__(self) -> None:
@@ -120,8 +121,18 @@ class DoorScene:
             return
         self._release()
         self._traj, self.trajectory_keys, self._done = traj, traj.key_times, False
-        self._pending = door_placement(traj).in_world(snap.odometry,
-                                                      snap.true_pose or snap.odometry)
+        self._pending = self._placement(traj).in_world(snap.odometry,
+                                                       snap.true_pose or snap.odometry)
+
+    def _placement(self, traj: OpenDoorTrajectory) -> DoorPlacement:
+        """``traj``'s door in its odometry frame: fitted once per plan (about 3 ms) in the
+        frame of the platform at point 1, then only moved to where this start put it."""
+        start = Pose2D(*traj.base_pose(traj.task_start))
+        plan, task_frame = self._fitted.get(id(traj.plan), (None, None))
+        if plan is not traj.plan or task_frame is None:
+            task_frame = door_placement(traj).in_world(start, Pose2D())
+            self._fitted[id(traj.plan)] = (traj.plan, task_frame)
+        return task_frame.in_world(Pose2D(), start)
 
     def _place(self, here: DoorPlacement) -> None:
         """Put the door there, once the gripper has let go of the last lap's."""

@@ -23,9 +23,10 @@ from wmmd.bench.door import DoorLap, door_metrics
 from wmmd.build import build_app
 from wmmd.cli import main
 from wmmd.config import ConfigError
-from wmmd.door import GRASP_POINT, RELEASE_POINT, DoorPlacement, DoorScene
+from wmmd.door import GRASP_POINT, RELEASE_POINT, DoorPlacement, DoorScene, door_placement
 from wmmd.model import RobotModel
 from wmmd.options import DEFAULT_CONFIG, WmmdConfig, load_config, replace_config
+from wmmd.plan.open_door import OpenDoorTrajectory
 from wmmd.requests import StartTask
 from wmmd.states import DaemonState
 
@@ -235,6 +236,17 @@ def test_a_lap_grasps_at_point_5_opens_the_door_and_releases_at_point_7() -> Non
 def test_every_lap_opens_a_closed_door_and_the_spring_closes_it() -> None:
     app, rows = recorded_app("pd_gravity")
     laps: list[list[Row]] = []
+    placed: list[tuple[DoorPlacement, DoorPlacement]] = []  # (the scene's, fitted anew)
+
+    def check_placement() -> None:
+        d, here = app.daemon, scene(app).placement
+        if here is not None and (not placed or placed[-1][0] is not here):
+            traj, snap = d.trajectory, d.last_snapshot
+            assert isinstance(traj, OpenDoorTrajectory) and snap is not None
+            placed.append((here, door_placement(traj).in_world(snap.odometry,
+                                                               snap.true_pose or snap.odometry)))
+
+    app.cycle_hooks.append(check_placement)
     try:
         for _ in range(2):
             rows.clear()
@@ -246,6 +258,12 @@ def test_every_lap_opens_a_closed_door_and_the_spring_closes_it() -> None:
             assert rows[-1].door.angle < opened - math.radians(10.0)  # the spring closes it
     finally:
         app.daemon.close()
+    # the second lap starts elsewhere: its door is the plan's fit moved there (once fitted)
+    assert len(placed) == 2 and placed[0][0].hinge != pytest.approx(placed[1][0].hinge)
+    for mine, fresh in placed:
+        assert mine.hinge == pytest.approx(fresh.hinge, abs=1e-9)
+        assert mine.heading == pytest.approx(fresh.heading, abs=1e-9)
+        assert (mine.radius, mine.handle_z) == pytest.approx((fresh.radius, fresh.handle_z))
     for lap in laps:
         running = [r for r in lap if r.state is DaemonState.RUNNING]
         assert abs(running[0].door.angle) < 1e-9  # placed closed
