@@ -53,7 +53,6 @@ class Row:
     state: DaemonState
     flange: np.ndarray
     door: DoorState
-    true_theta: float
 
 
 def run_lap(app: Application, task: str, rows: list[Row]) -> None:
@@ -74,10 +73,8 @@ def recorded_app(kind: str, cfg: WmmdConfig = CFG) -> tuple[Application, list[Ro
     rows: list[Row] = []
 
     def record() -> None:
-        snap = d.last_snapshot
-        assert snap is not None and snap.true_pose is not None
         rows.append(Row(d.trajectory_time, d.state, drv.data.xpos[drv.model.body("payload").id]
-                        .copy(), drv.door_state(), snap.true_pose.theta))
+                        .copy(), drv.door_state()))
 
     app.cycle_hooks.append(record)  # after the door's scene hook
     app.daemon.start()
@@ -224,11 +221,16 @@ def test_a_lap_grasps_at_point_5_opens_the_door_and_releases_at_point_7() -> Non
     assert rows[last].t < kt[RELEASE_POINT - 1] == kt[-1]
     assert rows[last + 1].state is DaemonState.HOLD
     assert max(r.door.residual for r in rows[first:last + 1]) < 1e-3
-    # the arm opened it: the door turned with the platform, to about the task's angle
+    # the arm opened it: the door turned as the hand went round the hinge, to about the
+    # task's angle
     assert placement.final_angle == pytest.approx(TABLE1_TURN, abs=math.radians(2.0))
+
+    def about_hinge(flange: np.ndarray) -> float:
+        return math.atan2(flange[1] - placement.hinge[1], flange[0] - placement.hinge[0])
+
     opened = rows[last].door.angle
-    turned = rows[last].true_theta - rows[first].true_theta
-    assert opened == pytest.approx(turned, abs=math.radians(2.0))
+    went_round = about_hinge(rows[last].flange) - about_hinge(rows[first].flange)
+    assert opened == pytest.approx(went_round, abs=math.radians(0.5))
     assert opened > placement.final_angle - math.radians(6.0)
     assert max(r.door.force for r in rows[first:last + 1]) > 5.0  # it resisted
 
