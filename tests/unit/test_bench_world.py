@@ -7,7 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from wmmd.bench.tracking import Lap, lap_metrics
+from drivers.base import Pose2D
+from wmmd.bench.tracking import Lap, lap_metrics, since_start
 from wmmd.bench.world import WORLD_KEYS, heading_rms, position_rms, world_metrics
 
 ARM = slice(2, 8)
@@ -72,3 +73,15 @@ def test_the_metrics_name_every_key_they_return() -> None:
 def test_an_empty_lap_is_refused() -> None:
     with pytest.raises(RuntimeError, match="no running cycle"):
         lap_metrics(Lap(), ARM)
+
+
+def test_the_true_pose_is_counted_from_the_lap_s_start() -> None:
+    # odometry at (1, 2, 0.5) while the truth was at (1.1, 1.9, 0.3): the drift of the laps
+    # before. The truth then moved 0.2 m along its own heading and turned 0.1 rad: counted
+    # from the start, that is 0.2 m along odometry's heading from (1, 2), heading 0.6.
+    odom0, true0 = Pose2D(1.0, 2.0, 0.5), Pose2D(1.1, 1.9, 0.3)
+    moved = Pose2D(1.1 + 0.2 * math.cos(0.3), 1.9 + 0.2 * math.sin(0.3), 0.4)
+    got = since_start(moved, odom0, true0)
+    assert (got.x, got.y, got.theta) == pytest.approx(
+        (1.0 + 0.2 * math.cos(0.5), 2.0 + 0.2 * math.sin(0.5), 0.6), abs=1e-12)
+    assert since_start(true0, odom0, true0) == pytest.approx(odom0)

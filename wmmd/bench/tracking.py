@@ -5,7 +5,9 @@ against the same perturbed simulated truth (the configuration's ``mujoco.perturb
 the learning controllers learning across laps. Per lap it reports the arm joints' RMS and
 peak error (rad), the platform's position error (m, the simulator's true pose against
 the reference path) and the flange's position error in the world (m), each split into what
-odometry sees and what it does not (wmmd/bench/world.py).
+odometry sees and what it does not (wmmd/bench/world.py). The true pose is counted from the
+lap's start, where the lap was planned from odometry and its door placed: the drift of the
+laps before is not this lap's error.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import argparse
 import dataclasses
 import json
 import logging
+import math
 import sys
 import time
 from collections.abc import Sequence
@@ -59,6 +62,8 @@ class Lap:
     flange_plan: list[FloatArray] = dataclasses.field(default_factory=list)
     flange_odom: list[FloatArray] = dataclasses.field(default_factory=list)
     flange_true: list[FloatArray] = dataclasses.field(default_factory=list)
+    start: tuple[Pose2D, Pose2D] | None = None
+    """Odometry and true pose at the lap's first RUNNING cycle (its approach move's)."""
 
 
 class LapRecorder:
@@ -68,7 +73,10 @@ class LapRecorder:
 
     The planned flange is the plan's arm joints on the planned platform pose; the flange
     from odometry and the true flange put the measured arm joints on the odometry and the
-    simulator's true pose (the odometry again on a backend without a true pose)."""
+    simulator's true pose (the odometry again on a backend without a true pose). The true
+    pose is counted from where the lap started: odometry's drift of the laps before is
+    not this lap's error (each lap is planned from the odometry at its start, and its door
+    placed at the true pose then: :func:`since_start`)."""
 
     def __init__(self, daemon: Daemon, model: RobotModel, arm: slice) -> None:
         self.daemon = daemon
@@ -80,14 +88,17 @@ class LapRecorder:
         if rec.state != DaemonState.RUNNING.value or rec.base_ref is None:
             return
         daemon = self.daemon
+        odom = rec.odometry
+        lap = self.lap
+        if lap.start is None:
+            lap.start = (odom, rec.true_pose or odom)
         start = getattr(daemon.trajectory, "task_start", 0.0)
         if daemon.trajectory_time < start:
             return
         plan = daemon.trajectory.sample(daemon.trajectory_time)
-        odom = rec.odometry
-        true = rec.true_pose or odom
+        true = since_start(rec.true_pose or odom, *lap.start)
         ref = Pose2D(rec.base_ref.x, rec.base_ref.y, rec.base_ref.theta)
-        lap, arm, fk = self.lap, self.arm, self.model.flange_world_pose
+        arm, fk = self.arm, self.model.flange_world_pose
         lap.t.append(rec.t)
         lap.q_ref.append(rec.q_ref.copy())
         lap.q_plan.append(plan.q.copy())
@@ -100,6 +111,16 @@ class LapRecorder:
         lap.flange_plan.append(fk(ref, plan.q[arm])[:3, 3])
         lap.flange_odom.append(fk(odom, rec.q[arm])[:3, 3])
         lap.flange_true.append(fk(true, rec.q[arm])[:3, 3])
+
+
+def since_start(true: Pose2D, odom0: Pose2D, true0: Pose2D) -> Pose2D:
+    """The true pose ``true`` in the odometry frame, as if odometry had been exact at the
+    lap's start (odometry ``odom0`` when the truth was ``true0``): the motion since then
+    carried onto ``odom0``."""
+    turn = odom0.theta - true0.theta
+    c, s = math.cos(turn), math.sin(turn)
+    dx, dy = true.x - true0.x, true.y - true0.y
+    return Pose2D(odom0.x + c * dx - s * dy, odom0.y + s * dx + c * dy, true.theta + turn)
 
 
 def lap_metrics(lap: Lap, arm: slice) -> dict[str, Any]:
