@@ -326,7 +326,7 @@ its module (``wmmd cmd`` starts in a fraction of a second instead of importing t
 planner, the solvers and the benchmarks); any other imports them all (``--help``)."""
 BENCHES = ("wmmd.telemetry.bench", "wmmd.bench.fnn", "wmmd.bench.realtime",
            "wmmd.bench.tracking", "wmmd.bench.can", "wmmd.bench.recording", "wmmd.bench.soak",
-           "wmmd.bench.adapt")
+           "wmmd.bench.adapt", "wmmd.bench.windup")
 """Modules adding ``wmmd bench`` subcommands (besides ``loop``)."""
 
 
