@@ -236,12 +236,18 @@ def _not_a_png_path(out: Path) -> str:
 
 def cmd_bench_loop(args: argparse.Namespace) -> int:
     """Measure the control loop in real time on the MuJoCo backend."""
-    from wmmd.bench.loop import bench_loop
+    from wmmd.bench.loop import bench_controller, bench_loop
 
     cfg, _ = config_or_exit(args.config)
+    try:
+        bench_controller(cfg, args.controller, args.rules)
+    except ValueError as exc:
+        print(f"wmmd bench loop: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
     result = bench_loop(cfg, period=args.period, cycles=args.cycles,
                         switch_interval=args.switch_interval, busy_thread=args.busy_thread,
-                        manage_gc=not args.interpreter_gc, controller=args.controller)
+                        manage_gc=not args.interpreter_gc, controller=args.controller,
+                        rules=args.rules)
     if args.json:
         print(json.dumps(result))
     else:
@@ -305,6 +311,9 @@ def _parser(command: str | None = None) -> argparse.ArgumentParser:
     loop.add_argument("--controller", choices=["pd", "pd_gravity", "fnn_ekf", "fnn_ekf_paper",
                                                "fnn_ekf_ff", "computed_torque"],
                       help="controller kind (default: the configuration's)")
+    loop.add_argument("--rules", type=positive_int,
+                      help="start the learning controller with this many rules spread over "
+                           "its input box, its cap set to it (default: none, it grows)")
     loop.add_argument("--interpreter-gc", action="store_true",
                       help="leave garbage collection to the interpreter (the baseline)")
     loop.add_argument("--json", action="store_true")

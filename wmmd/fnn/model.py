@@ -172,6 +172,25 @@ class Fnn:
             return self._reject(e_norm)
         return self._commit(z, target, LearnResult(error_norm=e_norm))
 
+    def add_rule(self, x: Array | list[float]) -> None:
+        """Add a rule centred at raw input x (r,) with zero weights, its width as growth
+        gives one: max(k_overlap·d_min, σ_floor), d_min the distance to the nearest centre
+        (σ_0 for the first rule). A given rule count without training (``wmmd bench loop
+        --rules``). ValueError for a non-finite x or at the cap."""
+        x = self._as_vector(x, self.n_inputs, "x")
+        if not np.isfinite(x).all():
+            raise ValueError("x must be finite")
+        cfg = self.config
+        if self.rules >= cfg.max_rules:
+            raise ValueError(f"the network holds max_rules = {cfg.max_rules} rules already")
+        z = self.normalised(x)
+        if self.rules == 0:
+            width = np.full(self.n_inputs, cfg.sigma_0)
+        else:
+            d_min = float(np.sqrt(np.min(np.einsum("ji,ji->j", z - self.C, z - self.C))))
+            width = np.full(self.n_inputs, max(cfg.k_overlap * d_min, cfg.sigma_floor))
+        self._append_rule(z, width, np.zeros(self.n_outputs))
+
     def _reject(self, e_norm: float) -> LearnResult:
         self.counters["rejected"] += 1
         logger.debug("learning step rejected (non-finite numbers)")
