@@ -46,7 +46,7 @@ def test_decoupled_equals_global_for_one_rule() -> None:
     phi, a = firing(z, C, S)
     step, v = decoupled_premise_gain(P0[None], premise_gradients(phi, a, S), W, e, r=0.5)
     P_dec = P0[None].copy()
-    downdate_blocks(P_dec, v, q=1e-5, p_max=1.0)
+    downdate_blocks(P_dec, v, q=1e-5, p_max=1.0, work=np.empty_like(P_dec))
     delta_glob, P_glob = global_premise_step(np.hstack([C, S]).ravel(), P0,
                                              premise_jacobian(z, C, S, W), e, 0.5, 1e-5, 1.0)
     np.testing.assert_allclose(np.hstack([C, S]).ravel() + step.ravel(), delta_glob, rtol=1e-12)
@@ -65,7 +65,7 @@ def test_downdate_keeps_symmetry_psd_and_variance_bound() -> None:
         phi, a = firing(rng.uniform(-1, 1, r), C, S)
         _, v = decoupled_premise_gain(P, premise_gradients(phi, a, S), W, rng.normal(size=m),
                                       r=1e-3)
-        downdate_blocks(P, v, q=1e-6, p_max=0.5)
+        downdate_blocks(P, v, q=1e-6, p_max=0.5, work=np.empty_like(P))
         np.testing.assert_array_equal(P, P.transpose(0, 2, 1))
         assert np.diagonal(P, axis1=1, axis2=2).max() <= 0.5 + 1e-12
         assert np.linalg.eigvalsh(P).min() > -1e-9
@@ -193,7 +193,7 @@ def test_variance_bound_scales_only_what_exceeds_it() -> None:
     within = P[1]
     assert bound_variances(within, 0.5) is within  # within the bound: untouched
     blocks = P.copy()
-    downdate_blocks(blocks, np.zeros((2, 2)), q=0.0, p_max=0.5)
+    downdate_blocks(blocks, np.zeros((2, 2)), q=0.0, p_max=0.5, work=np.empty_like(blocks))
     np.testing.assert_allclose(blocks, _bounded(P), rtol=1e-15)
 
 

@@ -87,16 +87,24 @@ def decoupled_premise_gain(
     return h * alpha[:, None], h * np.sqrt(beta)[:, None]
 
 
-def downdate_blocks(P: Array, v: Array, q: float | Array, p_max: float) -> None:
+def downdate_blocks(P: Array, v: Array, q: float | Array, p_max: float, work: Array) -> None:
     """In place: P_j ← P_j − v_j v_jᵀ + q_j·I, then bound the variances (u×2r×2r stack);
-    ``q`` one process noise for all blocks or one per block (u,)."""
-    np.subtract(P, np.einsum("ja,jb->jab", v, v), out=P)
-    idx = np.arange(P.shape[1])
-    P[:, idx, idx] += np.asarray(q)[..., None]
-    diag = P[:, idx, idx]
-    if (diag > p_max).any():
-        d = np.sqrt(np.minimum(1.0, p_max / np.maximum(diag, 1e-300)))
-        P *= d[:, :, None] * d[:, None, :]  # d_a·d_b is commutative: symmetry stays exact
+    ``q`` one process noise for all blocks or one per block (u,). ``work``: scratch of P's
+    shape, overwritten (a caller's preallocated buffer: no u×2r×2r temporary per step)."""
+    np.einsum("ja,jb->jab", v, v, out=work)
+    np.subtract(P, work, out=P)
+    u, n = P.shape[0], P.shape[1]
+    diag = P.reshape(u, n * n)[:, :: n + 1]  # a view of every block's diagonal
+    diag += np.asarray(q)[..., None]
+    hot = np.flatnonzero((diag > p_max).any(axis=1))  # blocks with a variance too large
+    if hot.size == 0:
+        return
+    d = np.sqrt(np.minimum(1.0, p_max / np.maximum(diag[hot], 1e-300)))
+    dd = np.einsum("ja,jb->jab", d, d, out=work[: hot.size])
+    if hot.size == u:
+        np.multiply(P, dd, out=P)  # d_a·d_b is commutative: symmetry stays exact
+    else:
+        P[hot] *= dd  # the other blocks' d is 1: P·1 = P, so they are left as they are
 
 
 def global_premise_step(

@@ -100,6 +100,8 @@ class Fnn:
         self.P_weight = np.zeros((0, 0))
         self.P_premise = np.zeros((0, 2 * r, 2 * r) if self._decoupled else (0, 0))
         self.window = SampleWindow.empty(config.gf_window, r, m)
+        self._work = np.empty(0)
+        """Scratch of the decoupled premise covariance's shape for its downdate."""
         self.counters = dict.fromkeys(_COUNTERS, 0)
         self.last_gf = -1.0
         self._last_gf_sample = -(1 << 62)
@@ -278,7 +280,7 @@ class Fnn:
         cfg, r = self.config, self.n_inputs
         if cfg.parameter_learning == "gradient":
             return self._gradient_step(phi, a, e)
-        scale = firing_scale(phi) if cfg.q_firing_scaled else np.ones_like(phi)
+        scale = firing_scale(phi) if cfg.q_firing_scaled else 1.0
         W, Pw = weight_step(self.W, self.P_weight, phi, e, cfg.r_weight,
                             cfg.q_weight * scale, cfg.p_max_weight)
         W = np.clip(W, -cfg.weight_bound, cfg.weight_bound)
@@ -296,9 +298,9 @@ class Fnn:
             checks = [float(np.max(np.abs(v), initial=0.0)) < _V_MAX]
         else:
             G = (W[:, :, None] * g[None, :, :]).reshape(self.n_outputs, -1)
+            q = np.repeat(np.broadcast_to(cfg.q_premise * scale, phi.shape), 2 * r)
             flat, Pp = global_premise_step(np.hstack([self.C, self.S]).ravel(), Pp, G, e1,
-                                           cfg.r_premise, np.repeat(cfg.q_premise * scale, 2 * r),
-                                           cfg.p_max_premise)
+                                           cfg.r_premise, q, cfg.p_max_premise)
             delta = flat.reshape(self.rules, 2 * r)
             checks = [bool(np.isfinite(Pp.sum()))]
         sums = np.array([W.sum(), Pw.sum(), delta.sum()])
@@ -308,7 +310,10 @@ class Fnn:
         self.C = np.clip(delta[:, :r], -cfg.centre_bound, cfg.centre_bound)
         self.S = np.maximum(delta[:, r:], cfg.sigma_floor)
         if self._decoupled:
-            downdate_blocks(self.P_premise, v, cfg.q_premise * scale, cfg.p_max_premise)
+            if self._work.shape != self.P_premise.shape:
+                self._work = np.empty_like(self.P_premise)
+            downdate_blocks(self.P_premise, v, cfg.q_premise * scale, cfg.p_max_premise,
+                            self._work)
         else:
             self.P_premise = Pp
         return True
