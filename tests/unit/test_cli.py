@@ -294,6 +294,13 @@ def test_bench_loop_refuses_an_infinite_period(capsys: pytest.CaptureFixture[str
         "wmmd bench loop: error: argument --period: inf must be a finite time > 0 s\n")
 
 
+def test_bench_loop_refuses_rules_for_a_controller_that_does_not_learn() -> None:
+    out = wmmd("bench", "loop", "--controller", "pd", "--rules", "64")
+    assert out.returncode == 2
+    assert out.stderr == ("wmmd bench loop: --rules: needs a learning controller (fnn_ekf, "
+                          "fnn_ekf_paper, fnn_ekf_ff); the controller is pd\n")
+
+
 def test_cmd_refuses_an_unknown_verb_without_asking() -> None:
     out = wmmd("cmd", "jump", "--connect", nowhere())
     assert out.returncode == 2

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -256,3 +258,35 @@ def test_q_scaled_by_firing_changes_nothing_for_a_single_rule() -> None:
             f.learn(x, [np.sin(x[0]), x[1] ** 2])
     for name, arr in nets[0]._arrays().items():
         np.testing.assert_array_equal(nets[1]._arrays()[name], arr, err_msg=name)
+
+
+def _downdate_reference(P: np.ndarray, v: np.ndarray, q: np.ndarray, p_max: float
+                        ) -> np.ndarray:
+    """P_j − v_j v_jᵀ + q_j I, then D_j P_j D_j with D_j = diag(√min(1, p_max/P_j,aa)),
+    block by block and entry by entry as written (Eq. 50 with the variance bound)."""
+    out = P.copy()
+    u, n = v.shape
+    for j in range(u):
+        for a in range(n):
+            for b in range(n):
+                out[j, a, b] = P[j, a, b] - v[j, a] * v[j, b]
+            out[j, a, a] += q[j]
+        d = [math.sqrt(min(1.0, p_max / out[j, a, a])) for a in range(n)]
+        for a in range(n):
+            for b in range(n):
+                out[j, a, b] *= d[a] * d[b]
+    return out
+
+
+@pytest.mark.parametrize("p_max", [100.0, 3.0, 0.05], ids=["none over", "some over", "all over"])
+def test_downdate_equals_the_blockwise_reference_bit_for_bit(p_max: float) -> None:
+    rng = np.random.default_rng(7)
+    u, n = 5, 4
+    A = rng.normal(size=(u, n, n))
+    P = A @ A.transpose(0, 2, 1) * (0.3 + 0.4 * np.arange(u))[:, None, None]
+    P = 0.5 * (P + P.transpose(0, 2, 1))
+    v, q = 0.1 * rng.normal(size=(u, n)), rng.uniform(0.0, 1e-3, u)
+    expected = _downdate_reference(P, v, q, p_max)
+    work = np.full_like(P, np.nan)  # scratch only: what it held does not matter
+    downdate_blocks(P, v, q, p_max, work)
+    np.testing.assert_array_equal(P, expected)

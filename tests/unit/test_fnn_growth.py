@@ -182,3 +182,26 @@ def test_config_from_mapping_defaults_and_values() -> None:
 def test_config_rejects_bad_values_naming_the_key(mapping, message) -> None:
     with pytest.raises(FnnConfigError, match=message):
         FnnConfig.from_mapping(mapping, "ctl.fnn")
+
+
+def test_add_rule_places_a_rule_as_growth_would_with_zero_weights() -> None:
+    cfg = FnnConfig(max_rules=3, sigma_0=0.5, k_overlap=1.2, sigma_floor=0.05)
+    net = Fnn(cfg, 2, 1, [0.0, -2.0], [4.0, 2.0], ["a", "b"], ["y"], "digest")
+    net.add_rule([2.0, 0.0])  # the box's centre: z = (0, 0)
+    net.add_rule([4.0, 2.0])  # its corner: z = (1, 1), √2 from the first centre
+    np.testing.assert_array_equal(net.C, [[0.0, 0.0], [1.0, 1.0]])
+    np.testing.assert_allclose(net.S, [[0.5, 0.5], [1.2 * np.sqrt(2.0)] * 2], rtol=1e-15)
+    np.testing.assert_array_equal(net.W, np.zeros((1, 2)))
+    np.testing.assert_array_equal(net.predict([3.0, 1.0]), [0.0])
+    assert net.P_premise.shape == (2, 4, 4) and net.P_weight.shape == (2, 2)
+    assert net.counters["rules_added"] == 2
+
+
+def test_add_rule_refuses_a_non_finite_input_and_a_full_network() -> None:
+    net = _net(FnnConfig(max_rules=1))
+    with pytest.raises(ValueError, match="finite"):
+        net.add_rule([np.nan, 0.0])
+    net.add_rule([0.0, 0.0])
+    with pytest.raises(ValueError, match="max_rules = 1"):
+        net.add_rule([0.5, 0.5])
+    assert net.rules == 1
