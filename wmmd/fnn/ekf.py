@@ -93,15 +93,15 @@ def downdate_blocks(P: Array, v: Array, q: float | Array, p_max: float, work: Ar
     shape, overwritten (a caller's preallocated buffer: no u×2r×2r temporary per step)."""
     np.einsum("ja,jb->jab", v, v, out=work)
     np.subtract(P, work, out=P)
-    u, n = P.shape[0], P.shape[1]
-    diag = P.reshape(u, n * n)[:, :: n + 1]  # a view of every block's diagonal
-    diag += np.asarray(q)[..., None]
+    idx = np.arange(P.shape[1])
+    P[:, idx, idx] += np.asarray(q)[..., None]
+    diag = P[:, idx, idx]
     hot = np.flatnonzero((diag > p_max).any(axis=1))  # blocks with a variance too large
     if hot.size == 0:
         return
     d = np.sqrt(np.minimum(1.0, p_max / np.maximum(diag[hot], 1e-300)))
     dd = np.einsum("ja,jb->jab", d, d, out=work[: hot.size])
-    if hot.size == u:
+    if hot.size == P.shape[0]:
         np.multiply(P, dd, out=P)  # d_a·d_b is commutative: symmetry stays exact
     else:
         P[hot] *= dd  # the other blocks' d is 1: P·1 = P, so they are left as they are
