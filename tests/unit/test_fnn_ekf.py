@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -46,7 +48,7 @@ def test_decoupled_equals_global_for_one_rule() -> None:
     phi, a = firing(z, C, S)
     step, v = decoupled_premise_gain(P0[None], premise_gradients(phi, a, S), W, e, r=0.5)
     P_dec = P0[None].copy()
-    downdate_blocks(P_dec, v, q=1e-5, p_max=1.0)
+    downdate_blocks(P_dec, v, q=1e-5, p_max=1.0, work=np.empty_like(P_dec))
     delta_glob, P_glob = global_premise_step(np.hstack([C, S]).ravel(), P0,
                                              premise_jacobian(z, C, S, W), e, 0.5, 1e-5, 1.0)
     np.testing.assert_allclose(np.hstack([C, S]).ravel() + step.ravel(), delta_glob, rtol=1e-12)
@@ -65,7 +67,7 @@ def test_downdate_keeps_symmetry_psd_and_variance_bound() -> None:
         phi, a = firing(rng.uniform(-1, 1, r), C, S)
         _, v = decoupled_premise_gain(P, premise_gradients(phi, a, S), W, rng.normal(size=m),
                                       r=1e-3)
-        downdate_blocks(P, v, q=1e-6, p_max=0.5)
+        downdate_blocks(P, v, q=1e-6, p_max=0.5, work=np.empty_like(P))
         np.testing.assert_array_equal(P, P.transpose(0, 2, 1))
         assert np.diagonal(P, axis1=1, axis2=2).max() <= 0.5 + 1e-12
         assert np.linalg.eigvalsh(P).min() > -1e-9
@@ -193,7 +195,7 @@ def test_variance_bound_scales_only_what_exceeds_it() -> None:
     within = P[1]
     assert bound_variances(within, 0.5) is within  # within the bound: untouched
     blocks = P.copy()
-    downdate_blocks(blocks, np.zeros((2, 2)), q=0.0, p_max=0.5)
+    downdate_blocks(blocks, np.zeros((2, 2)), q=0.0, p_max=0.5, work=np.empty_like(blocks))
     np.testing.assert_allclose(blocks, _bounded(P), rtol=1e-15)
 
 
@@ -256,3 +258,35 @@ def test_q_scaled_by_firing_changes_nothing_for_a_single_rule() -> None:
             f.learn(x, [np.sin(x[0]), x[1] ** 2])
     for name, arr in nets[0]._arrays().items():
         np.testing.assert_array_equal(nets[1]._arrays()[name], arr, err_msg=name)
+
+
+def _downdate_reference(P: np.ndarray, v: np.ndarray, q: np.ndarray, p_max: float
+                        ) -> np.ndarray:
+    """P_j − v_j v_jᵀ + q_j I, then D_j P_j D_j with D_j = diag(√min(1, p_max/P_j,aa)),
+    block by block and entry by entry as written (Eq. 50 with the variance bound)."""
+    out = P.copy()
+    u, n = v.shape
+    for j in range(u):
+        for a in range(n):
+            for b in range(n):
+                out[j, a, b] = P[j, a, b] - v[j, a] * v[j, b]
+            out[j, a, a] += q[j]
+        d = [math.sqrt(min(1.0, p_max / out[j, a, a])) for a in range(n)]
+        for a in range(n):
+            for b in range(n):
+                out[j, a, b] *= d[a] * d[b]
+    return out
+
+
+@pytest.mark.parametrize("p_max", [100.0, 3.0, 0.05], ids=["none over", "some over", "all over"])
+def test_downdate_equals_the_blockwise_reference_bit_for_bit(p_max: float) -> None:
+    rng = np.random.default_rng(7)
+    u, n = 5, 4
+    A = rng.normal(size=(u, n, n))
+    P = A @ A.transpose(0, 2, 1) * (0.3 + 0.4 * np.arange(u))[:, None, None]
+    P = 0.5 * (P + P.transpose(0, 2, 1))
+    v, q = 0.1 * rng.normal(size=(u, n)), rng.uniform(0.0, 1e-3, u)
+    expected = _downdate_reference(P, v, q, p_max)
+    work = np.full_like(P, np.nan)  # scratch only: what it held does not matter
+    downdate_blocks(P, v, q, p_max, work)
+    np.testing.assert_array_equal(P, expected)

@@ -100,6 +100,8 @@ class Fnn:
         self.P_weight = np.zeros((0, 0))
         self.P_premise = np.zeros((0, 2 * r, 2 * r) if self._decoupled else (0, 0))
         self.window = SampleWindow.empty(config.gf_window, r, m)
+        self._work = np.empty(0)
+        """Scratch of the decoupled premise covariance's shape for its downdate."""
         self.counters = dict.fromkeys(_COUNTERS, 0)
         self.last_gf = -1.0
         self._last_gf_sample = -(1 << 62)
@@ -171,6 +173,25 @@ class Fnn:
         if not self._filter_step(phi, a, e, target):
             return self._reject(e_norm)
         return self._commit(z, target, LearnResult(error_norm=e_norm))
+
+    def add_rule(self, x: Array | list[float]) -> None:
+        """Add a rule centred at raw input x (r,) with zero weights, its width as growth
+        gives one: max(k_overlap·d_min, σ_floor), d_min the distance to the nearest centre
+        (σ_0 for the first rule). A given rule count without training (``wmmd bench loop
+        --rules``). ValueError for a non-finite x or at the cap."""
+        x = self._as_vector(x, self.n_inputs, "x")
+        if not np.isfinite(x).all():
+            raise ValueError("x must be finite")
+        cfg = self.config
+        if self.rules >= cfg.max_rules:
+            raise ValueError(f"the network holds max_rules = {cfg.max_rules} rules already")
+        z = self.normalised(x)
+        if self.rules == 0:
+            width = np.full(self.n_inputs, cfg.sigma_0)
+        else:
+            d_min = float(np.sqrt(np.min(np.einsum("ji,ji->j", z - self.C, z - self.C))))
+            width = np.full(self.n_inputs, max(cfg.k_overlap * d_min, cfg.sigma_floor))
+        self._append_rule(z, width, np.zeros(self.n_outputs))
 
     def _reject(self, e_norm: float) -> LearnResult:
         self.counters["rejected"] += 1
@@ -259,7 +280,7 @@ class Fnn:
         cfg, r = self.config, self.n_inputs
         if cfg.parameter_learning == "gradient":
             return self._gradient_step(phi, a, e)
-        scale = firing_scale(phi) if cfg.q_firing_scaled else np.ones_like(phi)
+        scale = firing_scale(phi) if cfg.q_firing_scaled else 1.0
         W, Pw = weight_step(self.W, self.P_weight, phi, e, cfg.r_weight,
                             cfg.q_weight * scale, cfg.p_max_weight)
         W = np.clip(W, -cfg.weight_bound, cfg.weight_bound)
@@ -277,9 +298,9 @@ class Fnn:
             checks = [float(np.max(np.abs(v), initial=0.0)) < _V_MAX]
         else:
             G = (W[:, :, None] * g[None, :, :]).reshape(self.n_outputs, -1)
+            q = np.repeat(np.broadcast_to(cfg.q_premise * scale, phi.shape), 2 * r)
             flat, Pp = global_premise_step(np.hstack([self.C, self.S]).ravel(), Pp, G, e1,
-                                           cfg.r_premise, np.repeat(cfg.q_premise * scale, 2 * r),
-                                           cfg.p_max_premise)
+                                           cfg.r_premise, q, cfg.p_max_premise)
             delta = flat.reshape(self.rules, 2 * r)
             checks = [bool(np.isfinite(Pp.sum()))]
         sums = np.array([W.sum(), Pw.sum(), delta.sum()])
@@ -289,7 +310,10 @@ class Fnn:
         self.C = np.clip(delta[:, :r], -cfg.centre_bound, cfg.centre_bound)
         self.S = np.maximum(delta[:, r:], cfg.sigma_floor)
         if self._decoupled:
-            downdate_blocks(self.P_premise, v, cfg.q_premise * scale, cfg.p_max_premise)
+            if self._work.shape != self.P_premise.shape:
+                self._work = np.empty_like(self.P_premise)
+            downdate_blocks(self.P_premise, v, cfg.q_premise * scale, cfg.p_max_premise,
+                            self._work)
         else:
             self.P_premise = Pp
         return True
