@@ -13,15 +13,20 @@ import contextlib
 import json
 import logging
 import os
+import re
 import shutil
 import signal
 import subprocess
+import sys
 import time
 import urllib.request
 from pathlib import Path
 from typing import Any
 
 from websockets.sync.client import ClientConnection, connect
+
+from tests.integration.harness import ROOT
+from wmmd.telemetry.tools import free_port
 
 logger = logging.getLogger(__name__)
 
@@ -121,3 +126,28 @@ class Browser:
                     break
                 except subprocess.TimeoutExpired:
                     continue
+
+
+def start_view(tmp: Path, endpoint: str, timeout: float, *args: str
+               ) -> tuple[subprocess.Popen[bytes], str]:
+    """``wmmd view --connect endpoint`` (plus ``args``) on free ports, its Rerun analytics
+    off in a home of its own under ``tmp``; returns the process and the page's URL (its
+    first stdout line), waiting up to ``timeout`` s for it."""
+    out = tmp / "view.out"
+    cmd = [sys.executable, "-m", "wmmd.cli", "view", "--connect", endpoint,
+           "--port", str(free_port()), "--grpc-port", str(free_port()), "--wait", "120", *args]
+    env = {**os.environ, "XDG_CONFIG_HOME": str(tmp / "config"), "HOME": str(tmp)}
+    rerun = Path(sys.executable).with_name("rerun")
+    subprocess.run([str(rerun), "analytics", "disable"], env=env, check=True,
+                   capture_output=True, timeout=60)
+    with out.open("wb") as f, (tmp / "view.err").open("wb") as err:
+        proc = subprocess.Popen(cmd, stdout=f, stderr=err, cwd=ROOT, env=env)
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        m = re.search(r"^(http://\S+)$", out.read_text(), re.M)
+        if m:
+            return proc, m.group(1)
+        if proc.poll() is not None:
+            break
+        time.sleep(0.1)
+    raise AssertionError(f"no URL from wmmd view: {(tmp / 'view.err').read_text()[-2000:]}")

@@ -12,7 +12,6 @@ from __future__ import annotations
 import importlib.util
 import os
 import re
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -21,8 +20,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from tests.integration.browser import CHROMIUM, Browser
-from tests.integration.harness import ROOT, DaemonProcess, derive_config
+from tests.integration.browser import CHROMIUM, Browser, start_view
+from tests.integration.harness import DaemonProcess, derive_config
 from wmmd.options import DEFAULT_CONFIG
 from wmmd.telemetry.tools import client, free_port
 
@@ -63,29 +62,6 @@ def panel(path: Path) -> np.ndarray:
     return np.asarray(im.crop(box), dtype=np.float64)
 
 
-def _view(tmp: Path, endpoint: str) -> tuple[subprocess.Popen[bytes], str]:
-    """``wmmd view`` on free ports; returns the process and the page's URL (its first
-    stdout line)."""
-    out = tmp / "view.out"
-    cmd = [sys.executable, "-m", "wmmd.cli", "view", "--connect", endpoint,
-           "--port", str(free_port()), "--grpc-port", str(free_port()), "--wait", "120"]
-    env = {**os.environ, "XDG_CONFIG_HOME": str(tmp / "config"), "HOME": str(tmp)}
-    rerun = Path(sys.executable).with_name("rerun")  # its analytics off in this home
-    subprocess.run([str(rerun), "analytics", "disable"], env=env, check=True,
-                   capture_output=True, timeout=60)
-    with out.open("wb") as f, (tmp / "view.err").open("wb") as err:
-        proc = subprocess.Popen(cmd, stdout=f, stderr=err, cwd=ROOT, env=env)
-    end = time.monotonic() + FIRST_ROBOT_TIMEOUT
-    while time.monotonic() < end:
-        m = re.search(r"^(http://\S+)$", out.read_text(), re.M)
-        if m:
-            return proc, m.group(1)
-        if proc.poll() is not None:
-            break
-        time.sleep(0.1)
-    raise AssertionError(f"no URL from wmmd view: {(tmp / 'view.err').read_text()[-2000:]}")
-
-
 def test_the_page_shows_the_robot_moving(tmp_path: Path) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     cfg = derive_config(tmp_path / "wmmd.yaml", listen=[endpoint], base=DEFAULT_CONFIG)
@@ -95,7 +71,7 @@ def test_the_page_shows_the_robot_moving(tmp_path: Path) -> None:
     try:
         daemon.wait_ready(session, "rcamc1")
         start = time.monotonic()
-        view, url = _view(tmp_path, endpoint)
+        view, url = start_view(tmp_path, endpoint, FIRST_ROBOT_TIMEOUT)
         browser = Browser(tmp_path, *PAGE)
         browser.open(url)
         first = tmp_path / "first.png"

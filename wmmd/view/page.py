@@ -27,9 +27,11 @@ from wmmd.view.scene import Posed, Scene, ShapeGroup
 
 logger = logging.getLogger(__name__)
 
-FLUSH_TICK_S = 0.05
-"""Rerun's batcher sends what was logged every this many seconds (its default, 8 ms, makes
-so many small chunks that a software-rendered page falls seconds behind)."""
+FLUSH_TICK_S = 0.25
+"""Rerun's batcher sends what was logged every this many seconds: one chunk per entity per
+flush, and the web viewer's cost is per chunk. Its default (8 ms), and 0.05 s, made so
+many small chunks that a software-rendered page fell behind without bound (13-50 s after a
+minute here); at 0.25 s it keeps up (docs/view.md)."""
 SERVER_MEMORY = "512MiB"
 """What the gRPC server keeps for a page that connects late (the oldest dropped first)."""
 FLEET_SPACING_M = 2.5
