@@ -124,6 +124,8 @@ class MujocoDriver(Driver):
         """Physics steps per read (set at configure)."""
         self.has_door = options.door.enabled
         """The scene holds the door (``options.door.enabled``)."""
+        self.grasp_offset = math.nan
+        """m between the flange and the handle's grip point at the last :meth:`grasp`."""
         self._release_steps = -1
 
     # -- access to the simulated truth (tests, rendering; never for a controller) ----
@@ -285,19 +287,22 @@ class MujocoDriver(Driver):
     def grasp(self) -> None:
         """The gripper closes on the handle where the flange is now: the grasp constraint
         (a ball joint, orientation free) engages with its anchor on the handle set to the
-        flange's present position, so it starts with zero residual and drags nothing.
+        flange's present position, so it starts with zero residual and drags nothing; how
+        far the flange was from the handle's grip point then is :attr:`grasp_offset` (m:
+        a hand that did not reach the handle grasps it all the same, through a lever).
         Call it between reads. DriverError without a door."""
         with self._lock:
             model, data = self.model, self._door_data()
             mujoco.mj_kinematics(model, data)
             flange = data.xpos[self._payload]
             grip = self._door_grip
+            self.grasp_offset = float(np.linalg.norm(flange - data.xpos[grip]))
             model.eq_data[self._grasp, :6] = 0.0
             model.eq_data[self._grasp, 3:6] = data.xmat[grip].reshape(3, 3).T @ (
                 flange - data.xpos[grip])
             self._end_release()
             data.eq_active[self._grasp] = 1
-        logger.info("door grasped")
+        logger.info("door grasped %.1f mm from the handle's axis point", 1e3 * self.grasp_offset)
 
     def release(self) -> None:
         """The gripper starts letting go of the handle, over the next :data:`RELEASE_S`

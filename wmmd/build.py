@@ -120,14 +120,16 @@ def controller_model(cfg: WmmdConfig, nominal: RobotModel) -> ModelTerms:
 
 
 def task_plan(name: str, task: TaskOptions, joints: Sequence[JointSpec], model: RobotModel,
-              limits: KinematicLimits, source: str) -> TaskPlan:
+              limits: KinematicLimits, source: str, backend: str) -> TaskPlan:
     """A task ready to start at a cycle boundary: the open-door task is planned here, once
     (about 0.1 s), so that a start only places it and adds the approach move; with
-    ``whole_body`` its trajectories carry the correction of :mod:`wmmd.plan.whole_body`."""
+    ``whole_body`` (unset: on the ``mujoco`` backend only) its trajectories carry the
+    correction of :mod:`wmmd.plan.whole_body`."""
     if task.kind == "open_door":
         spec = load_task(task.file_path())
         spec = dataclasses.replace(spec, times=spec.times / task.speed)
-        whole_body = WholeBody(model, joints) if task.whole_body else None
+        on = task.whole_body if task.whole_body is not None else backend == "mujoco"
+        whole_body = WholeBody(model, joints) if on else None
         try:
             door = OpenDoorTask(spec, model, limits, whole_body=whole_body)
         except PlanningError as exc:
@@ -205,7 +207,7 @@ def build_app(cfg: WmmdConfig, *, lockstep: bool = False) -> Application:
     check_against_model(cfg, model)
     controller = build_controller(cfg, joints, model, driver.command_latency_cycles)
     limits = kinematic_limits(cfg)
-    tasks = {name: task_plan(name, t, joints, model, limits, cfg.source)
+    tasks = {name: task_plan(name, t, joints, model, limits, cfg.source, cfg.backend)
              for name, t in cfg.tasks.items()}
     events = EventSinks()
     daemon = Daemon(driver, controller, Supervisor(joints, cfg.safety), limits, tasks,

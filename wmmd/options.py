@@ -131,17 +131,23 @@ class TaskOptions:
     speed: float = field(default=1.0, metadata={
         "doc": "open_door: time scale of the task's segments (1.5 = 1.5 times faster)",
         "min": 0.1, "max": 2.0})
-    whole_body: bool = field(default=True, metadata={
+    whole_body: bool | None = field(default=None, metadata={
         "doc": "open_door: each cycle, correct the arm's reference so that the flange's "
                "planned world pose is held against the platform's odometry error "
-               "(docs/tracking.md, \"Accuracy in the world\"); waypoints tasks plan no "
-               "world target"})
+               "(docs/tracking.md, \"Accuracy in the world\"); null (the default): on "
+               "with the MuJoCo backend, off with SocketCAN, where true opts in (the "
+               "correction is bounded by the joints' limits and 0.3 rad, not slew-limited, "
+               "and follows odometry whatever it says); waypoints tasks plan no world "
+               "target and refuse it"})
 
     def __post_init__(self) -> None:
         if self.kind == "waypoints" and not self.waypoints:
             raise ValueError("a waypoints task needs at least one waypoint")
         if self.kind == "open_door" and self.waypoints:
             raise ValueError("an open_door task takes no waypoints")
+        if self.kind == "waypoints" and self.whole_body is not None:
+            raise ValueError("whole_body applies to open_door tasks only (a waypoints task "
+                             "plans no world target)")
 
     def file_path(self) -> Path:
         """The task file, resolved against the repository root."""

@@ -220,13 +220,18 @@ class DiagnosticsChannel:
 
     def found_in_fault(self, node: DriveNode, details: FaultDetails) -> None:
         """A module the start-up found in FAULT, with its 0x200B as the start-up read it
-        before the fault reset: reported as a fault's details are (a Notice, a log line,
-        ``error_details``), stamped now."""
+        before the fault reset (and logged): a Notice and ``error_details`` as for a
+        fault's details, stamped now; nothing while the channel is off (the start-up's
+        log line holds them)."""
         for d in self.drives:
             if d.node is node:
                 details.t = self.event_time()
                 d.details = details
-                self._details_settled(d, details)
+                self.notices.append(Notice(details.t, node.name, self._describe(d, details)))
+
+    @staticmethod
+    def _describe(d: DriveDiagnostics, details: FaultDetails) -> str:
+        return f"node {d.node.id} ({d.node.name}): error details 0x200B: {details.describe()}"
 
     def _details_due(self, deadline: float) -> Exchange | None:
         """The exchange for the first module (node order) with a sub of its fault's 0x200B
@@ -299,8 +304,7 @@ class DiagnosticsChannel:
         """Once every sub is read or given up: one Notice and one log line."""
         if details.todo:
             return
-        message = f"node {d.node.id} ({d.node.name}): error details 0x200B: " \
-            f"{details.describe()}"
+        message = self._describe(d, details)
         logger.warning("%s", message)
         self.notices.append(Notice(self.event_time(), d.node.name, message))
 

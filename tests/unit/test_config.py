@@ -156,6 +156,8 @@ CASES = [
      "tasks.open_door.whole_body: got 'yes please', expected"),
     ("whole-body compensation is not a number", _set("tasks.open_door.whole_body", 1),
      "tasks.open_door.whole_body: got 1, expected"),
+    ("whole-body compensation only where there is a world target",
+     _set("tasks.demo.whole_body", True), "whole_body applies to open_door tasks only"),
 ]
 
 

@@ -166,6 +166,7 @@ def test_a_grasp_where_the_handle_is_not_drags_nothing() -> None:
                  float(flange[2]) + 0.05)
     handle = d.data.xpos[grip].copy()
     d.grasp()
+    assert d.grasp_offset == pytest.approx(float(np.linalg.norm(handle - flange)), abs=1e-4)
     assert d.door_state().residual < 1e-12
     for _ in range(10):
         d.read()
@@ -275,12 +276,12 @@ def test_every_lap_opens_a_closed_door_and_the_spring_closes_it() -> None:
 def test_door_metrics_by_hand() -> None:
     lap = DoorLap([DoorState(0.0, 0.0, 0.0, False), DoorState(0.5, 30.0, 2e-4, True),
                    DoorState(1.2, 12.0, 5e-4, True), DoorState(1.1, 0.0, 0.0, False)])
-    m = door_metrics(lap, 1.5)
+    m = door_metrics(lap, 1.5, 0.003)
     assert m == {"angle_rad": 1.2, "angle_deg": pytest.approx(68.755, abs=1e-3),
                  "final_angle_rad": 1.5, "peak_force_n": 30.0, "max_residual_m": 5e-4,
-                 "grasped_cycles": 2}
+                 "grasped_cycles": 2, "grasp_offset_m": 0.003}
     with pytest.raises(RuntimeError, match="never grasped"):
-        door_metrics(DoorLap([DoorState(0.0, 0.0, 0.0, False)]), 1.5)
+        door_metrics(DoorLap([DoorState(0.0, 0.0, 0.0, False)]), 1.5, 0.0)
 
 
 def test_the_bench_reports_the_door_and_runs_without_it(
@@ -291,6 +292,7 @@ def test_the_bench_reports_the_door_and_runs_without_it(
     assert door["angle_deg"][0] == pytest.approx(math.degrees(door["angle_rad"][0]))
     assert door["angle_rad"][0] > math.radians(45.0)
     assert 0.0 < door["max_residual_m"][0] < 1e-3 and door["peak_force_n"][0] > 0.0
+    assert 0.0 <= door["grasp_offset_m"][0] < 0.1
     assert door["final_angle_rad"] == pytest.approx(TABLE1_TURN, abs=math.radians(2.0))
     assert main(["bench", "tracking", "--quick", "--controllers", "pd_gravity", "--json",
                  "--no-door"]) == 0

@@ -15,7 +15,7 @@ import pytest
 
 from drivers.base import JointSpec, Pose2D
 from wmmd.app import Application
-from wmmd.build import build_app, kinematic_limits
+from wmmd.build import build_app, kinematic_limits, task_plan
 from wmmd.model import RobotModel
 from wmmd.options import DEFAULT_CONFIG, WmmdConfig, load_config, replace_config
 from wmmd.plan.moves import Hold, Sample
@@ -165,6 +165,50 @@ def test_a_correction_out_of_all_proportion_is_scaled_down(
     assert np.all(np.isfinite(out.v))
 
 
+def test_a_correction_scaled_down_to_its_cap_keeps_its_rate_the_rate_of_its_position(
+        model: RobotModel, joints: list[JointSpec], traj: OpenDoorTrajectory) -> None:
+    """At the cap the correction is scaled down by a factor that changes as the error
+    does: q̇_ref is still the central difference of q_ref (re-solving the rate for the full
+    target, as once, made them 0.58 rad/s apart here)."""
+    whole_body = WholeBody(model, joints, max_correction=0.1)
+    w_l, w_r = 3.0, 3.4
+    v = model.wheel_radius * (w_l + w_r) / 2
+    w = model.wheel_radius * (w_r - w_l) / model.track
+    rates = np.zeros(8)
+    rates[:2] = w_l, w_r
+    ref = planned(traj)
+    assert ref.base is not None
+    odom = Pose2D(ref.base.x + 0.05, ref.base.y, ref.base.theta + 0.2)  # wants 0.27 rad
+    h = 1e-5
+
+    def at(dt: float) -> Sample:
+        return whole_body.correct(planned(traj, dt), moved(odom, v, w, dt), rates)
+
+    now = at(0.0)
+    assert np.max(np.abs(now.q[ARM] - ref.q[ARM])) == pytest.approx(0.1)
+    rate = (at(h).q - at(-h).q) / (2 * h)
+    np.testing.assert_allclose(now.v[ARM], rate[ARM], atol=0.01)
+
+
+def test_the_task_carries_the_correction_on_mujoco_and_not_on_socketcan_unless_asked(
+        cfg: WmmdConfig, model: RobotModel, joints: list[JointSpec]) -> None:
+    task = cfg.tasks["open_door"]
+    assert task.whole_body is None  # the default: by backend
+    limits = kinematic_limits(cfg)
+
+    def built(backend: str, whole_body: bool | None) -> WholeBody | None:
+        plan = task_plan("open_door", dataclasses.replace(task, whole_body=whole_body),
+                         joints, model, limits, "test", backend)
+        traj = plan.build(np.zeros(8), Pose2D())
+        assert isinstance(traj, OpenDoorTrajectory)
+        return traj.whole_body
+
+    assert built("mujoco", None) is not None
+    assert built("socketcan", None) is None
+    assert built("socketcan", True) is not None
+    assert built("mujoco", False) is None
+
+
 def test_a_reference_without_a_platform_pose_is_left_alone(
         model: RobotModel, joints: list[JointSpec]) -> None:
     ref = Hold(np.full(8, 0.3)).sample(0.0)
@@ -174,7 +218,8 @@ def test_a_reference_without_a_platform_pose_is_left_alone(
 # -- in the daemon ------------------------------------------------------------------------
 
 def app_with(cfg: WmmdConfig, whole_body: bool) -> Application:
-    tasks = {name: dataclasses.replace(t, whole_body=whole_body) for name, t in cfg.tasks.items()}
+    tasks = {name: dataclasses.replace(t, whole_body=whole_body) if t.kind == "open_door"
+             else t for name, t in cfg.tasks.items()}
     return build_app(replace_config(cfg, tasks=tasks), lockstep=True)
 
 

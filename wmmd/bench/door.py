@@ -54,14 +54,16 @@ class DoorRecorder:
         placement = self.scene.placement
         if placement is None:
             raise RuntimeError("the lap placed no door (no open-door task ran)")
-        self.laps.append(door_metrics(self.lap, placement.final_angle))
+        self.laps.append(door_metrics(self.lap, placement.final_angle,
+                                      self.scene.driver.grasp_offset))
         self.lap = DoorLap()
 
 
-def door_metrics(lap: DoorLap, final_angle: float) -> dict[str, Any]:
+def door_metrics(lap: DoorLap, final_angle: float, grasp_offset: float) -> dict[str, Any]:
     """One lap: the largest door angle reached (rad, °) against the task's final angle
     (rad), the peak force on the handle (N) and the largest residual of the grasp (m)
-    while grasped, the number of grasped cycles."""
+    while grasped, the number of grasped cycles, and how far the flange was from the
+    handle when it grasped (``grasp_offset``, m)."""
     held = [s for s in lap.states if s.grasped]
     if not held:
         raise RuntimeError("the door was never grasped in the lap")
@@ -73,13 +75,15 @@ def door_metrics(lap: DoorLap, final_angle: float) -> dict[str, Any]:
         "peak_force_n": max(s.force for s in held),
         "max_residual_m": max(s.residual for s in held),
         "grasped_cycles": len(held),
+        "grasp_offset_m": grasp_offset,
     }
 
 
 def door_summary(laps: list[dict[str, Any]]) -> dict[str, Any]:
     """The per-lap metrics as lists per key (the bench's JSON), the final angle once."""
     out: dict[str, Any] = {k: [lap[k] for lap in laps] for k in (
-        "angle_rad", "angle_deg", "peak_force_n", "max_residual_m", "grasped_cycles")}
+        "angle_rad", "angle_deg", "peak_force_n", "max_residual_m", "grasped_cycles",
+        "grasp_offset_m")}
     out["final_angle_rad"] = laps[-1]["final_angle_rad"]
     out["final_angle_deg"] = math.degrees(laps[-1]["final_angle_rad"])
     return out

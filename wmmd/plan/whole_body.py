@@ -120,15 +120,15 @@ class WholeBody:
         steps = self._solve(jac, rhs)
         q = q + steps[:, 0]
         v = v_plan + steps[:, 1]
-        dq = q - q_plan
-        peak = float(abs(dq).max())
-        if peak > self.max_correction:
-            q = q_plan + dq * (self.max_correction / peak)
-        held = np.minimum(np.maximum(q, self.lower), self.upper)
-        if peak > self.max_correction or (held != q).any():
-            q = held
-            _, jac = self._kinematics(q)
-            v = v_plan + self._solve(jac, twist - jac @ v_plan)
+        d, rate = q - q_plan, v - v_plan
+        k = int(np.argmax(np.abs(d)))
+        if abs(d[k]) > self.max_correction:
+            # scaled down to the cap on joint k: q = q_plan + s·d with s = cap/|d_k|, so
+            # q̇ = q̇_plan + s·ḋ + ṡ·d, ṡ = −s·ḋ_k/d_k
+            scale = self.max_correction / abs(d[k])
+            q = q_plan + d * scale
+            v = v_plan + (rate - d * (rate[k] / d[k])) * scale
+        q = np.minimum(np.maximum(q, self.lower), self.upper)
         v = np.minimum(np.maximum(v, -self.rate * (q > self.lower)),
                        self.rate * (q < self.upper))
         q_out, v_out = ref.q.copy(), ref.v.copy()
