@@ -151,3 +151,12 @@ def start_view(tmp: Path, endpoint: str, timeout: float, *args: str
             break
         time.sleep(0.1)
     raise AssertionError(f"no URL from wmmd view: {(tmp / 'view.err').read_text()[-2000:]}")
+
+
+def stop_view(browser: Browser | None, view: subprocess.Popen[bytes] | None) -> None:
+    """End the browser and the view (each where it was started)."""
+    if browser is not None:
+        browser.close()
+    if view is not None:
+        view.terminate()
+        view.wait(30)

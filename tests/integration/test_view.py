@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from tests.integration.browser import CHROMIUM, Browser, start_view
+from tests.integration.browser import CHROMIUM, Browser, start_view, stop_view
 from tests.integration.harness import DaemonProcess, derive_config
 from wmmd.options import DEFAULT_CONFIG
 from wmmd.telemetry.tools import client, free_port
@@ -97,11 +97,7 @@ def test_the_page_shows_the_robot_moving(tmp_path: Path) -> None:
         assert not unknown, f"the page fetched from elsewhere: {unknown}"
         assert view.poll() is None, (tmp_path / "view.err").read_text()
     finally:
-        if browser is not None:
-            browser.close()
-        if view is not None:
-            view.terminate()
-            view.wait(30)
+        stop_view(browser, view)
         session.close()  # type: ignore[no-untyped-call]
         daemon.stop()
     assert view.returncode == 0, (tmp_path / "view.err").read_text()

@@ -31,7 +31,7 @@ import numpy as np
 import zenoh
 from PIL import Image
 
-from tests.integration.browser import CHROMIUM, Browser, start_view
+from tests.integration.browser import CHROMIUM, Browser, start_view, stop_view
 from tests.integration.harness import DaemonProcess, derive_config
 from wmmd.options import DEFAULT_CONFIG
 from wmmd.telemetry import keys
@@ -101,11 +101,7 @@ def measure(seconds: float, tmp: Path) -> dict[str, Any]:
             print(f"t = {t:.2f} s shown {begin - wall:.2f} to {end - wall:.2f} s after it "
                   "was published", file=sys.stderr, flush=True)
     finally:
-        if browser is not None:
-            browser.close()
-        if view is not None:
-            view.terminate()
-            view.wait(30)
+        stop_view(browser, view)
         session.close()  # type: ignore[no-untyped-call]
         daemon.stop()
     a = np.array(lags)

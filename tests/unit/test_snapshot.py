@@ -7,6 +7,7 @@ import os
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -40,15 +41,20 @@ print(json.dumps(out))
 """
 
 
-def test_the_default_picture_holds_the_whole_robot() -> None:
-    # MuJoCo picks its OpenGL platform when imported: render in a fresh process with EGL
+def rendered(script: str, timeout: float) -> Any:
+    """The JSON that ``script`` prints last, run in a fresh process rendering with EGL
+    (MuJoCo picks its OpenGL platform when imported); skipped where EGL is unavailable."""
     env = {**os.environ, "MUJOCO_GL": "egl"}
-    out = subprocess.run([sys.executable, "-c", SCRIPT], env=env, cwd=ROOT,
-                         capture_output=True, text=True, timeout=120, check=False)
+    out = subprocess.run([sys.executable, "-c", script], env=env, cwd=ROOT,
+                         capture_output=True, text=True, timeout=timeout, check=False)
     if out.returncode == 3:
         pytest.skip(f"offscreen rendering (EGL) unavailable: {out.stdout.strip()}")
     assert out.returncode == 0, out.stderr
-    result = json.loads(out.stdout.strip().splitlines()[-1])
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def test_the_default_picture_holds_the_whole_robot() -> None:
+    result = rendered(SCRIPT, 120.0)
     assert result["geoms"] > 10  # the base, casters, wheels, the arm's links, the payload
     for picture in result["pictures"]:
         height, width = picture["size"]
@@ -93,13 +99,7 @@ print(json.dumps(out))
 
 
 def test_the_picture_of_the_task_frames_robot_and_door() -> None:
-    env = {**os.environ, "MUJOCO_GL": "egl"}
-    out = subprocess.run([sys.executable, "-c", DOOR_SCRIPT], env=env, cwd=ROOT,
-                         capture_output=True, text=True, timeout=180, check=False)
-    if out.returncode == 3:
-        pytest.skip(f"offscreen rendering (EGL) unavailable: {out.stdout.strip()}")
-    assert out.returncode == 0, out.stderr
-    result = json.loads(out.stdout.strip().splitlines()[-1])
+    result = rendered(DOOR_SCRIPT, 180.0)
     for name in ("robot", "door"):
         assert result[name], name  # seen
         top, bottom, left, right = result[name]
