@@ -196,8 +196,24 @@ def move_base(m: Matrix) -> None:
     for _ in range(3):
         command(m.cfg, "base_velocity", "v=0.1", "omega=0.2")
         m.daemon.expect("-> HOLD", 60)
-    odo = m.status()["odometry"]
+    odo = at_rest(m)
     assert math.hypot(odo["x"], odo["y"]) > 0.01, f"the base did not move: {odo}"
+
+
+def at_rest(m: Matrix, timeout: float = 30.0) -> dict[str, float]:
+    """The odometry once two readings half a second apart agree within 0.1 mm and 0.1
+    mrad (the base has settled in HOLD after its last push); AssertionError after
+    ``timeout`` s."""
+    deadline = time.monotonic() + timeout
+    last = m.status()["odometry"]
+    while time.monotonic() < deadline:
+        time.sleep(0.5)
+        odo = m.status()["odometry"]
+        if math.hypot(odo["x"] - last["x"], odo["y"] - last["y"]) < 1e-4 \
+                and abs(odo["theta"] - last["theta"]) < 1e-4:
+            return dict(odo)
+        last = odo
+    raise AssertionError(f"the base did not come to rest within {timeout:g} s: {last}")
 
 
 @pytest.fixture(scope="module")
@@ -308,6 +324,22 @@ def emcy_time(frames: list[can.Message], nodes: tuple[int, ...], t0: float,
     return max(firsts) if last else min(firsts)
 
 
+def heard_from_every_node(timeout: float = 10.0) -> None:
+    """Wait until every node's heartbeat has been on the bus from now on: the record, begun
+    before, then holds one of each before the fault the test makes (the emulator killed
+    within a heartbeat period of the recorder's start left some nodes without one)."""
+    heard: set[int] = set()
+    deadline = time.monotonic() + timeout
+    with can.Bus(interface="socketcan", channel=CHANNEL,
+                 can_filters=[{"can_id": 0x700, "can_mask": 0x780}]) as bus:
+        while not set(NODES) <= heard and time.monotonic() < deadline:
+            m = bus.recv(0.1)
+            if m is not None:
+                heard.add(m.arbitration_id - 0x700)
+    missing = sorted(set(NODES) - heard)
+    assert not missing, f"no heartbeat from node(s) {missing} within {timeout:g} s"
+
+
 def last_heartbeat(frames: list[can.Message], node: int, before: float) -> float:
     """The node's last heartbeat before ``before``."""
     beats = [m.timestamp for m in frames_of(frames, 0x700 + node) if m.timestamp < before]
@@ -408,6 +440,7 @@ FAULTS: dict[str, Fault] = {
 def test_a_bus_fault_stops_every_drive_and_one_reset_recovers(
         name: str, bench: Matrix, recorder: BusRecorder) -> None:
     f = FAULTS[name]
+    heard_from_every_node()  # the evidence may be a node's last heartbeat before it
     before = Kept.read(bench)
     t0 = bench.inject(f.inject)
     line = bench.daemon.expect("-> FAULT", 30)
@@ -612,6 +645,7 @@ def test_the_emulator_killed_and_restarted(bench: Matrix, recorder: BusRecorder)
     lost, one FAULT; restarted, every node boots (the wheels count from 0 again): one reset
     configures them all again by SDO and the odometry runs on."""
     name = "the emulator killed (-9) and restarted"
+    heard_from_every_node()
     before = Kept.read(bench)
     t0 = time.time()
     bench.emu.proc.kill()
