@@ -186,12 +186,18 @@ class Fnn:
         if self.rules >= cfg.max_rules:
             raise ValueError(f"the network holds max_rules = {cfg.max_rules} rules already")
         z = self.normalised(x)
-        if self.rules == 0:
-            width = np.full(self.n_inputs, cfg.sigma_0)
-        else:
-            d_min = float(np.sqrt(np.min(np.einsum("ji,ji->j", z - self.C, z - self.C))))
-            width = np.full(self.n_inputs, max(cfg.k_overlap * d_min, cfg.sigma_floor))
+        width = (np.full(self.n_inputs, cfg.sigma_0) if self.rules == 0
+                 else self._width(self._nearest(z)))
         self._append_rule(z, width, np.zeros(self.n_outputs))
+
+    def _nearest(self, z: Array) -> float:
+        """d_min: the distance (normalised units) from z to the nearest centre."""
+        return float(np.sqrt(np.min(np.einsum("ji,ji->j", z - self.C, z - self.C))))
+
+    def _width(self, d_min: float) -> Array:
+        """A new rule's widths: max(k_0·d_min, σ_floor) in every input."""
+        cfg = self.config
+        return np.full(self.n_inputs, max(cfg.k_overlap * d_min, cfg.sigma_floor))
 
     def _reject(self, e_norm: float) -> LearnResult:
         self.counters["rejected"] += 1
@@ -211,7 +217,7 @@ class Fnn:
         at_cap = self.rules >= cfg.max_rules
         if (at_cap and cfg.cap_policy == "stop") or not error_criterion(e_norm, i, cfg):
             return None
-        d_min = float(np.sqrt(np.min(np.einsum("ji,ji->j", z - self.C, z - self.C))))
+        d_min = self._nearest(z)
         if not distance_criterion(d_min, i, cfg):
             return None
         if i - self._last_gf_sample < cfg.gf_interval:
@@ -222,7 +228,7 @@ class Fnn:
         self.last_gf = generalisation_factor(H, D, cfg.gf_firing_eps, cfg.gf_mean_removed)
         if self.last_gf >= cfg.k_gf:
             return None
-        width = np.full(self.n_inputs, max(cfg.k_overlap * d_min, cfg.sigma_floor))
+        width = self._width(d_min)
         if at_cap:
             self._replace_rule(smallest_contribution(H, self.W), z, width, e)
             return LearnResult(replaced=True, error_norm=e_norm)
